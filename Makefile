@@ -1,0 +1,35 @@
+# The README's two commands: `make demo` and `make test`. Both start with `make install`.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-stamp
+
+.PHONY: install demo test bench clean cli-doc
+
+install: $(STAMP)
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+
+# Reinstall when the project's dependency list changes. A plain pip install (no uv/poetry) so torch comes from
+# the machine's wheel cache where there is one.
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install -q -e ".[all]"
+	touch $(STAMP)
+
+demo: install
+	$(BIN)/python -m defm_data.demo --out demo_out
+
+test: install
+	$(BIN)/python -m pytest -q -p no:cacheprovider tests
+
+bench: install
+	$(BIN)/python benchmarks/bench_codec.py
+	$(BIN)/python benchmarks/bench_convert.py
+
+cli-doc: install
+	$(BIN)/python -m defm_data.cli.docs > cli.md
+
+clean:
+	rm -rf demo_out

@@ -1,0 +1,158 @@
+"""What a converter is: one class per source in ``converters/``, on the shared engine (:mod:`defm_data.engine`).
+
+A converter only knows its dataset: how to enumerate inputs (``items``) and how to read one input into depth
+samples (``read``). Work units, workers, shards, manifests, curation, resume and progress are the engine's.
+
+Adding a dataset = adding ``converters/<name>.py`` with::
+
+    @dataclass
+    class Options(ConverterOptions):
+        scale: float = option(0.001, "metres per unit")
+
+    @register
+    class MySource(Converter):
+        name = "mysource"
+        kind = "real"                 # synthetic | real | mde | bag | generic
+        summary = "one line for --list"
+        layout = '''ROOT/scene/depth/000000.png ...'''   # the publisher's layout, shown by --list
+        Options = Options
+
+        def items(self) -> list[str]: ...          # sorted, stable ids (relative paths)
+        def read(self, item: str) -> Iterator[DepthSample]: ...  # raise SkipInput(reason, detail) to skip
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import pkgutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Iterator
+
+from .sample import DepthSample
+
+
+class SkipInput(Exception):
+    """An input that cannot become a sample. ``reason`` is a short category counted in the manifest."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+        self.detail = detail
+
+
+class ConversionError(Exception):
+    """A problem with the whole conversion (bad root, bad options), not with one input."""
+
+
+def option(default: Any, help: str, *, flag: str | None = None, choices: tuple[str, ...] | None = None) -> Any:
+    """A converter option: a dataclass field carrying its CLI help."""
+    meta = {"help": help, "flag": flag, "choices": choices}
+    if isinstance(default, (list, dict, set)):
+        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class ConverterOptions:
+    """Base for per-converter options. Everything here must be JSON-serialisable (it goes in the manifest)."""
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "ConverterOptions":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ConversionError(f"unknown option(s) for {cls.__qualname__}: {sorted(unknown)}")
+        return cls(**data)
+
+
+class Converter:
+    name: ClassVar[str] = ""
+    kind: ClassVar[str] = "generic"
+    summary: ClassVar[str] = ""
+    layout: ClassVar[str] = ""
+    needs_input: ClassVar[bool] = True
+    #: inputs per work unit; None = samples_per_shard (one input ≈ one sample). Sequence files set 1.
+    items_per_unit: ClassVar[int | None] = None
+    #: per-source curation defaults (see defm_data.curation.CurationOptions)
+    curation_defaults: ClassVar[dict[str, Any]] = {}
+    Options: ClassVar[type[ConverterOptions]] = ConverterOptions
+
+    def __init__(self, root: Path | None, options: ConverterOptions | None = None):
+        self.root = Path(root) if root is not None else None
+        self.options = options if options is not None else self.Options()
+        if self.needs_input:
+            if self.root is None:
+                raise ConversionError(f"{self.name}: an input path is required")
+            if not self.root.exists():
+                raise ConversionError(f"{self.name}: input {self.root} does not exist")
+        self.validate()
+
+    def validate(self) -> None:
+        """Check options and root once, before any work (raise ConversionError with a clear message)."""
+
+    def items(self) -> list[str]:
+        raise NotImplementedError
+
+    def read(self, item: str) -> Iterator[DepthSample]:
+        raise NotImplementedError
+
+    def sequence_of(self, item: str) -> str:
+        """The sequence an item belongs to (near-duplicate removal and frame stride work within one)."""
+        parent = str(Path(item).parent)
+        return parent
+
+    # helpers for subclasses
+    def path(self, item: str) -> Path:
+        assert self.root is not None
+        return self.root / item if self.root.is_dir() else self.root
+
+    def rel_items(self, pattern: str, *, base: Path | None = None) -> list[str]:
+        """Sorted relative paths of files under the root (or ``base``) matching a glob pattern."""
+        assert self.root is not None
+        base = base or self.root
+        if self.root.is_file():
+            return [self.root.name]
+        return sorted(str(p.relative_to(self.root)) for p in base.glob(pattern) if p.is_file())
+
+
+_REGISTRY: dict[str, type[Converter]] = {}
+
+
+def register(cls: type[Converter]) -> type[Converter]:
+    if not cls.name:
+        raise TypeError(f"{cls.__qualname__} has no name")
+    if cls.name in _REGISTRY and _REGISTRY[cls.name] is not cls:
+        raise TypeError(f"two converters named {cls.name!r}")
+    _REGISTRY[cls.name] = cls
+    return cls
+
+
+def _import_all() -> None:
+    from . import converters as pkg
+
+    for mod in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
+        if not mod.name.startswith("_"):
+            importlib.import_module(f"{pkg.__name__}.{mod.name}")
+
+
+def get_converter(name: str) -> type[Converter]:
+    if name not in _REGISTRY:
+        try:
+            importlib.import_module(f"defm_data.converters.{name}")
+        except ModuleNotFoundError as e:
+            if e.name != f"defm_data.converters.{name}":
+                raise
+    if name not in _REGISTRY:
+        _import_all()
+    if name not in _REGISTRY:
+        raise ConversionError(f"unknown source {name!r}; known: {', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[name]
+
+
+def all_converters() -> dict[str, type[Converter]]:
+    _import_all()
+    return dict(sorted(_REGISTRY.items()))

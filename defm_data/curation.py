@@ -1,0 +1,88 @@
+"""Curation: which decoded samples are kept, and why the others are not.
+
+Every decision is a reason string counted in the manifest (``curation``). Decisions are deterministic and made
+within one work unit in input order, so a resumed, parallel or Ray conversion decides exactly as a serial one.
+
+* quality filters: minimum valid fraction, a sanity range for the median depth, near-constant frames;
+* ``stride``: keep every N-th frame of a sequence (the sequence is the converter's ``sequence_of(item)``);
+* near-duplicates: a frame whose downsampled log-depth differs from the last *kept* frame of the same sequence
+  by less than ``dedup_threshold`` (mean absolute difference of log1p depth over pixels valid in both) is dropped;
+* ``target_count`` / ``keep_fraction``: a hash of the key decides, so the subset does not depend on order.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, fields
+from typing import Any
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class CurationOptions:
+    min_valid_fraction: float = 0.05
+    min_median_depth: float = 0.0
+    max_median_depth: float = 1000.0
+    min_depth_spread: float = 0.0  # metres between the 2nd and 98th percentile; 0 = off (near-constant frames)
+    stride: int = 1
+    dedup_threshold: float = 0.0  # mean |Δ log1p(depth)|; 0 = off. ~0.01 removes a static camera's repeats
+    keep_fraction: float = 1.0
+    seed: int = 0
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "CurationOptions":
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+    def to_json(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def _thumb(depth: np.ndarray, size: int = 32) -> np.ndarray:
+    # nearest keeps holes as holes; log1p so a change of 1 cm at 0.5 m counts like 20 cm at 10 m
+    t = cv2.resize(depth, (size, size), interpolation=cv2.INTER_NEAREST)
+    return np.log1p(t)
+
+
+class Curator:
+    """Stateful per work unit; call :meth:`decide` for each sample in input order."""
+
+    def __init__(self, options: CurationOptions):
+        self.o = options
+        self._seen_in_seq: dict[str, int] = {}
+        self._last_kept: dict[str, np.ndarray] = {}
+
+    def decide(self, key: str, sequence: str, depth_m: np.ndarray, summary: dict[str, float]) -> str | None:
+        """None to keep, else the reason for dropping."""
+        o = self.o
+        idx = self._seen_in_seq.get(sequence, 0)
+        self._seen_in_seq[sequence] = idx + 1
+        if o.stride > 1 and idx % o.stride != 0:
+            return "stride"
+        if o.keep_fraction < 1.0 and _hash01(key, o.seed) >= o.keep_fraction:
+            return "subsample"
+        if summary["valid_fraction"] < o.min_valid_fraction:
+            return "low_valid_fraction"
+        med = summary["depth_median"]
+        if med < o.min_median_depth or med > o.max_median_depth:
+            return "depth_out_of_range"
+        if o.min_depth_spread > 0:
+            valid = depth_m[depth_m > 0]
+            lo, hi = np.percentile(valid, [2, 98])
+            if hi - lo < o.min_depth_spread:
+                return "near_constant"
+        if o.dedup_threshold > 0:
+            th = _thumb(depth_m)
+            prev = self._last_kept.get(sequence)
+            if prev is not None:
+                both = (th > 0) & (prev > 0)
+                if both.any() and float(np.abs(th[both] - prev[both]).mean()) < o.dedup_threshold:
+                    return "near_duplicate"
+            self._last_kept[sequence] = th
+        return None
+
+
+def _hash01(key: str, seed: int) -> float:
+    h = hashlib.blake2b(f"{seed}:{key}".encode(), digest_size=8).digest()
+    return int.from_bytes(h, "little") / 2**64

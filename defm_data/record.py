@@ -1,0 +1,111 @@
+"""Turn a :class:`DepthSample` into shard members and back.
+
+Members of one sample (webdataset convention: ``<key>.<ext>``):
+
+* ``<key>.depth.zst`` — the depth array (see :mod:`defm_data.codec`);
+* ``<key>.json``      — the record (source, origin, intrinsics, storage, summary, labels);
+* ``<key>.seg.zst``   — optional per-pixel label map (same codec, integer dtype).
+"""
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+
+from . import codec
+from .keys import check_key
+from .sample import DepthSample, codes_to_metres, depth_summary, sanitize_metres
+
+RECORD_VERSION = 1
+
+
+class SampleError(ValueError):
+    """A sample that cannot be decoded; the message says which member and why."""
+
+
+def encode_sample(
+    sample: DepthSample, *, source: str, key: str, float_storage: str = "f16", filter: str = codec.DEFAULT_FILTER,
+    level: int = codec.DEFAULT_LEVEL,
+) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """Returns ``(members, record)``; members are keyed by extension (``depth.zst``, ``json``, ``seg.zst``)."""
+    h, w = sample.shape
+    if sample.codes is not None:
+        codes = np.asarray(sample.codes)
+        if codes.min(initial=0) < 0 or codes.max(initial=0) > 65535:
+            raise ValueError(f"integer depth codes outside uint16 range [{codes.min()}, {codes.max()}]")
+        codes = codes.astype(np.uint16)
+        metres = codes_to_metres(codes, sample.divisor)
+        # Codes that decode outside the valid range become 0 so reader and summary agree.
+        bad = (metres > sample.max_depth) | (metres < sample.min_depth)
+        if bad.any():
+            codes = codes.copy()
+            codes[bad] = 0
+            metres = codes_to_metres(codes, sample.divisor)
+        payload, storage = codec.encode_array(codes, filter=filter, level=level)
+        storage["divisor"] = float(sample.divisor)
+    else:
+        metres = sanitize_metres(sample.depth, min_depth=sample.min_depth, max_depth=sample.max_depth)
+        stored = metres.astype(codec.float_dtype_for(float_storage))
+        payload, storage = codec.encode_array(stored, filter=filter, level=level)
+        metres = stored.astype(np.float32)  # what a reader will see (summary must describe the stored data)
+    storage.update({"member": codec.DEPTH_MEMBER, "invalid": 0, "unit": "m"})
+    members: dict[str, bytes] = {codec.DEPTH_MEMBER: payload}
+    record: dict[str, Any] = {
+        "record_version": RECORD_VERSION,
+        "key": key,
+        "source": source,
+        "split": sample.split,
+        "origin": sample.origin,
+        "sensor": sample.sensor,
+        "width": w,
+        "height": h,
+        "intrinsics": sample.intrinsics.to_json() if sample.intrinsics else None,
+        "depth_type": sample.depth_type,
+        "source_encoding": sample.source_encoding,
+        "storage": storage,
+        **depth_summary(metres),
+        "labels": sample.labels or {},
+    }
+    if sample.seg is not None:
+        seg = np.asarray(sample.seg)
+        seg_dtype = np.uint8 if seg.max(initial=0) < 256 else np.uint16
+        seg_payload, seg_storage = codec.encode_array(seg.astype(seg_dtype), filter=filter, level=level)
+        seg_storage.update({"member": codec.SEG_MEMBER, "classes": sample.seg_classes, "ignore": sample.seg_ignore})
+        members[codec.SEG_MEMBER] = seg_payload
+        record["seg"] = seg_storage
+    if sample.extra:
+        record["extra"] = sample.extra
+    members["json"] = json.dumps(record, sort_keys=True, separators=(",", ":")).encode()
+    return members, record
+
+
+def decode_members(key: str, members: dict[str, bytes], *, with_seg: bool = True) -> dict[str, Any]:
+    """Decode one sample's members; only ``json``, ``depth.zst`` and ``seg.zst`` are ever read."""
+    check_key(key)
+    if "json" not in members:
+        raise SampleError(f"{key}: no json member")
+    try:
+        meta = json.loads(members["json"])
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise SampleError(f"{key}.json: not valid JSON ({e})") from e
+    if not isinstance(meta, dict) or "storage" not in meta:
+        raise SampleError(f"{key}.json: no storage record")
+    storage = meta["storage"]
+    member = storage.get("member", codec.DEPTH_MEMBER)
+    if member not in members:
+        raise SampleError(f"{key}: record names member {member!r}, which is missing")
+    try:
+        depth = codec.depth_from_storage(members[member], storage)
+    except codec.CodecError as e:
+        raise SampleError(f"{key}.{member}: {e}") from e
+    out: dict[str, Any] = {"key": key, "depth": depth, "meta": meta}
+    if with_seg and "seg" in meta:
+        seg_member = meta["seg"].get("member", codec.SEG_MEMBER)
+        if seg_member not in members:
+            raise SampleError(f"{key}: record names seg member {seg_member!r}, which is missing")
+        try:
+            out["seg"] = codec.decode_array(members[seg_member], meta["seg"])
+        except codec.CodecError as e:
+            raise SampleError(f"{key}.{seg_member}: {e}") from e
+    return out
