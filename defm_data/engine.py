@@ -20,7 +20,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Iterator
 
 import pyarrow.parquet as pq
 
@@ -28,7 +28,9 @@ from . import manifest as mf
 from .converter import ConversionError, Converter, SkipInput, get_converter
 from .curation import CurationOptions, Curator
 from .keys import make_key
+from .codec import DEPTH_MEMBER, depth_from_storage
 from .record import encode_sample
+from .sample import DepthSample, depth_summary
 from .shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardSink
 
 PLAN_DIR = ".plan"
@@ -190,32 +192,26 @@ def run_unit(spec: ConvertSpec, u: int, items: list[str]) -> dict[str, Any]:
     seen_keys: set[str] = set()
     try:
         for item in items:
-            try:
-                for sample in conv.read(item):
-                    key = make_key(spec.source, sample.origin)
-                    if key in seen_keys:
-                        _add_skip(skipped, "duplicate_origin", f"{item}: origin {sample.origin} appears twice")
-                        continue
-                    seen_keys.add(key)
-                    try:
-                        members, rec = encode_sample(sample, source=spec.source, key=key,
-                                                     float_storage=spec.float_storage, level=spec.zstd_level)
-                    except ValueError as e:
-                        _add_skip(skipped, "invalid_sample", f"{item}: {e}")
-                        continue
-                    from .codec import depth_from_storage  # decode what we stored: curate what readers will see
-
-                    depth_m = depth_from_storage(members["depth.zst"], rec["storage"])
-                    reason = curator.decide(key, conv.sequence_of(item), depth_m, rec)
-                    if reason is not None:
-                        dropped[reason] = dropped.get(reason, 0) + 1
-                        continue
-                    kept += 1
-                    sink.add(key, members, _index_row(rec))
-            except SkipInput as e:
-                _add_skip(skipped, e.reason, f"{item}: {e.detail or e.reason}")
-            except (OSError, ValueError, KeyError, IndexError, TypeError, RuntimeError, EOFError) as e:
-                _add_skip(skipped, f"error_{type(e).__name__}", f"{item}: {e}")
+            for sample in _read_item(conv, item, skipped):
+                key = make_key(spec.source, sample.origin)
+                if key in seen_keys:
+                    _add_skip(skipped, "duplicate_origin", f"{item}: origin {sample.origin} appears twice")
+                    continue
+                seen_keys.add(key)
+                try:
+                    members, rec = encode_sample(sample, source=spec.source, key=key,
+                                                 float_storage=spec.float_storage, level=spec.zstd_level)
+                except ValueError as e:
+                    _add_skip(skipped, "invalid_sample", f"{item}: {e}")
+                    continue
+                # curate what readers will see (float16 rounding and all)
+                depth_m = depth_from_storage(members[DEPTH_MEMBER], rec["storage"])
+                reason = curator.decide(key, conv.sequence_of(item), depth_m, rec)
+                if reason is not None:
+                    dropped[reason] = dropped.get(reason, 0) + 1
+                    continue
+                kept += 1
+                sink.add(key, members, _index_row(rec))
         shards, rows = sink.close()
     except BaseException:
         sink.abort()
@@ -227,6 +223,30 @@ def run_unit(spec: ConvertSpec, u: int, items: list[str]) -> dict[str, Any]:
               "curation": {"kept": kept, "dropped": dropped}}
     mf.atomic_write_json(units / f"{unit_name(u)}.json", record)
     return record
+
+
+#: errors a converter's read may raise for one bad input; anything else (a bug, a full disk) stops the run
+INPUT_ERRORS = (OSError, ValueError, KeyError, IndexError, TypeError, RuntimeError, EOFError, SkipInput)
+
+
+def _read_item(conv: Converter, item: str, skipped: dict) -> Iterator[DepthSample]:
+    """The samples of one input; a failure skips the rest of that input and is recorded with its reason.
+
+    Samples already yielded by a multi-frame input (a bag, a .sens stream) before the failure are kept.
+    """
+    it = iter(conv.read(item))
+    while True:
+        try:
+            sample = next(it)
+        except StopIteration:
+            return
+        except SkipInput as e:
+            _add_skip(skipped, e.reason, f"{item}: {e.detail or e.reason}")
+            return
+        except INPUT_ERRORS as e:
+            _add_skip(skipped, f"error_{type(e).__name__}", f"{item}: {e}")
+            return
+        yield sample
 
 
 def _index_row(rec: dict[str, Any]) -> dict[str, Any]:
@@ -396,27 +416,25 @@ def _finalize_if_complete(out: Path, plan: Plan, spec: ConvertSpec, conv: Conver
 def _dry_run(plan: Plan, conv: Converter, t0: float) -> ConvertSummary:
     """Decode and curate every input without writing anything; report what would be kept."""
     summary = ConvertSummary(out=Path(plan.spec.out), units_total=plan.num_units)
-    curator = Curator(curation_for(type(conv), plan.spec.curation))
-    from .sample import depth_summary
-    from .record import encode_sample as enc
-    from .codec import depth_from_storage
-
-    for item in plan.items:
-        try:
-            for sample in conv.read(item):
+    dropped: dict[str, int] = {}
+    for u in range(plan.num_units):
+        curator = Curator(curation_for(type(conv), plan.spec.curation))  # per unit, as a real run decides
+        for item in plan.unit_items(u):
+            for sample in _read_item(conv, item, summary.skipped):
                 key = make_key(plan.spec.source, sample.origin)
-                members, rec = enc(sample, source=plan.spec.source, key=key, float_storage=plan.spec.float_storage, level=1)
-                d = depth_from_storage(members["depth.zst"], rec["storage"])
+                try:
+                    members, rec = encode_sample(sample, source=plan.spec.source, key=key,
+                                                 float_storage=plan.spec.float_storage, level=1)
+                except ValueError as e:
+                    _add_skip(summary.skipped, "invalid_sample", f"{item}: {e}")
+                    continue
+                d = depth_from_storage(members[DEPTH_MEMBER], rec["storage"])
                 reason = curator.decide(key, conv.sequence_of(item), d, depth_summary(d))
                 if reason:
-                    summary.curation.setdefault("dropped", {})[reason] = summary.curation.get("dropped", {}).get(reason, 0) + 1
+                    dropped[reason] = dropped.get(reason, 0) + 1
                 else:
-                    summary.curation["kept"] = summary.curation.get("kept", 0) + 1
                     summary.num_samples += 1
-        except SkipInput as e:
-            _add_skip(summary.skipped, e.reason, f"{item}: {e.detail or e.reason}")
-        except (OSError, ValueError, KeyError, IndexError, TypeError, RuntimeError, EOFError) as e:
-            _add_skip(summary.skipped, f"error_{type(e).__name__}", f"{item}: {e}")
+    summary.curation = {"kept": summary.num_samples, "dropped": dropped}
     summary.seconds = time.perf_counter() - t0
     return summary
 

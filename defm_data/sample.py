@@ -114,3 +114,32 @@ def depth_summary(depth_m: np.ndarray) -> dict[str, float]:
 def _f(x: Any) -> float:
     v = float(x)
     return v if math.isfinite(v) else 0.0
+
+
+def divisor_from_scale(scale: float) -> float:
+    """metres-per-unit → units-per-metre, cleaned of binary noise (0.001 → 1000.0, 1/6553.5 → 6553.5)."""
+    if not scale > 0:
+        raise ValueError(f"scale must be positive, got {scale}")
+    return float(f"{1.0 / scale:.9g}")
+
+
+def from_raw(raw: np.ndarray, *, origin: dict[str, Any], divisor: float | None = None, scale: float = 1.0,
+             invalid: tuple[float, ...] | list[float] = (), **fields: Any) -> DepthSample:
+    """A sample from a raw array as read from disk.
+
+    Integer arrays are kept as codes (metres = codes / divisor, bit-exact); listed ``invalid`` raw values become 0.
+    Float arrays become metres = raw × scale (NaN/inf/negative → invalid later).
+    """
+    if np.issubdtype(raw.dtype, np.integer):
+        if divisor is None:
+            raise ValueError("integer depth needs a divisor (units per metre) or a scale")
+        codes = raw.astype(np.int64)
+        for v in invalid:
+            codes[codes == int(v)] = 0
+        if codes.min(initial=0) < 0 or codes.max(initial=0) > 65535:
+            raise ValueError(f"integer depth values outside uint16 range: [{codes.min()}, {codes.max()}]")
+        return DepthSample(origin=origin, codes=codes.astype(np.uint16), divisor=divisor, **fields)
+    depth = raw.astype(np.float64)
+    for v in invalid:
+        depth[depth == v] = 0.0
+    return DepthSample(origin=origin, depth=(depth * scale).astype(np.float32), **fields)

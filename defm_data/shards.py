@@ -102,15 +102,22 @@ class TarShard:
 
 
 class _HashingWriter(io.RawIOBase):
+    """Hashes what tarfile writes, so a shard's sha256 costs no second read."""
+
     def __init__(self, f, h):
-        self._f, self._h = f, h
+        self._f, self._h, self._pos = f, h, 0
 
     def writable(self) -> bool:
         return True
 
+    def tell(self) -> int:
+        return self._pos
+
     def write(self, b) -> int:
         self._h.update(b)
-        return self._f.write(b)
+        n = self._f.write(b)
+        self._pos += n
+        return n
 
 
 @dataclass

@@ -1,1 +1,99 @@
+"""The ``defm-data`` command line (Typer). Each command's work lives in the library; this only parses and prints."""
+from __future__ import annotations
 
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from .convert_cmd import convert_app, register_converters
+
+app = typer.Typer(help="defm-data: curate metric-depth datasets into self-describing shards, stream them, and "
+                       "train DeFM-style depth foundation models.", no_args_is_help=True,
+                  context_settings={"help_option_names": ["-h", "--help"]}, pretty_exceptions_enable=False)
+register_converters()
+app.add_typer(convert_app, name="convert")
+
+
+def _fail(msg: str, code: int = 2) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(code)
+
+
+@app.command()
+def shard(inputs: List[Path] = typer.Argument(..., help="set directories (or conversion part folders)"),
+          out: Path = typer.Option(..., "--out", help="new set directory"),
+          samples_per_shard: int = typer.Option(1000, help="maximum samples per shard"),
+          max_shard_bytes: int = typer.Option(256 * 1024 * 1024, help="maximum bytes per shard"),
+          target_count: Optional[int] = typer.Option(None, help="subsample to this many samples (seeded hash)"),
+          val_fraction: float = typer.Option(0.0, help="fraction split off into --val-out"),
+          val_out: Optional[Path] = typer.Option(None, help="validation set directory"),
+          seed: int = typer.Option(0, help="seed of the split / subsample hash"),
+          name: Optional[str] = typer.Option(None, help="source name of the new set (default: the inputs')"),
+          overwrite: bool = typer.Option(False, help="replace finished sets at --out / --val-out")) -> None:
+    """Build a new set from existing sets or parts: merge, split off validation, subsample, re-pack."""
+    from ..setops import SetOpError, build_set
+    from ..manifest import ManifestError
+
+    try:
+        written = build_set(inputs, out, samples_per_shard=samples_per_shard, max_shard_bytes=max_shard_bytes,
+                            target_count=target_count, val_fraction=val_fraction, val_out=val_out, seed=seed,
+                            overwrite=overwrite, name=name)
+    except (SetOpError, ManifestError) as e:
+        _fail(str(e))
+    for role, m in written.items():
+        typer.echo(f"{role}: {m['num_samples']} samples in {len(m['shards'])} shards")
+
+
+@app.command()
+def verify(set_dir: Path = typer.Argument(..., help="set directory or its manifest.json"),
+           no_decode: bool = typer.Option(False, "--no-decode", help="only recount and rehash, do not decode"),
+           progress: bool = typer.Option(True, help="show a progress bar")) -> None:
+    """Recount, rehash and decode every sample; exit 1 on any mismatch."""
+    from ..verify import verify_set
+
+    rep = verify_set(set_dir, decode=not no_decode, progress=progress)
+    for p in rep.problems:
+        typer.echo(f"FAIL {p}")
+    typer.echo(f"{'OK' if rep.ok else 'FAILED'}: {rep.shards_checked} shards, {rep.samples_checked} samples checked, "
+               f"{len(rep.problems)} problem(s)")
+    if not rep.ok:
+        raise typer.Exit(1)
+
+
+@app.command("inspect")
+def inspect_cmd(set_dir: Path = typer.Argument(..., help="set directory or its manifest.json")) -> None:
+    """A summary table: counts, bytes, depth ranges, labels, skips and curation decisions."""
+    from ..inspect_set import summary_lines
+    from ..manifest import ManifestError
+
+    try:
+        for line in summary_lines(set_dir):
+            typer.echo(line)
+    except ManifestError as e:
+        _fail(str(e))
+
+
+@app.command()
+def preview(set_dir: Path = typer.Argument(..., help="set directory or its manifest.json"),
+            out: Path = typer.Option(Path("preview.png"), "--out", help="output PNG"),
+            n: int = typer.Option(16, help="number of samples"),
+            cols: int = typer.Option(4, help="grid columns")) -> None:
+    """A colour-mapped depth grid (turbo, log-scaled, holes black) of the first samples."""
+    from ..manifest import ManifestError
+    from ..preview import preview_grid
+    from ..reader import iter_samples
+
+    try:
+        path = preview_grid(iter_samples(set_dir), out, n=n, cols=cols)
+    except (ManifestError, ValueError) as e:
+        _fail(str(e))
+    typer.echo(f"wrote {path}")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,242 @@
+"""The three-channel log1p depth representation fed to DeFM-style encoders.
+
+Two presets, both on metric depth in metres with 0 = invalid:
+
+``paper`` (DeFM paper, Sec. "Input Normalization"), channel order ``[C1, C2, C3]``:
+
+* ``C1 = (L - L_min) / (L_max - L_min)`` with ``L = log1p(D)``, min/max over the image's **valid** pixels only;
+  a flat image (max == min, including a single valid pixel) gives ``C1 = 0``;
+* ``C2 = L / log1p(10)``, ``C3 = L / log1p(100)`` (no clipping: the paper has none);
+* invalid pixels (0, negative, NaN, ±inf) are set to 0 in every channel *after* the channel math.
+  The paper does not say how holes are handled. Using all pixels would let any hole pin ``D_min = 0`` and make C1
+  depend on how many holes a crop happens to hold, so the min-max is taken over valid pixels and holes are given a
+  fixed 0 (the same value a hole has in C2/C3) so that they stay recognisable.
+* No built-in mean/std: normalisation is the identity unless dataset stats are given (:func:`load_stats`).
+
+``defm`` (the released ``leggedrobotics/defm`` preprocessing, which the released weights expect), channel order
+``[C_100m, C_10m, C_minmax]`` (the reverse of the paper's order):
+
+* ``nan_to_num`` (NaN, ±inf → 0), ``clip(D, 0, 100)``, ``L = log1p(D)``;
+* ch0 ``L / log1p(100)``; ch1 ``clip(L / log1p(9), 0, 1)`` (the release compensates a ``log(10)`` used in
+  pretraining with ``log1p(9)``); ch2 per-image min-max of ``L`` over **all** pixels, holes included (so a hole
+  pins the minimum to 0), zeros when flat;
+* then ``(x - mean) / std`` with the release constants :data:`DEFM_MEAN` / :data:`DEFM_STD`.
+
+The defm preset runs the release's vectorised op sequence in float32 torch (``nan_to_num`` → ``clamp`` →
+``log1p`` → division by the Python-float constants → ``cat`` → torchvision-style ``sub(mean).div(std)`` with float32
+mean/std), so at native resolution it reproduces ``preprocess_depth_batch`` bit for bit. The release resizes
+*after* the channel math; our multi-crop resizes metres first (nearest / hole-aware) and then applies this per crop.
+
+numpy input goes through the same torch kernels, so numpy and torch results are identical.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+PRESETS = ("paper", "defm")
+
+#: Released DeFM normalisation constants (``defm/utils/utils.py``), channel order [100 m, 10 m, min-max].
+DEFM_MEAN: tuple[float, float, float] = (0.248880, 0.495620, 0.492858)
+DEFM_STD: tuple[float, float, float] = (0.139357, 0.271314, 0.297177)
+
+_DEFM_MAX_C1 = 100.0  # metres: clip and far-range scale of the release
+_DEFM_MAX_C2 = 9.0  # log1p(9) == log(10): the release's mid-range scale
+
+
+def load_stats(path: str | Path) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """Read ``{"mean": [3 floats], "std": [3 floats], ...}`` from a stats.json; returns ``(mean, std)``."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except OSError as e:
+        raise FileNotFoundError(f"{p}: cannot read stats file ({e})") from e
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{p}: not valid JSON ({e})") from e
+    if not isinstance(data, dict) or "mean" not in data or "std" not in data:
+        raise ValueError(f"{p}: stats file needs 'mean' and 'std' keys")
+    try:
+        return _check_mean_std(data["mean"], data["std"])
+    except ValueError as e:
+        raise ValueError(f"{p}: {e}") from e
+
+
+def _check_mean_std(mean: Sequence[float], std: Sequence[float]) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    try:
+        m = tuple(float(v) for v in mean)
+        s = tuple(float(v) for v in std)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"mean/std must be sequences of 3 numbers ({e})") from e
+    if len(m) != 3 or len(s) != 3:
+        raise ValueError(f"mean/std must have 3 entries each, got {len(m)} and {len(s)}")
+    if not all(math.isfinite(v) for v in m + s) or not all(v > 0 for v in s):
+        raise ValueError(f"mean must be finite and std finite and > 0, got mean={m} std={s}")
+    return m, s  # type: ignore[return-value]
+
+
+def _resolve_norm(preset: str, normalize: bool, mean: Sequence[float] | None, std: Sequence[float] | None):
+    """The (mean, std) actually applied, or None for the identity."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {PRESETS}")
+    if (mean is None) != (std is None):
+        raise ValueError("give both mean and std, or neither")
+    if not normalize:
+        return None
+    if mean is not None:
+        return _check_mean_std(mean, std)  # type: ignore[arg-type]
+    return (DEFM_MEAN, DEFM_STD) if preset == "defm" else None
+
+
+def _as_batch(depth: torch.Tensor) -> tuple[torch.Tensor, tuple[int, ...]]:
+    """(N, H, W) float32 view of the input and the leading shape to restore."""
+    if depth.dtype in (torch.bool,) or not (depth.is_floating_point()):
+        raise TypeError(f"log1p3: depth must be float metres, got dtype {depth.dtype} (convert integer codes with "
+                        "defm_data.sample.codes_to_metres first)")
+    if depth.ndim == 2:
+        lead: tuple[int, ...] = ()
+        t = depth.unsqueeze(0)
+    elif depth.ndim == 3:
+        lead = (depth.shape[0],)
+        t = depth
+    elif depth.ndim == 4 and depth.shape[1] == 1:
+        lead = (depth.shape[0],)
+        t = depth[:, 0]
+    else:
+        raise ValueError(f"log1p3: depth must be (H,W), (B,H,W) or (B,1,H,W), got shape {tuple(depth.shape)}")
+    if t.shape[-1] == 0 or t.shape[-2] == 0:
+        raise ValueError(f"log1p3: empty image, shape {tuple(depth.shape)}")
+    return t.to(torch.float32), lead
+
+
+def _defm_channels(t: torch.Tensor) -> torch.Tensor:
+    """(N,H,W) → (N,3,H,W), the release's op sequence (see module docstring)."""
+    n = t.shape[0]
+    d = torch.clamp(torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0), min=0.0, max=_DEFM_MAX_C1)
+    log_d = torch.log1p(d).unsqueeze(1)  # (N,1,H,W)
+    c_far = log_d / math.log1p(_DEFM_MAX_C1)
+    c_mid = torch.clamp(log_d / math.log1p(_DEFM_MAX_C2), min=0.0, max=1.0)
+    flat = log_d.reshape(n, -1)
+    lo = flat.min(dim=1)[0].view(n, 1, 1, 1)
+    hi = flat.max(dim=1)[0].view(n, 1, 1, 1)
+    span = hi - lo
+    ok = span > 0.0
+    c_rel = torch.where(ok, (log_d - lo) / torch.where(ok, span, torch.ones_like(span)), torch.zeros_like(log_d))
+    return torch.cat([c_far, c_mid, c_rel], dim=1)
+
+
+def _paper_channels(t: torch.Tensor) -> torch.Tensor:
+    """(N,H,W) → (N,3,H,W): [C1 min-max over valid, C2 /log1p(10), C3 /log1p(100)], holes 0 everywhere."""
+    n = t.shape[0]
+    valid = torch.isfinite(t) & (t > 0)
+    log_d = torch.log1p(torch.where(valid, t, torch.zeros_like(t))).unsqueeze(1)
+    v = valid.unsqueeze(1)
+    flat = log_d.reshape(n, -1)
+    vflat = v.reshape(n, -1)
+    inf = torch.tensor(float("inf"), dtype=t.dtype, device=t.device)
+    lo = torch.where(vflat, flat, inf).amin(dim=1).view(n, 1, 1, 1)
+    hi = torch.where(vflat, flat, -inf).amax(dim=1).view(n, 1, 1, 1)
+    ok = torch.isfinite(lo) & (hi > lo)  # no valid pixel → lo=+inf; flat → hi == lo
+    span = torch.where(ok, hi - lo, torch.ones_like(hi))
+    base = torch.where(ok, lo, torch.zeros_like(lo))
+    c1 = torch.where(ok, (log_d - base) / span, torch.zeros_like(log_d))
+    c2 = log_d / math.log1p(10.0)
+    c3 = log_d / math.log1p(100.0)
+    x = torch.cat([c1, c2, c3], dim=1)
+    return torch.where(v, x, torch.zeros_like(x))
+
+
+def log1p3(
+    depth: np.ndarray | torch.Tensor,
+    preset: str = "paper",
+    *,
+    normalize: bool = True,
+    mean: Sequence[float] | None = None,
+    std: Sequence[float] | None = None,
+) -> np.ndarray | torch.Tensor:
+    """Three-channel log1p representation of metric depth (metres, 0 = invalid).
+
+    numpy (H,W) → float32 (3,H,W); numpy (B,H,W) → (B,3,H,W). torch (H,W) → (3,H,W); (B,H,W) or (B,1,H,W) →
+    (B,3,H,W), float32 on the input's device, fully vectorised over the batch. The min-max channel is per image.
+
+    ``normalize=True`` applies ``(x - mean) / std`` per channel with the given mean/std, else the preset's own
+    (``defm``: the release constants; ``paper``: none, i.e. identity). ``normalize=False`` returns raw channels.
+    """
+    norm = _resolve_norm(preset, normalize, mean, std)
+    is_numpy = isinstance(depth, np.ndarray)
+    if is_numpy:
+        if depth.dtype.kind != "f":
+            raise TypeError(f"log1p3: depth must be float metres, got dtype {depth.dtype} (convert integer codes "
+                            "with defm_data.sample.codes_to_metres first)")
+        if depth.ndim not in (2, 3):
+            raise ValueError(f"log1p3: numpy depth must be (H,W) or (B,H,W), got shape {depth.shape}")
+        src = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))
+    elif isinstance(depth, torch.Tensor):
+        src = depth.detach()
+    else:
+        raise TypeError(f"log1p3: expected numpy array or torch tensor, got {type(depth).__name__}")
+    t, lead = _as_batch(src)
+    x = _defm_channels(t) if preset == "defm" else _paper_channels(t)
+    if norm is not None:
+        m = torch.as_tensor(norm[0], dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+        s = torch.as_tensor(norm[1], dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+        x = x.sub(m).div_(s)  # torchvision Normalize's order of operations
+    x = x.reshape(*lead, 3, *x.shape[-2:]) if lead else x[0]
+    return x.numpy() if is_numpy else x
+
+
+class Log1p3Transform:
+    """Picklable callable wrapping :func:`log1p3` with fixed settings, for loaders and multi-crop."""
+
+    def __init__(
+        self,
+        preset: str = "defm",
+        mean: Sequence[float] | None = None,
+        std: Sequence[float] | None = None,
+        *,
+        normalize: bool = True,
+    ) -> None:
+        norm = _resolve_norm(preset, normalize, mean, std)  # validates early, in the constructor
+        self.preset = preset
+        self.normalize = bool(normalize)
+        self.mean = None if mean is None else tuple(float(v) for v in mean)
+        self.std = None if std is None else tuple(float(v) for v in std)
+        self._effective = norm
+
+    @classmethod
+    def from_stats(cls, path: str | Path, preset: str = "paper") -> "Log1p3Transform":
+        mean, std = load_stats(path)
+        return cls(preset, mean, std)
+
+    @classmethod
+    def from_dict(cls, cfg: dict[str, Any]) -> "Log1p3Transform":
+        """``{"preset": ..., "mean": [...], "std": [...], "normalize": bool, "stats": "path/to/stats.json"}``."""
+        cfg = dict(cfg)
+        unknown = set(cfg) - {"preset", "mean", "std", "normalize", "stats"}
+        if unknown:
+            raise ValueError(f"Log1p3Transform config: unknown keys {sorted(unknown)}")
+        if "stats" in cfg and cfg["stats"] is not None:
+            if cfg.get("mean") is not None or cfg.get("std") is not None:
+                raise ValueError("Log1p3Transform config: give either 'stats' or 'mean'/'std', not both")
+            cfg["mean"], cfg["std"] = load_stats(cfg["stats"])
+        return cls(cfg.get("preset", "defm"), cfg.get("mean"), cfg.get("std"), normalize=cfg.get("normalize", True))
+
+    def __call__(self, depth: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
+        return log1p3(depth, self.preset, normalize=self.normalize, mean=self.mean, std=self.std)
+
+    def to_json(self) -> dict[str, Any]:
+        """Settings with the mean/std that are actually applied (None = identity), for run records."""
+        eff = self._effective
+        return {
+            "preset": self.preset,
+            "normalize": self.normalize,
+            "mean": None if eff is None else list(eff[0]),
+            "std": None if eff is None else list(eff[1]),
+        }
+
+    def __repr__(self) -> str:
+        return f"Log1p3Transform({self.to_json()})"
