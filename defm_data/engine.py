@@ -28,9 +28,8 @@ from . import manifest as mf
 from .converter import ConversionError, Converter, SkipInput, get_converter
 from .curation import CurationOptions, Curator
 from .keys import make_key
-from .codec import DEPTH_MEMBER, depth_from_storage
-from .record import encode_sample
-from .sample import DepthSample, depth_summary
+from .record import encode_sample_with_depth
+from .sample import DepthSample
 from .shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardSink
 
 PLAN_DIR = ".plan"
@@ -199,13 +198,12 @@ def run_unit(spec: ConvertSpec, u: int, items: list[str]) -> dict[str, Any]:
                     continue
                 seen_keys.add(key)
                 try:
-                    members, rec = encode_sample(sample, source=spec.source, key=key,
-                                                 float_storage=spec.float_storage, level=spec.zstd_level)
+                    # depth_m is what readers will decode (float16 rounding and all): curation judges that
+                    members, rec, depth_m = encode_sample_with_depth(
+                        sample, source=spec.source, key=key, float_storage=spec.float_storage, level=spec.zstd_level)
                 except ValueError as e:
                     _add_skip(skipped, "invalid_sample", f"{item}: {e}")
                     continue
-                # curate what readers will see (float16 rounding and all)
-                depth_m = depth_from_storage(members[DEPTH_MEMBER], rec["storage"])
                 reason = curator.decide(key, conv.sequence_of(item), depth_m, rec)
                 if reason is not None:
                     dropped[reason] = dropped.get(reason, 0) + 1
@@ -423,13 +421,12 @@ def _dry_run(plan: Plan, conv: Converter, t0: float) -> ConvertSummary:
             for sample in _read_item(conv, item, summary.skipped):
                 key = make_key(plan.spec.source, sample.origin)
                 try:
-                    members, rec = encode_sample(sample, source=plan.spec.source, key=key,
-                                                 float_storage=plan.spec.float_storage, level=1)
+                    _, rec, d = encode_sample_with_depth(sample, source=plan.spec.source, key=key,
+                                                         float_storage=plan.spec.float_storage, level=1)
                 except ValueError as e:
                     _add_skip(summary.skipped, "invalid_sample", f"{item}: {e}")
                     continue
-                d = depth_from_storage(members[DEPTH_MEMBER], rec["storage"])
-                reason = curator.decide(key, conv.sequence_of(item), d, depth_summary(d))
+                reason = curator.decide(key, conv.sequence_of(item), d, rec)
                 if reason:
                     dropped[reason] = dropped.get(reason, 0) + 1
                 else:

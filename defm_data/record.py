@@ -24,11 +24,17 @@ class SampleError(ValueError):
     """A sample that cannot be decoded; the message says which member and why."""
 
 
-def encode_sample(
+def encode_sample(sample: DepthSample, *, source: str, key: str, **kw: Any) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """Returns ``(members, record)``; members are keyed by extension (``depth.zst``, ``json``, ``seg.zst``)."""
+    members, record, _ = encode_sample_with_depth(sample, source=source, key=key, **kw)
+    return members, record
+
+
+def encode_sample_with_depth(
     sample: DepthSample, *, source: str, key: str, float_storage: str = "f16", filter: str = codec.DEFAULT_FILTER,
     level: int = codec.DEFAULT_LEVEL,
-) -> tuple[dict[str, bytes], dict[str, Any]]:
-    """Returns ``(members, record)``; members are keyed by extension (``depth.zst``, ``json``, ``seg.zst``)."""
+) -> tuple[dict[str, bytes], dict[str, Any], np.ndarray]:
+    """Like :func:`encode_sample`, plus the float32 metres a reader will decode (for curation, without a decode)."""
     h, w = sample.shape
     if sample.codes is not None:
         codes = np.asarray(sample.codes)
@@ -77,7 +83,7 @@ def encode_sample(
     if sample.extra:
         record["extra"] = sample.extra
     members["json"] = json.dumps(record, sort_keys=True, separators=(",", ":")).encode()
-    return members, record
+    return members, record, metres
 
 
 def decode_members(key: str, members: dict[str, bytes], *, with_seg: bool = True) -> dict[str, Any]:

@@ -94,7 +94,7 @@ def _resolve_norm(preset: str, normalize: bool, mean: Sequence[float] | None, st
 
 def _as_batch(depth: torch.Tensor) -> tuple[torch.Tensor, tuple[int, ...]]:
     """(N, H, W) float32 view of the input and the leading shape to restore."""
-    if depth.dtype in (torch.bool,) or not (depth.is_floating_point()):
+    if not depth.is_floating_point():
         raise TypeError(f"log1p3: depth must be float metres, got dtype {depth.dtype} (convert integer codes with "
                         "defm_data.sample.codes_to_metres first)")
     if depth.ndim == 2:
@@ -190,11 +190,14 @@ def log1p3(
 
 
 class Log1p3Transform:
-    """Picklable callable wrapping :func:`log1p3` with fixed settings, for loaders and multi-crop."""
+    """Picklable callable wrapping :func:`log1p3` with fixed settings, for loaders and multi-crop.
+
+    The preset has no default on purpose: ``defm`` matches the released weights, ``paper`` needs dataset stats.
+    """
 
     def __init__(
         self,
-        preset: str = "defm",
+        preset: str,
         mean: Sequence[float] | None = None,
         std: Sequence[float] | None = None,
         *,
@@ -214,8 +217,11 @@ class Log1p3Transform:
 
     @classmethod
     def from_dict(cls, cfg: dict[str, Any]) -> "Log1p3Transform":
-        """``{"preset": ..., "mean": [...], "std": [...], "normalize": bool, "stats": "path/to/stats.json"}``."""
+        """``{"preset": ..., "mean": [...], "std": [...], "normalize": bool, "stats": "path/to/stats.json"}``;
+        ``preset`` is required (the presets differ in channel order and normalisation)."""
         cfg = dict(cfg)
+        if "preset" not in cfg:
+            raise ValueError(f"Log1p3Transform config needs a 'preset' (one of {PRESETS})")
         unknown = set(cfg) - {"preset", "mean", "std", "normalize", "stats"}
         if unknown:
             raise ValueError(f"Log1p3Transform config: unknown keys {sorted(unknown)}")
@@ -223,7 +229,7 @@ class Log1p3Transform:
             if cfg.get("mean") is not None or cfg.get("std") is not None:
                 raise ValueError("Log1p3Transform config: give either 'stats' or 'mean'/'std', not both")
             cfg["mean"], cfg["std"] = load_stats(cfg["stats"])
-        return cls(cfg.get("preset", "defm"), cfg.get("mean"), cfg.get("std"), normalize=cfg.get("normalize", True))
+        return cls(cfg["preset"], cfg.get("mean"), cfg.get("std"), normalize=cfg.get("normalize", True))
 
     def __call__(self, depth: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
         return log1p3(depth, self.preset, normalize=self.normalize, mean=self.mean, std=self.std)

@@ -10,7 +10,7 @@ from .convert_cmd import convert_app, register_converters
 
 app = typer.Typer(help="defm-data: curate metric-depth datasets into self-describing shards, stream them, and "
                        "train DeFM-style depth foundation models.", no_args_is_help=True,
-                  context_settings={"help_option_names": ["-h", "--help"]}, pretty_exceptions_enable=False)
+                  context_settings={"help_option_names": ["-h", "--help"]}, pretty_exceptions_enable=False, add_completion=False)
 register_converters()
 app.add_typer(convert_app, name="convert")
 

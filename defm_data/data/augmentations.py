@@ -91,7 +91,7 @@ class GaussianNoise(DepthAug):
 
     def apply(self, depth, holes, rng):
         s = _draw(rng, self.sigma)
-        return depth + rng.normal(0.0, 1.0, depth.shape).astype(np.float32) * np.float32(s)
+        return depth + rng.standard_normal(depth.shape, dtype=np.float32) * np.float32(s)
 
     def params(self):
         return {"p": self.p, "sigma": list(self.sigma)}
@@ -114,7 +114,7 @@ class AxialNoise(DepthAug):
 
     def apply(self, depth, holes, rng):
         k = np.float32(_draw(rng, self.scale))
-        return depth + rng.normal(0.0, 1.0, depth.shape).astype(np.float32) * (self.sigma(depth) * k)
+        return depth + rng.standard_normal(depth.shape, dtype=np.float32) * (self.sigma(depth) * k)
 
     def params(self):
         return {"p": self.p, "scale": list(self.scale), "a": self.a, "b": self.b, "z0": self.z0}
@@ -312,9 +312,10 @@ class KinectNoise(DepthAug):
        nearest-neighbour so holes are moved, never blended;
     2. disparity ``d = f·b / z`` px (``focal`` px, ``baseline`` m);
     3. window consistency, standing in for the 9×9 dot-pattern correlation window: on a stride-2 lattice of
-       ``window``×``window`` offsets ("dots"), a pixel survives only if at least ``min_inliers`` of the dots are valid
-       and within ``inlier_px`` of its disparity; survivors take the mean disparity of those inliers. This drops
-       pixels at depth edges and beside holes, as the sensor does;
+       ``window``×``window`` offsets ("dots"), a pixel survives only if at least a ``min_inliers`` fraction of the
+       dots that fall inside the image are valid and within ``inlier_px`` of its disparity; survivors take the mean
+       disparity of those inliers. This drops pixels at depth edges (about 2 px on each side of a step with the
+       defaults) and beside holes, as the sensor does, but not along the image border;
     4. disparity noise N(0, ``disparity_std``) px, then quantisation to ``1/subpixel`` px;
     5. back to depth ``z = f·b / d`` (non-positive disparity → hole).
     """
@@ -323,7 +324,7 @@ class KinectNoise(DepthAug):
 
     def __init__(self, p: float = 0.3, focal: float = 480.0, baseline: float = 0.075, shift_std: float = 0.5,
                  disparity_std: float = 1.0 / 6.0, subpixel: int = 8, window: int = 9, inlier_px: float = 1.0,
-                 min_inliers: float = 0.6) -> None:
+                 min_inliers: float = 0.7) -> None:
         super().__init__(p)
         if focal <= 0 or baseline <= 0 or subpixel < 1 or shift_std < 0 or disparity_std < 0:
             raise ValueError("KinectNoise: focal, baseline, subpixel must be > 0 and the stds >= 0")
@@ -338,28 +339,46 @@ class KinectNoise(DepthAug):
         self._dots = [(dy, dx) for dy in range(-r, r + 1, 2) for dx in range(-r, r + 1, 2)]
         if (0, 0) not in self._dots:
             self._dots.append((0, 0))
+        self._cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def _grid(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pixel coordinates and the number of in-image dots per pixel, cached per crop shape."""
+        key = (h, w)
+        if key not in self._cache:
+            if len(self._cache) > 8:
+                self._cache.clear()
+            gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
+            seen = np.zeros((h, w), np.float32)
+            for dy, dx in self._dots:
+                seen[max(0, -dy):h - max(0, dy), max(0, -dx):w - max(0, dx)] += 1.0
+            self._cache[key] = (gy, gx, seen)
+        return self._cache[key]
 
     def _jitter(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         if self.shift_std == 0:
             return depth
-        h, w = depth.shape
-        gy, gx = np.mgrid[0:h, 0:w].astype(np.float32)
-        mx = gx + rng.normal(0.0, self.shift_std, (h, w)).astype(np.float32)
-        my = gy + rng.normal(0.0, self.shift_std, (h, w)).astype(np.float32)
+        gy, gx, _ = self._grid(*depth.shape)
+        s = np.float32(self.shift_std)
+        mx = gx + rng.standard_normal(depth.shape, dtype=np.float32) * s
+        my = gy + rng.standard_normal(depth.shape, dtype=np.float32) * s
         return cv2.remap(depth, mx, my, interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
 
     def _window_filter(self, disp: np.ndarray) -> np.ndarray:
         r = self.window // 2
         h, w = disp.shape
-        pad = cv2.copyMakeBorder(disp, r, r, r, r, cv2.BORDER_CONSTANT, value=0.0)
+        # Holes and the outside get sentinels far from any disparity, so one |Δ| test rejects them.
+        src = np.where(disp > 0, disp, np.float32(-1e6))
+        pad = cv2.copyMakeBorder(src, r, r, r, r, cv2.BORDER_CONSTANT, value=-2e6)
         count = np.zeros((h, w), np.float32)
         total = np.zeros((h, w), np.float32)
+        thr = float(self.inlier_px)
         for dy, dx in self._dots:
             nb = pad[r + dy:r + dy + h, r + dx:r + dx + w]
-            inl = (nb > 0) & (np.abs(nb - disp) < np.float32(self.inlier_px))
+            inl = cv2.absdiff(nb, disp) < thr
             count += inl
-            total += np.where(inl, nb, np.float32(0))
-        keep = (disp > 0) & (count >= self.min_inliers * len(self._dots))
+            total += nb * inl
+        seen = self._grid(h, w)[2]  # dots inside the image: the border is not evidence of an edge
+        keep = (disp > 0) & (count >= np.float32(self.min_inliers) * seen)
         return np.where(keep, total / np.maximum(count, 1.0), 0.0).astype(np.float32)
 
     def apply(self, depth, holes, rng):
@@ -368,7 +387,7 @@ class KinectNoise(DepthAug):
         with np.errstate(divide="ignore"):
             disp = np.where(z > 0, fb / np.where(z > 0, z, 1.0), 0.0).astype(np.float32)
         disp = self._window_filter(disp)
-        noisy = disp + rng.normal(0.0, self.disparity_std, disp.shape).astype(np.float32)
+        noisy = disp + rng.standard_normal(disp.shape, dtype=np.float32) * np.float32(self.disparity_std)
         q = np.round(noisy * self.subpixel) / np.float32(self.subpixel)
         ok = (disp > 0) & (q > 0)
         return np.where(ok, fb / np.where(ok, q, 1.0), 0.0).astype(np.float32)
@@ -450,7 +469,8 @@ class DepthAugment:
     @classmethod
     def from_dict(cls, cfg: Any) -> "DepthAugment":
         """Build from YAML-style config: a list ``[{"name": "axial_noise", "p": 0.5, ...}, ...]``, a mapping
-        ``{"axial_noise": {"p": 0.5}, ...}`` (applied in the mapping's order), ``{"ops": [...]}``, or None/empty."""
+        ``{"axial_noise": {"p": 0.5}, ...}`` (applied in the mapping's order), ``{"ops": [...]}``, or None/empty.
+        List items may also be :class:`DepthAug` instances."""
         if cfg is None:
             return cls()
         if isinstance(cfg, DepthAugment):
@@ -463,6 +483,9 @@ class DepthAugment:
                 ops.append(make_aug(str(name), **dict(kw or {})))
         elif isinstance(cfg, (list, tuple)):
             for i, item in enumerate(cfg):
+                if isinstance(item, DepthAug):
+                    ops.append(item)
+                    continue
                 if not isinstance(item, Mapping) or "name" not in item:
                     raise ValueError(f"DepthAugment config item {i} needs a 'name': {item!r}")
                 kw = {k: v for k, v in item.items() if k != "name"}

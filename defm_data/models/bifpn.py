@@ -49,7 +49,9 @@ class WeightedFusion(nn.Module):
 
     def forward(self, inputs: Sequence[Tensor]) -> Tensor:
         if len(inputs) != self.weights.numel():
-            raise ValueError(f"defm_data/models/bifpn.py: fusion node expects {self.weights.numel()} inputs, got {len(inputs)}")
+            raise ValueError(
+                f"defm_data/models/bifpn.py: fusion node expects {self.weights.numel()} inputs, got {len(inputs)}"
+            )
         w = F.relu(self.weights)
         w = w / (w.sum() + self.eps)
         out = w[0] * inputs[0]

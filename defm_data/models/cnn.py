@@ -125,7 +125,7 @@ def replace_batchnorm(module: nn.Module, max_groups: int = 32) -> nn.Module:
     return module
 
 
-def _scaled(channels: float) -> int:
+def scale_width(channels: float) -> int:
     """Round a scaled channel count to a multiple of 8 (at least 8), as the families themselves quantise widths."""
     return max(8, int(round(channels / 8)) * 8)
 
@@ -155,7 +155,7 @@ def _resnet_stage(block: type, inplanes: int, planes: int, blocks: int, stride: 
 
 def _narrow_resnet(block: type, layers: tuple[int, ...], width_mult: float) -> nn.Module:
     model = ResNet(block, list(layers))
-    base = _scaled(64 * width_mult)
+    base = scale_width(64 * width_mult)
     model.conv1 = nn.Conv2d(3, base, kernel_size=7, stride=2, padding=3, bias=False)
     model.bn1 = nn.BatchNorm2d(base)
     inplanes = base
@@ -169,9 +169,9 @@ def _narrow_resnet(block: type, layers: tuple[int, ...], width_mult: float) -> n
 
 def _narrow_regnet(design: dict, width_mult: float) -> nn.Module:
     d = dict(design)
-    d["w_0"] = _scaled(d["w_0"] * width_mult)  # BlockParams requires w_0 % 8 == 0
+    d["w_0"] = scale_width(d["w_0"] * width_mult)  # BlockParams requires w_0 % 8 == 0
     d["w_a"] = d["w_a"] * width_mult
-    return RegNet(BlockParams.from_init_params(**d), stem_width=_scaled(32 * width_mult))
+    return RegNet(BlockParams.from_init_params(**d), stem_width=scale_width(32 * width_mult))
 
 
 def _narrow_efficientnet(width: float, depth: float, dropout: float, width_mult: float) -> nn.Module:

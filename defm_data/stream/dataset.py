@@ -1,0 +1,346 @@
+"""``MixtureStream``: a weighted, deterministic, exactly resumable torch ``IterableDataset`` over converted sets.
+
+Semantics in one paragraph (details in docs/loader.md): an epoch is ``E`` global positions. The
+:class:`~defm_data.stream.plan.Schedule` says which source fills each position; the source's draw number gives a
+pass and a position in that pass's permutation, hence a sample id; the index gives its shard, offset and size,
+and the sample is read with one ``pread``. Rank ``r`` of ``W`` reads positions ``start + r + W·i`` for
+``i < ⌊(E − start)/W⌋`` (round-robin; the last ``(E − start) mod W`` positions are dropped, so every rank yields
+the same count). DataLoader worker ``w`` of ``K`` takes the rank's local batches ``β ≡ w (mod K)`` of
+``batch_size`` samples, so a DataLoader with that batch size delivers the rank's sequence in order. The state is
+``{epoch, position}``: the global positions consumed form the prefix ``[0, position)``, hence resume is exact,
+O(1), and valid for any new world size.
+
+A sample that cannot be read or decoded is counted and replaced by a deterministic substitute from the same
+source, so counts per rank never change (no DDP hang) and the replacement is the same on every rerun.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+import warnings
+from typing import Any, Callable, Iterator, Mapping
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from ..codec import DEPTH_MEMBER, SEG_MEMBER
+from ..record import SampleError, decode_members
+from .index import SourceIndex
+from .mixture import MixtureConfig, compute_quotas, fingerprint, load_mixture
+from .plan import PassOrder, Schedule, derive, draws_to_samples
+from .tario import SampleReadError, ShardFiles, parse_sample
+
+log = logging.getLogger("defm_data.stream")
+
+STATE_KIND = "defm-mixture-stream"
+STATE_VERSION = 1
+KEEP = frozenset(("json", DEPTH_MEMBER, SEG_MEMBER))
+#: counters visible in ``stream.errors`` and in ``state_dict()["errors"]``
+ERROR_REASONS = ("missing_shard", "unreadable_shard", "truncated_shard", "corrupt_tar", "corrupt_sample",
+                 "substituted")
+_MAX_ROWS = 128  # error-counter rows: row 0 = main process, row 1 + w = DataLoader worker w
+_CHUNK = 512  # positions planned per vectorised step
+_SUBSTITUTE_TRIES = 8
+_LOG_EXAMPLES = 5
+
+
+class StreamError(RuntimeError):
+    """The stream cannot continue (a source too broken to substitute from, a state that does not fit)."""
+
+
+def dist_info() -> tuple[int, int]:
+    """(rank, world size) from an initialised torch.distributed, else RANK/WORLD_SIZE (torchrun), else (0, 1)."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    if "RANK" in os.environ and "WORLD_SIZE" in os.environ:
+        return int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+    return 0, 1
+
+
+class MixtureStream(IterableDataset):
+    """Stream a mixture of converted sets; see the module docstring and docs/loader.md.
+
+    Args:
+        mixture: a mixture YAML path, dict, :class:`MixtureConfig`, or one set directory / manifest.json.
+        seed: overrides the mixture's seed.
+        rank, world_size: default from :func:`dist_info` at construction (construct after init_process_group).
+        transform: applied to each decoded sample dict ``{"key","depth","meta","seg"?,"source"}``; may return
+            anything. Runs in the DataLoader worker.
+        transform_factory: ``factory(options) -> callable``, called once per source whose config has a
+            ``transform`` mapping; that callable replaces ``transform`` for the source's samples.
+        epoch: the starting epoch.
+        shuffle: False streams every source in stored order (evaluation); quotas and interleaving stay.
+        shuffle_buffer: None (default) = a full sample-level permutation per pass; an int ``B`` = shard order
+            shuffled, then samples permuted within consecutive windows of ``B`` samples (read locality; an exact,
+            stateless stand-in for a ``B``-sample shuffle buffer).
+        batch_size: the worker split unit; must equal the DataLoader's batch size when ``num_workers > 1``
+            (:meth:`loader` sets it). Irrelevant for ``num_workers <= 1``.
+        with_seg: decode ``seg.zst`` members when present.
+        max_errors: raise :class:`StreamError` once this many samples (per process) failed; None = no limit.
+        index_cache: where the memory-mapped per-source index lives (None: $DEFM_STREAM_CACHE or
+            ~/.cache/defm-data/stream-index; False: in memory only).
+        base_dir: for a dict mixture, the folder its relative paths resolve against (default: cwd).
+    """
+
+    def __init__(self, mixture: Any, *, seed: int | None = None, rank: int | None = None,
+                 world_size: int | None = None, transform: Callable[[dict], Any] | None = None,
+                 transform_factory: Callable[[Mapping[str, Any]], Callable[[dict], Any]] | None = None,
+                 epoch: int = 0, shuffle: bool = True, shuffle_buffer: int | None = None, batch_size: int = 1,
+                 with_seg: bool = True, max_errors: int | None = None, index_cache: Any = None,
+                 base_dir: Any = None) -> None:
+        super().__init__()
+        self.mixture: MixtureConfig = load_mixture(mixture, base_dir=base_dir).with_seed(seed)
+        self.seed = self.mixture.seed
+        r, w = dist_info()
+        self.rank = r if rank is None else int(rank)
+        self.world_size = w if world_size is None else int(world_size)
+        if not (self.world_size >= 1 and 0 <= self.rank < self.world_size):
+            raise ValueError(f"MixtureStream: need 0 <= rank < world_size, got rank={self.rank} world={self.world_size}")
+        if shuffle_buffer is not None and int(shuffle_buffer) < 1:
+            raise ValueError("MixtureStream: shuffle_buffer must be None or >= 1")
+        self.transform = transform
+        self.shuffle = bool(shuffle)
+        self.shuffle_buffer = None if shuffle_buffer is None else int(shuffle_buffer)
+        self.batch_size = int(batch_size)
+        self.with_seg = with_seg
+        self.max_errors = max_errors
+        self.names = [s.name for s in self.mixture.sources]
+        self.indexes = [SourceIndex(s.paths, cache_root=index_cache) for s in self.mixture.sources]
+        self.sizes = [ix.n for ix in self.indexes]
+        self.quotas = compute_quotas(self.mixture, self.sizes)
+        self.epoch_samples = int(sum(self.quotas))
+        self.fingerprint = fingerprint(self.mixture, self.sizes, self.quotas, {
+            "shuffle": self.shuffle, "shuffle_buffer": self.shuffle_buffer,
+            "content": [ix.digest for ix in self.indexes]})
+        self._source_transforms: dict[int, Callable[[dict], Any]] = {}
+        if transform_factory is not None:
+            for i, s in enumerate(self.mixture.sources):
+                if s.transform:
+                    self._source_transforms[i] = transform_factory(s.transform)
+        # shared with DataLoader workers (fork: inherited; spawn: torch passes the shared-memory handle), so
+        # set_epoch / load_state_dict after the workers started (persistent_workers) still reach them
+        self._ctl = torch.zeros(2, dtype=torch.int64).share_memory_()  # [epoch, position]
+        self._ctl[0] = int(epoch)
+        self._err = torch.zeros(_MAX_ROWS, len(ERROR_REASONS), dtype=torch.int64).share_memory_()
+        self._err_base = dict.fromkeys(ERROR_REASONS, 0)
+        self._files = ShardFiles()
+        self._orders: list[PassOrder] | None = None
+        self._logged = 0
+        for ix in self.indexes:  # build (and cache) the index now, in the main process, not in every worker
+            ix.arrays()
+
+    # ------------------------------------------------------------------------------------------ state
+    @property
+    def epoch(self) -> int:
+        return int(self._ctl[0])
+
+    @property
+    def position(self) -> int:
+        """Global positions of the current epoch already consumed (a prefix of the epoch)."""
+        return int(self._ctl[1])
+
+    def __len__(self) -> int:
+        """Samples per rank in a full epoch."""
+        return self.epoch_samples // self.world_size
+
+    @property
+    def remaining(self) -> int:
+        """Samples this rank yields from the current position to the end of the epoch."""
+        return max(0, self.epoch_samples - self.position) // self.world_size
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the epoch; a different epoch starts at its beginning, the same one keeps a resumed position."""
+        if int(epoch) != self.epoch:
+            self._ctl[0] = int(epoch)
+            self._ctl[1] = 0
+
+    def _advance_epoch(self, from_epoch: int) -> None:
+        if self.epoch == from_epoch:
+            self._ctl[0] = from_epoch + 1
+            self._ctl[1] = 0
+
+    @property
+    def errors(self) -> dict[str, int]:
+        """Samples skipped (and substituted) so far, by reason, summed over this process and its workers."""
+        tot = self._err.sum(dim=0).tolist()
+        return {r: int(tot[i]) + self._err_base.get(r, 0) for i, r in enumerate(ERROR_REASONS)}
+
+    def state_dict(self, consumed: int | None = None) -> dict[str, Any]:
+        """The resume state. Identical on every rank in lockstep training, so saving rank 0's is enough.
+
+        ``consumed``: with a plain DataLoader and ``num_workers > 0`` the stream cannot see what the loop took;
+        pass the number of samples this rank consumed since the epoch (or the resume) began. Not needed when
+        iterating in-process or through :meth:`loader`.
+        """
+        pos = self.position if consumed is None else self.position + self.world_size * int(consumed)
+        return {"kind": STATE_KIND, "version": STATE_VERSION, "seed": self.seed, "epoch": self.epoch,
+                "position": min(pos, self.epoch_samples), "epoch_samples": self.epoch_samples,
+                "world_size": self.world_size, "fingerprint": self.fingerprint, "errors": self.errors}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Continue exactly where ``state`` left off. Another world size is fine: positions are global."""
+        if state.get("kind") != STATE_KIND or int(state.get("version", 0)) > STATE_VERSION:
+            raise StreamError(f"not a MixtureStream state (kind={state.get('kind')!r}, version={state.get('version')!r})")
+        if state["fingerprint"] != self.fingerprint or int(state["seed"]) != self.seed:
+            diff = [k for k in ("seed", "epoch_samples") if state.get(k) != getattr(self, k)]
+            raise StreamError(
+                "cannot resume: the saved state belongs to a different mixture (fingerprint "
+                f"{state['fingerprint']} vs {self.fingerprint}; differing: {', '.join(diff) or 'sources, sizes, quotas, shard contents or shuffle settings'})")
+        pos = int(state["position"])
+        if not 0 <= pos <= self.epoch_samples:
+            raise StreamError(f"cannot resume: position {pos} outside the epoch [0, {self.epoch_samples}]")
+        if int(state["world_size"]) != self.world_size:
+            log.info("resuming a world-size-%s state with world size %s: continuing from global position %s",
+                     state["world_size"], self.world_size, pos)
+        self._ctl[0] = int(state["epoch"])
+        self._ctl[1] = pos
+        self._err.zero_()
+        self._err_base = {r: int(state.get("errors", {}).get(r, 0)) for r in ERROR_REASONS}
+
+    # ------------------------------------------------------------------------------------------ planning
+    def _pass_orders(self) -> list[PassOrder]:
+        if self._orders is None:
+            self._orders = [PassOrder(self.seed, i, ix.shard_counts, shuffle=self.shuffle, block=self.shuffle_buffer)
+                            for i, ix in enumerate(self.indexes)]
+        return self._orders
+
+    def plan(self, epoch: int, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(source, sample id)`` for global positions of ``epoch`` — the whole plan, as a pure function."""
+        src, k = Schedule(self.quotas, self.seed, epoch).locate(positions)
+        return src, draws_to_samples(self._pass_orders(), self.quotas, epoch, src, k)
+
+    def local_positions(self, start: int | None = None) -> np.ndarray:
+        """Global positions this rank reads from ``start`` (default: the current position) to the epoch's end."""
+        start = self.position if start is None else start
+        n = max(0, self.epoch_samples - start) // self.world_size
+        return start + self.rank + self.world_size * np.arange(n, dtype=np.int64)
+
+    # ------------------------------------------------------------------------------------------ iteration
+    def __iter__(self) -> Iterator[Any]:
+        info = get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
+        epoch, start = self.epoch, self.position
+        n_local = max(0, self.epoch_samples - start) // self.world_size
+        b = max(1, self.batch_size)
+        if nw > 1 and b == 1 and wid == 0:
+            warnings.warn("MixtureStream with num_workers > 1 and batch_size=1: the DataLoader interleaves workers "
+                          "per batch, so pass batch_size= (or use stream.loader(...)) for in-order delivery and "
+                          "exact resume", stacklevel=2)
+        # local sample indices of this worker: whole batches β ≡ wid (mod nw), in order
+        nb = -(-n_local // b)
+        mine = np.arange(wid, nb, nw, dtype=np.int64)
+        local = (mine[:, None] * b + np.arange(b, dtype=np.int64)[None, :]).reshape(-1)
+        local = local[local < n_local]
+        schedule = Schedule(self.quotas, self.seed, epoch)
+        orders = self._pass_orders()
+        row = 0 if info is None else 1 + wid % (_MAX_ROWS - 1)
+        for c0 in range(0, len(local), _CHUNK):
+            li = local[c0:c0 + _CHUNK]
+            pos = start + self.rank + self.world_size * li
+            src, k = schedule.locate(pos)
+            ids = draws_to_samples(orders, self.quotas, epoch, src, k)
+            for j in range(len(li)):
+                s = int(src[j])
+                sample = self._read(s, int(ids[j]), int(pos[j]), epoch, row)
+                if info is None:  # in-process: the consumer has this sample once it is yielded
+                    self._ctl[1] = start + self.world_size * (int(li[j]) + 1)
+                tr = self._source_transforms.get(s, self.transform)
+                yield tr(sample) if tr is not None else sample
+        if info is None:
+            self._advance_epoch(epoch)
+
+    def __getstate__(self) -> dict[str, Any]:
+        st = dict(self.__dict__)
+        st["_orders"] = None
+        return st
+
+    def _count(self, row: int, reason: str, message: str) -> None:
+        self._err[row, ERROR_REASONS.index(reason)] += 1
+        if self._logged < _LOG_EXAMPLES:
+            self._logged += 1
+            log.warning("skipped sample (%s): %s", reason, message)
+        if self.max_errors is not None and int(self._err[row, :-1].sum()) > self.max_errors:
+            raise StreamError(f"more than max_errors={self.max_errors} unreadable samples; last: {message}")
+
+    def _read(self, s: int, sid: int, pos: int, epoch: int, row: int) -> dict[str, Any]:
+        """Read and decode sample ``sid`` of source ``s``; on failure, deterministic substitutes from ``s``."""
+        ix = self.indexes[s]
+        n = ix.n
+        last = ""
+        for attempt in range(_SUBSTITUTE_TRIES + 1):
+            if attempt:
+                sid = derive(self.seed, "substitute", s, epoch, pos, attempt) % n
+            f, off, size = ix.locate(np.asarray([sid]))
+            path = ix.shard_paths[int(f[0])]
+            where = f"{path}@{int(off[0])}"
+            try:
+                blob = self._files.read(path, int(off[0]), int(size[0]))
+                key, members = parse_sample(blob, KEEP, where)
+                out = decode_members(key, members, with_seg=self.with_seg)
+            except SampleReadError as e:
+                self._count(row, e.reason, str(e))
+                last = str(e)
+                continue
+            except (SampleError, ValueError) as e:
+                self._count(row, "corrupt_sample", f"{where}: {e}")
+                last = str(e)
+                continue
+            if attempt:
+                self._err[row, ERROR_REASONS.index("substituted")] += 1
+            out["source"] = self.names[s]
+            return out
+        raise StreamError(f"source {self.names[s]!r}: {_SUBSTITUTE_TRIES + 1} samples in a row unreadable at global "
+                          f"position {pos} of epoch {epoch} (last: {last}); run `defm-data verify` on its sets")
+
+    # ------------------------------------------------------------------------------------------ loader
+    def loader(self, batch_size: int, **kwargs: Any) -> "StreamLoader":
+        """A :class:`StreamLoader` (a torch DataLoader) that keeps this stream's state in step with the loop."""
+        return StreamLoader(self, batch_size=batch_size, **kwargs)
+
+    def __repr__(self) -> str:
+        srcs = ", ".join(f"{n}={q}" for n, q in zip(self.names, self.quotas))
+        return (f"MixtureStream(epoch={self.epoch}, position={self.position}, epoch_samples={self.epoch_samples}, "
+                f"rank={self.rank}/{self.world_size}, quotas: {srcs})")
+
+
+class StreamLoader(DataLoader):
+    """A plain torch DataLoader over a :class:`MixtureStream` that counts the batches the loop consumed.
+
+    It sets the stream's worker-split unit to ``batch_size`` so batches arrive in the rank's sequence order, and
+    after each batch moves the stream's position, so ``stream.state_dict()`` (or ``loader.state_dict()``) at any
+    step resumes exactly after the last batch the loop received, whatever ``num_workers`` and prefetching do.
+    """
+
+    def __init__(self, stream: MixtureStream, *, batch_size: int, **kwargs: Any) -> None:
+        if not isinstance(stream, MixtureStream):
+            raise TypeError("StreamLoader needs a MixtureStream")
+        if kwargs.get("sampler") is not None or kwargs.get("batch_sampler") is not None or kwargs.get("shuffle"):
+            raise ValueError("StreamLoader: the stream orders itself; do not pass sampler, batch_sampler or shuffle")
+        stream.batch_size = int(batch_size)
+        super().__init__(stream, batch_size=batch_size, **kwargs)
+        self.stream = stream
+
+    def __iter__(self) -> Iterator[Any]:  # type: ignore[override]
+        s = self.stream
+        epoch, start = s.epoch, s.position
+        n_local = s.remaining
+        taken = 0
+        for batch in super().__iter__():
+            taken = min(taken + self.stream.batch_size, n_local)
+            if s.epoch == epoch:  # (in-process iteration advances the epoch itself at its very end)
+                s._ctl[1] = start + s.world_size * taken
+            yield batch
+        s._advance_epoch(epoch)
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.stream.state_dict()
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.stream.load_state_dict(state)
+
+    def __len__(self) -> int:
+        n = self.stream.remaining
+        b = self.stream.batch_size
+        return n // b if self.drop_last else math.ceil(n / b)

@@ -1,0 +1,259 @@
+"""Mixture configs: which converted sets a training job streams, and how many samples of each per epoch.
+
+A mixture is YAML (read with ``yaml.safe_load``) or a dict::
+
+    root: ..                 # optional: folder relative paths resolve against (itself relative to the file's folder)
+    seed: 0                  # optional, default 0
+    epoch_samples: 100000    # optional, default: one natural pass over every source (see below)
+    sources:
+      - name: tartanair               # required, unique; every streamed sample carries it as ``source``
+        path: shards/tartanair        # a set directory, its manifest.json, or a list of them (one source)
+        weight: 5.8                   # relative weight (any scale) ...
+      - name: tum
+        path: [sets/tum_fr1, sets/tum_fr2/manifest.json]
+        repeat: 2                     # ... or a fixed quota of round(repeat × size) samples per epoch
+        cap: 50000                    # optional upper bound on the source's samples per epoch
+        transform: {preset: defm}     # optional per-source options handed to ``transform_factory``
+
+Relative paths: against ``root`` when given (a relative ``root`` is relative to the mixture file's folder), else
+against the mixture file's folder; for a dict, against ``base_dir`` (default: the current directory). ``~`` and
+``$VARS`` are expanded first.
+
+Per-epoch quotas (:func:`compute_quotas`, exact integer arithmetic, documented in docs/loader.md):
+
+1. a ``repeat`` source gets ``floor(repeat × N + 1/2)`` samples (N = its size), then ``min(·, cap)``;
+2. the rest of the epoch, ``epoch_samples − Σ repeat quotas``, is split among the ``weight`` sources in
+   proportion to weight with caps by water-filling (a source whose exact share exceeds its cap is fixed at the
+   cap and the remainder is re-split among the others), then rounded by largest remainder (Hamilton): floors
+   first, the leftover units to the largest fractional parts, ties to the source listed first;
+3. ``epoch_samples`` defaults to ``Σ N`` over weight sources plus the repeat quotas, i.e. one natural pass.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from fractions import Fraction
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import yaml
+
+from ..manifest import MANIFEST_NAME, resolve_set_dir
+
+TOP_KEYS = {"seed", "epoch_samples", "sources", "root", "name", "description"}
+SOURCE_KEYS = {"name", "path", "weight", "repeat", "cap", "transform"}
+
+
+class MixtureError(ValueError):
+    """A mixture config that cannot be used; the message names the file (or ``<dict>``) and the reason."""
+
+
+@dataclass(frozen=True)
+class SourceConfig:
+    name: str
+    paths: tuple[Path, ...]  # set directories
+    weight: float | None = None
+    repeat: float | None = None
+    cap: int | None = None
+    transform: dict[str, Any] | None = field(default=None, compare=False, hash=False)
+
+
+@dataclass(frozen=True)
+class MixtureConfig:
+    sources: tuple[SourceConfig, ...]
+    seed: int = 0
+    epoch_samples: int | None = None
+    origin: str = "<dict>"  # where the config came from, for error messages
+
+    def source(self, name: str) -> SourceConfig:
+        for s in self.sources:
+            if s.name == name:
+                return s
+        raise KeyError(f"{self.origin}: no source named {name!r}")
+
+    def with_seed(self, seed: int | None) -> "MixtureConfig":
+        if seed is None:
+            return self
+        return MixtureConfig(self.sources, int(seed), self.epoch_samples, self.origin)
+
+
+def _is_set_path(p: Path) -> bool:
+    return p.is_dir() or (p.is_file() and p.name.endswith(".json"))
+
+
+def _resolve_path(raw: Any, base: Path, where: str) -> Path:
+    if not isinstance(raw, (str, os.PathLike)) or not str(raw):
+        raise MixtureError(f"{where}: path must be a non-empty string, got {raw!r}")
+    p = Path(os.path.expandvars(os.path.expanduser(str(raw))))
+    if not p.is_absolute():
+        p = base / p
+    if not _is_set_path(p):
+        raise MixtureError(f"{where}: {p} does not exist (expected a set directory or its {MANIFEST_NAME})")
+    d = resolve_set_dir(p)
+    if not (d / MANIFEST_NAME).exists():
+        raise MixtureError(f"{where}: {d} has no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
+    return d
+
+
+def _number(v: Any, where: str, what: str, *, integer: bool = False, positive: bool = False) -> float | int:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise MixtureError(f"{where}: {what} must be a finite number, got {v!r}")
+    if integer and int(v) != v:
+        raise MixtureError(f"{where}: {what} must be an integer, got {v!r}")
+    if v < 0 or (positive and v == 0):
+        raise MixtureError(f"{where}: {what} must be {'> 0' if positive else '>= 0'}, got {v!r}")
+    return int(v) if integer else float(v)
+
+
+def parse_mixture(data: Mapping[str, Any], *, base_dir: str | os.PathLike | None = None,
+                  origin: str = "<dict>") -> MixtureConfig:
+    """Validate a mixture dict; relative paths resolve against ``root`` or ``base_dir`` (default: cwd)."""
+    if not isinstance(data, Mapping):
+        raise MixtureError(f"{origin}: a mixture must be a mapping with a 'sources' list, got {type(data).__name__}")
+    unknown = set(data) - TOP_KEYS
+    if unknown:
+        raise MixtureError(f"{origin}: unknown keys {sorted(unknown)} (allowed: {sorted(TOP_KEYS)})")
+    base = Path(base_dir) if base_dir is not None else Path.cwd()
+    if data.get("root") is not None:
+        root = Path(os.path.expandvars(os.path.expanduser(str(data["root"]))))
+        base = root if root.is_absolute() else base / root
+    seed = _number(data.get("seed", 0), origin, "seed", integer=True)
+    epoch = data.get("epoch_samples")
+    epoch = None if epoch is None else _number(epoch, origin, "epoch_samples", integer=True)
+    raw_sources = data.get("sources")
+    if not isinstance(raw_sources, Sequence) or isinstance(raw_sources, (str, bytes)) or not raw_sources:
+        raise MixtureError(f"{origin}: 'sources' must be a non-empty list")
+    sources: list[SourceConfig] = []
+    for i, s in enumerate(raw_sources):
+        where = f"{origin}: sources[{i}]"
+        if not isinstance(s, Mapping):
+            raise MixtureError(f"{where}: must be a mapping, got {type(s).__name__}")
+        unknown = set(s) - SOURCE_KEYS
+        if unknown:
+            raise MixtureError(f"{where}: unknown keys {sorted(unknown)} (allowed: {sorted(SOURCE_KEYS)})")
+        name = s.get("name")
+        if not isinstance(name, str) or not name.strip():
+            raise MixtureError(f"{where}: 'name' must be a non-empty string")
+        where = f"{origin}: source {name!r}"
+        if any(x.name == name for x in sources):
+            raise MixtureError(f"{where}: duplicate name")
+        raw_paths = s.get("path")
+        if raw_paths is None:
+            raise MixtureError(f"{where}: 'path' is required")
+        plist = raw_paths if isinstance(raw_paths, (list, tuple)) else [raw_paths]
+        if not plist:
+            raise MixtureError(f"{where}: 'path' list is empty")
+        paths = tuple(_resolve_path(p, base, where) for p in plist)
+        if len(set(paths)) != len(paths):
+            raise MixtureError(f"{where}: the same set is listed twice")
+        has_w, has_r = s.get("weight") is not None, s.get("repeat") is not None
+        if has_w == has_r:
+            raise MixtureError(f"{where}: give exactly one of 'weight' (relative share) or 'repeat' (fixed quota)")
+        weight = _number(s["weight"], where, "weight") if has_w else None
+        repeat = _number(s["repeat"], where, "repeat") if has_r else None
+        cap = s.get("cap")
+        cap = None if cap is None else _number(cap, where, "cap", integer=True)
+        tr = s.get("transform")
+        if tr is not None and not isinstance(tr, Mapping):
+            raise MixtureError(f"{where}: 'transform' must be a mapping of options, got {type(tr).__name__}")
+        sources.append(SourceConfig(name, paths, weight, repeat, cap, dict(tr) if tr is not None else None))
+    return MixtureConfig(tuple(sources), int(seed), epoch, origin)
+
+
+def load_mixture(mixture: "str | os.PathLike | Mapping[str, Any] | MixtureConfig", *,
+                 base_dir: str | os.PathLike | None = None) -> MixtureConfig:
+    """A :class:`MixtureConfig` from a YAML/JSON file, a dict, or one already parsed.
+
+    A path to a set directory (or its manifest.json) is accepted too: a one-source mixture named after the set's
+    ``source``, weight 1, one natural pass per epoch.
+    """
+    if isinstance(mixture, MixtureConfig):
+        return mixture
+    if isinstance(mixture, Mapping):
+        return parse_mixture(mixture, base_dir=base_dir)
+    p = Path(mixture)
+    if p.is_dir() or p.name == MANIFEST_NAME:
+        d = _resolve_path(p, Path.cwd(), str(p))
+        try:
+            name = str(json.loads((d / MANIFEST_NAME).read_text()).get("source") or d.name)
+        except json.JSONDecodeError as e:
+            raise MixtureError(f"{d / MANIFEST_NAME}: not valid JSON ({e})") from e
+        return MixtureConfig((SourceConfig(name, (d,), weight=1.0),), 0, None, str(p))
+    if not p.is_file():
+        raise MixtureError(f"{p}: no such mixture file")
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        raise MixtureError(f"{p}: not valid YAML ({e})") from e
+    return parse_mixture(data, base_dir=p.resolve().parent, origin=str(p))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# quotas
+
+def largest_remainder(total: int, weights: Sequence[Fraction]) -> list[int]:
+    """Hamilton apportionment of ``total`` by exact rational weights; ties go to the earlier index."""
+    wsum = sum(weights, Fraction(0))
+    if total == 0:
+        return [0] * len(weights)
+    if wsum <= 0:
+        raise ValueError("largest_remainder: weights sum to zero")
+    shares = [Fraction(total) * w / wsum for w in weights]
+    floors = [math.floor(x) for x in shares]
+    left = total - sum(floors)
+    order = sorted(range(len(weights)), key=lambda i: (-(shares[i] - floors[i]), i))
+    for i in order[:left]:
+        floors[i] += 1
+    return floors
+
+
+def compute_quotas(mixture: MixtureConfig, sizes: Sequence[int]) -> list[int]:
+    """Samples per source per epoch (see the module docstring); raises MixtureError when impossible."""
+    srcs = mixture.sources
+    if len(sizes) != len(srcs):
+        raise ValueError("compute_quotas: one size per source")
+    quotas = [0] * len(srcs)
+    weighted: list[int] = []
+    for i, (s, n) in enumerate(zip(srcs, sizes)):
+        if s.repeat is not None:
+            q = math.floor(Fraction(s.repeat) * n + Fraction(1, 2))
+            quotas[i] = q if s.cap is None else min(q, s.cap)
+        elif s.weight and s.weight > 0:
+            weighted.append(i)
+    fixed = sum(quotas)
+    total = mixture.epoch_samples
+    if total is None:
+        total = fixed + sum(sizes[i] for i in weighted)
+    budget = total - fixed
+    if budget < 0:
+        raise MixtureError(f"{mixture.origin}: epoch_samples={total} is smaller than the repeat quotas ({fixed})")
+    active = list(weighted)
+    while budget > 0 and active:
+        wsum = sum(Fraction(srcs[i].weight) for i in active)  # type: ignore[arg-type]
+        over = [i for i in active if srcs[i].cap is not None and Fraction(budget) * Fraction(srcs[i].weight) / wsum > srcs[i].cap]
+        if not over:
+            for i, q in zip(active, largest_remainder(budget, [Fraction(srcs[i].weight) for i in active])):
+                quotas[i] = q
+            budget = 0
+            break
+        for i in over:
+            quotas[i] = srcs[i].cap  # type: ignore[assignment]
+            budget -= srcs[i].cap  # type: ignore[operator]
+            active.remove(i)
+    if budget > 0:
+        raise MixtureError(f"{mixture.origin}: cannot fill epoch_samples={total}: {budget} samples left over after "
+                           "every weighted source reached its cap (raise a cap or lower epoch_samples)")
+    for s, n, q in zip(srcs, sizes, quotas):
+        if q > 0 and n == 0:
+            raise MixtureError(f"{mixture.origin}: source {s.name!r} is empty but has a quota of {q} samples")
+    return quotas
+
+
+def fingerprint(mixture: MixtureConfig, sizes: Sequence[int], quotas: Sequence[int], extra: Mapping[str, Any]) -> str:
+    """What a saved stream state must match to be resumed (names, sizes, quotas, seed, shuffle settings)."""
+    body = {"seed": mixture.seed, "sources": [[s.name, int(n), int(q)] for s, n, q in zip(mixture.sources, sizes, quotas)],
+            **extra}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()[:16]

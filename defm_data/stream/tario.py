@@ -1,0 +1,145 @@
+"""Random access to one sample of a tar shard: ``pread`` its byte range, parse its member headers.
+
+The index gives each sample's offset and size in its shard: the span of its tar headers and member data. Headers
+are parsed with :meth:`tarfile.TarInfo.frombuf`, which checks each header's checksum; GNU long names (``L``) and
+pax ``path`` records are honoured. Only the member extensions the caller keeps are returned; everything else
+(e.g. a ``.pyd``/``.pth``/``.pkl`` member) is skipped without being looked at, so nothing is ever unpickled.
+"""
+from __future__ import annotations
+
+import os
+import tarfile
+from collections import OrderedDict
+
+BLOCK = 512
+
+
+class SampleReadError(Exception):
+    """A sample whose bytes cannot be read or parsed; ``reason`` is a short counter name."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+class ShardFiles:
+    """An LRU of open shard file descriptors (per process; re-created after fork/unpickle)."""
+
+    def __init__(self, max_open: int = 64):
+        self.max_open = max_open
+        self._fds: OrderedDict[str, int] = OrderedDict()
+        self._pid = os.getpid()
+
+    def _fd(self, path: str) -> int:
+        if self._pid != os.getpid():  # forked: descriptors are shared with the parent's file offsets; reopen
+            self._fds.clear()
+            self._pid = os.getpid()
+        fd = self._fds.get(path)
+        if fd is not None:
+            self._fds.move_to_end(path)
+            return fd
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except FileNotFoundError as e:
+            raise SampleReadError("missing_shard", f"{path}: shard file missing ({e})") from e
+        except OSError as e:
+            raise SampleReadError("unreadable_shard", f"{path}: cannot open ({e})") from e
+        self._fds[path] = fd
+        if len(self._fds) > self.max_open:
+            _, old = self._fds.popitem(last=False)
+            os.close(old)
+        return fd
+
+    def read(self, path: str, offset: int, size: int) -> bytes:
+        fd = self._fd(path)
+        try:
+            data = os.pread(fd, size, offset)
+        except OSError as e:
+            raise SampleReadError("unreadable_shard", f"{path}: read at {offset} failed ({e})") from e
+        if len(data) != size:
+            raise SampleReadError("truncated_shard", f"{path}: sample at byte {offset} needs {size} bytes, "
+                                                     f"file holds {len(data)} (truncated shard)")
+        return data
+
+    def close(self) -> None:
+        if self._pid == os.getpid():
+            for fd in self._fds.values():
+                os.close(fd)
+        self._fds.clear()
+
+    def __getstate__(self) -> dict:
+        return {"max_open": self.max_open}
+
+    def __setstate__(self, st: dict) -> None:
+        self.__init__(st["max_open"])  # type: ignore[misc]
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown
+            pass
+
+
+def _pax_path(data: bytes) -> str | None:
+    """The ``path`` record of a pax extended header, if any (records are ``"<len> <key>=<value>\\n"``)."""
+    pos = 0
+    while pos < len(data):
+        sp = data.find(b" ", pos)
+        if sp < 0:
+            break
+        try:
+            n = int(data[pos:sp])
+        except ValueError:
+            raise SampleReadError("corrupt_tar", "malformed pax header") from None
+        rec = data[sp + 1:pos + n - 1]
+        if n <= 0:
+            raise SampleReadError("corrupt_tar", "malformed pax header")
+        k, _, v = rec.partition(b"=")
+        if k == b"path":
+            return v.decode("utf-8", "surrogateescape")
+        pos += n
+    return None
+
+
+def parse_sample(blob: bytes, keep: frozenset[str], where: str) -> tuple[str, dict[str, bytes]]:
+    """``(key, {ext: bytes})`` from one sample's byte range; raises SampleReadError on any inconsistency."""
+    pos, n = 0, len(blob)
+    key: str | None = None
+    members: dict[str, bytes] = {}
+    long_name: str | None = None
+    while pos + BLOCK <= n:
+        hdr = blob[pos:pos + BLOCK]
+        if hdr.count(0) == BLOCK:
+            break  # end-of-archive padding (never inside a sample's range in our shards, but harmless)
+        try:
+            ti = tarfile.TarInfo.frombuf(hdr, "utf-8", "surrogateescape")
+        except tarfile.HeaderError as e:
+            raise SampleReadError("corrupt_tar", f"{where}: bad tar header at +{pos} ({e})") from e
+        start = pos + BLOCK
+        end = start + ti.size
+        if ti.size < 0 or end > n:
+            raise SampleReadError("corrupt_tar", f"{where}: member {ti.name!r} runs past the sample's byte range")
+        pos = start + -(-ti.size // BLOCK) * BLOCK
+        if ti.type == tarfile.GNUTYPE_LONGNAME:
+            long_name = blob[start:end].rstrip(b"\0").decode("utf-8", "surrogateescape")
+            continue
+        if ti.type in (tarfile.XHDTYPE, tarfile.SOLARIS_XHDTYPE):
+            long_name = _pax_path(blob[start:end]) or long_name
+            continue
+        name = long_name or ti.name
+        long_name = None
+        if ti.type not in tarfile.REGULAR_TYPES:
+            continue
+        base = name.rsplit("/", 1)[-1]
+        if base.startswith("__") or "." not in base:
+            continue
+        k, ext = base.split(".", 1)
+        if key is None:
+            key = k
+        elif k != key:
+            raise SampleReadError("corrupt_tar", f"{where}: members of two keys ({key!r}, {k!r}) in one sample range")
+        if ext in keep:
+            members[ext] = blob[start:end]
+    if key is None:
+        raise SampleReadError("corrupt_tar", f"{where}: no member in the sample's byte range")
+    return key, members
