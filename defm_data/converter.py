@@ -19,6 +19,7 @@ Adding a dataset = adding ``converters/<name>.py`` with::
 
         def items(self) -> list[str]: ...          # sorted, stable ids (relative paths)
         def read(self, item: str) -> Iterator[DepthSample]: ...  # raise SkipInput(reason, detail) to skip
+        # a multi-frame input may also *yield* Skipped(reason, detail) for one bad frame and go on
 """
 from __future__ import annotations
 
@@ -39,6 +40,15 @@ class SkipInput(Exception):
         super().__init__(f"{reason}: {detail}" if detail else reason)
         self.reason = reason
         self.detail = detail
+
+
+@dataclass(frozen=True)
+class Skipped:
+    """Yielded (not raised) by ``read`` to record one skipped frame of a multi-frame input and carry on
+    (a bag message that does not decode, a corrupt frame in a .sens stream)."""
+
+    reason: str
+    detail: str = ""
 
 
 class ConversionError(Exception):
@@ -97,8 +107,14 @@ class Converter:
     def items(self) -> list[str]:
         raise NotImplementedError
 
-    def read(self, item: str) -> Iterator[DepthSample]:
+    def read(self, item: str) -> Iterator[DepthSample | Skipped]:
         raise NotImplementedError
+
+    def read_unit(self, items: list[str]) -> Iterator[tuple[str, Iterator[DepthSample | Skipped]]]:
+        """``(item, samples)`` for each item of a work unit, in order. Override to work across items (e.g. batched
+        model inference over many images); the default reads item by item."""
+        for item in items:
+            yield item, self.read(item)
 
     def sequence_of(self, item: str) -> str:
         """The sequence an item belongs to (near-duplicate removal and frame stride work within one)."""

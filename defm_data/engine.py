@@ -25,7 +25,7 @@ from typing import Any, Callable, Iterable, Iterator
 import pyarrow.parquet as pq
 
 from . import manifest as mf
-from .converter import ConversionError, Converter, SkipInput, get_converter
+from .converter import ConversionError, Converter, SkipInput, Skipped, get_converter
 from .curation import CurationOptions, Curator
 from .keys import make_key
 from .record import encode_sample_with_depth
@@ -50,6 +50,9 @@ class ConvertSpec:
     float_storage: str = "f16"
     zstd_level: int = 12
     items_per_unit: int | None = None
+    #: keep exactly this many inputs, chosen by a seeded hash of their names (before anything is decoded)
+    target_count: int | None = None
+    target_seed: int = 0
 
     def fingerprint(self) -> dict[str, Any]:
         """What must match for a rerun to continue an unfinished conversion."""
@@ -107,6 +110,7 @@ class Plan:
     spec: ConvertSpec
     items: list[str]
     items_per_unit: int
+    dropped_by_target: int = 0
 
     @property
     def num_units(self) -> int:
@@ -125,8 +129,20 @@ def make_plan(spec: ConvertSpec, conv: Converter) -> Plan:
             raise ConversionError(f"{spec.source}: input name with a newline: {it!r}")
     if len(set(items)) != len(items):
         raise ConversionError(f"{spec.source}: duplicate inputs in enumeration")
+    dropped = 0
+    if spec.target_count is not None and spec.target_count < len(items):
+        if spec.target_count < 0:
+            raise ConversionError("--target-count must be >= 0")
+        ranked = sorted(items, key=lambda it: (_hash_item(it, spec.target_seed), it))
+        keep = set(ranked[:spec.target_count])
+        dropped = len(items) - len(keep)
+        items = [it for it in items if it in keep]
     k = spec.items_per_unit or conv.items_per_unit or spec.samples_per_shard
-    return Plan(spec, items, max(1, int(k)))
+    return Plan(spec, items, max(1, int(k)), dropped_by_target=dropped)
+
+
+def _hash_item(item: str, seed: int) -> int:
+    return int.from_bytes(hashlib.blake2b(f"{seed}:{item}".encode(), digest_size=8).digest(), "little")
 
 
 def _plan_paths(out: Path) -> tuple[Path, Path]:
@@ -190,8 +206,8 @@ def run_unit(spec: ConvertSpec, u: int, items: list[str]) -> dict[str, Any]:
     kept = 0
     seen_keys: set[str] = set()
     try:
-        for item in items:
-            for sample in _read_item(conv, item, skipped):
+        for item, samples in conv.read_unit(items):
+            for sample in _guard(item, samples, skipped):
                 key = make_key(spec.source, sample.origin)
                 if key in seen_keys:
                     _add_skip(skipped, "duplicate_origin", f"{item}: origin {sample.origin} appears twice")
@@ -227,12 +243,13 @@ def run_unit(spec: ConvertSpec, u: int, items: list[str]) -> dict[str, Any]:
 INPUT_ERRORS = (OSError, ValueError, KeyError, IndexError, TypeError, RuntimeError, EOFError, SkipInput)
 
 
-def _read_item(conv: Converter, item: str, skipped: dict) -> Iterator[DepthSample]:
+def _guard(item: str, samples: Iterable[DepthSample | Skipped], skipped: dict) -> Iterator[DepthSample]:
     """The samples of one input; a failure skips the rest of that input and is recorded with its reason.
 
-    Samples already yielded by a multi-frame input (a bag, a .sens stream) before the failure are kept.
+    Samples already yielded by a multi-frame input (a bag, a .sens stream) before the failure are kept, and
+    ``Skipped`` markers it yields are counted without stopping it.
     """
-    it = iter(conv.read(item))
+    it = iter(samples)
     while True:
         try:
             sample = next(it)
@@ -244,6 +261,9 @@ def _read_item(conv: Converter, item: str, skipped: dict) -> Iterator[DepthSampl
         except INPUT_ERRORS as e:
             _add_skip(skipped, f"error_{type(e).__name__}", f"{item}: {e}")
             return
+        if isinstance(sample, Skipped):
+            _add_skip(skipped, sample.reason, f"{item}: {sample.detail or sample.reason}")
+            continue
         yield sample
 
 
@@ -389,7 +409,7 @@ def _finalize_if_complete(out: Path, plan: Plan, spec: ConvertSpec, conv: Conver
         records.append(rec)
     shards: list[dict] = []
     skipped: dict = {}
-    curation: dict = {"kept": 0, "dropped": {}}
+    curation: dict = {"kept": 0, "dropped": {"target_count": plan.dropped_by_target} if plan.dropped_by_target else {}}
     tables = []
     for u, rec in enumerate(records):
         shards.extend(rec["shards"])
@@ -417,8 +437,8 @@ def _dry_run(plan: Plan, conv: Converter, t0: float) -> ConvertSummary:
     dropped: dict[str, int] = {}
     for u in range(plan.num_units):
         curator = Curator(curation_for(type(conv), plan.spec.curation))  # per unit, as a real run decides
-        for item in plan.unit_items(u):
-            for sample in _read_item(conv, item, summary.skipped):
+        for item, samples in conv.read_unit(plan.unit_items(u)):
+            for sample in _guard(item, samples, summary.skipped):
                 key = make_key(plan.spec.source, sample.origin)
                 try:
                     _, rec, d = encode_sample_with_depth(sample, source=plan.spec.source, key=key,

@@ -176,3 +176,14 @@ def test_kill_minus_9_then_rerun_gives_identical_set(tmp_path):
     mr, mv = load_manifest(ref), load_manifest(victim)
     assert mr["shards"] == mv["shards"] and mr["num_samples"] == mv["num_samples"] == 160
     assert verify_set(victim).ok
+
+
+def test_target_count_keeps_exactly_n_inputs_chosen_by_hash(tmp_path):
+    a = convert(_synth(tmp_path / "a", count=30, target_count=11), progress=False)
+    b = convert(_synth(tmp_path / "b", count=30, target_count=11), workers=2, progress=False)
+    assert a.num_samples == b.num_samples == 11
+    assert load_manifest(tmp_path / "a")["curation"]["dropped"] == {"target_count": 19}
+    assert _shard_bytes(tmp_path / "a") == _shard_bytes(tmp_path / "b")
+    keys = {s["meta"]["origin"]["path"] for s in iter_samples(tmp_path / "a")}
+    c = convert(_synth(tmp_path / "c", count=30, target_count=11, target_seed=1), progress=False)
+    assert c.num_samples == 11 and keys != {s["meta"]["origin"]["path"] for s in iter_samples(tmp_path / "c")}

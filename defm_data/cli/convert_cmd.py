@@ -91,6 +91,7 @@ def _make_command(cls: type[Converter]) -> Callable[..., None]:
         _param("executor", str, "local", _COMMON_HELP["executor"]),
         _param("ray_address", Optional[str], None, _COMMON_HELP["ray_address"]),
         _param("dry_run", bool, False, _COMMON_HELP["dry_run"]),
+        _param("target_count", Optional[int], None, "keep exactly this many inputs (seeded hash of their names)"),
         _param("progress", bool, True, _COMMON_HELP["progress"]),
     ]
     taken = {p.name for p in params}
@@ -125,7 +126,8 @@ def _make_command(cls: type[Converter]) -> Callable[..., None]:
         spec = ConvertSpec(source=cls.name, root=str(kw["input"]) if cls.needs_input else None, out=str(kw["out"]),
                            options=conv_opts, curation=curation, samples_per_shard=kw["samples_per_shard"],
                            max_shard_bytes=kw["max_shard_bytes"], float_storage=kw["float_storage"],
-                           zstd_level=kw["zstd_level"])
+                           zstd_level=kw["zstd_level"], target_count=kw["target_count"],
+                           target_seed=curation.get("seed", 0))
         try:
             summary = convert(spec, workers=kw["workers"], part=kw["part"], overwrite=kw["overwrite"],
                               executor=kw["executor"], ray_address=kw["ray_address"] or os.environ.get("RAY_ADDRESS"),

@@ -13,8 +13,9 @@ CNN student (reference §1 "CNN students"; names match the released checkpoints,
 
 ``forward(x)`` returns ``{"global": (B, C5), "dense": {"p3": (B, W, H/8, W/8), "p4": ... H/16, "p5": ... H/32}}``;
 ``p4`` is the map matched to the teacher's patch tokens (iBOT loss): a 256x256 crop gives 16x16, the ViT-L/14 grid
-at 224. ``forward_no_bifpn(x)`` returns the same structure with the raw backbone taps as ``dense``. :func:`student_outputs`
-gives ViT students the same format (``p4`` = their patch-token grid), so a distillation loop needs no branches.
+at 224. ``forward_no_bifpn(x)`` returns the same structure with the raw backbone taps as ``dense``.
+:func:`student_outputs` gives ViT students the same format (``p4`` = their patch-token grid), so a
+distillation loop needs no branches.
 
 Parameter counts (:func:`count_parameters`) are everything the student holds: the backbone up to the C5 tap (no
 classifier; for EfficientNet also no ``features.7``/``features.8``), the BiFPN and the two LayerNorms. This is the
