@@ -7,7 +7,12 @@ within one work unit in input order, so a resumed, parallel or Ray conversion de
 * ``stride``: keep every N-th frame of a sequence (the sequence is the converter's ``sequence_of(item)``);
 * near-duplicates: a frame whose downsampled log-depth differs from the last *kept* frame of the same sequence
   by less than ``dedup_threshold`` (mean absolute difference of log1p depth over pixels valid in both) is dropped;
-* ``target_count`` / ``keep_fraction``: a hash of the key decides, so the subset does not depend on order.
+* ``keep_fraction``: a seeded hash of the key decides, so the subset does not depend on order or on the units.
+  (``--target-count`` is the engine's: it keeps exactly N *inputs* by a seeded hash of their names when the plan
+  is made, before anything is decoded, and counts the rest as ``target_count`` in the manifest.)
+
+The reasons, in the order they are tested (the first that applies is counted): see :data:`REASONS`.
+Per-source defaults live on each converter (``Converter.curation_defaults``); command-line flags override them.
 """
 from __future__ import annotations
 
@@ -17,6 +22,14 @@ from typing import Any
 
 import cv2
 import numpy as np
+
+
+#: every reason :meth:`Curator.decide` can return, in the order they are tested
+REASONS = ("stride", "subsample", "low_valid_fraction", "depth_out_of_range", "near_constant", "near_duplicate")
+
+#: a good default for noise-free *rendered* video (TartanAir, SHIFT, Replica ...): only a camera that did not move
+#: between frames gives a mean |Δ log1p depth| this small, so only true repeats go
+RENDERED_VIDEO_DEDUP = 0.002
 
 
 @dataclass
@@ -69,6 +82,8 @@ class Curator:
             return "depth_out_of_range"
         if o.min_depth_spread > 0:
             valid = depth_m[depth_m > 0]
+            if valid.size == 0:  # nothing to measure a spread on (reachable when min_valid_fraction is 0)
+                return "near_constant"
             lo, hi = np.percentile(valid, [2, 98])
             if hi - lo < o.min_depth_spread:
                 return "near_constant"

@@ -29,6 +29,10 @@ T = TypeVar("T")
 class SideFileError(ValueError):
     """A calibration / intrinsics / index file that is missing or malformed (the message names it)."""
 
+    def __init__(self, message: str, *, missing: bool = False):
+        super().__init__(message)
+        self.missing = missing
+
 
 # ---------------------------------------------------------------------------------------------------------
 # encodings
@@ -64,8 +68,8 @@ def stem_timestamp(name: str) -> float | None:
 def read_text(path: Path) -> str:
     try:
         return Path(path).read_text(encoding="utf-8", errors="strict")
-    except FileNotFoundError:
-        raise SideFileError(f"{path}: missing") from None
+    except (FileNotFoundError, NotADirectoryError):
+        raise SideFileError(f"{path}: missing", missing=True) from None
     except (OSError, UnicodeDecodeError) as e:
         raise SideFileError(f"{path}: unreadable ({e})") from None
 
@@ -274,6 +278,12 @@ class Uint16PngConverter(Converter):
         return float(getattr(self.options, "max_depth", DEFAULT_MAX_DEPTH_M))
 
     # helpers -----------------------------------------------------------------------------------------------
+    @property
+    def base(self) -> Path:
+        """The folder items are relative to (the root, or the folder of a single-file root)."""
+        assert self.root is not None
+        return self.root if self.root.is_dir() else self.root.parent
+
     def cached(self, key: Any, make: Callable[[], T]) -> T:
         """Parse a side file once per converter instance (a work unit reads many frames of one scene).
         A :class:`SideFileError` is cached too, so a missing file is looked for once."""
@@ -299,7 +309,7 @@ class Uint16PngConverter(Converter):
         try:
             return self.cached(key, make)
         except SideFileError as e:
-            if str(e).endswith(": missing"):
+            if e.missing:
                 return None
             raise SkipInput("bad_side_file", str(e)) from None
 
