@@ -22,6 +22,7 @@ import numpy as np
 
 from defm_data import raygeom
 from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.curation import RENDERED_VIDEO_DEDUP
 from defm_data.depthio import DepthReadError, read_depth_file
 from defm_data.sample import DepthSample, Intrinsics
 
@@ -52,6 +53,8 @@ class Habitat(Converter):
     layout = """ROOT/**/*.npy  float32 metres (--encoding metres), or
     ROOT/**/*.{npy,png}  normalised [0,1] (--encoding normalized --min-depth 0 --max-depth 10); --hfov 90"""
     Options = HabitatOptions
+    # rendered video: drop frames where the camera did not move, and degenerate (constant) renders
+    curation_defaults = {"dedup_threshold": RENDERED_VIDEO_DEDUP, "min_depth_spread": 0.01}
     options: HabitatOptions
 
     def validate(self) -> None:

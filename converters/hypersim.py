@@ -59,7 +59,8 @@ def load_camera_params(path: Path) -> dict[str, SceneCamera]:
             missing = [c for c in ["scene_name", "settings_output_img_width", "settings_output_img_height",
                                    *M_COLUMNS] if c not in (reader.fieldnames or [])]
             if missing:
-                raise ConversionError(f"hypersim: {path} lacks column(s) {missing}; is it metadata_camera_parameters.csv?")
+                raise ConversionError(f"hypersim: {path} lacks column(s) {missing}; "
+                                      "is it ml-hypersim's metadata_camera_parameters.csv?")
             out: dict[str, SceneCamera] = {}
             for n, row in enumerate(reader, start=2):
                 try:
@@ -85,6 +86,8 @@ class Hypersim(Converter):
     float16 metres, Euclidean distance to the optical centre, NaN = no geometry.
     --camera-params metadata_camera_parameters.csv (ml-hypersim contrib/mikeroberts3000) gives exact rays."""
     Options = HypersimOptions
+    # degenerate (constant) renders
+    curation_defaults = {"min_depth_spread": 0.01}
     options: HypersimOptions
 
     def validate(self) -> None:

@@ -41,6 +41,8 @@ class MetaGraspNet(Converter):
     layout = """ROOT/**/scene{N}/{viewpt}.npz  (key "depth", float cm, NaN = invalid)
     ROOT/**/scene{N}/{viewpt}_camera_params.json  (fx, fy; cx = W/2, cy = H/2)"""
     Options = MetaGraspNetOptions
+    # degenerate (constant) renders
+    curation_defaults = {"min_depth_spread": 0.01}
     options: MetaGraspNetOptions
 
     def validate(self) -> None:

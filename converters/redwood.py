@@ -37,7 +37,7 @@ class Redwood(Uint16PngConverter):
     name = "redwood"
     summary = "Redwood RGB-D scans: uint16 mm PNGs in */depth*/ folders; PrimeSense default intrinsics"
     layout = """ROOT/<sequence>/depth/00000.png   (any folder named *depth*), uint16 mm, 0 = invalid
-    optional ROOT[/<sequence>]/camera_intrinsic.json (Open3D format); else 525/525/319.5/239.5 at 640x480"""
+    optional camera_intrinsic.json (Open3D format) in ROOT/<sequence>/ or ROOT/; else 525/525/319.5/239.5 at 640x480"""
     Options = RedwoodOptions
     options: RedwoodOptions
     patterns = ("**/*depth*/*.png",)

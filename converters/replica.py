@@ -16,6 +16,7 @@ from typing import Iterator
 import numpy as np
 
 from defm_data.converter import Converter, ConverterOptions, SkipInput, option, register
+from defm_data.curation import RENDERED_VIDEO_DEDUP
 from defm_data.depthio import DepthReadError, read_png
 from defm_data.sample import DepthSample, Intrinsics, from_raw
 
@@ -39,6 +40,8 @@ class Replica(Converter):
     layout = """ROOT/{scene}/results/depth%06d.png   (e.g. office0/results/depth000000.png; ROOT may be one scene)
     uint16, metres = value / 6553.5, 0 = invalid, planar."""
     Options = ReplicaOptions
+    # rendered video: drop frames where the camera did not move, and degenerate (constant) renders
+    curation_defaults = {"dedup_threshold": RENDERED_VIDEO_DEDUP, "min_depth_spread": 0.01}
     options: ReplicaOptions
 
     def items(self) -> list[str]:

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.curation import RENDERED_VIDEO_DEDUP
 from defm_data.sample import DepthSample, Intrinsics
 
 SEP = "::"
@@ -57,6 +58,8 @@ class Shift(Converter):
     layout = """ROOT/{split}/{view}/depth.zip -> {seq}/{frame:08d}_depth_{view}.png  (read in place)
     24-bit RGB: metres = (R + 256 G + 65536 B) / 2^24 * 1000; far plane (sky) invalid."""
     Options = ShiftOptions
+    # rendered video: drop frames where the camera did not move, and degenerate (constant) renders
+    curation_defaults = {"dedup_threshold": RENDERED_VIDEO_DEDUP, "min_depth_spread": 0.01}
     options: ShiftOptions
 
     def validate(self) -> None:

@@ -19,6 +19,7 @@ from typing import Iterator
 import numpy as np
 
 from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.curation import RENDERED_VIDEO_DEDUP
 from defm_data.depthio import DepthReadError, read_npy
 from defm_data.sample import DepthSample, Intrinsics
 
@@ -53,6 +54,8 @@ class TartanAir(Converter):
     layout = """ROOT/ENV/{Easy,Hard}/P000/depth_{left,right}/000000_{left,right}_depth.npy
     float metres (float32; float16 accepted), planar; sky = very large value."""
     Options = TartanAirOptions
+    # rendered video: drop frames where the camera did not move, and degenerate (constant) renders
+    curation_defaults = {"dedup_threshold": RENDERED_VIDEO_DEDUP, "min_depth_spread": 0.01}
     options: TartanAirOptions
 
     def validate(self) -> None:

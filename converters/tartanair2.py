@@ -2,7 +2,7 @@
 
 Layout (as unzipped from the TartanAir v2 downloads, tartanairpy)::
 
-    ROOT/ENV/Data_{easy,hard}/P000/depth_{lcam,rcam}_{front,back,left,right,top,bottom}/000000_{lcam_front,...}_depth.png
+    ROOT/ENV/Data_{easy,hard}/P000/depth_{lcam,rcam}_{front,back,left,right,top,bottom}/000000_<cam>_depth.png
 
 Each PNG is 640×640 with 4 channels of 8 bits that *are* the bytes of one little-endian float32 (planar metres):
 ``cv2.imread(p, IMREAD_UNCHANGED).view('<f4')[..., 0]`` (tartanairpy ``reader.py``), i.e. the bytes in OpenCV's
@@ -19,6 +19,7 @@ from typing import Iterator
 import numpy as np
 
 from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.curation import RENDERED_VIDEO_DEDUP
 from defm_data.depthio import DepthReadError, read_png
 from defm_data.sample import DepthSample, Intrinsics
 
@@ -54,6 +55,8 @@ class TartanPackedFloat(Converter):
 
     kind = "synthetic"
     options: TartanAir2Options
+    # rendered video: drop frames where the camera did not move, and degenerate (constant) renders
+    curation_defaults = {"dedup_threshold": RENDERED_VIDEO_DEDUP, "min_depth_spread": 0.01}
 
     def validate(self) -> None:
         o = self.options
@@ -91,6 +94,6 @@ class TartanAir2(TartanPackedFloat):
 
     name = "tartanair2"
     summary = "TartanAir v2 float32-in-RGBA PNG planar depth, 12 cameras (640x640, f=320)"
-    layout = """ROOT/ENV/Data_{easy,hard}/P000/depth_{lcam,rcam}_{front,back,left,right,top,bottom}/000000_<cam>_depth.png
+    layout = """ROOT/ENV/Data_{easy,hard}/P000/depth_{lcam,rcam}_{front,...,bottom}/000000_<cam>_depth.png  (12 cams)
     4x8-bit PNG = raw little-endian float32 metres (cv2 channel order), planar; sky = huge value."""
     Options = TartanAir2Options

@@ -5,6 +5,8 @@ within one work unit in input order, so a resumed, parallel or Ray conversion de
 
 * quality filters: minimum valid fraction, a sanity range for the median depth, near-constant frames;
 * ``stride``: keep every N-th frame of a sequence (the sequence is the converter's ``sequence_of(item)``);
+  positions count from the unit's first frame unless the engine passes ``seq_offsets`` (see
+  :func:`sequence_offsets`), which makes the stride independent of how the plan is cut into units;
 * near-duplicates: a frame whose downsampled log-depth differs from the last *kept* frame of the same sequence
   by less than ``dedup_threshold`` (mean absolute difference of log1p depth over pixels valid in both) is dropped;
 * ``keep_fraction``: a seeded hash of the key decides, so the subset does not depend on order or on the units.
@@ -61,9 +63,11 @@ def _thumb(depth: np.ndarray, size: int = 32) -> np.ndarray:
 class Curator:
     """Stateful per work unit; call :meth:`decide` for each sample in input order."""
 
-    def __init__(self, options: CurationOptions):
+    def __init__(self, options: CurationOptions, seq_offsets: dict[str, int] | None = None):
+        """``seq_offsets``: how many frames of each sequence came before this unit in the plan, so that
+        ``stride`` counts positions in the whole sequence rather than restarting at every unit boundary."""
         self.o = options
-        self._seen_in_seq: dict[str, int] = {}
+        self._seen_in_seq: dict[str, int] = dict(seq_offsets or {})
         self._last_kept: dict[str, np.ndarray] = {}
 
     def decide(self, key: str, sequence: str, depth_m: np.ndarray, summary: dict[str, float]) -> str | None:
@@ -96,6 +100,18 @@ class Curator:
                     return "near_duplicate"
             self._last_kept[sequence] = th
         return None
+
+
+def sequence_offsets(unit_items: list[list[str]], sequence_of) -> list[dict[str, int]]:
+    """For each unit, the number of earlier frames of each of its sequences (the ``seq_offsets`` of its Curator)."""
+    seen: dict[str, int] = {}
+    out = []
+    for items in unit_items:
+        seqs = [sequence_of(it) for it in items]
+        out.append({q: seen.get(q, 0) for q in dict.fromkeys(seqs)})
+        for q in seqs:
+            seen[q] = seen.get(q, 0) + 1
+    return out
 
 
 def _hash01(key: str, seed: int) -> float:

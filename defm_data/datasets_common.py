@@ -219,7 +219,7 @@ class Uint16PngConverter(Converter):
     Subclasses set ``patterns`` (globs relative to the root), ``divisor``, ``invalid_codes`` and
     ``source_encoding`` and override hooks where the source differs: :meth:`decode` (bit rotation),
     :meth:`divisor_for` (per-frame factor), :meth:`intrinsics_for` (side files), :meth:`invalid_mask`
-    (confidence maps), :meth:`sensor_for`, :meth:`split_for`, :meth:`labels_for`, :meth:`extra_for`.
+    (confidence maps), :meth:`sensor_for`, :meth:`encoding_for`, :meth:`split_for`, :meth:`labels_for`, :meth:`extra_for`.
     """
 
     kind = "real"
@@ -264,6 +264,9 @@ class Uint16PngConverter(Converter):
 
     def sensor_for(self, item: str) -> str:
         return self.sensor
+
+    def encoding_for(self, item: str) -> str:
+        return self.source_encoding
 
     def split_for(self, item: str) -> str:
         return str(getattr(self.options, "split", "train"))
@@ -334,7 +337,7 @@ class Uint16PngConverter(Converter):
                 raise SkipInput("mask_shape", f"{item}: mask of shape {mask.shape} for depth of shape {codes.shape}")
             codes = np.where(mask, np.uint16(0), codes)
         yield from_raw(codes, origin={"path": item}, divisor=self.divisor_for(item), invalid=self.invalid_codes,
-                       source_encoding=self.source_encoding, sensor=self.sensor_for(item),
+                       source_encoding=self.encoding_for(item), sensor=self.sensor_for(item),
                        split=self.split_for(item), intrinsics=intr, labels=self.labels_for(item),
                        extra=self.extra_for(item), max_depth=self.max_depth_for(item))
 

@@ -26,7 +26,7 @@ import pyarrow.parquet as pq
 
 from . import manifest as mf
 from .converter import ConversionError, Converter, SkipInput, Skipped, get_converter
-from .curation import CurationOptions, Curator
+from .curation import CurationOptions, Curator, sequence_offsets
 from .keys import make_key
 from .record import encode_sample_with_depth
 from .sample import DepthSample
@@ -74,6 +74,7 @@ class ConvertSummary:
     units_run: int = 0
     seconds: float = 0.0
     finished: bool = False
+    dry_run: bool = False
 
     @property
     def num_skipped(self) -> int:
@@ -81,6 +82,12 @@ class ConvertSummary:
 
     def lines(self) -> list[str]:
         rate = self.num_samples / self.seconds if self.seconds > 0 else 0.0
+        if self.dry_run:
+            out = [f"dry run for {self.out} (nothing written): {self.num_samples} samples would be kept, "
+                   f"{self.num_skipped} inputs skipped; {self.seconds:.1f} s"]
+            out += [f"skipped {r}: {v['count']}  e.g. {v['examples'][0] if v['examples'] else ''}"
+                    for r, v in sorted(self.skipped.items())]
+            return out + [f"curation would drop {r}: {n}" for r, n in sorted(self.curation.get("dropped", {}).items())]
         out = [f"set: {self.out}" + ("" if self.finished else "  (unfinished: run the remaining parts)"),
                f"converted: {self.num_samples} samples, {self.total_bytes / 1e6:.1f} MB in {self.seconds:.1f} s"
                f" ({rate:.1f} samples/s); units {self.units_run} run, {self.units_done_before} already done,"
@@ -111,6 +118,11 @@ class Plan:
     items: list[str]
     items_per_unit: int
     dropped_by_target: int = 0
+    #: per unit, frames of each sequence in earlier units (so --stride ignores unit boundaries)
+    seq_offsets: list[dict[str, int]] = field(default_factory=list)
+
+    def unit_offsets(self, u: int) -> dict[str, int]:
+        return self.seq_offsets[u] if self.seq_offsets else {}
 
     @property
     def num_units(self) -> int:
@@ -137,8 +149,10 @@ def make_plan(spec: ConvertSpec, conv: Converter) -> Plan:
         keep = set(ranked[:spec.target_count])
         dropped = len(items) - len(keep)
         items = [it for it in items if it in keep]
-    k = spec.items_per_unit or conv.items_per_unit or spec.samples_per_shard
-    return Plan(spec, items, max(1, int(k)), dropped_by_target=dropped)
+    k = max(1, int(spec.items_per_unit or conv.items_per_unit or spec.samples_per_shard))
+    plan = Plan(spec, items, k, dropped_by_target=dropped)
+    plan.seq_offsets = sequence_offsets([plan.unit_items(u) for u in range(plan.num_units)], conv.sequence_of)
+    return plan
 
 
 def _hash_item(item: str, seed: int) -> int:
@@ -193,11 +207,11 @@ def _add_skip(skipped: dict, reason: str, example: str) -> None:
         slot["examples"].append(example)
 
 
-def run_unit(spec: ConvertSpec, u: int, items: list[str]) -> dict[str, Any]:
+def run_unit(spec: ConvertSpec, u: int, items: list[str], seq_offsets: dict[str, int] | None = None) -> dict[str, Any]:
     """Convert one unit and commit it; returns its record. Safe to call again after a crash."""
     out = Path(spec.out)
     conv = _cached_converter(spec)
-    curator = Curator(curation_for(type(conv), spec.curation))
+    curator = Curator(curation_for(type(conv), spec.curation), seq_offsets)
     prefix = f"{spec.source}-{u:06d}"
     _remove_unit_leftovers(out, prefix)
     sink = ShardSink(out, prefix, max_count=spec.samples_per_shard, max_bytes=spec.max_shard_bytes)
@@ -389,11 +403,11 @@ def convert(spec: ConvertSpec, *, workers: int = 1, part: str | None = None, ove
 def _run_units_local(spec: ConvertSpec, plan: Plan, todo: list[int], workers: int, on_done: Callable[[dict], None]) -> None:
     if workers <= 1 or len(todo) <= 1:
         for u in todo:
-            on_done(run_unit(spec, u, plan.unit_items(u)))
+            on_done(run_unit(spec, u, plan.unit_items(u), plan.unit_offsets(u)))
         return
     # spawn: workers start clean (no forked locks or torch threads) and import only what a unit needs
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        pending = {pool.submit(run_unit, spec, u, plan.unit_items(u)) for u in todo}
+        pending = {pool.submit(run_unit, spec, u, plan.unit_items(u), plan.unit_offsets(u)) for u in todo}
         while pending:
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)
             for f in finished:
@@ -436,7 +450,7 @@ def _dry_run(plan: Plan, conv: Converter, t0: float) -> ConvertSummary:
     summary = ConvertSummary(out=Path(plan.spec.out), units_total=plan.num_units)
     dropped: dict[str, int] = {}
     for u in range(plan.num_units):
-        curator = Curator(curation_for(type(conv), plan.spec.curation))  # per unit, as a real run decides
+        curator = Curator(curation_for(type(conv), plan.spec.curation), plan.unit_offsets(u))  # as a real run
         for item, samples in conv.read_unit(plan.unit_items(u)):
             for sample in _guard(item, samples, summary.skipped):
                 key = make_key(plan.spec.source, sample.origin)
@@ -451,7 +465,10 @@ def _dry_run(plan: Plan, conv: Converter, t0: float) -> ConvertSummary:
                     dropped[reason] = dropped.get(reason, 0) + 1
                 else:
                     summary.num_samples += 1
+    if plan.dropped_by_target:
+        dropped["target_count"] = plan.dropped_by_target
     summary.curation = {"kept": summary.num_samples, "dropped": dropped}
+    summary.dry_run = True
     summary.seconds = time.perf_counter() - t0
     return summary
 

@@ -187,3 +187,22 @@ def test_target_count_keeps_exactly_n_inputs_chosen_by_hash(tmp_path):
     keys = {s["meta"]["origin"]["path"] for s in iter_samples(tmp_path / "a")}
     c = convert(_synth(tmp_path / "c", count=30, target_count=11, target_seed=1), progress=False)
     assert c.num_samples == 11 and keys != {s["meta"]["origin"]["path"] for s in iter_samples(tmp_path / "c")}
+
+
+def test_stride_does_not_depend_on_unit_size(tmp_path):
+    def kept(out: Path, unit: int) -> list[str]:
+        convert(_synth(out, count=30, curation={"stride": 4}, items_per_unit=unit), progress=False)
+        return sorted(s["meta"]["origin"]["path"] for s in iter_samples(out))
+
+    a, b = kept(tmp_path / "a", 7), kept(tmp_path / "b", 30)
+    assert a == b and len(a) == 9  # 30 frames in 3 regimes of 10; every 4th of each regime: 3 × 3
+    m = load_manifest(tmp_path / "a")
+    assert m["curation"]["dropped"]["stride"] == 21
+
+
+def test_dry_run_writes_nothing_and_counts_target(tmp_path):
+    out = tmp_path / "s"
+    s = convert(_synth(out, count=20, target_count=12), dry_run=True, progress=False)
+    assert s.num_samples == 12 and s.curation["dropped"] == {"target_count": 8}
+    assert not out.exists()
+    assert "nothing written" in s.lines()[0]

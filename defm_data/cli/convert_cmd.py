@@ -137,8 +137,6 @@ def _make_command(cls: type[Converter]) -> Callable[..., None]:
             raise typer.Exit(2)
         for line in summary.lines():
             typer.echo(line)
-        if kw["dry_run"]:
-            typer.echo(f"dry run: would keep {summary.curation.get('kept', 0)} samples; nothing written")
         if kw["strict"] and summary.num_skipped:
             typer.echo(f"error: --strict and {summary.num_skipped} input(s) were skipped", err=True)
             raise typer.Exit(1)

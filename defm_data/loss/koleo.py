@@ -19,9 +19,11 @@ def koleo_loss(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
         if n < 2:
             return x.sum() * 0.0  # no neighbour; keep the graph so DDP sees the parameters used
         with torch.no_grad():
-            dots = x @ x.t()
-            dots.fill_diagonal_(float("-inf"))  # never pick yourself
-            nn_idx = dots.argmax(dim=1)
+            # nearest neighbour from exact differences: dot products (DINOv2's shortcut) cannot rank neighbours
+            # once the embeddings are nearly collapsed (all dots round to 1 in fp32, e.g. at initialisation)
+            d2 = torch.cdist(x, x, compute_mode="donot_use_mm_for_euclid_dist")
+            d2.fill_diagonal_(float("inf"))  # never pick yourself
+            nn_idx = d2.argmin(dim=1)
         # clamped before the sqrt so a duplicate (distance 0) gives a finite gradient, not 0/0
         dist = (x - x[nn_idx]).pow(2).sum(dim=-1).clamp_min(eps * eps).sqrt()
         return -torch.log(dist + eps).mean()

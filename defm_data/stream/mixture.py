@@ -92,7 +92,7 @@ def _resolve_path(raw: Any, base: Path, where: str) -> Path:
         p = base / p
     if not _is_set_path(p):
         raise MixtureError(f"{where}: {p} does not exist (expected a set directory or its {MANIFEST_NAME})")
-    d = resolve_set_dir(p)
+    d = resolve_set_dir(p).resolve()
     if not (d / MANIFEST_NAME).exists():
         raise MixtureError(f"{where}: {d} has no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
     return d

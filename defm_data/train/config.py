@@ -19,6 +19,9 @@ import yaml
 DEFAULTS: dict[str, Any] = {
     "student": {
         "arch": "vit_large14",
+        "embed_dim": 0,  # 0: the arch's width / depth / heads (set them for a custom size)
+        "depth": 0,
+        "num_heads": 0,
         "ffn": "swiglu",  # "mlp" (GELU fc1/fc2) | "swiglu" (DINOv2 swiglufused, w12/w3)
         "n_registers": 0,
         "layerscale": 1.0e-5,

@@ -57,7 +57,9 @@ class SSLModel(nn.Module):
                 masks: torch.Tensor | None = None, mask_indices: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """One pass for the whole step (so DDP sees exactly one forward per backward)."""
         g = self.backbone.forward_features(global_crops, masks)
-        out = {"global_cls": g["x_norm_clstoken"], "global_cls_logits": self.dino_head(g["x_norm_clstoken"])}
+        cls = g["x_norm_clstoken"]
+        # a copy, not a view of the token tensor (FSDP2 warns about views returned from a wrapped module)
+        out = {"global_cls": cls.clone(), "global_cls_logits": self.dino_head(cls)}
         if local_crops is not None and local_crops.shape[0] > 0:
             cls = self.backbone.forward_features(local_crops)["x_norm_clstoken"]
             out["local_cls_logits"] = self.dino_head(cls)
@@ -69,7 +71,8 @@ class SSLModel(nn.Module):
 
 def backbone_config(cfg: Mapping[str, Any], *, drop_path: float | None = None) -> ViTConfig:
     s = cfg["student"]
-    return vit_config(s["arch"], ffn=s["ffn"], n_registers=int(s["n_registers"]),
+    custom = {k: int(s[k]) for k in ("embed_dim", "depth", "num_heads") if int(s[k]) > 0}
+    return vit_config(s["arch"], **custom, ffn=s["ffn"], n_registers=int(s["n_registers"]),
                       layerscale=float(s["layerscale"]) or None,
                       drop_path=float(s["drop_path"] if drop_path is None else drop_path), img_size=img_size(cfg),
                       patch_size=int(s["patch_size"]), qkv_bias=bool(s["qkv_bias"]),
@@ -143,10 +146,12 @@ class SSLMetaArch:
             for model in (self.student, self.teacher):
                 for blk in model.backbone.blocks:
                     fully_shard(blk)
+                fully_shard(model.backbone)  # so the kNN monitor can run the teacher backbone on its own
                 for head in (model.dino_head, model.ibot_head):
                     if head is not None:
                         fully_shard(head)
-                fully_shard(model)
+                # the teacher never runs backward: reshard it after forward, so the EMA sees sharded params
+                fully_shard(model, reshard_after_forward=True)
             self.student_forward = self.student
         elif strategy != "none":
             raise ValueError(f"unknown strategy {strategy!r}; expected none, ddp or fsdp")

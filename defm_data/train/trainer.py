@@ -106,10 +106,10 @@ def resolve_strategy(strategy: str, world: int) -> str:
 # ---------------------------------------------------------------------------------------------------------
 # model / optimiser state (works for none, ddp and fsdp alike; keys are parameter names)
 
-def _sd_options(cpu_offload: bool = True):
+def _sd_options(cpu_offload: bool = True, strict: bool = True):
     from torch.distributed.checkpoint.state_dict import StateDictOptions
 
-    return StateDictOptions(full_state_dict=True, cpu_offload=cpu_offload)
+    return StateDictOptions(full_state_dict=True, cpu_offload=cpu_offload, strict=strict)
 
 
 def model_state(model: torch.nn.Module, *, cpu_offload: bool = True) -> dict[str, torch.Tensor]:
@@ -133,7 +133,9 @@ def optimizer_state(model: torch.nn.Module, opt: torch.optim.Optimizer) -> dict[
 def load_optimizer_state(model: torch.nn.Module, opt: torch.optim.Optimizer, sd: Mapping[str, Any]) -> None:
     from torch.distributed.checkpoint.state_dict import set_optimizer_state_dict
 
-    set_optimizer_state_dict(model, opt, dict(sd), options=_sd_options(False))
+    # not strict: parameters that never had a gradient yet (the last layer while frozen) have no AdamW state,
+    # in the checkpoint or in an uninterrupted run; the model load above is strict about names and shapes
+    set_optimizer_state_dict(model, opt, dict(sd), options=_sd_options(False, strict=False))
 
 
 def teacher_digest(meta: SSLMetaArch) -> str:

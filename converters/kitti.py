@@ -1,0 +1,92 @@
+"""``kitti``: KITTI depth completion / prediction ground truth (Uhrig et al. 2017), uint16 / 256.
+
+Layout (``data_depth_annotated.zip`` / ``data_depth_velodyne.zip``; calibration from the KITTI raw data)::
+
+    ROOT/{train,val}/2011_09_26_drive_0001_sync/proj_depth/groundtruth/image_02/0000000005.png
+    ROOT/{train,val}/2011_09_26_drive_0001_sync/proj_depth/velodyne_raw/image_03/0000000005.png
+    CALIB/2011_09_26/calib_cam_to_cam.txt        (raw-data calibration; --calib-root, default ROOT)
+
+Frame IDs start at 5 (the first and last 5 frames of each drive have no accumulated ground truth). Depth is
+projected LiDAR in the rectified camera frame: uint16, metres = value / 256, 0 = invalid. Intrinsics are
+``P_rect_02`` / ``P_rect_03`` of that day's ``calib_cam_to_cam.txt`` (looked for under ``CALIB/<date>/``, then
+``CALIB/``); without it no intrinsics are recorded. ``--maps`` chooses groundtruth (the default), velodyne_raw or
+both.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from defm_data.converter import ConversionError, ConverterOptions, option, register
+from defm_data.datasets_common import (Uint16PngConverter, calib_matrix, find_part, fit_intrinsics,
+                                       intrinsics_from_matrix, read_calib_kv)
+from defm_data.sample import Intrinsics
+
+MAPS = ("groundtruth", "velodyne_raw")
+SENSORS = {"groundtruth": "velodyne-hdl64e-accumulated", "velodyne_raw": "velodyne-hdl64e"}
+
+
+@dataclass
+class KittiOptions(ConverterOptions):
+    maps: str = option("groundtruth", "groundtruth (accumulated, cleaned), velodyne_raw (one sweep) or both",
+                       choices=("groundtruth", "velodyne_raw", "both"))
+    calib_root: str | None = option(None, "folder with <date>/calib_cam_to_cam.txt (KITTI raw); default the input")
+    max_depth: float = option(1000.0, "depth beyond this many metres becomes invalid")
+
+
+@register
+class Kitti(Uint16PngConverter):
+    """KITTI depth: projected Velodyne depth for the raw drives."""
+
+    name = "kitti"
+    summary = "KITTI depth: uint16 /256 PNGs (proj_depth/{groundtruth,velodyne_raw}/image_0{2,3}), K from P_rect"
+    layout = """ROOT/{train,val}/<date>_drive_NNNN_sync/proj_depth/{groundtruth,velodyne_raw}/image_0{2,3}/%010d.png
+    uint16 /256 m, 0 = invalid; K from CALIB/<date>/calib_cam_to_cam.txt P_rect_02/03 (--calib-root)"""
+    Options = KittiOptions
+    options: KittiOptions
+    divisor = 256.0
+    source_encoding = "uint16 png, 1/256 m"
+
+    def validate(self) -> None:
+        if self.options.calib_root and not Path(self.options.calib_root).is_dir():
+            raise ConversionError(f"kitti: --calib-root {self.options.calib_root} is not a folder")
+
+    def item_patterns(self) -> tuple[str, ...]:
+        maps = MAPS if self.options.maps == "both" else (self.options.maps,)
+        return tuple(f"**/proj_depth/{m}/image_0[23]/*.png" for m in maps)
+
+    def _drive(self, item: str) -> tuple[str, str]:
+        """(split, drive) from the path; empty strings when the path is shallower than the layout."""
+        parts = Path(item).parts
+        i = find_part(item, {"proj_depth"})
+        if i is None or i < 1:
+            return "", ""
+        return (parts[i - 2] if i >= 2 else ""), parts[i - 1]
+
+    def split_for(self, item: str) -> str:
+        split, _ = self._drive(item)
+        return split if split in ("train", "val") else "train"
+
+    def sensor_for(self, item: str) -> str:
+        return SENSORS.get(Path(item).parent.parent.name, "")
+
+    def extra_for(self, item: str) -> dict:
+        return {"camera": Path(item).parent.name}
+
+    def intrinsics_for(self, item: str, shape: tuple[int, int]) -> Intrinsics | None:
+        _, drive = self._drive(item)
+        date = drive[:10]
+        cam = Path(item).parent.name[-2:]  # "02" / "03"
+        base = Path(self.options.calib_root) if self.options.calib_root else self.base
+        for f in (base / date / "calib_cam_to_cam.txt", base / "calib_cam_to_cam.txt"):
+            calib = self.optional_side(("calib", str(f)), lambda f=f: read_calib_kv(f))
+            if calib is None:
+                continue
+            where = str(f)
+            p = self.side(("P", where, cam), lambda: calib_matrix(calib, f"P_rect_{cam}", (3, 4), where=where),
+                          reason="bad_calibration", item=item)
+            intr = intrinsics_from_matrix(p, where=where)
+            size = calib.get(f"S_rect_{cam}")
+            wh = (int(size[0]), int(size[1])) if size is not None and size.size == 2 else None
+            return fit_intrinsics(intr, wh, (shape[1], shape[0]))
+        return None

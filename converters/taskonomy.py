@@ -1,0 +1,130 @@
+"""``taskonomy``: Taskonomy renders (Zamir et al. 2018), uint16 in units of 1/512 m, 65535 = invalid.
+
+Layout (per building, as unpacked from the Taskonomy / Omnidata downloads)::
+
+    ROOT/<building>/depth_zbuffer/point_<p>_view_<v>_domain_depth_zbuffer.png      planar z
+    ROOT/<building>/depth_euclidean/point_<p>_view_<v>_domain_depth_euclidean.png  ray distance
+    ROOT/<building>/point_info/point_<p>_view_<v>_domain_point_info.json           "field_of_view_rads", ...
+
+(also the Omnidata nesting ``ROOT/depth_zbuffer/taskonomy/<building>/...`` with ``ROOT/point_info/taskonomy/
+<building>/...``, and the sample model's ``points/*_domain_fixatedpose.json``). Depth: uint16, metres =
+value / 512 (128 m range), 65535 = no geometry. 512×512 images; the per-image horizontal field of view gives
+fx = fy = (W/2) / tan(fov/2), cx = (W−1)/2, cy = (H−1)/2.
+
+``--domain zbuffer`` (default) converts the planar z-buffer bit-exactly. ``euclidean`` converts the ray-distance
+maps to planar z, ``z = dist / sqrt(((x−cx)/fx)² + ((y−cy)/fy)² + 1)`` (float metres), which needs the image's
+FoV: a frame without its point_info JSON is skipped (``missing_fov``); a z-buffer frame without it is converted
+with no intrinsics. ``both`` converts both (they are two views of the same geometry).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from defm_data import raygeom
+from defm_data.converter import ConverterOptions, SkipInput, option, register
+from defm_data.datasets_common import SideFileError, Uint16PngConverter, find_part, read_text
+from defm_data.sample import DepthSample, Intrinsics
+
+DOMAINS = {"zbuffer": "depth_zbuffer", "euclidean": "depth_euclidean"}
+INVALID = 65535
+DIVISOR = 512.0
+INFO_DIRS = (("point_info", "point_info.json"), ("points", "fixatedpose.json"))
+
+
+@dataclass
+class TaskonomyOptions(ConverterOptions):
+    domain: str = option("zbuffer", "zbuffer (planar, exact), euclidean (ray distance -> planar) or both",
+                         choices=("zbuffer", "euclidean", "both"))
+    split: str = option("train", "split recorded in each sample")
+    max_depth: float = option(1000.0, "depth beyond this many metres becomes invalid")
+
+
+def read_fov(path: Path) -> float:
+    """``field_of_view_rads`` from a Taskonomy point-info JSON."""
+    try:
+        data = json.loads(read_text(path))
+        fov = float(data["field_of_view_rads"])
+    except json.JSONDecodeError as e:
+        raise SideFileError(f"{path}: not valid JSON ({e})") from None
+    except (KeyError, TypeError, ValueError):
+        raise SideFileError(f"{path}: no numeric field_of_view_rads") from None
+    if not 0 < fov < math.pi:
+        raise SideFileError(f"{path}: field_of_view_rads {fov} is not in (0, π)")
+    return fov
+
+
+@register
+class Taskonomy(Uint16PngConverter):
+    """Taskonomy: 4.5M renders of 600 scanned buildings."""
+
+    name = "taskonomy"
+    kind = "real"  # renders of real building scans; the issue groups it with the real sources
+    summary = "Taskonomy zbuffer (/512, 65535 invalid) or depth_euclidean ray distance -> planar; FoV per image"
+    layout = """ROOT/<building>/depth_zbuffer/point_<p>_view_<v>_domain_depth_zbuffer.png   uint16 /512 m, 65535 invalid
+    ROOT/<building>/depth_euclidean/..._domain_depth_euclidean.png (ray distance; --domain euclidean)
+    ROOT/<building>/point_info/point_<p>_view_<v>_domain_point_info.json (field_of_view_rads)"""
+    Options = TaskonomyOptions
+    options: TaskonomyOptions
+    divisor = DIVISOR
+    invalid_codes = (INVALID,)
+    source_encoding = "uint16 png, 1/512 m, 65535 invalid (z-buffer, planar)"
+    sensor = "taskonomy-render"
+
+    def item_patterns(self) -> tuple[str, ...]:
+        d = self.options.domain
+        domains = list(DOMAINS.values()) if d == "both" else [DOMAINS[d]]
+        return tuple(f"**/{dom}/**/point_*_domain_{dom}.png" for dom in domains)
+
+    def _domain_dir(self, item: str) -> str:
+        i = find_part(item, set(DOMAINS.values()))
+        return Path(item).parts[i] if i is not None else ""
+
+    def sequence_of(self, item: str) -> str:
+        return str(Path(item).parent)
+
+    def _fov(self, item: str) -> float | None:
+        parts = list(Path(item).parts)
+        i = find_part(item, set(DOMAINS.values()))
+        if i is None:
+            return None
+        dom = parts[i]
+        prefix = parts[-1][: -len(f"{dom}.png")]  # "point_<p>_view_<v>_domain_"
+        for folder, suffix in INFO_DIRS:
+            f = self.base / Path(*parts[:i], folder, *parts[i + 1:-1], prefix + suffix)
+            fov = self.optional_side(("fov", str(f)), lambda f=f: read_fov(f))
+            if fov is not None:
+                return fov
+        return None
+
+    def intrinsics_for(self, item: str, shape: tuple[int, int]) -> Intrinsics | None:
+        fov = self._fov(item)
+        if fov is None:
+            return None
+        h, w = shape
+        f = raygeom.fx_from_fov(w, fov)
+        return Intrinsics(f, f, (w - 1) / 2, (h - 1) / 2)
+
+    def read(self, item: str) -> Iterator[DepthSample]:
+        if self._domain_dir(item) != DOMAINS["euclidean"]:
+            yield from super().read(item)
+            return
+        codes = self.read_uint16(item)
+        h, w = codes.shape
+        intr = self.intrinsics_for(item, (h, w))
+        if intr is None:
+            raise SkipInput("missing_fov", f"{item}: no point_info JSON with field_of_view_rads; ray distance "
+                                           "cannot become planar depth without the focal length")
+        dist = codes.astype(np.float64) / DIVISOR
+        dist[codes == INVALID] = np.nan  # NaN stays NaN through the conversion → invalid
+        with np.errstate(invalid="ignore"):
+            planar = raygeom.ray_to_planar(dist, intr.fx, intr.fy, intr.cx, intr.cy)
+        yield DepthSample(origin={"path": item}, depth=planar, source_encoding="uint16 png, 1/512 m, 65535 invalid "
+                          "(euclidean ray distance, converted to planar)", sensor=self.sensor, split=self.options.split,
+                          intrinsics=intr, extra={"stored_as": "ray distance (converted to planar)"},
+                          max_depth=self.options.max_depth)

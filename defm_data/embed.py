@@ -1,0 +1,249 @@
+"""Feature extraction: ``embed_set(set_dir, model, out)`` writes one global feature per sample of a converted set.
+
+Input pipeline (the same as the distillation crops and the kNN monitor, so features are comparable):
+``metres (H, W)`` → squash-resize (``mode="resize"``) or largest centred square then resize (``"center_crop"``) to
+``size × size`` with centre-aligned **nearest** neighbour (holes are never blended into valid depth) → the encoder's
+:class:`~defm_data.transforms.Log1p3Transform` preset (``defm`` for the released weights) → the encoder's global
+feature (normalised cls token of a ViT, LayerNorm'd pooled C5 of a CNN), fp32.
+
+Outputs (written to ``<out>.part`` and renamed, so a crash never leaves a truncated file under the final name):
+
+* ``.parquet``: one row per sample: ``row`` int64, ``key``, ``source`` (the record's source), ``split``, ``label``
+  (``labels["class"]`` or null), ``class_name`` (or null), ``feature`` fixed-size list<float32>[D]; the schema
+  metadata ``defm_embed`` holds the model description (name, kind, preset, input size, dim) as JSON.
+* ``.npy``: the (N, D) float32 matrix, plus ``<out stem>.index.parquet`` with the same columns minus ``feature``
+  (row i of the matrix is row i of the index). Rows are streamed to disk, so memory stays at one batch.
+
+Samples are read in stored order (:func:`defm_data.reader.iter_samples`); unreadable samples are skipped and counted
+in the returned summary (``skipped``), as the reader does.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Sequence
+
+import numpy as np
+import torch
+
+MODES = ("resize", "center_crop")
+INDEX_SUFFIX = ".index.parquet"
+
+
+def _square(depth: np.ndarray, mode: str) -> np.ndarray:
+    if mode == "resize":
+        return depth
+    if mode == "center_crop":
+        h, w = depth.shape
+        s = min(h, w)
+        top, left = (h - s) // 2, (w - s) // 2
+        return depth[top:top + s, left:left + s]
+    raise ValueError(f"unknown resize mode {mode!r}; expected one of {MODES}")
+
+
+def prepare_depth(depths: Sequence[np.ndarray] | np.ndarray | torch.Tensor, size: int, preset: str,
+                  mode: str = "resize") -> torch.Tensor:
+    """Metric depth images (metres, 0 / NaN / inf = hole) → the (B, 3, size, size) normalised encoder input."""
+    from .data.multicrop import resize_nearest
+    from .transforms import log1p3
+
+    if isinstance(depths, torch.Tensor):
+        depths = depths.detach().cpu().numpy()
+    if isinstance(depths, np.ndarray) and depths.ndim == 2:
+        depths = depths[None]
+    out = np.empty((len(depths), int(size), int(size)), np.float32)
+    for i, d in enumerate(depths):
+        d = np.asarray(d, dtype=np.float32)
+        if d.ndim != 2:
+            raise ValueError(f"prepare_depth: image {i} has shape {d.shape}, expected (H, W) metres")
+        d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+        out[i] = resize_nearest(_square(d, mode), int(size), int(size))
+    return torch.from_numpy(np.ascontiguousarray(log1p3(out, preset)))
+
+
+def _label_fields(meta: dict[str, Any]) -> tuple[int | None, str | None]:
+    labels = meta.get("labels") or {}
+    c = labels.get("class")
+    name = labels.get("class_name")
+    return (int(c) if c is not None else None), (str(name) if name is not None else None)
+
+
+def iter_labelled(set_dir: str | os.PathLike, errors: Any = None) -> Iterator[dict[str, Any]]:
+    """The set's samples in stored order, as ``{"key", "depth", "source", "split", "label", "class_name"}``."""
+    from .reader import iter_samples
+
+    for s in iter_samples(set_dir, errors=errors, with_seg=False):
+        meta = s["meta"]
+        label, cname = _label_fields(meta)
+        yield {"key": s["key"], "depth": s["depth"], "source": str(meta.get("source", "")),
+               "split": str(meta.get("split", "")), "label": label, "class_name": cname}
+
+
+def _batches(it: Iterable[dict[str, Any]], n: int) -> Iterator[list[dict[str, Any]]]:
+    batch: list[dict[str, Any]] = []
+    for s in it:
+        batch.append(s)
+        if len(batch) == n:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def load_labelled_images(set_dir: str | os.PathLike, size: int, preset: str = "defm", *, mode: str = "resize",
+                         limit: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(images (N, 3, size, size), labels (N,)) of a labelled set — e.g. ``knn_data`` for training monitors.
+    Samples without ``labels["class"]`` are an error (a kNN needs labels)."""
+    xs, ys = [], []
+    for i, s in enumerate(iter_labelled(set_dir)):
+        if limit is not None and i >= limit:
+            break
+        if s["label"] is None:
+            raise ValueError(f"{set_dir}: sample {s['key']!r} has no labels['class']")
+        xs.append(s["depth"])
+        ys.append(s["label"])
+    if not xs:
+        raise ValueError(f"{set_dir}: no samples")
+    return prepare_depth(xs, size, preset, mode=mode), torch.tensor(ys, dtype=torch.int64)
+
+
+def _index_table(rows: list[dict[str, Any]]):
+    import pyarrow as pa
+
+    return {
+        "row": pa.array([r["row"] for r in rows], pa.int64()),
+        "key": pa.array([r["key"] for r in rows], pa.string()),
+        "source": pa.array([r["source"] for r in rows], pa.string()),
+        "split": pa.array([r["split"] for r in rows], pa.string()),
+        "label": pa.array([r["label"] for r in rows], pa.int64()),
+        "class_name": pa.array([r["class_name"] for r in rows], pa.string()),
+    }
+
+
+@torch.no_grad()
+def embed_set(set_dir: str | os.PathLike, model: Any, out: str | os.PathLike, *, batch_size: int = 64,
+              preset: str | None = None, size: int | None = None, mode: str = "resize",
+              device: str | torch.device | None = None, progress: bool = False,
+              overwrite: bool = True) -> dict[str, Any]:
+    """Embed every sample of ``set_dir`` with ``model`` and write ``out`` (``.parquet`` or ``.npy``).
+
+    ``model``: an :class:`~defm_data.models.loading.Encoder`, or anything :func:`~defm_data.load_encoder` accepts.
+    ``preset`` / ``size`` override the encoder's own. Returns ``{"out", "index", "rows", "dim", "skipped",
+    "seconds", "model"}``.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from .models.loading import Encoder, load_encoder
+    from .reader import ReadErrors
+
+    out = Path(out)
+    if out.suffix not in (".parquet", ".npy"):
+        raise ValueError(f"{out}: the output must end in .parquet or .npy")
+    if mode not in MODES:
+        raise ValueError(f"unknown resize mode {mode!r}; expected one of {MODES}")
+    if int(batch_size) < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists (pass overwrite=True)")
+    enc: Encoder = model if isinstance(model, Encoder) else load_encoder(model)
+    if device is not None:
+        enc = enc.to(device)
+    enc.eval()
+    dev = next(enc.parameters()).device
+    use_preset = preset or enc.preset
+    s = int(size or enc.input_size)
+    if s % enc.input_multiple:
+        raise ValueError(f"size {s} is not a multiple of {enc.input_multiple} ({enc.name})")
+    desc = {**enc.describe(), "preset": use_preset, "input_size": s, "mode": mode, "set": str(set_dir)}
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".part")
+    raw = out.with_name(out.name + ".raw.part")  # npy: rows streamed here first (N unknown until the end)
+    errors = ReadErrors()
+    writer = None
+    rows_meta: list[dict[str, Any]] = []
+    n, dim = 0, None
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(desc="embed", unit="img", dynamic_ncols=True)
+    try:
+        raw_f = raw.open("wb") if out.suffix == ".npy" else None
+        for batch in _batches(iter_labelled(set_dir, errors), int(batch_size)):
+            x = prepare_depth([b["depth"] for b in batch], s, use_preset, mode=mode).to(dev)
+            f = enc(x).float().cpu().numpy()
+            if dim is None:
+                dim = int(f.shape[1])
+            meta = [{"row": n + i, **{k: b[k] for k in ("key", "source", "split", "label", "class_name")}}
+                    for i, b in enumerate(batch)]
+            n += len(batch)
+            if raw_f is not None:
+                raw_f.write(np.ascontiguousarray(f, dtype="<f4").tobytes())
+                rows_meta.extend(meta)
+            else:
+                cols = _index_table(meta)
+                cols["feature"] = pa.FixedSizeListArray.from_arrays(pa.array(f.reshape(-1), pa.float32()), dim)
+                table = pa.table(cols)
+                if writer is None:
+                    schema = table.schema.with_metadata({"defm_embed": json.dumps({**desc, "dim": dim})})
+                    writer = pq.ParquetWriter(str(tmp), schema)
+                writer.write_table(table.replace_schema_metadata(writer.schema.metadata))
+            if bar is not None:
+                bar.update(len(batch))
+        if raw_f is not None:
+            raw_f.close()
+        if n == 0:
+            raise ValueError(f"{set_dir}: no readable samples to embed")
+        index_path = None
+        if out.suffix == ".npy":
+            mat = np.lib.format.open_memmap(str(tmp), mode="w+", dtype=np.float32, shape=(n, dim))
+            src = np.memmap(str(raw), dtype="<f4", mode="r", shape=(n, dim))
+            step = max(1, (64 << 20) // (4 * dim))  # copy in ~64 MB slices
+            for a in range(0, n, step):
+                mat[a:a + step] = src[a:a + step]
+            mat.flush()
+            del mat, src
+            index_path = out.with_name(out.stem + INDEX_SUFFIX)
+            itable = pa.table(_index_table(rows_meta)).replace_schema_metadata(
+                {"defm_embed": json.dumps({**desc, "dim": dim, "features": out.name})})
+            itmp = index_path.with_name(index_path.name + ".part")
+            pq.write_table(itable, str(itmp))
+            os.replace(itmp, index_path)
+        else:
+            writer.close()
+            writer = None
+        os.replace(tmp, out)
+    finally:
+        if writer is not None:
+            writer.close()
+        if bar is not None:
+            bar.close()
+        for p in (raw, tmp):
+            if p.exists():
+                p.unlink()
+    return {"out": str(out), "index": str(index_path) if index_path else None, "rows": n, "dim": dim,
+            "skipped": errors.total, "seconds": time.perf_counter() - t0, "model": desc}
+
+
+def read_features(path: str | os.PathLike) -> tuple[np.ndarray, "Any"]:
+    """(features (N, D) float32, index table) of an :func:`embed_set` output (either format)."""
+    import pyarrow.parquet as pq
+
+    p = Path(path)
+    if p.suffix == ".npy":
+        feats = np.load(p)
+        index = pq.read_table(p.with_name(p.stem + INDEX_SUFFIX))
+        return feats, index
+    table = pq.read_table(p)
+    col = table.column("feature").combine_chunks()
+    dim = col.type.list_size
+    feats = col.values.to_numpy(zero_copy_only=False).reshape(-1, dim).astype(np.float32, copy=False)
+    return feats, table.drop(["feature"])
+
+
+__all__ = ["embed_set", "load_labelled_images", "prepare_depth", "read_features", "iter_labelled"]

@@ -1,0 +1,468 @@
+"""Frozen-encoder features for evaluation: the encoder protocol, input presets, extraction and a feature cache.
+
+**Encoder protocol.** Every probe talks to an :class:`EncoderAdapter`, which wraps an ``nn.Module`` and gives
+
+* ``global_features(x) -> (B, D)``: the ViT's normalised cls token / the CNN student's pooled, normalised C5;
+* ``dense_features(x) -> (B, h, w, C)``: the ViT's normalised patch tokens on their grid (h = H/patch) / the CNN
+  student's F/16 BiFPN map ``dense["p4"]`` moved channels-last;
+* ``features(x)``: both from one forward pass; ``preset``: the input transform the encoder expects.
+
+``kind="vit"`` needs ``forward_features(x)`` returning ``{"x_norm_clstoken", "x_norm_patchtokens"}`` and a
+``patch_size``; ``kind="cnn"`` needs ``forward(x)`` returning ``{"global": (B,D), "dense": {"p4": (B,C,h,w)}}``;
+``"auto"`` picks ``vit`` when the module has ``forward_features`` and ``patch_size``, else ``cnn``.
+:func:`as_encoder` also accepts an object holding the module (``.module`` / ``.model`` / ``.backbone``) and a
+``.preset`` (what ``defm_data.load_encoder`` returns).
+
+**Input.** A depth frame (metres, 0 = hole) is resized *in metres* to ``size`` x ``size`` (the whole frame, aspect
+not kept, so every pixel of a label map stays covered) with the multi-crop's resampling (``nearest`` by default,
+or ``hole_aware``), then the preset's transform runs on the batch: ``paper`` / ``defm`` (:mod:`defm_data.transforms`)
+or ``rgb_minmax`` (:mod:`defm_data.eval.baselines`). The size must be a multiple of the encoder's input multiple
+(ViT: its patch size; CNN student: 32); 224 is both.
+
+**Cache.** Features of one (model weights, set contents, transform, size, resampling, limit) are stored under
+``cache_dir/<24 hex digits of the sha256 of those>/`` as ``.npy`` arrays (read with ``allow_pickle=False``) plus
+``meta.json`` (every input of the key, so a hit is checked field by field) and ``keys.json``. The model is
+identified by a sha256 over its state dict (names, dtypes, shapes, bytes), the set by the sha256 of its manifest's
+shard list (each shard's sha256), so renaming or copying a set keeps its cache and retraining a model does not.
+Dense maps are cached as float16 (a ViT-L grid at 224 is 512 KiB per image), everything else as float32.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..data.multicrop import resize_hole_aware, resize_nearest
+from ..manifest import load_manifest, resolve_set_dir
+from ..models.bifpn import INPUT_MULTIPLE as CNN_INPUT_MULTIPLE
+from ..reader import iter_samples
+from ..transforms import PRESETS as LOG1P3_PRESETS
+from ..transforms import Log1p3Transform
+from .baselines import RGB_PRESET, RgbMinMaxTransform
+
+#: every preset name accepted wherever an evaluation takes ``preset``
+PRESETS: tuple[str, ...] = (*LOG1P3_PRESETS, RGB_PRESET)
+KINDS = ("vit", "cnn", "auto")
+RESAMPLE = ("nearest", "hole_aware")
+CACHE_VERSION = 1
+DEFAULT_SIZE = 224
+
+Transform = Callable[[torch.Tensor], torch.Tensor]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# presets
+
+def resolve_transform(preset: Any) -> Transform:
+    """A preset name, a ``Log1p3Transform`` config dict, or a transform object → the callable applied to a batch."""
+    if preset is None:
+        raise ValueError(f"no input preset: pass preset= (one of {PRESETS}) or use an encoder that carries one")
+    if isinstance(preset, str):
+        if preset == RGB_PRESET:
+            return RgbMinMaxTransform()
+        if preset in LOG1P3_PRESETS:
+            return Log1p3Transform(preset)
+        raise ValueError(f"unknown preset {preset!r}; expected one of {PRESETS}")
+    if isinstance(preset, dict):
+        if preset.get("preset") == RGB_PRESET:
+            unknown = set(preset) - {"preset", "normalize", "mean", "std"}
+            if unknown:
+                raise ValueError(f"rgb_minmax preset config: unknown keys {sorted(unknown)}")
+            return RgbMinMaxTransform(normalize=preset.get("normalize", True))
+        return Log1p3Transform.from_dict(preset)
+    if callable(preset):
+        return preset
+    raise TypeError(f"preset must be a name, a config dict or a callable, got {type(preset).__name__}")
+
+
+def transform_descriptor(transform: Transform) -> dict[str, Any] | None:
+    """JSON description of a transform (part of the cache key), or None when it cannot describe itself."""
+    to_json = getattr(transform, "to_json", None)
+    return to_json() if callable(to_json) else None
+
+
+def _preset_name(transform: Transform) -> str:
+    desc = transform_descriptor(transform)
+    return str(desc.get("preset")) if desc and "preset" in desc else type(transform).__name__
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the encoder protocol
+
+def _detect_kind(module: nn.Module) -> str:
+    if callable(getattr(module, "forward_features", None)) and hasattr(module, "patch_size"):
+        return "vit"
+    return "cnn"
+
+
+class EncoderAdapter:
+    """Global (B, D) and dense (B, h, w, C) features of a ViT or CNN-student module; see the module docstring."""
+
+    def __init__(self, module: nn.Module, kind: str = "auto", preset: Any = None, dense_key: str = "p4") -> None:
+        if not isinstance(module, nn.Module):
+            raise TypeError(f"EncoderAdapter needs an nn.Module, got {type(module).__name__}")
+        if kind not in KINDS:
+            raise ValueError(f"unknown encoder kind {kind!r}; expected one of {KINDS}")
+        self.module = module
+        self.kind = _detect_kind(module) if kind == "auto" else kind
+        self.preset = preset
+        self.dense_key = dense_key
+        self._checksum: str | None = None
+
+    @property
+    def input_multiple(self) -> int:
+        if self.kind == "vit":
+            return int(self.module.patch_size)
+        return int(getattr(self.module, "input_multiple", CNN_INPUT_MULTIPLE))
+
+    def features(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(global (B, D), dense (B, h, w, C)) from one forward pass."""
+        if self.kind == "vit":
+            out = self.module.forward_features(x)
+            if not isinstance(out, dict) or "x_norm_clstoken" not in out or "x_norm_patchtokens" not in out:
+                raise TypeError(f"{type(self.module).__name__}.forward_features must return a dict with "
+                                "'x_norm_clstoken' and 'x_norm_patchtokens' (kind='vit')")
+            tokens = out["x_norm_patchtokens"]
+            p = int(self.module.patch_size)
+            h, w = x.shape[-2] // p, x.shape[-1] // p
+            if tokens.shape[1] != h * w:
+                raise ValueError(f"{type(self.module).__name__}: {tokens.shape[1]} patch tokens for a {h}x{w} grid")
+            return out["x_norm_clstoken"], tokens.reshape(tokens.shape[0], h, w, tokens.shape[-1])
+        out = self.module(x)
+        if not isinstance(out, dict) or "global" not in out or not isinstance(out.get("dense"), dict):
+            raise TypeError(f"{type(self.module).__name__}.forward must return {{'global': (B,D), 'dense': "
+                            "{'p4': (B,C,h,w), ...}} (kind='cnn'); pass kind='vit' for a ViT")
+        if self.dense_key not in out["dense"]:
+            raise KeyError(f"{type(self.module).__name__}: no dense map {self.dense_key!r}; "
+                           f"has {sorted(out['dense'])}")
+        return out["global"], out["dense"][self.dense_key].permute(0, 2, 3, 1)
+
+    def global_features(self, x: torch.Tensor) -> torch.Tensor:
+        return self.features(x)[0]
+
+    def dense_features(self, x: torch.Tensor) -> torch.Tensor:
+        return self.features(x)[1]
+
+    def checksum(self) -> str:
+        """sha256 over the module's kind, class and state dict (recomputed only when asked again after changes
+        via :meth:`invalidate`)."""
+        if self._checksum is None:
+            self._checksum = model_checksum(self.module, extra=f"{self.kind}:{self.dense_key}")
+        return self._checksum
+
+    def invalidate(self) -> None:
+        self._checksum = None
+
+
+def as_encoder(obj: Any, preset: Any = None, kind: str = "auto") -> EncoderAdapter:
+    """An :class:`EncoderAdapter` for a module, an adapter, or an object holding ``.module``/``.model``/``.backbone``
+    (and optionally ``.preset`` / ``.transform`` / ``.kind``). An explicit ``preset`` wins over the object's."""
+    if isinstance(obj, EncoderAdapter):
+        if preset is None and kind in ("auto", obj.kind):
+            return obj
+        return EncoderAdapter(obj.module, obj.kind if kind == "auto" else kind,
+                              obj.preset if preset is None else preset, obj.dense_key)
+    if isinstance(obj, nn.Module):
+        return EncoderAdapter(obj, kind, preset if preset is not None else getattr(obj, "preset", None))
+    for attr in ("module", "model", "backbone"):
+        inner = getattr(obj, attr, None)
+        if isinstance(inner, nn.Module):
+            own = getattr(obj, "preset", None) or getattr(obj, "transform", None)
+            obj_kind = getattr(obj, "kind", None)
+            k = kind if kind != "auto" or obj_kind not in KINDS else obj_kind
+            return EncoderAdapter(inner, k, preset if preset is not None else own)
+    raise TypeError(f"cannot use a {type(obj).__name__} as an encoder: expected an nn.Module or an object with a "
+                    "'module', 'model' or 'backbone' attribute holding one")
+
+
+def model_checksum(module: nn.Module, extra: str = "") -> str:
+    """sha256 hex digest of ``extra``, the class name and every state-dict entry (name, dtype, shape, bytes)."""
+    h = hashlib.sha256()
+    h.update(f"{extra}|{type(module).__module__}.{type(module).__qualname__}".encode())
+    for name, t in sorted(module.state_dict().items()):
+        if not isinstance(t, torch.Tensor):
+            continue
+        t = t.detach().to("cpu").contiguous()
+        h.update(f"|{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def set_fingerprint(set_dir: str | Path) -> str:
+    """sha256 of a set's shard list (path, sample count, shard sha256): the set's contents, not its location."""
+    m = load_manifest(set_dir)
+    shards = [[s.get("path"), s.get("num_samples"), s.get("sha256")] for s in m.get("shards", [])]
+    return hashlib.sha256(json.dumps(shards, sort_keys=True).encode()).hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------------------
+# input preparation
+
+def _size_hw(size: int | Sequence[int]) -> tuple[int, int]:
+    if isinstance(size, int):
+        return size, size
+    hw = tuple(int(v) for v in size)
+    if len(hw) != 2:
+        raise ValueError(f"size must be an int or (height, width), got {size!r}")
+    return hw  # type: ignore[return-value]
+
+
+def check_size(encoder: EncoderAdapter, size: int | Sequence[int]) -> tuple[int, int]:
+    h, w = _size_hw(size)
+    m = encoder.input_multiple
+    if h <= 0 or w <= 0 or h % m or w % m:
+        raise ValueError(f"input size {h}x{w} is not a positive multiple of {m}, which this {encoder.kind} encoder "
+                         f"needs ({type(encoder.module).__name__}); 224 suits every DeFM model")
+    return h, w
+
+
+def prepare_batch(depths: Sequence[np.ndarray], size: tuple[int, int], transform: Transform,
+                  resample: str = "nearest") -> torch.Tensor:
+    """Metres (list of (H_i, W_i)) → resized in metres → transformed (B, 3, h, w) float32 tensor."""
+    if resample not in RESAMPLE:
+        raise ValueError(f"resample must be one of {RESAMPLE}, got {resample!r}")
+    fn = resize_nearest if resample == "nearest" else resize_hole_aware
+    h, w = size
+    resized = []
+    for d in depths:
+        d = np.asarray(d, dtype=np.float32)
+        if d.ndim != 2:
+            raise ValueError(f"a depth frame must be (H, W), got shape {d.shape}")
+        resized.append(d if d.shape == (h, w) else fn(d, h, w))
+    x = transform(torch.from_numpy(np.stack(resized)))
+    if not isinstance(x, torch.Tensor) or x.ndim != 4 or x.shape[1] != 3:
+        raise ValueError(f"transform {transform!r} must map (B,H,W) metres to a (B,3,H,W) tensor")
+    return x.float()
+
+
+@torch.no_grad()
+def encode_batches(encoder: EncoderAdapter, batches: Iterable[torch.Tensor], *, device: str | torch.device = "cpu",
+                   dense: bool = True) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+    """(global, pooled dense mean, dense or None) as float32 numpy per input batch; module in eval mode, then
+    its training flag is restored. The module is moved to ``device`` (and left there)."""
+    module = encoder.module.to(device)
+    was_training = module.training
+    module.eval()
+    try:
+        for x in batches:
+            g, d = encoder.features(x.to(device))
+            yield (g.float().cpu().numpy(), d.float().mean(dim=(1, 2)).cpu().numpy(),
+                   d.float().cpu().numpy() if dense else None)
+    finally:
+        module.train(was_training)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# feature sets
+
+@dataclass
+class FeatureSet:
+    """Frozen features of one set. ``labels`` is -1 where a sample has no ``labels.class``."""
+
+    keys: list[str]
+    global_feats: np.ndarray  # (N, D) float32
+    pooled: np.ndarray  # (N, C) float32: mean of the dense map (DINOv2's "avgpool" feature)
+    labels: np.ndarray  # (N,) int64
+    dense: np.ndarray | None = None  # (N, h, w, C) float16
+    seg: list[np.ndarray] | None = None  # per-sample label maps at their stored resolution
+    seg_classes: list[str] | None = None
+    seg_ignore: int | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+    cache: str = "off"  # "hit" | "miss" | "off"
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def select(self, feature: str) -> np.ndarray:
+        """``global`` | ``pooled`` | ``global+pooled`` (concatenated, as DINOv2's cls + avgpool)."""
+        if feature == "global":
+            return self.global_feats
+        if feature == "pooled":
+            return self.pooled
+        if feature == "global+pooled":
+            return np.concatenate([self.global_feats, self.pooled], axis=1)
+        raise ValueError(f"unknown feature {feature!r}; expected global, pooled or global+pooled")
+
+    def class_labels(self) -> np.ndarray:
+        """Labels, or a ValueError naming the set and the first sample without ``labels.class``."""
+        missing = np.flatnonzero(self.labels < 0)
+        if missing.size:
+            raise ValueError(f"{self.meta.get('set_path', 'feature set')}: sample {self.keys[missing[0]]!r} "
+                             f"(and {missing.size - 1} more) has no integer labels.class")
+        return self.labels
+
+
+FEATURES = ("global", "pooled", "global+pooled")
+
+
+def _class_of(sample: dict[str, Any]) -> int:
+    c = (sample["meta"].get("labels") or {}).get("class")
+    return int(c) if isinstance(c, (int, np.integer)) and not isinstance(c, bool) else -1
+
+
+def _iter_chunks(set_dir: Path, batch_size: int, limit: int | None) -> Iterator[list[dict[str, Any]]]:
+    chunk: list[dict[str, Any]] = []
+    for i, s in enumerate(iter_samples(set_dir)):
+        if limit is not None and i >= limit:
+            break
+        chunk.append(s)
+        if len(chunk) == batch_size:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
+def _compute(encoder: EncoderAdapter, set_dir: Path, transform: Transform, size: tuple[int, int], resample: str,
+             batch_size: int, device: str | torch.device, dense: bool, limit: int | None) -> FeatureSet:
+    keys: list[str] = []
+    labels: list[int] = []
+    segs: list[np.ndarray] = []
+    seg_classes: list[str] | None = None
+    seg_ignore: int | None = None
+    seg_missing: str | None = None
+
+    def batches() -> Iterator[torch.Tensor]:
+        nonlocal seg_classes, seg_ignore, seg_missing
+        for chunk in _iter_chunks(set_dir, batch_size, limit):
+            for s in chunk:
+                keys.append(s["key"])
+                labels.append(_class_of(s))
+                if dense:
+                    if "seg" in s:
+                        info = s["meta"].get("seg") or {}
+                        cls, ign = info.get("classes"), info.get("ignore")
+                        if seg_classes is None:
+                            seg_classes, seg_ignore = (list(cls) if cls else None), ign
+                        elif (list(cls) if cls else None) != seg_classes or ign != seg_ignore:
+                            raise ValueError(f"{set_dir}: sample {s['key']!r} has seg classes/ignore {cls}/{ign}, "
+                                             f"earlier samples {seg_classes}/{seg_ignore}")
+                        segs.append(np.asarray(s["seg"]))
+                    elif seg_missing is None:
+                        seg_missing = s["key"]
+            yield prepare_batch([s["depth"] for s in chunk], size, transform, resample)
+
+    g_parts, p_parts, d_parts = [], [], []
+    for g, p, d in encode_batches(encoder, batches(), device=device, dense=dense):
+        g_parts.append(g)
+        p_parts.append(p)
+        if d is not None:
+            d_parts.append(d.astype(np.float16))
+    if not keys:
+        raise ValueError(f"{set_dir}: the set has no samples")
+    if segs and seg_missing is not None:
+        raise ValueError(f"{set_dir}: sample {seg_missing!r} has no per-pixel label map while others do")
+    return FeatureSet(
+        keys=keys, global_feats=np.concatenate(g_parts), pooled=np.concatenate(p_parts),
+        labels=np.asarray(labels, dtype=np.int64), dense=np.concatenate(d_parts) if dense else None,
+        seg=segs or None, seg_classes=seg_classes, seg_ignore=None if seg_ignore is None else int(seg_ignore))
+
+
+def default_cache_dir() -> Path:
+    """``$DEFM_DATA_CACHE/features``, else ``$XDG_CACHE_HOME/defm-data/features`` (``~/.cache/...``)."""
+    if os.environ.get("DEFM_DATA_CACHE"):
+        return Path(os.environ["DEFM_DATA_CACHE"]) / "features"
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "defm-data" / "features"
+
+
+def _cache_key(inputs: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:24]
+
+
+def _save(dirpath: Path, fs: FeatureSet, inputs: dict[str, Any]) -> None:
+    tmp = dirpath.with_name(f"{dirpath.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    np.save(tmp / "global.npy", fs.global_feats)
+    np.save(tmp / "pooled.npy", fs.pooled)
+    np.save(tmp / "labels.npy", fs.labels)
+    if fs.dense is not None:
+        np.save(tmp / "dense.npy", fs.dense)
+    if fs.seg is not None:
+        # maps may differ in size: one flat uint16 array plus their shapes (no object arrays, no pickle)
+        np.save(tmp / "seg_flat.npy", np.concatenate([s.reshape(-1) for s in fs.seg]).astype(np.uint16))
+        np.save(tmp / "seg_shapes.npy", np.asarray([s.shape for s in fs.seg], dtype=np.int64))
+    (tmp / "keys.json").write_text(json.dumps(fs.keys))
+    meta = {"inputs": inputs, "n": len(fs), "has_dense": fs.dense is not None, "has_seg": fs.seg is not None,
+            "seg_classes": fs.seg_classes, "seg_ignore": fs.seg_ignore, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            **{k: v for k, v in fs.meta.items() if k not in ("cache_dir",)}}
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
+    if dirpath.exists():
+        shutil.rmtree(dirpath)
+    os.replace(tmp, dirpath)
+
+
+def _load(dirpath: Path, inputs: dict[str, Any], dense: bool) -> FeatureSet | None:
+    try:
+        meta = json.loads((dirpath / "meta.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if meta.get("inputs") != inputs or (dense and not meta.get("has_dense")):
+        return None
+    try:
+        def arr(name: str, mmap: bool = False) -> np.ndarray:
+            return np.load(dirpath / name, allow_pickle=False, mmap_mode="r" if mmap else None)
+
+        keys = json.loads((dirpath / "keys.json").read_text())
+        seg = None
+        if dense and meta.get("has_seg"):
+            flat, shapes = arr("seg_flat.npy"), arr("seg_shapes.npy")
+            ends = np.cumsum([int(h) * int(w) for h, w in shapes])
+            seg = [flat[e - int(h) * int(w):e].reshape(int(h), int(w)) for e, (h, w) in zip(ends, shapes)]
+        fs = FeatureSet(keys=keys, global_feats=arr("global.npy"), pooled=arr("pooled.npy"), labels=arr("labels.npy"),
+                        dense=arr("dense.npy", mmap=True) if dense else None, seg=seg,
+                        seg_classes=meta.get("seg_classes"), seg_ignore=meta.get("seg_ignore"), cache="hit")
+    except (OSError, ValueError, json.JSONDecodeError):
+        return None  # a damaged entry is recomputed, never trusted
+    if len(fs.keys) != meta.get("n") or fs.global_feats.shape[0] != len(fs.keys):
+        return None
+    return fs
+
+
+def extract_features(model: Any, set_dir: str | Path, *, preset: Any = None, size: int | Sequence[int] = DEFAULT_SIZE,
+                     resample: str = "nearest", batch_size: int = 32, device: str | torch.device = "cpu",
+                     dense: bool = False, cache_dir: str | Path | None = None, limit: int | None = None,
+                     kind: str = "auto") -> FeatureSet:
+    """Features of every sample of ``set_dir`` (or the first ``limit``), from the cache when it holds them.
+
+    ``model``: anything :func:`as_encoder` accepts; ``preset`` overrides the encoder's own. ``dense=True`` also
+    returns the dense maps and the samples' label maps (for the segmentation probe and PCA). ``cache_dir=None``
+    disables the cache; a transform that cannot describe itself (no ``to_json``) is never cached.
+    """
+    encoder = as_encoder(model, preset=preset, kind=kind)
+    transform = resolve_transform(encoder.preset)
+    hw = check_size(encoder, size)
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if resample not in RESAMPLE:
+        raise ValueError(f"resample must be one of {RESAMPLE}, got {resample!r}")
+    d = resolve_set_dir(set_dir)
+    desc = transform_descriptor(transform)
+    info = {"set_path": str(d), "preset": _preset_name(transform), "kind": encoder.kind,
+            "model_class": type(encoder.module).__name__}
+    if cache_dir is None or desc is None:
+        fs = _compute(encoder, d, transform, hw, resample, batch_size, device, dense, limit)
+        fs.meta.update(info)
+        return fs
+    inputs = {"version": CACHE_VERSION, "model": encoder.checksum(), "set": set_fingerprint(d), "transform": desc,
+              "size": list(hw), "resample": resample, "limit": limit}
+    entry = Path(cache_dir) / _cache_key(inputs)
+    fs = _load(entry, inputs, dense)
+    if fs is None:
+        fs = _compute(encoder, d, transform, hw, resample, batch_size, device, dense, limit)
+        fs.meta.update(info)
+        _save(entry, fs, inputs)
+        fs.cache = "miss"
+    fs.meta.update(info, cache_entry=str(entry))
+    return fs

@@ -1,0 +1,107 @@
+"""``--executor ray``: the engine's work units as Ray tasks.
+
+Each task runs :func:`defm_data.engine.run_unit` — the very function the local executor runs — so it writes the
+unit's shards, index rows and record (the commit marker) straight into ``--out``; the driver only collects the
+records as tasks finish and hands them to the engine's ``on_done``. Units are deterministic, so a Ray conversion
+gives the same shard bytes as a local one, and an interrupted one resumes like any other (finished units have
+their records on disk).
+
+Where Ray runs:
+
+* ``address`` (``--ray-address``) or ``RAY_ADDRESS``: connect to that cluster. Every node must have defm-data
+  installed and see the input and ``--out`` at the same paths (a shared file system); the driver checks each
+  finished unit's shards on its own view of ``--out`` and stops with a clear error if they are not there.
+* neither: start a small local Ray (2 CPUs, no dashboard) for this conversion and shut it down afterwards.
+  A Ray already initialised by the caller is used as is and left running.
+"""
+from __future__ import annotations
+
+import os
+from collections import deque
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable
+
+from .converter import ConversionError
+
+if TYPE_CHECKING:  # engine imports this module lazily; avoid a cycle at import time
+    from .engine import ConvertSpec, Plan
+
+LOCAL_NUM_CPUS = 2
+#: tasks kept in flight per cluster CPU: enough to hide scheduling gaps, few enough to keep the driver light
+IN_FLIGHT_PER_CPU = 2
+
+
+def _run_unit_task(spec: "ConvertSpec", u: int, items: list[str], seq_offsets: dict[str, int]) -> dict[str, Any]:
+    from .engine import run_unit
+
+    return run_unit(spec, u, items, seq_offsets)
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise ConversionError("--executor ray needs Ray: pip install 'defm-data[ray]'") from None
+    return ray
+
+
+def _connect(ray, address: str | None) -> bool:
+    """Initialise Ray if needed; True when this call started it (and so must shut it down)."""
+    if ray.is_initialized():
+        return False
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    try:
+        if address:
+            ray.init(address=address, logging_level="WARNING", log_to_driver=False)
+        else:
+            ray.init(num_cpus=LOCAL_NUM_CPUS, include_dashboard=False, logging_level="WARNING", log_to_driver=False)
+    except (ConnectionError, RuntimeError, ValueError) as e:
+        where = f"the Ray cluster at {address}" if address else "a local Ray"
+        raise ConversionError(f"--executor ray: could not start or reach {where}: {e}") from None
+    return True
+
+
+def _check_visible(out: Path, rec: dict[str, Any]) -> None:
+    for s in rec["shards"]:
+        p = out / s["path"]
+        if not p.exists() or p.stat().st_size != s["bytes"]:
+            raise ConversionError(
+                f"--executor ray: unit {rec['unit']} reports shard {s['path']} ({s['bytes']} bytes) but the driver "
+                f"does not see it in {out}; the Ray workers must write to a file system the driver shares")
+
+
+def run_units_ray(spec: "ConvertSpec", plan: "Plan", todo: list[int], on_done: Callable[[dict], None],
+                  address: str | None = None) -> None:
+    """Run the units ``todo`` of ``plan`` as Ray tasks; ``on_done(record)`` for each, in completion order."""
+    if not todo:
+        return
+    ray = _import_ray()
+    started = _connect(ray, address)
+    out = Path(spec.out)
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(_run_unit_task)
+        spec_ref = ray.put(spec)  # one copy in the object store, not one per task
+        cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
+        window = max(2, IN_FLIGHT_PER_CPU * cpus)
+        queue = deque(todo)
+        running: dict[Any, int] = {}
+        try:
+            while queue or running:
+                while queue and len(running) < window:
+                    u = queue.popleft()
+                    running[task.remote(spec_ref, u, plan.unit_items(u), plan.unit_offsets(u))] = u
+                ready, _ = ray.wait(list(running), num_returns=1)
+                for ref in ready:
+                    u = running.pop(ref)
+                    try:
+                        rec = ray.get(ref)
+                    except ray.exceptions.RayError as e:
+                        raise ConversionError(f"--executor ray: unit {u} failed: {e}") from e
+                    _check_visible(out, rec)
+                    on_done(rec)
+        finally:
+            for ref in running:  # an error or Ctrl-C: do not leave orphan tasks writing into --out
+                ray.cancel(ref, force=True)
+    finally:
+        if started:
+            ray.shutdown()

@@ -1,0 +1,422 @@
+"""``defm-data stats``: exact per-channel mean/std of the log1p3 input over a set or a mixture, plus histograms.
+
+What is measured: every pixel of ``log1p3(depth, preset, normalize=False)`` — the (3, H, W) float32 image exactly
+as the model sees it before normalisation, holes included with whatever value the preset gives them (0 in every
+channel for ``paper``; for ``defm`` a hole is 0 in the log channels and pins the min-max channel's minimum).
+Std is the population std (divide by n).
+
+Exactness: per image, float64 two-pass (mean, then Σ(x − mean)²); images and shards are combined with Chan et al.'s
+pairwise update of (n, mean, M2), which is exact in exact arithmetic and numerically stable in float64, so the
+result agrees with a float64 two-pass over all pixels to ~1e-12 relative.
+
+Two ways to combine sources (both written to stats.json; ``mode`` picks the top-level ``mean``/``std``):
+
+* ``pixels`` — over all pixels of all samples of all sources, each stored sample once (the data as stored);
+* ``weighted`` — the pixel distribution of a streamed epoch: source ``s`` enters with weight ``Q_s / E`` (its
+  share of the epoch's samples under the mixture's quotas), as a mixture of distributions:
+  ``mean = Σ π_s μ_s``, ``var = Σ π_s (σ_s² + (μ_s − mean)²)``. Sources are weighted per sample, not per pixel,
+  because multi-crop resizes every sample to the same crop sizes.
+
+Parallel and resumable: the unit of work is one shard. Its partial (n, mean, M2, histograms, error counts) is
+written to ``<set>/.stats/<preset>/<shard>.json`` keyed by the shard's sha256 and a fingerprint of the transform's
+output on a probe image, so a rerun — or another mixture using the same sets — reuses it, and an interrupted run
+redoes only unfinished shards. Where a set folder is read-only, partials go under ``<out folder>/.stats-cache``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+import numpy as np
+
+from .manifest import atomic_write_json, load_manifest
+
+log = logging.getLogger("defm_data.stats")
+
+STATS_VERSION = 1
+MODES = ("pixels", "weighted")
+HIST_BINS = 64
+HIST_RANGE = (0.01, 1000.0)  # metres, log-spaced
+VF_BINS = 20
+_BATCH = 8
+
+
+# ------------------------------------------------------------------------------------------------- accumulators
+
+@dataclass
+class Moments:
+    """Mergeable per-channel (n, mean, M2) in float64 (Chan et al. 1979)."""
+
+    n: int
+    mean: np.ndarray
+    m2: np.ndarray
+
+    @classmethod
+    def empty(cls, channels: int = 3) -> "Moments":
+        return cls(0, np.zeros(channels), np.zeros(channels))
+
+    @classmethod
+    def of(cls, x: np.ndarray) -> "Moments":
+        """Two-pass float64 moments of a (C, ...) array, per channel."""
+        flat = np.asarray(x).reshape(x.shape[0], -1).astype(np.float64)
+        mean = flat.mean(axis=1)
+        d = flat - mean[:, None]
+        return cls(flat.shape[1], mean, np.einsum("ij,ij->i", d, d))
+
+    def merge(self, o: "Moments") -> "Moments":
+        if o.n == 0:
+            return self
+        if self.n == 0:
+            return o
+        n = self.n + o.n
+        delta = o.mean - self.mean
+        return Moments(n, self.mean + delta * (o.n / n), self.m2 + o.m2 + delta * delta * (self.n * o.n / n))
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(self.m2 / self.n) if self.n else np.full_like(self.m2, np.nan)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"n": int(self.n), "mean": [float(v) for v in self.mean], "m2": [float(v) for v in self.m2]}
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> "Moments":
+        return cls(int(d["n"]), np.asarray(d["mean"], dtype=np.float64), np.asarray(d["m2"], dtype=np.float64))
+
+
+def mixture_moments(parts: list[tuple[float, Moments]]) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, std) of a mixture of distributions with weights π (normalised here)."""
+    parts = [(w, m) for w, m in parts if w > 0 and m.n > 0]
+    if not parts:
+        return np.full(3, np.nan), np.full(3, np.nan)
+    tot = sum(w for w, _ in parts)
+    mean = sum((w / tot) * m.mean for w, m in parts)
+    var = sum((w / tot) * (m.m2 / m.n + (m.mean - mean) ** 2) for w, m in parts)
+    return np.asarray(mean), np.sqrt(np.asarray(var))
+
+
+def hist_edges() -> np.ndarray:
+    return np.logspace(math.log10(HIST_RANGE[0]), math.log10(HIST_RANGE[1]), HIST_BINS + 1)
+
+
+@dataclass
+class Partial:
+    """Everything one shard contributes; merging partials is exact (integers + Chan moments)."""
+
+    moments: Moments
+    samples: int
+    depth_hist: np.ndarray  # HIST_BINS counts of valid depth, log-spaced over HIST_RANGE
+    below: int  # valid depth < HIST_RANGE[0]
+    above: int  # valid depth >= HIST_RANGE[1]
+    invalid: int  # pixels with depth 0
+    vf_hist: np.ndarray  # VF_BINS counts of per-sample valid fraction
+    vf_sum: float
+    errors: dict[str, int]
+
+    @classmethod
+    def empty(cls) -> "Partial":
+        return cls(Moments.empty(), 0, np.zeros(HIST_BINS, np.int64), 0, 0, 0, np.zeros(VF_BINS, np.int64), 0.0, {})
+
+    def merge(self, o: "Partial") -> "Partial":
+        err = dict(self.errors)
+        for k, v in o.errors.items():
+            err[k] = err.get(k, 0) + v
+        return Partial(self.moments.merge(o.moments), self.samples + o.samples, self.depth_hist + o.depth_hist,
+                       self.below + o.below, self.above + o.above, self.invalid + o.invalid,
+                       self.vf_hist + o.vf_hist, self.vf_sum + o.vf_sum, err)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"moments": self.moments.to_json(), "samples": self.samples, "depth_hist": self.depth_hist.tolist(),
+                "below": self.below, "above": self.above, "invalid": self.invalid, "vf_hist": self.vf_hist.tolist(),
+                "vf_sum": self.vf_sum, "errors": self.errors}
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> "Partial":
+        return cls(Moments.from_json(d["moments"]), int(d["samples"]), np.asarray(d["depth_hist"], np.int64),
+                   int(d["below"]), int(d["above"]), int(d["invalid"]), np.asarray(d["vf_hist"], np.int64),
+                   float(d["vf_sum"]), dict(d["errors"]))
+
+
+# ------------------------------------------------------------------------------------------------- one shard
+
+def _transform(preset: str) -> Callable[[np.ndarray], np.ndarray]:
+    from .transforms import log1p3
+
+    return lambda depth: np.asarray(log1p3(depth, preset, normalize=False))
+
+
+def transform_fingerprint(preset: str) -> str:
+    """Hash of the transform's output on a fixed probe (holes, near and far depth): changes when the math does."""
+    probe = np.array([[0.0, 0.05, 0.5, 1.0], [2.0, 0.0, 7.5, 10.0], [33.0, 99.0, 150.0, 0.0]], dtype=np.float32)
+    out = np.ascontiguousarray(_transform(preset)(probe), dtype=np.float32)
+    return hashlib.sha256(f"{preset}:{out.shape}".encode() + out.tobytes()).hexdigest()[:16]
+
+
+def depth_partial(depths: Iterable[np.ndarray], transform: Callable[[np.ndarray], np.ndarray]) -> Partial:
+    """The partial of a sequence of float32 depth frames (metres, 0 = invalid); batches same-shape frames."""
+    p = Partial.empty()
+    edges = hist_edges()
+    batch: list[np.ndarray] = []
+
+    def flush() -> None:
+        nonlocal p
+        if not batch:
+            return
+        stack = np.stack(batch)
+        x = transform(stack)  # (B, 3, H, W)
+        for i, d in enumerate(batch):
+            m = Moments.of(x[i])
+            valid = d > 0
+            nv = int(valid.sum())
+            # bin i = [edge_i, edge_i+1), compared in float64 so boundary values land where the edges say
+            idx = np.searchsorted(edges, d[valid].astype(np.float64), side="right") - 1
+            below, above = int((idx < 0).sum()), int((idx >= HIST_BINS).sum())
+            h = np.bincount(idx[(idx >= 0) & (idx < HIST_BINS)], minlength=HIST_BINS)
+            vf = nv / d.size
+            vh = np.zeros(VF_BINS, np.int64)
+            vh[min(int(vf * VF_BINS), VF_BINS - 1)] = 1
+            p = p.merge(Partial(m, 1, h.astype(np.int64), below, above, d.size - nv, vh, vf, {}))
+        batch.clear()
+
+    for d in depths:
+        d = np.asarray(d, dtype=np.float32)
+        if batch and (d.shape != batch[0].shape or len(batch) >= _BATCH):
+            flush()
+        batch.append(d)
+    flush()
+    return p
+
+
+def shard_partial(shard: str, preset: str) -> Partial:
+    from .reader import ReadErrors, iter_shard
+
+    errors = ReadErrors()
+    p = depth_partial((s["depth"] for s in iter_shard(shard, errors=errors, with_seg=False)), _transform(preset))
+    p.errors = dict(errors.counts)
+    return p
+
+
+def _shard_task(shard: str, cache_file: str, key: dict[str, Any], preset: str) -> dict[str, Any]:
+    try:
+        import torch
+
+        torch.set_num_threads(1)  # one process per core; the pool is the parallelism
+    except ImportError:
+        pass
+    part = shard_partial(shard, preset).to_json()
+    record = {"key": key, "partial": part}
+    try:
+        atomic_write_json(Path(cache_file), record)
+    except OSError as e:
+        log.warning("cannot cache stats partial %s (%s)", cache_file, e)
+    return part
+
+
+# ------------------------------------------------------------------------------------------------- the whole job
+
+@dataclass
+class _Shard:
+    source: int
+    path: str
+    cache: Path
+    key: dict[str, Any]
+    samples: int
+
+
+def _cache_dir_for(set_dir: Path, preset: str, out: Path) -> Path:
+    d = set_dir / ".stats" / preset
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        probe = d / f".write-test-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+        return d
+    except OSError:
+        alt = out.parent / ".stats-cache" / hashlib.sha256(str(set_dir).encode()).hexdigest()[:16] / preset
+        alt.mkdir(parents=True, exist_ok=True)
+        log.warning("%s is not writable; caching stats partials in %s", set_dir, alt)
+        return alt
+
+
+def _load_cached(path: Path, key: dict[str, Any]) -> Partial | None:
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if rec.get("key") != key:
+        return None
+    try:
+        return Partial.from_json(rec["partial"])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = "paper", mode: str = "pixels",
+                  workers: int = 1, resume: bool = True, plot: bool | str | os.PathLike = True,
+                  progress: bool = True, base_dir: Any = None) -> dict[str, Any]:
+    """Compute and write stats.json (and a PNG plot); returns the stats dict. See the module docstring.
+
+    ``mixture_or_set``: a set directory or manifest.json, a mixture YAML, dict or MixtureConfig.
+    ``plot``: True writes ``<out without .json>.png``; a path writes there; False skips it.
+    """
+    from .stream.mixture import MixtureError, compute_quotas, load_mixture
+
+    if mode not in MODES:
+        raise ValueError(f"stats: mode must be one of {MODES}, got {mode!r}")
+    out = Path(out)
+    mixture = load_mixture(mixture_or_set, base_dir=base_dir)
+    fp = transform_fingerprint(preset)
+    shards: list[_Shard] = []
+    sizes: list[int] = []
+    for si, src in enumerate(mixture.sources):
+        n = 0
+        for set_dir in src.paths:
+            m = load_manifest(set_dir)
+            cdir = _cache_dir_for(Path(set_dir), preset, out)
+            for sh in m["shards"]:
+                key = {"version": STATS_VERSION, "sha256": sh["sha256"], "preset": preset, "transform": fp,
+                       "hist": [HIST_BINS, *HIST_RANGE], "vf_bins": VF_BINS}
+                stem = sh["path"].rsplit("/", 1)[-1].removesuffix(".tar")
+                shards.append(_Shard(si, str(Path(set_dir) / sh["path"]), cdir / f"{stem}.json", key,
+                                     int(sh["num_samples"])))
+                n += int(sh["num_samples"])
+        sizes.append(n)
+    try:
+        quotas = compute_quotas(mixture, sizes)
+    except MixtureError as e:
+        if mode == "weighted":
+            raise
+        log.warning("mixture quotas unavailable (%s); weighted stats skipped", e)
+        quotas = None
+
+    partials: list[Partial | None] = [_load_cached(s.cache, s.key) if resume else None for s in shards]
+    todo = [i for i, p in enumerate(partials) if p is None]
+    from tqdm import tqdm
+
+    todo_set = set(todo)
+    bar = tqdm(total=sum(s.samples for s in shards), unit="frame", desc=f"stats {preset}", disable=not progress,
+               initial=sum(s.samples for i, s in enumerate(shards) if i not in todo_set))
+    try:
+        if workers <= 1 or len(todo) <= 1:
+            for i in todo:
+                partials[i] = Partial.from_json(_shard_task(shards[i].path, str(shards[i].cache), shards[i].key, preset))
+                bar.update(shards[i].samples)
+        else:
+            # spawn: clean workers (no forked torch thread pools); each writes its own partial as it finishes
+            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+                pending = {pool.submit(_shard_task, shards[i].path, str(shards[i].cache), shards[i].key, preset): i
+                           for i in todo}
+                while pending:
+                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for f in done:
+                        i = pending.pop(f)
+                        partials[i] = Partial.from_json(f.result())
+                        bar.update(shards[i].samples)
+    finally:
+        bar.close()
+
+    per_source = [Partial.empty() for _ in mixture.sources]
+    for s, p in zip(shards, partials):
+        assert p is not None
+        per_source[s.source] = per_source[s.source].merge(p)
+    total = Partial.empty()
+    for p in per_source:
+        total = total.merge(p)
+    result = _assemble(mixture, per_source, total, quotas, preset, mode, len(shards), len(todo))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out, result)
+    if plot:
+        png = Path(plot) if not isinstance(plot, bool) else out.with_suffix(".png")
+        plot_stats(result, png)
+        result["plot"] = str(png)
+    return result
+
+
+def _vf_summary(p: Partial) -> dict[str, Any]:
+    edges = np.linspace(0.0, 1.0, VF_BINS + 1)
+    return {"edges": edges.tolist(), "counts": p.vf_hist.tolist(),
+            "mean": p.vf_sum / p.samples if p.samples else None}
+
+
+def _hist_summary(p: Partial) -> dict[str, Any]:
+    return {"edges_m": hist_edges().tolist(), "counts": p.depth_hist.tolist(), "below": p.below, "above": p.above,
+            "invalid": p.invalid}
+
+
+def _assemble(mixture, per_source: list[Partial], total: Partial, quotas: list[int] | None, preset: str, mode: str,
+              num_shards: int, computed: int) -> dict[str, Any]:
+    e = sum(quotas) if quotas else 0
+    weights = [q / e for q in quotas] if quotas and e else None
+    pix_mean, pix_std = total.moments.mean, total.moments.std
+    modes: dict[str, Any] = {"pixels": {"mean": pix_mean.tolist(), "std": pix_std.tolist()}}
+    if weights is not None:
+        wm, ws = mixture_moments([(w, p.moments) for w, p in zip(weights, per_source)])
+        modes["weighted"] = {"mean": wm.tolist(), "std": ws.tolist(), "weights": dict(zip(
+            [s.name for s in mixture.sources], weights))}
+    chosen = modes[mode]
+    errors: dict[str, int] = {}
+    for p in per_source:
+        for k, v in p.errors.items():
+            errors[k] = errors.get(k, 0) + v
+    return {
+        "format": "defm-stats", "version": STATS_VERSION, "preset": preset, "mode": mode,
+        "mean": chosen["mean"], "std": chosen["std"], "modes": modes,
+        "pixels_included": "all pixels of log1p3(depth, preset, normalize=False), holes included as the model sees them",
+        "num_pixels": int(total.moments.n), "num_samples": total.samples,
+        "per_source": {s.name: {"mean": p.moments.mean.tolist(), "std": p.moments.std.tolist(),
+                                "num_pixels": int(p.moments.n), "num_samples": p.samples,
+                                "weight": weights[i] if weights else None, "errors": p.errors}
+                       for i, (s, p) in enumerate(zip(mixture.sources, per_source))},
+        "histograms": {s.name: _hist_summary(p) for s, p in zip(mixture.sources, per_source)},
+        "valid_fraction": {s.name: _vf_summary(p) for s, p in zip(mixture.sources, per_source)},
+        "errors": errors, "shards": {"total": num_shards, "computed": computed, "reused": num_shards - computed},
+        "source": mixture.origin,
+    }
+
+
+def plot_stats(stats: Mapping[str, Any], png: str | os.PathLike) -> Path:
+    """Per-source depth histograms (log x) and valid-fraction distributions, as one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.2))
+    for name, h in stats["histograms"].items():
+        edges = np.asarray(h["edges_m"])
+        counts = np.asarray(h["counts"], dtype=np.float64)
+        tot = counts.sum() + h["below"] + h["above"]
+        if tot:
+            a.stairs(counts / tot, edges, label=name)
+    a.set_xscale("log")
+    a.set_xlabel("depth [m] (valid pixels)")
+    a.set_ylabel("fraction of valid pixels")
+    a.set_title(f"depth histograms ({len(next(iter(stats['histograms'].values()))['counts'])} log bins)")
+    for name, v in stats["valid_fraction"].items():
+        counts = np.asarray(v["counts"], dtype=np.float64)
+        if counts.sum():
+            b.stairs(counts / counts.sum(), np.asarray(v["edges"]), label=f"{name} (mean {v['mean']:.2f})")
+    b.set_xlabel("valid fraction per sample")
+    b.set_ylabel("fraction of samples")
+    b.set_title("valid-fraction distribution")
+    for ax in (a, b):
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    m = ", ".join(f"{x:.4f}" for x in stats["mean"])
+    s = ", ".join(f"{x:.4f}" for x in stats["std"])
+    fig.suptitle(f"{stats['preset']} / {stats['mode']}: mean [{m}]  std [{s}]  ({stats['num_samples']} samples)",
+                 fontsize=10)
+    fig.tight_layout()
+    png = Path(png)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+    return png
