@@ -8,7 +8,7 @@ Layout (``raw`` downloads of ARKitScenes' ``download_data.py``)::
     ROOT/raw/{Training,Validation}/<video_id>/highres_depth/<video_id>_<timestamp>.png    1920×1440, from the Faro scan
     ROOT/raw/{Training,Validation}/<video_id>/wide_intrinsics/<video_id>_<timestamp>.pincam
 
-(the ``upsampling`` release has the same per-video folders). Depth: uint16 millimetres, 0 = invalid (ARKitScenes'
+Depth: uint16 millimetres, 0 = invalid (ARKitScenes'
 ``ValidDepthMask`` is ``depth != 0``), planar. ``.pincam`` = ``w h fx fy cx cy``; lowres depth pairs with
 ``lowres_wide_intrinsics``, highres with ``wide_intrinsics``: the same file name, else the nearest timestamp within
 ``--intrinsics-tolerance`` seconds (intrinsics and depth stamps can differ in the last digit); none found → no
@@ -42,7 +42,8 @@ SPLITS = {"Training": "train", "Validation": "val"}
 class ArkitScenesOptions(ConverterOptions):
     resolution: str = option("both", "lowres (LiDAR), highres (laser scan) or both",
                              choices=("lowres", "highres", "both"))
-    min_confidence: int = option(0, "lowres: invalidate pixels with ARKit confidence below this (0 keeps all, 2 = high)")
+    min_confidence: int = option(0, "lowres: invalidate pixels whose ARKit confidence is below this "
+                                    "(0 keeps all, 2 = high only)")
     intrinsics_tolerance: float = option(0.002, "seconds: largest depth/pincam timestamp gap accepted")
     max_depth: float = option(1000.0, "depth beyond this many metres becomes invalid")
 
@@ -53,7 +54,7 @@ class ArkitScenes(Uint16PngConverter):
 
     name = "arkitscenes"
     summary = "ARKitScenes lowres LiDAR (confidence 0-2) and highres Faro depth, uint16 mm, .pincam intrinsics"
-    layout = """ROOT/raw/{Training,Validation}/<vid>/lowres_depth/<vid>_<ts>.png (+ confidence/, lowres_wide_intrinsics/)
+    layout = """ROOT/raw/{Training,Validation}/<vid>/lowres_depth/<vid>_<ts>.png (+ confidence/, lowres_wide_intrinsics)
     ROOT/raw/{Training,Validation}/<vid>/highres_depth/<vid>_<ts>.png (+ wide_intrinsics/)   uint16 mm"""
     Options = ArkitScenesOptions
     options: ArkitScenesOptions
@@ -91,7 +92,7 @@ class ArkitScenes(Uint16PngConverter):
             by_name = {p.stem: p for p in files}
             stamped = sorted((t, p) for p in files if (t := stem_timestamp(p.name)) is not None)
             return by_name, [t for t, _ in stamped], [p for _, p in stamped]
-        return self.cached(("pincams", str(folder)), make)
+        return self.cached(("pincams", str(folder)), make, deps=(folder,))
 
     def intrinsics_for(self, item: str, shape: tuple[int, int]) -> Intrinsics | None:
         p = Path(item)
@@ -108,7 +109,7 @@ class ArkitScenes(Uint16PngConverter):
                     f = paths[j]
         if f is None:
             return None
-        w, h, intr = self.side(("pincam", str(f)), lambda: read_pincam(f), reason="bad_intrinsics", item=item)
+        w, h, intr = self.required_side(f, read_pincam, reason="bad_intrinsics", item=item)
         return fit_intrinsics(intr, (w, h), (shape[1], shape[0]))
 
     def invalid_mask(self, item: str, codes: np.ndarray) -> np.ndarray | None:

@@ -131,12 +131,12 @@ class DrivingStereo(Uint16PngConverter):
                 for f in sorted(d.rglob("*.txt")):
                     out.setdefault(f.stem, []).append(f)
             return out
-        return self.cached("calib_files", make)
+        deps = (Path(self.options.calib_dir),) if self.options.calib_dir else (self.base,)
+        return self.cached("calib_files", make, deps=deps)
 
     def _calib(self, item: str, width: int) -> StereoCalib | None:
         files = self._calib_files().get(self._sequence(item), [])
-        calibs = [self.side(("calib", str(f)), lambda f=f: read_stereo_calib(f), reason="bad_calibration", item=item)
-                  for f in files]
+        calibs = [self.required_side(f, read_stereo_calib, reason="bad_calibration", item=item) for f in files]
         if not calibs:
             return None
         return next((c for c in calibs if c.width == width), calibs[0])  # prefer the one made for this size

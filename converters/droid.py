@@ -25,7 +25,8 @@ from typing import Iterator
 import numpy as np
 
 from defm_data.converter import ConversionError, ConverterOptions, SkipInput, option, register
-from defm_data.datasets_common import Uint16PngConverter, camera_info_intrinsics, fit_intrinsics, read_mapping_file
+from defm_data.datasets_common import (SideFileError, Uint16PngConverter, camera_info_intrinsics, fit_intrinsics,
+                                       read_mapping_file)
 from defm_data.depthio import DepthReadError, read_npy
 from defm_data.sample import DepthSample, Intrinsics
 
@@ -82,11 +83,13 @@ class Droid(Uint16PngConverter):
 
     def intrinsics_for(self, item: str, shape: tuple[int, int]) -> Intrinsics | None:
         f = self.base / Path(item).parent / "intrinsics.json"
-        data = self.optional_side(("file", str(f)), lambda: read_mapping_file(f))
+        data = self.optional_side(f, read_mapping_file)
         if data is None:
             return None
-        w, h, intr = self.side(("K", str(f)), lambda: camera_info_intrinsics(data, where=str(f)),
-                               reason="bad_intrinsics", item=item)
+        try:
+            w, h, intr = camera_info_intrinsics(data, where=str(f))
+        except SideFileError as e:
+            raise SkipInput("bad_intrinsics", f"{item}: {e}") from None
         return fit_intrinsics(intr, (w, h) if w and h else None, (shape[1], shape[0]))
 
     def read(self, item: str) -> Iterator[DepthSample]:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from defm_data.converter import ConversionError, ConverterOptions, option, register
+from defm_data.converter import ConversionError, ConverterOptions, SkipInput, option, register
 from defm_data.datasets_common import (SideFileError, Uint16PngConverter, camera_info_intrinsics, fit_intrinsics,
                                        read_mapping_file)
 from defm_data.sample import Intrinsics
@@ -90,12 +90,14 @@ class GrandTour(Uint16PngConverter):
                       (mission / "metadata" / f"{tag}.yaml", read_mapping_file),
                       (mission / "metadata" / f"{stem}_caminfo.yaml", read_mapping_file)]
         for path, load in candidates:
-            data = self.optional_side(("file", str(path)), lambda p=path, f=load: f(p))
+            data = self.optional_side(path, load)
             if data is None:
                 continue
             if isinstance(data, dict) and ("camera_info" in data or "K" in data or "k" in data):
-                return self.side(("K", str(path)), lambda d=data, p=path: camera_info_intrinsics(d, where=str(p)),
-                                 reason="bad_camera_info", item=str(path))
+                try:
+                    return camera_info_intrinsics(data, where=str(path))
+                except SideFileError as e:
+                    raise SkipInput("bad_camera_info", str(e)) from None
         return None
 
     def intrinsics_for(self, item: str, shape: tuple[int, int]) -> Intrinsics | None:

@@ -87,7 +87,7 @@ class GraspNet(Uint16PngConverter):
 
     def _meta(self, item: str) -> tuple[float, Intrinsics | None] | None:
         f = self._camera_dir(item) / "meta" / (Path(item).stem + ".mat")
-        return self.optional_side(("meta", str(f)), lambda: read_meta(f))
+        return self.optional_side(f, read_meta)
 
     def divisor_for(self, item: str) -> float:
         meta = self._meta(item)
@@ -98,7 +98,7 @@ class GraspNet(Uint16PngConverter):
         if meta is not None and meta[1] is not None:
             return meta[1]
         f = self._camera_dir(item) / "camK.npy"
-        intr = self.optional_side(("camK", str(f)), lambda: read_camk(f))
+        intr = self.optional_side(f, read_camk)
         if intr is None:
             raise SkipInput("missing_calibration", f"{item}: neither meta/{Path(item).stem}.mat nor camK.npy")
         return intr

@@ -10,15 +10,15 @@ Frame IDs start at 5 (the first and last 5 frames of each drive have no accumula
 projected LiDAR in the rectified camera frame: uint16, metres = value / 256, 0 = invalid. Intrinsics are
 ``P_rect_02`` / ``P_rect_03`` of that day's ``calib_cam_to_cam.txt`` (looked for under ``CALIB/<date>/``, then
 ``CALIB/``); without it no intrinsics are recorded. ``--maps`` chooses groundtruth (the default), velodyne_raw or
-both.
+both. Curation default: ``--min-valid-fraction 0.01`` (sparse LiDAR; the generic default is 0.05).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
 
-from defm_data.converter import ConversionError, ConverterOptions, option, register
-from defm_data.datasets_common import (Uint16PngConverter, calib_matrix, find_part, fit_intrinsics,
+from defm_data.converter import ConversionError, ConverterOptions, SkipInput, option, register
+from defm_data.datasets_common import (SideFileError, Uint16PngConverter, calib_matrix, find_part, fit_intrinsics,
                                        intrinsics_from_matrix, read_calib_kv)
 from defm_data.sample import Intrinsics
 
@@ -46,6 +46,9 @@ class Kitti(Uint16PngConverter):
     options: KittiOptions
     divisor = 256.0
     source_encoding = "uint16 png, 1/256 m"
+    # projected LiDAR covers ~15 % (groundtruth) / ~4-5 % (velodyne_raw) of the pixels: the generic 5 % minimum
+    # would silently drop most single sweeps
+    curation_defaults = {"min_valid_fraction": 0.01}
 
     def validate(self) -> None:
         if self.options.calib_root and not Path(self.options.calib_root).is_dir():
@@ -79,13 +82,13 @@ class Kitti(Uint16PngConverter):
         cam = Path(item).parent.name[-2:]  # "02" / "03"
         base = Path(self.options.calib_root) if self.options.calib_root else self.base
         for f in (base / date / "calib_cam_to_cam.txt", base / "calib_cam_to_cam.txt"):
-            calib = self.optional_side(("calib", str(f)), lambda f=f: read_calib_kv(f))
+            calib = self.optional_side(f, read_calib_kv)
             if calib is None:
                 continue
-            where = str(f)
-            p = self.side(("P", where, cam), lambda: calib_matrix(calib, f"P_rect_{cam}", (3, 4), where=where),
-                          reason="bad_calibration", item=item)
-            intr = intrinsics_from_matrix(p, where=where)
+            try:
+                intr = intrinsics_from_matrix(calib_matrix(calib, f"P_rect_{cam}", (3, 4), where=str(f)), where=str(f))
+            except SideFileError as e:
+                raise SkipInput("bad_calibration", f"{item}: {e}") from None
             size = calib.get(f"S_rect_{cam}")
             wh = (int(size[0]), int(size[1])) if size is not None and size.size == 2 else None
             return fit_intrinsics(intr, wh, (shape[1], shape[0]))

@@ -42,6 +42,7 @@ import os
 import tarfile
 import threading
 import time
+import warnings
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -114,9 +115,21 @@ class TarIndex:
         self.entries: dict[str, tuple[int, int]] = {}
         self.images: list[str] = []
         self.cls: dict[str, str] = {}
+        self.truncated = False
         try:
             with tarfile.open(path, "r:") as tf:
-                for m in tf:
+                while True:
+                    try:
+                        m = tf.next()
+                    except tarfile.ReadError as e:
+                        if not self.entries:
+                            raise
+                        # a cut download: keep what precedes the cut (a member cut short is skipped on read)
+                        self.truncated = True
+                        warnings.warn(f"mde: {path}: archive ends early after {len(self.entries)} members ({e})")
+                        break
+                    if m is None:
+                        break
                     if not m.isreg() or m.name in self.entries:  # first of duplicate names wins
                         continue
                     self.entries[m.name] = (m.offset_data, m.size)
@@ -197,10 +210,10 @@ class Mde(Converter):
     name = "mde"
     kind = "mde"
     summary = "RGB image folders / tars (ImageNet, SA-1B, webdataset) → Depth Anything V2 depth, 10·exp(-5n) m"
-    layout = """INPUT/<class>/*.{jpg,jpeg,png,webp,bmp,tif,tiff}  ImageNet-style; class = top-level folder
-    INPUT/**/*.tar                 uncompressed tars read in place: SA-1B sa_*.tar (sa_N.jpg + sa_N.json),
-                                   webdataset (<key>.jpg [+ <key>.cls]); one input per image member
-    INPUT may also be one .tar.  Needs --model (checkpoint dir or hub id) and the transformers extra."""
+    layout = """INPUT/<class>/*.{jpg,jpeg,png,webp,bmp,tif,tiff}   ImageNet style: class = top-level folder
+    INPUT/**/*.tar   uncompressed tars, read in place, one input per image member:
+                     SA-1B sa_*.tar (sa_N.jpg + sa_N.json); webdataset (<key>.jpg [+ <key>.cls])
+    INPUT may be one .tar.  Needs --model (checkpoint folder or hub id) and transformers."""
     Options = MdeOptions
     options: MdeOptions
     ordered_items = True  # folder by folder, archives in archive order (see items())
@@ -278,6 +291,9 @@ class Mde(Converter):
             rel = Path(dirpath).relative_to(self.root).as_posix()
             rel = "" if rel == "." else rel
             names = sorted(n for n in filenames if _is_image_name(n))
+            if TAR_SEP in rel or any(TAR_SEP in n for n in names):
+                raise ConversionError(f"mde: {self.root / rel}: '{TAR_SEP}' in a file or folder name is reserved "
+                                      "for archive members; rename it")
             out.extend(f"{rel}/{n}" if rel else n for n in names)
             for t in sorted(f for f in filenames if f.lower().endswith(".tar") and not f.startswith(".")):
                 trel = f"{rel}/{t}" if rel else t

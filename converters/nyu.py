@@ -15,12 +15,12 @@ Raw PGM: the samples are **little-endian despite the PGM header** (a standard re
 11-bit disparity, metres = 351.3 / (1092.5 − raw) (toolbox ``depth_rel2depth_abs``), raw 2047 = no return. The
 toolbox clamps to 0–10 m; clamping invents depth, so depth beyond ``--max-depth`` (10 m) is invalid here. A file
 with values above 2047 when read little-endian is refused (``not_kinect_disparity``); ``--pgm-byteorder big``
-reads a re-saved, standard PGM.
-
-Splits: the official ``splits.mat`` (``trainNdxs``/``testNdxs``, 1-based) beside the labeled file sets train/test
-per image; otherwise every sample gets ``--split``. Raw frames are in the depth camera: fx 582.624, fy 582.691, cx 313.045,
+reads a re-saved, standard PGM. Raw frames are in the depth camera: fx 582.624, fy 582.691, cx 313.045,
 cy 238.444. (The toolbox uses these with MATLAB's 1-based pixel grid in places **(U)**; they are recorded as
 published.)
+
+Splits: the official ``splits.mat`` (``trainNdxs``/``testNdxs``, 1-based) beside the labeled file sets train/test
+per image; otherwise every sample gets ``--split``.
 """
 from __future__ import annotations
 
@@ -70,6 +70,9 @@ class Nyu(Converter):
     ROOT/<scene>/d-<timestamp>-<frame>.pgm   raw disparity, little-endian: m = 351.3/(1092.5 - raw), 2047 invalid"""
     Options = NyuOptions
     options: NyuOptions
+
+    def validate(self) -> None:
+        self._splits: dict[str, dict[int, str] | None] = {}
 
     @property
     def base(self) -> Path:
@@ -136,8 +139,6 @@ class Nyu(Converter):
 
     def _official_split(self, folder: Path, index: int) -> str | None:
         """train/test from the official ``splits.mat`` (1-based trainNdxs/testNdxs) next to the labeled file."""
-        if not hasattr(self, "_splits"):
-            self._splits: dict[str, dict[int, str] | None] = {}
         key = str(folder)
         if key not in self._splits:
             self._splits[key] = _read_splits(self.base / folder / "splits.mat")
@@ -153,8 +154,8 @@ class Nyu(Converter):
         if raw.dtype != np.uint16:
             raise SkipInput("not_16bit", f"{item}: 8-bit PGM; NYU raw depth is 16-bit disparity")
         if raw.max(initial=0) > NO_RETURN:
-            raise SkipInput("not_kinect_disparity", f"{item}: values up to {raw.max()} read {self.options.pgm_byteorder}"
-                                                    "-endian; Kinect disparity is 11-bit (try --pgm-byteorder)")
+            raise SkipInput("not_kinect_disparity", f"{item}: values up to {raw.max()} read "
+                            f"{self.options.pgm_byteorder}-endian; Kinect disparity is 11-bit (try --pgm-byteorder)")
         return DepthSample(origin={"path": item}, depth=disparity_to_metres(raw),
                            source_encoding="16-bit PGM (little-endian) Kinect disparity, m = 351.3/(1092.5 - raw)",
                            sensor="kinect-v1", split=self.options.split, intrinsics=DEPTH_K,

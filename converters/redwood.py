@@ -50,7 +50,7 @@ class Redwood(Uint16PngConverter):
         seq = Path(item).parent.parent
         for folder in (seq, Path(".")):
             f = self.base / folder / "camera_intrinsic.json"
-            got = self.optional_side(("o3d", str(f)), lambda f=f: read_open3d_intrinsics(f))
+            got = self.optional_side(f, read_open3d_intrinsics)
             if got is not None:
                 cw, ch, intr = got
                 return fit_intrinsics(intr, (cw, ch), (w, h))

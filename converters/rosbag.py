@@ -183,10 +183,13 @@ def _bag_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
-def no_depth_text(name: str, other: list[TopicSummary]) -> str:
+NO_DEPTH = (f"no depth topics (sensor_msgs/Image with {'/'.join(DEPTH_IMAGE_ENCODINGS)}, or "
+            "sensor_msgs/CompressedImage with a depth format)")
+
+
+def no_depth_text(other: list[TopicSummary]) -> str:
     has = ", ".join(f"{t.topic} ({t.msgtype}, {t.count} msgs)" for t in other) or "no topics at all"
-    return (f"{name}: no depth topics (sensor_msgs/Image with {'/'.join(DEPTH_IMAGE_ENCODINGS)}, or "
-            f"sensor_msgs/CompressedImage with a depth format); it has: {has}")
+    return f"{NO_DEPTH}; it has: {has}"
 
 
 def topic_table(name: str, bag: Bag, mono16_scale: float | None = None) -> list[str]:
@@ -210,7 +213,7 @@ def topic_table(name: str, bag: Bag, mono16_scale: float | None = None) -> list[
                          f"{size:>10s} {d.msg_bytes / 1e3:8.1f}  {info}" + (f"  ({d.note})" if d.note else ""))
         lines.append("    (~Hz: frames over the bag's duration)")
     else:
-        lines.append("  " + no_depth_text(name, other).split(": ", 1)[1])
+        lines.append(f"  {NO_DEPTH}" + ("" if other else "; the bag has no topics at all"))
     if other:
         lines.append(f"  other topics ({len(other)}):")
         for t in other:
@@ -332,7 +335,7 @@ class Rosbag(Converter):
         if not chosen:
             if o.topic:
                 return  # the skip records say which topics were asked for and why none is usable
-            raise SkipInput("no_depth_topics", no_depth_text(item, other))
+            raise SkipInput("no_depth_topics", no_depth_text(other))
         first, last = bag.time_range()
         start_ns = stop_ns = None
         if o.start is not None:

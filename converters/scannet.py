@@ -186,7 +186,7 @@ class ScanNet(Uint16PngConverter):
     def intrinsics_for(self, item: str, shape: tuple[int, int]) -> Intrinsics | None:
         scene = self.base / Path(item).parent.parent
         for f in (scene / "intrinsic" / "intrinsic_depth.txt", scene / "intrinsics_depth.txt"):
-            intr = self.optional_side(("K", str(f)), lambda f=f: read_matrix_intrinsics(f))
+            intr = self.optional_side(f, read_matrix_intrinsics)
             if intr is not None:
                 return intr
         return None

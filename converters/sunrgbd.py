@@ -76,4 +76,4 @@ class SunRgbd(Uint16PngConverter):
 
     def intrinsics_for(self, item: str, shape: tuple[int, int]) -> Intrinsics | None:
         f = self.base / Path(item).parent.parent / "intrinsics.txt"
-        return self.optional_side(("K", str(f)), lambda: read_matrix_intrinsics(f))
+        return self.optional_side(f, read_matrix_intrinsics)

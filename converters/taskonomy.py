@@ -47,8 +47,9 @@ class TaskonomyOptions(ConverterOptions):
 
 def read_fov(path: Path) -> float:
     """``field_of_view_rads`` from a Taskonomy point-info JSON."""
+    text = read_text(path)
     try:
-        data = json.loads(read_text(path))
+        data = json.loads(text)
         fov = float(data["field_of_view_rads"])
     except json.JSONDecodeError as e:
         raise SideFileError(f"{path}: not valid JSON ({e})") from None
@@ -97,7 +98,7 @@ class Taskonomy(Uint16PngConverter):
         prefix = parts[-1][: -len(f"{dom}.png")]  # "point_<p>_view_<v>_domain_"
         for folder, suffix in INFO_DIRS:
             f = self.base / Path(*parts[:i], folder, *parts[i + 1:-1], prefix + suffix)
-            fov = self.optional_side(("fov", str(f)), lambda f=f: read_fov(f))
+            fov = self.optional_side(f, read_fov)
             if fov is not None:
                 return fov
         return None

@@ -140,7 +140,11 @@ class Tum(Uint16PngConverter):
             depth = read_frame_list(depth_list) if depth_list.exists() else []
             return associate(depth, read_frame_list(rgb_list), self.options.max_time_difference)
 
-        return self.side(("pairs", seq), make, reason="bad_frame_list", item=seq)
+        deps = (self.base / seq / "rgb.txt", self.base / seq / "depth.txt")
+        try:
+            return self.cached(("pairs", seq), make, deps=deps)
+        except SideFileError as e:
+            raise SkipInput("bad_frame_list", str(e)) from None
 
     def extra_for(self, item: str) -> dict[str, Any]:
         seq = self.sequence_of(item)

@@ -82,7 +82,7 @@ class Vkitti2(Uint16PngConverter):
     def intrinsics_for(self, item: str, shape: tuple[int, int]) -> Intrinsics | None:
         base = Path(self.options.textgt) if self.options.textgt else self.base
         f = base / self._variant_dir(item) / "intrinsic.txt"
-        table = self.optional_side(("K", str(f)), lambda: read_vkitti_intrinsics(f))
+        table = self.optional_side(f, read_vkitti_intrinsics)
         m = _FRAME.search(item)
         cam = Path(item).parent.name.removeprefix("Camera_")
         if table is None or m is None or not cam.isdigit():

@@ -148,8 +148,9 @@ def calib_matrix(calib: dict[str, np.ndarray], key: str, shape: tuple[int, int],
 
 def read_open3d_intrinsics(path: Path) -> tuple[int, int, Intrinsics]:
     """Open3D ``camera_intrinsic.json``: ``{"width", "height", "intrinsic_matrix": 9 values column-major}``."""
+    text = read_text(path)
     try:
-        data = json.loads(read_text(path))
+        data = json.loads(text)
         w, h = int(data["width"]), int(data["height"])
         m = np.asarray(data["intrinsic_matrix"], np.float64).reshape(3, 3).T  # column-major on disk
     except (KeyError, TypeError, ValueError) as e:
@@ -182,6 +183,8 @@ def camera_info_intrinsics(data: Any, *, where: str) -> tuple[int | None, int | 
         w = data.get("width", data.get("image_width"))
         h = data.get("height", data.get("image_height"))
         return (int(w) if w is not None else None), (int(h) if h is not None else None), intr
+    except SideFileError:
+        raise
     except (TypeError, ValueError) as e:
         raise SideFileError(f"{where}: bad camera info ({e})") from None
 
@@ -219,7 +222,8 @@ class Uint16PngConverter(Converter):
     Subclasses set ``patterns`` (globs relative to the root), ``divisor``, ``invalid_codes`` and
     ``source_encoding`` and override hooks where the source differs: :meth:`decode` (bit rotation),
     :meth:`divisor_for` (per-frame factor), :meth:`intrinsics_for` (side files), :meth:`invalid_mask`
-    (confidence maps), :meth:`sensor_for`, :meth:`encoding_for`, :meth:`split_for`, :meth:`labels_for`, :meth:`extra_for`.
+    (confidence maps), :meth:`sensor_for`, :meth:`encoding_for`, :meth:`split_for`, :meth:`labels_for`,
+    :meth:`extra_for`.
     """
 
     kind = "real"
@@ -287,30 +291,33 @@ class Uint16PngConverter(Converter):
         assert self.root is not None
         return self.root if self.root.is_dir() else self.root.parent
 
-    def cached(self, key: Any, make: Callable[[], T]) -> T:
-        """Parse a side file once per converter instance (a work unit reads many frames of one scene).
-        A :class:`SideFileError` is cached too, so a missing file is looked for once."""
-        if key not in self._cache:
+    def cached(self, key: Any, make: Callable[[], T], *, deps: tuple[Path, ...] = ()) -> T:
+        """``make()`` once per converter instance and state of the files in ``deps`` (a work unit reads many
+        frames of one scene; the engine may reuse an instance for a later conversion, so a side file that was
+        added or changed since is read again). A :class:`SideFileError` is cached like a result."""
+        full = (key, tuple(_stat_signature(p) for p in deps))
+        if full not in self._cache:
             try:
-                self._cache[key] = make()
+                self._cache[full] = make()
             except SideFileError as e:
-                self._cache[key] = e
-        value = self._cache[key]
+                self._cache[full] = e
+        value = self._cache[full]
         if isinstance(value, SideFileError):
             raise value
         return value
 
-    def side(self, key: Any, make: Callable[[], T], *, reason: str, item: str) -> T:
-        """Like :meth:`cached`, but a failure skips the input with ``reason`` (counted in the manifest)."""
+    def required_side(self, path: Path, parse: Callable[[Path], T], *, reason: str, item: str) -> T:
+        """A side file the input needs: any failure skips the input with ``reason`` (counted in the manifest).
+        ``parse`` must be a plain function of the path (it is part of the cache key)."""
         try:
-            return self.cached(key, make)
+            return self.cached((parse, str(path)), lambda: parse(path), deps=(path,))
         except SideFileError as e:
             raise SkipInput(reason, f"{item}: {e}") from None
 
-    def optional_side(self, key: Any, make: Callable[[], T]) -> T | None:
-        """A side file that may be absent: None when missing; malformed is still an error (skips the input)."""
+    def optional_side(self, path: Path, parse: Callable[[Path], T]) -> T | None:
+        """A side file that may be absent: None when missing; malformed still skips the input (bad_side_file)."""
         try:
-            return self.cached(key, make)
+            return self.cached((parse, str(path)), lambda: parse(path), deps=(path,))
         except SideFileError as e:
             if e.missing:
                 return None
@@ -342,8 +349,12 @@ class Uint16PngConverter(Converter):
                        extra=self.extra_for(item), max_depth=self.max_depth_for(item))
 
 
-def relative_parts(item: str) -> tuple[str, ...]:
-    return Path(item).parts
+def _stat_signature(path: Path) -> tuple[str, int, int] | tuple[str]:
+    try:
+        st = Path(path).stat()
+    except OSError:
+        return (str(path),)
+    return (str(path), st.st_mtime_ns, st.st_size)
 
 
 def find_part(item: str, names: tuple[str, ...] | set[str]) -> int | None:

@@ -24,7 +24,7 @@ import contextlib
 import hashlib
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -253,7 +253,6 @@ class InferenceStats:
     images: int = 0
     forwards: int = 0  # model calls (one per input shape within a batch)
     model_s: float = 0.0  # forward + resize + mapping, including the device transfer
-    extra: dict[str, float] = field(default_factory=dict)
 
 
 class DepthEstimator:

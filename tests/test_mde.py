@@ -6,6 +6,7 @@ from the model's raw output for each image on its own, with the mapping written 
 """
 from __future__ import annotations
 
+import gzip
 import hashlib
 import io
 import json
@@ -210,15 +211,19 @@ def test_tar_inputs_read_in_place(ckpt, tmp_path):
     _tar(root / "wds" / "shard-000000.tar", [
         ("x/k0.jpg", img["k0"]), ("x/k0.cls", b"3\n"), ("x/k1.png", png), ("x/k1.cls", b"7"),
         ("x/k1.seg.png", png), ("x/k2.jpg", img["k2"]), ("x/k3.jpg", img["k3"]), ("x/k3.cls", b"cat")])
+    # a cut download: the first member is whole, the second ends early
+    whole = _tar(tmp_path / "whole.tar", [("c0.jpg", img["k3"]), ("c1.jpg", img["k2"])]).read_bytes()
+    (root / "cut.tar").write_bytes(whole[:512 + len(img["k3"]) + 1000])
     out = tmp_path / "set"
-    summary = convert(ConvertSpec(source="mde", root=str(root), out=str(out), float_storage="f32",
-                                  options={"model": str(ckpt), "batch_size": 4, **FAST}), progress=False)
+    with pytest.warns(UserWarning, match=r"cut\.tar: archive ends early after 2 members"):
+        summary = convert(ConvertSpec(source="mde", root=str(root), out=str(out), float_storage="f32",
+                                      options={"model": str(ckpt), "batch_size": 4, **FAST}), progress=False)
     assert summary.finished
     plan = (out / ".plan" / "items.txt").read_text().split("\n")
-    assert plan == ["sa_000000.tar::sa_2.jpg", "sa_000000.tar::sa_10.jpg", "wds/shard-000000.tar::x/k0.jpg",
+    assert plan == ["cut.tar::c0.jpg", "cut.tar::c1.jpg", "sa_000000.tar::sa_2.jpg", "sa_000000.tar::sa_10.jpg", "wds/shard-000000.tar::x/k0.jpg",
                     "wds/shard-000000.tar::x/k1.png", "wds/shard-000000.tar::x/k2.jpg", "wds/shard-000000.tar::x/k3.jpg"]
     got = samples_by_path(out)
-    data = {"sa_000000.tar::sa_2.jpg": img["sa_2"], "sa_000000.tar::sa_10.jpg": img["sa_10"],
+    data = {"cut.tar::c0.jpg": img["k3"], "sa_000000.tar::sa_2.jpg": img["sa_2"], "sa_000000.tar::sa_10.jpg": img["sa_10"],
             "wds/shard-000000.tar::x/k0.jpg": img["k0"], "wds/shard-000000.tar::x/k1.png": png,
             "wds/shard-000000.tar::x/k2.jpg": img["k2"]}
     assert sorted(got) == sorted(data)
@@ -228,7 +233,9 @@ def test_tar_inputs_read_in_place(ckpt, tmp_path):
     assert got["wds/shard-000000.tar::x/k1.png"]["meta"]["labels"] == {"class": 7}
     assert got["wds/shard-000000.tar::x/k2.jpg"]["meta"]["labels"] == {}
     assert got["sa_000000.tar::sa_2.jpg"]["depth"].shape == (60, 90)  # prediction 70×112 > image: image size
-    assert manifest(out)["skipped"]["bad_label"]["count"] == 1
+    skipped = manifest(out)["skipped"]
+    assert skipped["bad_label"]["count"] == 1
+    assert skipped["unreadable"]["count"] == 1 and "c1.jpg: truncated" in skipped["unreadable"]["examples"][0]
 
     # one archive as the input; --tar-classes stem labels by the archive's name
     out2 = tmp_path / "one"
@@ -355,15 +362,14 @@ def test_clear_errors(ckpt, tmp_path):
     with pytest.raises(ConversionError, match="--model"):
         convert(ConvertSpec(source="mde", root=str(root), out=str(tmp_path / "o"), options={}), progress=False)
     plain = _tar(tmp_path / "plain.tar", [("a.jpg", jpeg(np.random.default_rng(4), 40, 40))])
-    (root / "packed.tar").write_bytes(__import__("gzip").compress(plain.read_bytes()))
+    (root / "packed.tar").write_bytes(gzip.compress(plain.read_bytes()))
     with pytest.raises(ConversionError, match=r"packed\.tar.*compressed"):
         convert(ConvertSpec(source="mde", root=str(root), out=str(tmp_path / "o"), options={"model": str(ckpt)}),
                 progress=False)
-    with pytest.raises(ConversionError, match="--device cuda"):
-        if torch.cuda.is_available():
-            pytest.skip("this machine has CUDA")
-        convert(ConvertSpec(source="mde", root=str(root), out=str(tmp_path / "o"),
-                            options={"model": str(ckpt), "device": "cuda"}), progress=False)
+    if not torch.cuda.is_available():
+        with pytest.raises(ConversionError, match="--device cuda"):
+            convert(ConvertSpec(source="mde", root=str(root), out=str(tmp_path / "o"),
+                                options={"model": str(ckpt), "device": "cuda"}), progress=False)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

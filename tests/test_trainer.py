@@ -252,39 +252,65 @@ def test_knn_monitor_logs(tmp_path):
 
 # -- two processes (gloo) ----------------------------------------------------------------------------------------
 
-def _dist_worker(rank: int, world: int, init: str, out: str, strategy: str) -> None:
+STRATEGIES = ("ddp", "fsdp")
+
+
+def _dist_worker(rank: int, world: int, init: str, out: str, port: int) -> None:
+    """DDP the torchrun way (RANK / WORLD_SIZE / MASTER_* in the environment: the trainer creates and destroys
+    the gloo group), then FSDP inside a process group the caller created (file:// rendezvous)."""
+    import os
+
     import torch.distributed as dist
 
     torch.set_num_threads(1)
+    x = torch.randn(12, 3, 28, 28, generator=torch.Generator().manual_seed(0))
+    knn = {"train": (x, torch.arange(12) % 3), "val": (x[:6], torch.arange(6) % 3)}
+
+    def run(strategy: str) -> None:
+        cfg = micro(f"compute.strategy={strategy}", "optim.iterations=3", "train.checkpoint_every=2")
+        s = train(cfg, stateful_loader, Path(out) / strategy, digest=True, knn_data=knn)
+        Path(out, f"{strategy}{rank}.json").write_text(json.dumps(s))
+
+    os.environ.update({"RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": str(world),
+                       "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
+    run("ddp")
+    assert not dist.is_initialized()  # the trainer owned that group and destroyed it
     dist.init_process_group("gloo", init_method=init, rank=rank, world_size=world)
     try:
-        cfg = micro(f"compute.strategy={strategy}", "optim.iterations=3", "train.checkpoint_every=2")
-        x = torch.randn(12, 3, 28, 28, generator=torch.Generator().manual_seed(0))
-        knn = {"train": (x, torch.arange(12) % 3), "val": (x[:6], torch.arange(6) % 3)}
-        s = train(cfg, stateful_loader, Path(out) / "run", digest=True, knn_data=knn)
-        Path(out, f"summary{rank}.json").write_text(json.dumps(s))
+        run("fsdp")
+        assert dist.is_initialized()  # not the trainer's group: left alone
     finally:
         dist.destroy_process_group()
 
 
-@pytest.mark.parametrize("strategy", ["ddp", "fsdp"])
-def test_two_process_gloo_run(strategy):
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_two_process_gloo_runs_ddp_and_fsdp():
     with tempfile.TemporaryDirectory() as d:
-        mp.spawn(_dist_worker, args=(2, f"file://{d}/init", d, strategy), nprocs=2, join=True)
-        s0, s1 = (json.loads(Path(d, f"summary{r}.json").read_text()) for r in range(2))
-        assert s0["world_size"] == s1["world_size"] == 2 and s0["strategy"] == strategy
-        assert s0["finished"] and s1["finished"]
-        assert s0["teacher_sha256"] == s1["teacher_sha256"]  # identical teachers on both ranks
-        assert s0["last"]["loss"] == s1["last"]["loss"]  # logged losses are the all-reduced mean
-        assert [r["iter"] for r in s0["knn"]] == [0, 3] and s1["knn"] == []  # rank 0 reports
-        ck = find_latest(Path(d) / "run")
-        assert (ck / rank_file(0)).is_file() and (ck / rank_file(1)).is_file()
-        r0, r1 = (torch.load(ck / rank_file(r), weights_only=True) for r in range(2))
-        assert r0["loader"] == r1["loader"] == {"next": 3}
-        assert not torch.equal(r0["rng"]["torch"], r1["rng"]["torch"])  # per-rank drop-path streams
-        # single-process training of the same start gives a different teacher (it saw half the data)
-        assert s0["teacher_sha256"] != train(micro("optim.iterations=3"), stateful_loader, Path(d) / "single",
-                                            digest=True)["teacher_sha256"]
+        mp.spawn(_dist_worker, args=(2, f"file://{d}/init", d, _free_port()), nprocs=2, join=True)
+        single = train(micro("optim.iterations=3"), stateful_loader, Path(d) / "single", digest=True)
+        for strategy in STRATEGIES:
+            s0, s1 = (json.loads(Path(d, f"{strategy}{r}.json").read_text()) for r in range(2))
+            assert s0["world_size"] == s1["world_size"] == 2 and s0["strategy"] == strategy
+            assert s0["finished"] and s1["finished"]
+            assert s0["teacher_sha256"] == s1["teacher_sha256"], strategy  # identical teachers on both ranks
+            assert s0["last"]["loss"] == s1["last"]["loss"]  # logged losses are the all-reduced mean
+            assert [r["iter"] for r in s0["knn"]] == [0, 3] and s1["knn"] == []  # rank 0 reports
+            ck = find_latest(Path(d) / strategy)
+            r0, r1 = (torch.load(ck / rank_file(r), weights_only=True) for r in range(2))
+            assert r0["loader"] == r1["loader"] == {"next": 3}
+            assert not torch.equal(r0["rng"]["torch"], r1["rng"]["torch"])  # per-rank drop-path streams
+            # one process on rank 0's data alone ends elsewhere: the ranks really averaged their gradients
+            assert s0["teacher_sha256"] != single["teacher_sha256"]
+        # FSDP and DDP compute the same step (up to reduction order)
+        ddp, fsdp = (json.loads(Path(d, f"{s}0.json").read_text())["last"] for s in STRATEGIES)
+        assert ddp["loss"] == pytest.approx(fsdp["loss"], rel=1e-4)
 
 
 # -- the GPU benchmark's CPU smoke path -----------------------------------------------------------------------------

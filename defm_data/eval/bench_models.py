@@ -14,7 +14,7 @@ unless ``width_mult`` shrinks the CNNs):
 * ``memory_mb[bs]``: CUDA — ``torch.cuda.max_memory_allocated`` during the timed passes (weights, input and
   activations: the paper's "Memory"); CPU — the peak rise of the process's resident set size (``/proc/self/statm``
   sampled every 0.5 ms by a thread) from just before the first (warm-up) pass to the end of the timed ones, i.e.
-  input, activations and workspaces but not the weights, which are already resident; ``None`` where ``/proc`` is
+  activations and workspaces but not the weights or the input, which are already resident; ``None`` where ``/proc`` is
   missing. ``memory_kind`` says which was measured.
 """
 from __future__ import annotations

@@ -26,8 +26,8 @@ from torch import nn
 
 from .features import DEFAULT_SIZE, FEATURES, extract_features
 
-#: 6 learning rates, log-spaced (DINOv2 sweeps 13 from 1e-5 to 0.1 over much longer schedules)
-DEFAULT_LRS: tuple[float, ...] = (1e-3, 3e-3, 1e-2, 3e-2, 1e-1, 3e-1)
+#: 6 learning rates (DINOv2 sweeps 13 from 1e-5 to 0.1, over a far longer schedule than this probe's default)
+DEFAULT_LRS: tuple[float, ...] = (1e-3, 1e-2, 3e-2, 1e-1, 3e-1, 1.0)
 DEFAULT_FEATURES: tuple[str, ...] = ("global", "global+pooled")
 
 

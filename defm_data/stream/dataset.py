@@ -241,9 +241,15 @@ class MixtureStream(IterableDataset):
             pos = start + self.rank + self.world_size * li
             src, k = schedule.locate(pos)
             ids = draws_to_samples(orders, self.quotas, epoch, src, k)
+            refs = [None] * len(li)
+            for s in np.unique(src):  # shard/offset/size of the whole chunk, one vectorised lookup per source
+                sel = np.flatnonzero(src == s)
+                f, off, size = self.indexes[int(s)].locate(ids[sel])
+                for j, a, b, c in zip(sel.tolist(), f.tolist(), off.tolist(), size.tolist()):
+                    refs[j] = (a, b, c)
             for j in range(len(li)):
                 s = int(src[j])
-                sample = self._read(s, int(ids[j]), int(pos[j]), epoch, row)
+                sample = self._read(s, int(ids[j]), int(pos[j]), epoch, row, refs[j])
                 if info is None:  # in-process: the consumer has this sample once it is yielded
                     self._ctl[1] = start + self.world_size * (int(li[j]) + 1)
                 tr = self._source_transforms.get(s, self.transform)
@@ -264,19 +270,21 @@ class MixtureStream(IterableDataset):
         if self.max_errors is not None and int(self._err[row, :-1].sum()) > self.max_errors:
             raise StreamError(f"more than max_errors={self.max_errors} unreadable samples; last: {message}")
 
-    def _read(self, s: int, sid: int, pos: int, epoch: int, row: int) -> dict[str, Any]:
+    def _read(self, s: int, sid: int, pos: int, epoch: int, row: int,
+              ref: tuple[int, int, int] | None = None) -> dict[str, Any]:
         """Read and decode sample ``sid`` of source ``s``; on failure, deterministic substitutes from ``s``."""
         ix = self.indexes[s]
-        n = ix.n
         last = ""
         for attempt in range(_SUBSTITUTE_TRIES + 1):
-            if attempt:
-                sid = derive(self.seed, "substitute", s, epoch, pos, attempt) % n
-            f, off, size = ix.locate(np.asarray([sid]))
-            path = ix.shard_paths[int(f[0])]
-            where = f"{path}@{int(off[0])}"
+            if attempt or ref is None:
+                if attempt:
+                    sid = derive(self.seed, "substitute", s, epoch, pos, attempt) % ix.n
+                f, o, z = ix.locate(np.asarray([sid]))
+                ref = (int(f[0]), int(o[0]), int(z[0]))
+            path = ix.shard_paths[ref[0]]
+            where = f"{path}@{ref[1]}"
             try:
-                blob = self._files.read(path, int(off[0]), int(size[0]))
+                blob = self._files.read(path, ref[1], ref[2])
                 key, members = parse_sample(blob, KEEP, where)
                 out = decode_members(key, members, with_seg=self.with_seg)
             except SampleReadError as e:
@@ -298,6 +306,15 @@ class MixtureStream(IterableDataset):
     def loader(self, batch_size: int, **kwargs: Any) -> "StreamLoader":
         """A :class:`StreamLoader` (a torch DataLoader) that keeps this stream's state in step with the loop."""
         return StreamLoader(self, batch_size=batch_size, **kwargs)
+
+    def summary_lines(self) -> list[str]:
+        """Human-readable plan summary (for the CLI): quotas, passes per epoch, split."""
+        out = [f"mixture {self.mixture.origin}: seed {self.seed}, {self.epoch_samples} samples/epoch, "
+               f"rank {self.rank}/{self.world_size} reads {len(self)} (dropped {self.epoch_samples % self.world_size})"]
+        for name, n, q in zip(self.names, self.sizes, self.quotas):
+            share = q / self.epoch_samples if self.epoch_samples else 0.0
+            out.append(f"  {name:24s} {n:>10d} samples  quota {q:>10d} ({share:6.1%})  {q / n if n else 0:.3f} passes/epoch")
+        return out
 
     def __repr__(self) -> str:
         srcs = ", ".join(f"{n}={q}" for n, q in zip(self.names, self.quotas))

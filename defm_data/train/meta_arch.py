@@ -49,15 +49,25 @@ class SSLModel(nn.Module):
         self.dino_head = dino_head
         self.ibot_head = ibot_head
 
+    def embedder(self) -> nn.Module:
+        return _ClsEmbedder(self)
+
     @property
     def patch_head(self) -> DINOHead:
         return self.ibot_head if self.ibot_head is not None else self.dino_head
 
     def forward(self, global_crops: torch.Tensor, local_crops: torch.Tensor | None = None,
-                masks: torch.Tensor | None = None, mask_indices: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """One pass for the whole step (so DDP sees exactly one forward per backward)."""
+                masks: torch.Tensor | None = None, mask_indices: torch.Tensor | None = None,
+                embed_only: bool = False) -> dict[str, torch.Tensor]:
+        """One pass for the whole step (so DDP sees exactly one forward per backward).
+
+        ``embed_only``: just the backbone cls embedding (the kNN monitor; under FSDP every forward has to enter
+        through this root module).
+        """
         g = self.backbone.forward_features(global_crops, masks)
         cls = g["x_norm_clstoken"]
+        if embed_only:
+            return {"global_cls": cls.clone()}
         # a copy, not a view of the token tensor (FSDP2 warns about views returned from a wrapped module)
         out = {"global_cls": cls.clone(), "global_cls_logits": self.dino_head(cls)}
         if local_crops is not None and local_crops.shape[0] > 0:
@@ -67,6 +77,17 @@ class SSLModel(nn.Module):
             patches = g["x_norm_patchtokens"].flatten(0, 1).index_select(0, mask_indices)
             out["masked_patch_logits"] = self.patch_head(patches)  # runs even when empty: every parameter is used
         return out
+
+
+class _ClsEmbedder(nn.Module):
+    """``x → backbone cls`` through the SSLModel's own forward."""
+
+    def __init__(self, model: SSLModel):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.model(x, embed_only=True)["global_cls"]
 
 
 def backbone_config(cfg: Mapping[str, Any], *, drop_path: float | None = None) -> ViTConfig:
@@ -143,10 +164,11 @@ class SSLMetaArch:
         elif strategy == "fsdp":
             from torch.distributed.fsdp import fully_shard
 
+            # the backbone's own tensors (embeddings, final norm) belong to the root unit: every forward enters
+            # through SSLModel.forward, which calls backbone.forward_features (not hooked by FSDP)
             for model in (self.student, self.teacher):
                 for blk in model.backbone.blocks:
                     fully_shard(blk)
-                fully_shard(model.backbone)  # so the kNN monitor can run the teacher backbone on its own
                 for head in (model.dino_head, model.ibot_head):
                     if head is not None:
                         fully_shard(head)

@@ -376,7 +376,7 @@ def _train(cfg: dict[str, Any], ctx: DistContext, build_loader: BuildLoader, out
         if knn is None:
             return
         if strategy == "fsdp" or ctx.is_main:  # a sharded teacher needs every rank in its forward
-            r = knn(meta.teacher.backbone, device=ctx.device, autocast=meta.autocast)
+            r = knn(meta.teacher.embedder(), device=ctx.device, autocast=meta.autocast)
             if ctx.is_main:
                 rec = {"iter": it, **r}
                 knn_results.append(rec)
