@@ -8,11 +8,10 @@ Layout (``raw`` downloads of ARKitScenes' ``download_data.py``)::
     ROOT/raw/{Training,Validation}/<video_id>/highres_depth/<video_id>_<timestamp>.png    1920×1440, from the Faro scan
     ROOT/raw/{Training,Validation}/<video_id>/wide_intrinsics/<video_id>_<timestamp>.pincam
 
-Depth: uint16 millimetres, 0 = invalid (ARKitScenes'
-``ValidDepthMask`` is ``depth != 0``), planar. ``.pincam`` = ``w h fx fy cx cy``; lowres depth pairs with
-``lowres_wide_intrinsics``, highres with ``wide_intrinsics``: the same file name, else the nearest timestamp within
-``--intrinsics-tolerance`` seconds (intrinsics and depth stamps can differ in the last digit); none found → no
-intrinsics. A pincam of another size than the depth map is rescaled.
+Depth: uint16 millimetres, 0 = invalid (ARKitScenes' ``ValidDepthMask`` is ``depth != 0``), planar. ``.pincam`` =
+``w h fx fy cx cy``; lowres depth pairs with ``lowres_wide_intrinsics``, highres with ``wide_intrinsics``: the same
+file name, else the nearest timestamp within ``--intrinsics-tolerance`` seconds (the two stamps may differ by a
+rounding step); none found → no intrinsics. A pincam of another size than the depth map is rescaled.
 
 Confidence: ``--min-confidence`` (0, 1, 2) invalidates lowres pixels whose ARKit confidence is lower. The
 default 0 keeps every non-zero pixel, as the publisher's own ``ValidDepthMask`` does and as ARKit delivers the

@@ -121,18 +121,19 @@ class DrivingStereo(Uint16PngConverter):
         return {"sequence": self._sequence(item), **({"weather": weather.lower()} if weather else {})}
 
     def _calib_files(self) -> dict[str, list[Path]]:
+        """sequence → its calibration files (half- and full-size ones may both exist)."""
+        if self.options.calib_dir:
+            dirs = [Path(self.options.calib_dir)]
+        else:
+            dirs = [d for d in sorted(self.base.iterdir()) if d.is_dir() and "calib" in d.name.lower()]
+
         def make() -> dict[str, list[Path]]:
-            if self.options.calib_dir:
-                dirs = [Path(self.options.calib_dir)]
-            else:
-                dirs = [d for d in sorted(self.base.iterdir()) if d.is_dir() and "calib" in d.name.lower()]
             out: dict[str, list[Path]] = {}
             for d in dirs:
                 for f in sorted(d.rglob("*.txt")):
                     out.setdefault(f.stem, []).append(f)
             return out
-        deps = (Path(self.options.calib_dir),) if self.options.calib_dir else (self.base,)
-        return self.cached("calib_files", make, deps=deps)
+        return self.cached("calib_files", make, deps=(self.base, *dirs))
 
     def _calib(self, item: str, width: int) -> StereoCalib | None:
         files = self._calib_files().get(self._sequence(item), [])

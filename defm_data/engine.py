@@ -344,6 +344,7 @@ def convert(spec: ConvertSpec, *, workers: int = 1, part: str | None = None, ove
             dry_run: bool = False) -> ConvertSummary:
     t0 = time.perf_counter()
     out = Path(spec.out)
+    _CONVERTER_CACHE.clear()  # a fresh converter per conversion: side files may have changed since the last one
     if (out / mf.MANIFEST_NAME).exists():
         if not overwrite:
             raise ConversionError(f"{out} already holds a finished set (manifest.json); pass --overwrite to replace it")

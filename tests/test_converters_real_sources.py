@@ -230,11 +230,10 @@ def test_sunrgbd_real_frame_rotation_and_range(tmp_path, realdata):
     c = clipped["SUNRGBD/kv1/NYUdata/NYU0001/depth/NYU0001.png"]["depth"]
     assert (m > 8).any() and np.array_equal(c, np.where(m > 8, np.float32(0), m))
     # the plain-millimetre re-packs
-    gt = png16(tmp_path / "rep" / "SUNRGBD" / "test" / "gt" / "0001.png", np.array([[0, 1500], [7999, 8001]]))
+    png16(tmp_path / "rep" / "SUNRGBD" / "test" / "gt" / "0001.png", np.array([[0, 1500], [7999, 8001]]))
     _, rep = run("sunrgbd", tmp_path / "rep", tmp_path, {"encoding": "mm", "depth_dir": "gt"})
     r = rep["SUNRGBD/test/gt/0001.png"]
     assert np.array_equal(r["depth"], np.array([[0, 1.5], [7.999, 0]], np.float32)) and r["meta"]["intrinsics"] is None
-    assert gt.exists()
 
 
 def test_nyu_raw_pgm_real_frame(tmp_path, realdata):
@@ -335,7 +334,8 @@ def test_kitti_groundtruth_velodyne_and_p_rect(tmp_path):
           "0000000005.png", sparse)
     summary, kept = run("kitti", tmp_path / "sp", tmp_path, {"maps": "velodyne_raw"}, curation={})
     assert len(kept) == 1 and next(iter(kept.values()))["meta"]["split"] == "val"
-    summary, _ = run("kitti", tmp_path / "sp", tmp_path, {"maps": "velodyne_raw"}, curation={"min_valid_fraction": 0.05})
+    summary, _ = run("kitti", tmp_path / "sp", tmp_path, {"maps": "velodyne_raw"},
+                     curation={"min_valid_fraction": 0.05})
     assert summary.num_samples == 0 and summary.curation["dropped"] == {"low_valid_fraction": 1}
 
 

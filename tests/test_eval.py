@@ -136,7 +136,8 @@ def test_adapter_shapes_and_detection(vit, cnn) -> None:
     g, d = enc.features(x)
     with torch.no_grad():
         out = vit.forward_features(x)
-    assert g.shape == (2, 192) and d.shape == (2, 4, 4, 192)
+    dim = vit.embed_dim
+    assert g.shape == (2, dim) and d.shape == (2, 4, 4, dim)
     torch.testing.assert_close(d[0, 1, 2], out["x_norm_patchtokens"][0, 1 * 4 + 2])  # row-major patch grid
     c = EncoderAdapter(cnn)
     assert c.kind == "cnn" and c.input_multiple == 32
@@ -253,8 +254,10 @@ def test_run_seg_on_synthetic_sets(sets, cnn, tmp_path) -> None:
     # scored at the label maps' full stored resolution (64x48), ignored pixels excluded
     expected = sum(int((s["seg"] != SEG_IGNORE).sum()) for s in iter_samples(sets["val"]))
     assert r["n_pixels"] == expected
-    assert extract_features(cnn, sets["val"], preset="defm", size=CNN_SIZE, cache_dir=tmp_path, dense=True).cache \
-        == "hit"
+    again = run_seg(cnn, sets["train"], sets["val"], preset="defm", size=CNN_SIZE, cache_dir=tmp_path, epochs=2)
+    assert again["cache"] == ["hit", "hit"]  # dense maps (memory-mapped float16) and label maps from the cache
+    fields = ("miou", "per_class", "n_pixels")
+    assert {k: again[k] for k in fields} == {k: r[k] for k in fields}
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -319,8 +322,7 @@ def test_presets_side_by_side(sets, vit, tmp_path) -> None:
     rows = compare_presets(vit, sets["train"], sets["val"], presets=("defm", "rgb_minmax"), probes=("knn",),
                            name="tiny", size=VIT_SIZE, cache_dir=tmp_path, knn_kwargs={"k": 5})
     assert [r["preset"] for r in rows] == ["defm", "rgb_minmax"]
-    # rgb_minmax really changes the input: different features, so generally a different kNN outcome is possible;
-    # the features themselves must differ
+    # the preset reaches the encoder: each has its own cache entry, and the features differ
     a = extract_features(vit, sets["val"], preset="defm", size=VIT_SIZE, cache_dir=tmp_path)
     b = extract_features(vit, sets["val"], preset="rgb_minmax", size=VIT_SIZE, cache_dir=tmp_path)
     assert a.cache == b.cache == "hit" and not np.allclose(a.global_feats, b.global_feats)

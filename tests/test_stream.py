@@ -238,10 +238,18 @@ def test_other_world_size_continues_without_loss_or_duplicates(sets, tmp_path):
     assert sum(missing.values()) == (200 - 62) % 3 and not (got - want)  # only the dropped tail
 
 
+def _stagger(worker_id: int) -> None:
+    """Worker 1 starts late (as spawn workers on a busy node do): it must still read its own batches."""
+    if worker_id == 1:
+        import time
+
+        time.sleep(0.5)
+
+
 def test_dataloader_workers_order_and_exact_resume(sets, tmp_path):
     ref = ids(stream(sets, tmp_path))[:300]  # 301 positions; batch 4 → 75 full batches + 1 sample
     st = stream(sets, tmp_path)
-    loader = st.loader(batch_size=4, num_workers=2, collate_fn=lambda b: ids(b))
+    loader = st.loader(batch_size=4, num_workers=2, collate_fn=lambda b: ids(b), worker_init_fn=_stagger)
     assert len(loader) == 76
     got = []
     for i, batch in enumerate(loader):

@@ -201,6 +201,30 @@ def test_bf16_autocast_step_is_finite(tmp_path):
     assert math.isfinite(s["last"]["loss"])
 
 
+def test_collated_depth_batch_trains():
+    """A batch from the real pipeline pieces (synthetic depth → multi-crop → collate) goes through a step."""
+    np = pytest.importorskip("numpy")
+    collate = pytest.importorskip("defm_data.data.collate")
+    multicrop = pytest.importorskip("defm_data.data.multicrop")
+    from defm_data.synth import render
+    from defm_data.transforms import Log1p3Transform
+
+    cfg = micro("crops.global_size=56", "student.drop_path=0.0")
+    mc = multicrop.DepthMultiCrop(global_size=56, local_size=14, n_global=2, n_local=2,
+                                  transform=Log1p3Transform("defm"))
+    col = collate.CropCollator(patch_size=14, global_size=56, local_size=14, seed=0)
+    rng = np.random.default_rng(0)
+    samples = [{"crops": mc(render(0, "rooms", i, width=80, height=64).depth, rng), "label": i % 3,
+                "source": "synthetic", "key": f"{i:04d}"} for i in range(4)]
+    batch = col(samples)
+    torch.manual_seed(0)
+    meta = SSLMetaArch(cfg)
+    out = meta.forward_backward(batch, 0.04)
+    assert all(math.isfinite(float(v)) for v in out.values())
+    assert float(out["ibot_loss"]) > 0 and batch["n_masked_patches"] > 0
+    assert meta.student.backbone.blocks[0].attn.qkv.weight.grad is not None
+
+
 # -- kNN -----------------------------------------------------------------------------------------------------------
 
 def direct_weighted_knn(train_f, train_y, val_f, val_y, k, T, C):

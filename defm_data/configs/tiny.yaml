@@ -1,7 +1,7 @@
 # A ViT-tiny/14 that learns on a laptop CPU in minutes (the demo and the tests' base config).
 # 2 x 112 px global crops (8x8 patch grid) + 4 x 56 px local crops (4x4), batch 32, small heads.
 student:
-  arch: vit_tiny14       # 192 wide, 4 blocks, 3 heads
+  arch: vit_tiny14       # 128 wide, 4 blocks, 2 heads
   ffn: mlp
   drop_path: 0.0
   img_size: 112

@@ -116,7 +116,6 @@ class EncoderAdapter:
         self.kind = _detect_kind(module) if kind == "auto" else kind
         self.preset = preset
         self.dense_key = dense_key
-        self._checksum: str | None = None
 
     @property
     def input_multiple(self) -> int:
@@ -153,14 +152,9 @@ class EncoderAdapter:
         return self.features(x)[1]
 
     def checksum(self) -> str:
-        """sha256 over the module's kind, class and state dict (recomputed only when asked again after changes
-        via :meth:`invalidate`)."""
-        if self._checksum is None:
-            self._checksum = model_checksum(self.module, extra=f"{self.kind}:{self.dense_key}")
-        return self._checksum
-
-    def invalidate(self) -> None:
-        self._checksum = None
+        """sha256 over the module's kind, class and state dict. Recomputed on every call (never memoised): the
+        weights may have changed since, and a stale checksum would serve another model's cached features."""
+        return model_checksum(self.module, extra=f"{self.kind}:{self.dense_key}")
 
 
 def as_encoder(obj: Any, preset: Any = None, kind: str = "auto") -> EncoderAdapter:
@@ -399,8 +393,11 @@ def _save(dirpath: Path, fs: FeatureSet, inputs: dict[str, Any]) -> None:
             **{k: v for k, v in fs.meta.items() if k not in ("cache_dir",)}}
     (tmp / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
     if dirpath.exists():
-        shutil.rmtree(dirpath)
-    os.replace(tmp, dirpath)
+        shutil.rmtree(dirpath, ignore_errors=True)
+    try:
+        os.replace(tmp, dirpath)
+    except OSError:  # another process wrote the same entry meanwhile: same inputs, same arrays; keep theirs
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _load(dirpath: Path, inputs: dict[str, Any], dense: bool) -> FeatureSet | None:

@@ -26,7 +26,8 @@ def knn_classify(train_feats: np.ndarray | torch.Tensor, train_labels: np.ndarra
         raise ValueError(f"kNN: k must be >= 1, got {k}")
     if not T > 0:
         raise ValueError(f"kNN: temperature T must be > 0, got {T}")
-    tf, vf = torch.as_tensor(np.asarray(train_feats, dtype=np.float32)), torch.as_tensor(np.asarray(val_feats, dtype=np.float32))
+    tf = torch.as_tensor(np.asarray(train_feats, dtype=np.float32))
+    vf = torch.as_tensor(np.asarray(val_feats, dtype=np.float32))
     tl = torch.as_tensor(np.asarray(train_labels, dtype=np.int64))
     vl = torch.as_tensor(np.asarray(val_labels, dtype=np.int64))
     if tf.ndim != 2 or vf.ndim != 2 or tf.shape[1] != vf.shape[1]:

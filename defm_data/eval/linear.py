@@ -116,7 +116,8 @@ def linear_probe(train: Mapping[str, np.ndarray], train_labels: np.ndarray, val:
             raise ValueError(f"linear probe: train feature {name!r} has shape {tuple(x.shape)}, expected ({n}, D)")
         heads = fit_linear_heads(x[fit_idx], ytr[fit_idx], c, lrs, generator=g, **kw)
         for lr, head in zip(lrs, heads):
-            grid.append({"feature": name, "lr": float(lr), "holdout_top1": _accuracy(head, x[hold_idx], ytr[hold_idx])[0]})
+            acc = _accuracy(head, x[hold_idx], ytr[hold_idx])[0]
+            grid.append({"feature": name, "lr": float(lr), "holdout_top1": acc})
     best = max(grid, key=lambda r: r["holdout_top1"])  # max() keeps the first of equal maxima: grid order
     x_all, x_val = tensor(train[best["feature"]]), tensor(val[best["feature"]])
     head = fit_linear_heads(x_all, ytr, c, [best["lr"]], generator=torch.Generator().manual_seed(seed + 1), **kw)[0]

@@ -108,7 +108,8 @@ def dense_of(model: Any, depths: Sequence[np.ndarray], *, preset: Any = None, si
     encoder = as_encoder(model, preset=preset, kind=kind)
     transform = resolve_transform(encoder.preset)
     hw = check_size(encoder, size)
-    batches = (prepare_batch(depths[i:i + batch_size], hw, transform, resample) for i in range(0, len(depths), batch_size))
+    batches = (prepare_batch(depths[i:i + batch_size], hw, transform, resample)
+               for i in range(0, len(depths), batch_size))
     return np.concatenate([d for _, _, d in encode_batches(encoder, batches, device=device, dense=True)])
 
 
@@ -142,7 +143,8 @@ def load_depth_inputs(paths: Sequence[str | Path], *, count: int = 8, divisor: f
         elif p.is_dir():
             files = sorted(f for f in p.iterdir() if f.suffix.lower() in DEPTH_SUFFIXES)[:count]
             if not files:
-                raise FileNotFoundError(f"{p}: neither a converted set (no {MANIFEST_NAME}) nor a folder of depth files")
+                raise FileNotFoundError(f"{p}: neither a converted set (no {MANIFEST_NAME}) "
+                                        "nor a folder of depth files")
             for f in files:
                 add_file(f)
         elif p.is_file():

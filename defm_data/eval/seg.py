@@ -106,7 +106,8 @@ def _channel_stats(dense: np.ndarray, chunk: int = 64) -> tuple[torch.Tensor, to
         count += x.shape[0]
     mean = s / count
     std = np.sqrt(np.maximum(s2 / count - mean * mean, 0.0))
-    return torch.as_tensor(mean, dtype=torch.float32), torch.as_tensor(np.where(std > 1e-6, std, 1.0), dtype=torch.float32)
+    std = np.where(std > 1e-6, std, 1.0)  # constant channels: leave them unscaled
+    return torch.as_tensor(mean, dtype=torch.float32), torch.as_tensor(std, dtype=torch.float32)
 
 
 def _check_labels(segs: Sequence[np.ndarray], num_classes: int, ignore_index: int | None, what: str) -> None:

@@ -63,7 +63,7 @@ class ViTConfig:
 
 #: name → (embed_dim, depth, num_heads). Patch 14 throughout (the DINOv2 / DeFM family).
 ARCHS: dict[str, tuple[int, int, int]] = {
-    "vit_tiny14": (192, 4, 3),  # CPU tests and the demo, not a published size
+    "vit_tiny14": (128, 4, 2),  # CPU tests and the demo (about 0.8 M parameters), not a published size
     "vit_small14": (384, 12, 6),
     "vit_base14": (768, 12, 12),
     "vit_large14": (1024, 24, 16),

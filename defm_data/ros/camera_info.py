@@ -160,7 +160,8 @@ class CameraInfoTrack:
                     if dist <= period_ns / 2 and (best is None or dist < best[0]):
                         best = (dist, j)
             if best is not None:
-                return self._calibs[which[s_order[best[1]]]], "nearest"
+                j = int(np.searchsorted(stamps, stamps[best[1]]))  # the first received of equal stamps
+                return self._calibs[which[s_order[j]]], "nearest"
         k = int(np.searchsorted(logs, log_ns, side="right")) - 1
         if k >= 0:
             return self._calibs[which[l_order[k]]], "latest"

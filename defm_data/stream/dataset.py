@@ -119,10 +119,13 @@ class MixtureStream(IterableDataset):
             for i, s in enumerate(self.mixture.sources):
                 if s.transform:
                     self._source_transforms[i] = transform_factory(s.transform)
-        # shared with DataLoader workers (fork: inherited; spawn: torch passes the shared-memory handle), so
-        # set_epoch / load_state_dict after the workers started (persistent_workers) still reach them
-        self._ctl = torch.zeros(2, dtype=torch.int64).share_memory_()  # [epoch, position]
-        self._ctl[0] = int(epoch)
+        # The live state (_epoch, _pos) belongs to the main process. Workers read the *published* iteration start
+        # from _ctl, shared memory (fork: inherited; spawn: torch passes the handle), so set_epoch /
+        # load_state_dict reach persistent workers too. It is published before workers start an iteration and
+        # never moved while they may still be starting (spawn workers can start seconds late).
+        self._epoch, self._pos = int(epoch), 0
+        self._ctl = torch.zeros(2, dtype=torch.int64).share_memory_()  # [epoch, start position]
+        self._publish()
         self._err = torch.zeros(_MAX_ROWS, len(ERROR_REASONS), dtype=torch.int64).share_memory_()
         self._err_base = dict.fromkeys(ERROR_REASONS, 0)
         self._files = ShardFiles()
@@ -134,12 +137,16 @@ class MixtureStream(IterableDataset):
     # ------------------------------------------------------------------------------------------ state
     @property
     def epoch(self) -> int:
-        return int(self._ctl[0])
+        return self._epoch
 
     @property
     def position(self) -> int:
         """Global positions of the current epoch already consumed (a prefix of the epoch)."""
-        return int(self._ctl[1])
+        return self._pos
+
+    def _publish(self) -> None:
+        self._ctl[0] = self._epoch
+        self._ctl[1] = self._pos
 
     def __len__(self) -> int:
         """Samples per rank in a full epoch."""
@@ -152,14 +159,14 @@ class MixtureStream(IterableDataset):
 
     def set_epoch(self, epoch: int) -> None:
         """Select the epoch; a different epoch starts at its beginning, the same one keeps a resumed position."""
-        if int(epoch) != self.epoch:
-            self._ctl[0] = int(epoch)
-            self._ctl[1] = 0
+        if int(epoch) != self._epoch:
+            self._epoch, self._pos = int(epoch), 0
+        self._publish()
 
     def _advance_epoch(self, from_epoch: int) -> None:
-        if self.epoch == from_epoch:
-            self._ctl[0] = from_epoch + 1
-            self._ctl[1] = 0
+        if self._epoch == from_epoch:
+            self._epoch, self._pos = from_epoch + 1, 0
+        self._publish()
 
     @property
     def errors(self) -> dict[str, int]:
@@ -194,8 +201,8 @@ class MixtureStream(IterableDataset):
         if int(state["world_size"]) != self.world_size:
             log.info("resuming a world-size-%s state with world size %s: continuing from global position %s",
                      state["world_size"], self.world_size, pos)
-        self._ctl[0] = int(state["epoch"])
-        self._ctl[1] = pos
+        self._epoch, self._pos = int(state["epoch"]), pos
+        self._publish()
         self._err.zero_()
         self._err_base = {r: int(state.get("errors", {}).get(r, 0)) for r in ERROR_REASONS}
 
@@ -221,7 +228,10 @@ class MixtureStream(IterableDataset):
     def __iter__(self) -> Iterator[Any]:
         info = get_worker_info()
         wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
-        epoch, start = self.epoch, self.position
+        if info is None:
+            epoch, start = self._epoch, self._pos
+        else:  # a DataLoader worker: the start the main process published
+            epoch, start = int(self._ctl[0]), int(self._ctl[1])
         n_local = max(0, self.epoch_samples - start) // self.world_size
         b = max(1, self.batch_size)
         if nw > 1 and b == 1 and wid == 0:
@@ -241,17 +251,18 @@ class MixtureStream(IterableDataset):
             pos = start + self.rank + self.world_size * li
             src, k = schedule.locate(pos)
             ids = draws_to_samples(orders, self.quotas, epoch, src, k)
-            refs = [None] * len(li)
+            refs: list[tuple[int, int, int] | None] = [None] * len(li)
             for s in np.unique(src):  # shard/offset/size of the whole chunk, one vectorised lookup per source
                 sel = np.flatnonzero(src == s)
                 f, off, size = self.indexes[int(s)].locate(ids[sel])
-                for j, a, b, c in zip(sel.tolist(), f.tolist(), off.tolist(), size.tolist()):
-                    refs[j] = (a, b, c)
+                for j, fi, oi, zi in zip(sel.tolist(), f.tolist(), off.tolist(), size.tolist()):
+                    refs[j] = (fi, oi, zi)
             for j in range(len(li)):
                 s = int(src[j])
                 sample = self._read(s, int(ids[j]), int(pos[j]), epoch, row, refs[j])
                 if info is None:  # in-process: the consumer has this sample once it is yielded
-                    self._ctl[1] = start + self.world_size * (int(li[j]) + 1)
+                    self._pos = start + self.world_size * (int(li[j]) + 1)
+                    self._ctl[1] = self._pos
                 tr = self._source_transforms.get(s, self.transform)
                 yield tr(sample) if tr is not None else sample
         if info is None:
@@ -341,13 +352,14 @@ class StreamLoader(DataLoader):
 
     def __iter__(self) -> Iterator[Any]:  # type: ignore[override]
         s = self.stream
+        s._publish()  # before any worker (re)starts its iterator
         epoch, start = s.epoch, s.position
         n_local = s.remaining
         taken = 0
         for batch in super().__iter__():
-            taken = min(taken + self.stream.batch_size, n_local)
+            taken = min(taken + s.batch_size, n_local)
             if s.epoch == epoch:  # (in-process iteration advances the epoch itself at its very end)
-                s._ctl[1] = start + s.world_size * taken
+                s._pos = start + s.world_size * taken  # live state only: workers may still be reading _ctl
             yield batch
         s._advance_epoch(epoch)
 
