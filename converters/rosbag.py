@@ -33,7 +33,7 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 from decimal import Decimal
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Collection, Iterator
 
 from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
 from defm_data.ros.bagreader import (CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, Bag, BagError, BagMessage, ReadProblem,
@@ -134,14 +134,15 @@ def _short_type(msgtype: str) -> str:
     return msgtype.rsplit("/", 1)[-1] if msgtype.startswith("sensor_msgs/") else msgtype
 
 
-def classify(bag: Bag, topics: dict[str, TopicSummary], mono16_scale: float | None = None
-             ) -> tuple[list[DepthTopic], list[TopicSummary]]:
-    """Split a bag's topics into depth topics (judged by their first message) and the rest."""
+def classify(bag: Bag, topics: dict[str, TopicSummary], mono16_scale: float | None = None,
+             only: Collection[str] = ()) -> tuple[list[DepthTopic], list[TopicSummary]]:
+    """Split a bag's topics into depth topics (judged by their first message) and the rest; with ``only``, just
+    those topics are examined."""
     depth: list[DepthTopic] = []
     other: list[TopicSummary] = []
     for t in topics.values():
         found = None
-        if t.msgtype in (IMAGE, COMPRESSED_IMAGE) and t.count > 0:
+        if t.msgtype in (IMAGE, COMPRESSED_IMAGE) and t.count > 0 and (not only or t.topic in only):
             found = _depth_topic(bag, t, mono16_scale)
         (depth.append(found) if found else other.append(t))
     return depth, other
@@ -218,6 +219,8 @@ def topic_table(name: str, bag: Bag, mono16_scale: float | None = None) -> list[
         lines.append(f"  other topics ({len(other)}):")
         for t in other:
             lines.append(f"    {t.topic:44s} {t.msgtype:40s} {t.count:7d}")
+    for p in bag.problems:
+        lines.append(f"  damaged ({p.reason}): {p.detail}")
     return lines
 
 
@@ -319,7 +322,7 @@ class Rosbag(Converter):
     def _read_bag(self, item: str, bag: Bag, report: BagReport) -> Iterator[DepthSample]:
         o = self.options
         topics = bag.topics()
-        depth, other = classify(bag, topics, o.mono16_scale)
+        depth, other = classify(bag, topics, o.mono16_scale, o.topic)
         by_name = {d.topic: d for d in depth}
         if o.topic:
             chosen = []
@@ -335,6 +338,9 @@ class Rosbag(Converter):
         if not chosen:
             if o.topic:
                 return  # the skip records say which topics were asked for and why none is usable
+            if bag.problems:  # nothing usable, and the bag is damaged: the damage is the reason
+                raise SkipInput(bag.problems[0].reason, "; ".join(p.detail for p in bag.problems[:_EXAMPLES])
+                                + f"; {no_depth_text(other)}")
             raise SkipInput("no_depth_topics", no_depth_text(other))
         first, last = bag.time_range()
         start_ns = stop_ns = None
@@ -438,8 +444,10 @@ class Rosbag(Converter):
             calib, how = track.match(stamp, m.log_ns, period)
             if calib is None:
                 how = "uncalibrated" if how != "none" else how
+                extra["camera_info"] = {"topic": info_topic, "match": how}
             elif calib.width and (calib.width, calib.height) != (w, h):
                 how = f"size_mismatch ({calib.width}x{calib.height} vs {w}x{h})"
+                extra["camera_info"] = {"topic": info_topic, "match": how}
             else:
                 intr = calib.intrinsics
                 extra["camera_info"] = {"topic": info_topic, "match": how, "matrix": self._matrix(m.topic)}

@@ -117,6 +117,10 @@ def test_run_knn_cache_and_extraction(sets, vit, tmp_path) -> None:
     np.testing.assert_allclose(fs.global_feats, ref, rtol=1e-4, atol=1e-5)
     assert fs.keys == [s["key"] for s in samples]
     assert fs.labels.tolist() == [s["meta"]["labels"]["class"] for s in samples]
+    # a list of sets: extracted and cached one by one, concatenated in order
+    both = extract_features(vit, [sets["val"], sets["train"]], preset="defm", size=VIT_SIZE, cache_dir=cache)
+    assert both.cache == "hit" and len(both) == 90 and both.keys[:30] == fs.keys
+    np.testing.assert_array_equal(both.global_feats[:30], fs.global_feats)
     # other preset or changed weights: a different cache entry
     assert extract_features(vit, sets["val"], preset="paper", size=VIT_SIZE, cache_dir=cache).cache == "miss"
     changed = build_vit("vit_tiny14", ffn="swiglu")

@@ -189,7 +189,8 @@ def test_rvl_corrupt_streams() -> None:
            struct.pack("<II", 1, 2) + good[8:],  # runs overrun the image
            struct.pack("<II", 0, 5) + good[8:],  # empty image
            struct.pack("<II", 1 << 16, 1 << 16) + good[8:],  # implausible size
-           struct.pack("<II", 3, 2) + b"\xff\xff\xff\xff" * 2]  # a value longer than any legitimate one
+           struct.pack("<II", 3, 2) + b"\xff\xff\xff\xff" * 2,  # continuation nibbles, no value ends
+           struct.pack("<II", 3, 2) + struct.pack("<II", 0xFFFFFFFF, 0xFF100000)]  # an 11-nibble value
     for b in bad:
         with pytest.raises(RVLError):
             decode_rvl(b)

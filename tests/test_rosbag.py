@@ -193,14 +193,14 @@ def _ros_obj(ts: Any, ros1: bool, m: Msg) -> Any:
     return cls(data=f["text"])
 
 
-def write_ros1(path: Path, msgs: list[Msg], *, lz4: bool = False, chunk: int | None = None) -> Path:
+def write_ros1(path: Path, msgs: list[Msg], *, compression: str = "", chunk: int | None = None) -> Path:
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS1_NOETIC)
     w = Writer(path)
-    if lz4:
-        w.set_compression(Writer.CompressionFormat.LZ4)
+    if compression:
+        w.set_compression(Writer.CompressionFormat[compression.upper()])
     if chunk:
         w.chunk_threshold = chunk
     with w:
@@ -435,9 +435,10 @@ def test_options_are_validated(tmp_path: Path) -> None:
 # ------------------------------------------------------------------------------------------------------------
 # bad input
 
-def test_corrupt_chunk_in_ros1_bag_skips_that_chunk_only(tmp_path: Path, frames: dict) -> None:
+@pytest.mark.parametrize("compression", ["lz4", "bz2"])
+def test_corrupt_chunk_in_ros1_bag_skips_that_chunk_only(tmp_path: Path, frames: dict, compression: str) -> None:
     msgs = _stream(frames, n=12)
-    bag = write_ros1(tmp_path / "run.bag", msgs, lz4=True, chunk=2048)
+    bag = write_ros1(tmp_path / "run.bag", msgs, compression=compression, chunk=2048)
     from rosbags.rosbag1 import Reader
 
     with Reader(bag) as r:
@@ -499,6 +500,16 @@ def test_corrupt_and_truncated_mcap(tmp_path: Path, frames: dict) -> None:
     assert list(summary.skipped) == ["truncated"]
 
 
+def test_truncated_rosbag2_mcap_says_so(tmp_path: Path, frames: dict) -> None:
+    bag = write_ros2(tmp_path / "run", _stream(frames, n=6), "mcap")
+    f = next(bag.glob("*.mcap"))  # rosbags writes these few frames as one chunk: the cut loses all of them
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    summary = run(bag, tmp_path / "out")
+    assert summary.num_samples == 0
+    (ex,) = summary.skipped["truncated"]["examples"]
+    assert "run.mcap" in ex and "the rest of the file is unreadable" in ex
+
+
 def test_undecodable_payloads_are_skipped_per_message(tmp_path: Path, frames: dict) -> None:
     rw = frames["redwood"]
     good = encode_compressed_depth(rw[0], codec="png")
@@ -516,6 +527,20 @@ def test_undecodable_payloads_are_skipped_per_message(tmp_path: Path, frames: di
     assert "4 skipped in 5 depth messages" in detail
     for reason in ("bad_compressed_depth", "bad_rvl", "unknown_codec", "missing_config_header"):
         assert reason in detail
+
+
+def test_find_bags(tmp_path: Path) -> None:
+    from defm_data.ros.bagreader import find_bags
+
+    (tmp_path / "a" / "r2").mkdir(parents=True)
+    (tmp_path / "a" / "r2" / "metadata.yaml").write_text("rosbag2_bagfile_information: {}")
+    (tmp_path / "a" / "r2" / "x.mcap").write_bytes(b"")  # inside a rosbag2 bag: part of it, not a bag
+    (tmp_path / "a" / "crash.bag.active").write_bytes(b"")
+    (tmp_path / "b.mcap").write_bytes(b"")
+    (tmp_path / "notes.txt").write_text("")
+    assert [p.relative_to(tmp_path).as_posix() for p in find_bags(tmp_path)] == [
+        "a/crash.bag.active", "a/r2", "b.mcap"]
+    assert find_bags(tmp_path / "a" / "r2") == [tmp_path / "a" / "r2"]
 
 
 def test_unreadable_bag_and_bag_without_depth(tmp_path: Path, frames: dict) -> None:

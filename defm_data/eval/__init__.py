@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from .baselines import RgbMinMaxTransform, compare_presets, rgb_minmax
-from .features import PRESETS, EncoderAdapter, FeatureSet, as_encoder, extract_features
+from .features import PRESETS, EncoderAdapter, FeatureSet, SetPaths, as_encoder, extract_features
 from .knn import knn_classify, run_knn
 from .linear import linear_probe, run_linear
 from .seg import confusion_matrix, iou_from_confusion, miou, run_seg
@@ -24,9 +24,9 @@ PROBES = ("knn", "linear", "seg")
 _COMMON = ("preset", "size", "batch_size", "device", "cache_dir", "resample", "limit", "kind")
 
 
-def evaluate_encoder(model: Any, train_set: str | Path, val_set: str | Path, *, name: str = "model",
-                     probes: Sequence[str] = PROBES, seg_train: str | Path | None = None,
-                     seg_val: str | Path | None = None, knn_kwargs: dict[str, Any] | None = None,
+def evaluate_encoder(model: Any, train_set: SetPaths, val_set: SetPaths, *, name: str = "model",
+                     probes: Sequence[str] = PROBES, seg_train: SetPaths | None = None,
+                     seg_val: SetPaths | None = None, knn_kwargs: dict[str, Any] | None = None,
                      linear_kwargs: dict[str, Any] | None = None, seg_kwargs: dict[str, Any] | None = None,
                      **common: Any) -> dict[str, Any]:
     """One row ``{"name", "preset", "knn_top1", "knn_top5", "linear_top1", "seg_miou", "details": {...}}``.

@@ -13,8 +13,7 @@ from pinning the minimum to 0 (same reasoning as the ``paper`` preset of :mod:`d
 """
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import torch
@@ -22,6 +21,9 @@ import torch
 IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
 IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
 RGB_PRESET = "rgb_minmax"
+
+if TYPE_CHECKING:  # features imports this module at run time
+    from .features import SetPaths
 
 
 def rgb_minmax(depth: np.ndarray | torch.Tensor, *, normalize: bool = True) -> np.ndarray | torch.Tensor:
@@ -84,7 +86,7 @@ class RgbMinMaxTransform:
         return f"RgbMinMaxTransform({self.to_json()})"
 
 
-def compare_presets(model: Any, train_set: str | Path, val_set: str | Path, *,
+def compare_presets(model: Any, train_set: SetPaths, val_set: SetPaths, *,
                     presets: Sequence[str] = ("defm", RGB_PRESET), probes: Sequence[str] = ("knn", "linear"),
                     name: str = "model", **kwargs: Any) -> list[dict[str, Any]]:
     """One row per preset: :func:`defm_data.eval.evaluate_encoder` with that input preset, everything else equal.

@@ -13,12 +13,15 @@ unless ``width_mult`` shrinks the CNNs):
   passes, under ``torch.inference_mode`` (CUDA: synchronised before and after each pass);
 * ``memory_mb[bs]``: CUDA — ``torch.cuda.max_memory_allocated`` during the timed passes (weights, input and
   activations: the paper's "Memory"); CPU — the peak rise of the process's resident set size (``/proc/self/statm``
-  sampled every 0.5 ms by a thread) from just before the first (warm-up) pass to the end of the timed ones, i.e.
-  activations and workspaces but not the weights or the input, which are already resident; ``None`` where ``/proc`` is
-  missing. ``memory_kind`` says which was measured.
+  sampled every 0.5 ms by a thread; freed heap pages are first returned to the OS with glibc ``malloc_trim`` so
+  earlier runs cannot hide this one's allocations) from just before the first (warm-up) pass to the end of the
+  timed ones, i.e. activations and workspaces but not the weights or the input, which are already resident;
+  ``None`` where ``/proc`` is missing. ``memory_kind`` says which was measured.
 """
 from __future__ import annotations
 
+import ctypes
+import gc
 import os
 import statistics
 import threading
@@ -90,6 +93,15 @@ def count_flops(model: nn.Module, image_size: int = 224, *, device: str | torch.
     with counter:
         model(x)
     return int(counter.get_total_flops())
+
+
+def _release_free_heap() -> None:
+    """Hand freed heap pages back to the OS (glibc ``malloc_trim``) so an RSS rise reflects new allocations;
+    a no-op where glibc is not there."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _rss_bytes() -> int | None:
@@ -165,7 +177,11 @@ def time_forward(model: nn.Module, batch_size: int, image_size: int, device: tor
     x = torch.randn(batch_size, 3, image_size, image_size, generator=torch.Generator().manual_seed(0)).to(device)
     cuda = device.type == "cuda"
     times = []
-    # CPU: sample from before the first pass, since warm passes reuse the memory the first one took
+    # CPU: sample from before the first pass (warm passes reuse the memory the first one took), after giving
+    # freed heap memory back, so that earlier runs do not hide this one's allocations
+    if not cuda:
+        gc.collect()
+        _release_free_heap()
     rss = _RssPeak() if not cuda else None
     if rss is not None:
         rss.__enter__()

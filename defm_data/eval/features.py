@@ -35,7 +35,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence, Union
 
 import numpy as np
 import torch
@@ -57,6 +57,8 @@ CACHE_VERSION = 1
 DEFAULT_SIZE = 224
 
 Transform = Callable[[torch.Tensor], torch.Tensor]
+#: one converted set (its directory or manifest.json), or several to be concatenated in order
+SetPaths = Union[str, Path, Sequence[Union[str, Path]]]
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -427,16 +429,50 @@ def _load(dirpath: Path, inputs: dict[str, Any], dense: bool) -> FeatureSet | No
     return fs
 
 
-def extract_features(model: Any, set_dir: str | Path, *, preset: Any = None, size: int | Sequence[int] = DEFAULT_SIZE,
-                     resample: str = "nearest", batch_size: int = 32, device: str | torch.device = "cpu",
-                     dense: bool = False, cache_dir: str | Path | None = None, limit: int | None = None,
-                     kind: str = "auto") -> FeatureSet:
+def concat_feature_sets(parts: Sequence[FeatureSet]) -> FeatureSet:
+    """One feature set from several (in order); their label-map classes and ignore labels must agree."""
+    if not parts:
+        raise ValueError("no feature sets to concatenate")
+    if len(parts) == 1:
+        return parts[0]
+    first = parts[0]
+    for p in parts[1:]:
+        if (p.seg is None) != (first.seg is None) or p.seg_classes != first.seg_classes \
+                or p.seg_ignore != first.seg_ignore:
+            raise ValueError(f"{p.meta.get('set_path')}: label maps (classes {p.seg_classes}, ignore {p.seg_ignore}) "
+                             f"do not match {first.meta.get('set_path')} ({first.seg_classes}, {first.seg_ignore})")
+        if p.dense is not None and first.dense is not None and p.dense.shape[1:] != first.dense.shape[1:]:
+            raise ValueError("cannot concatenate dense maps of different shapes")
+    caches = {p.cache for p in parts}
+    return FeatureSet(
+        keys=[k for p in parts for k in p.keys], global_feats=np.concatenate([p.global_feats for p in parts]),
+        pooled=np.concatenate([p.pooled for p in parts]), labels=np.concatenate([p.labels for p in parts]),
+        dense=None if any(p.dense is None for p in parts) else np.concatenate([p.dense for p in parts]),
+        seg=None if first.seg is None else [s for p in parts for s in (p.seg or [])],
+        seg_classes=first.seg_classes, seg_ignore=first.seg_ignore,
+        meta={**first.meta, "set_path": " + ".join(str(p.meta.get("set_path")) for p in parts)},
+        cache=caches.pop() if len(caches) == 1 else "partial")
+
+
+def extract_features(model: Any, set_dir: SetPaths, *, preset: Any = None,
+                     size: int | Sequence[int] = DEFAULT_SIZE, resample: str = "nearest", batch_size: int = 32,
+                     device: str | torch.device = "cpu", dense: bool = False, cache_dir: str | Path | None = None,
+                     limit: int | None = None, kind: str = "auto") -> FeatureSet:
     """Features of every sample of ``set_dir`` (or the first ``limit``), from the cache when it holds them.
 
-    ``model``: anything :func:`as_encoder` accepts; ``preset`` overrides the encoder's own. ``dense=True`` also
-    returns the dense maps and the samples' label maps (for the segmentation probe and PCA). ``cache_dir=None``
-    disables the cache; a transform that cannot describe itself (no ``to_json``) is never cached.
+    ``set_dir`` may be a list of sets: each is extracted (and cached) on its own, then concatenated in order
+    (``limit`` applies per set). ``model``: anything :func:`as_encoder` accepts; ``preset`` overrides the
+    encoder's own. ``dense=True`` also returns the dense maps and the samples' label maps (for the segmentation
+    probe and PCA). ``cache_dir=None`` disables the cache; a transform that cannot describe itself (no
+    ``to_json``) is never cached. ``FeatureSet.cache`` is ``hit``, ``miss``, ``off`` (or ``partial`` for a list).
     """
+    if not isinstance(set_dir, (str, os.PathLike)):
+        sets = list(set_dir)
+        if not sets:
+            raise ValueError("extract_features: an empty list of sets")
+        return concat_feature_sets([
+            extract_features(model, s, preset=preset, size=size, resample=resample, batch_size=batch_size,
+                             device=device, dense=dense, cache_dir=cache_dir, limit=limit, kind=kind) for s in sets])
     encoder = as_encoder(model, preset=preset, kind=kind)
     transform = resolve_transform(encoder.preset)
     hw = check_size(encoder, size)

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from ..train.knn_monitor import weighted_knn
-from .features import DEFAULT_SIZE, FEATURES, extract_features
+from .features import DEFAULT_SIZE, FEATURES, SetPaths, extract_features
 
 
 def knn_classify(train_feats: np.ndarray | torch.Tensor, train_labels: np.ndarray | torch.Tensor,
@@ -37,7 +37,7 @@ def knn_classify(train_feats: np.ndarray | torch.Tensor, train_labels: np.ndarra
     return weighted_knn(tf, tl, vf, vl, k=k, T=T, num_classes=num_classes)
 
 
-def run_knn(model: Any, train_set: str | Path, val_set: str | Path, *, k: int = 20, T: float = 0.07,
+def run_knn(model: Any, train_set: SetPaths, val_set: SetPaths, *, k: int = 20, T: float = 0.07,
             preset: Any = None, size: int | Sequence[int] = DEFAULT_SIZE, feature: str = "global",
             batch_size: int = 32, device: str | torch.device = "cpu", cache_dir: str | Path | None = None,
             resample: str = "nearest", limit: int | None = None, kind: str = "auto") -> dict[str, Any]:

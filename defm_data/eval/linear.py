@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .features import DEFAULT_SIZE, FEATURES, extract_features
+from .features import DEFAULT_SIZE, FEATURES, SetPaths, extract_features
 
 #: 6 learning rates (DINOv2 sweeps 13 from 1e-5 to 0.1, over a far longer schedule than this probe's default)
 DEFAULT_LRS: tuple[float, ...] = (1e-3, 1e-2, 3e-2, 1e-1, 3e-1, 1.0)
@@ -127,7 +127,7 @@ def linear_probe(train: Mapping[str, np.ndarray], train_labels: np.ndarray, val:
             "n_holdout": n_hold, "n_val": int(yva.shape[0]), "num_classes": c}
 
 
-def run_linear(model: Any, train_set: str | Path, val_set: str | Path, *, preset: Any = None,
+def run_linear(model: Any, train_set: SetPaths, val_set: SetPaths, *, preset: Any = None,
                size: int | Sequence[int] = DEFAULT_SIZE, features: Sequence[str] = DEFAULT_FEATURES,
                lrs: Sequence[float] = DEFAULT_LRS, epochs: int = 100, holdout: float = 0.1, seed: int = 0,
                batch_size: int = 32, train_batch_size: int = 256, device: str | torch.device = "cpu",

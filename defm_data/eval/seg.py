@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .features import DEFAULT_SIZE, FeatureSet, extract_features
+from .features import DEFAULT_SIZE, FeatureSet, SetPaths, extract_features
 
 
 def confusion_matrix(pred: np.ndarray | torch.Tensor, gt: np.ndarray | torch.Tensor, num_classes: int,
@@ -193,7 +193,7 @@ def _seg_info(fs: FeatureSet, what: str) -> tuple[list[np.ndarray], list[str] | 
     return fs.seg, fs.seg_classes, fs.seg_ignore
 
 
-def run_seg(model: Any, train_set: str | Path, val_set: str | Path, *, preset: Any = None,
+def run_seg(model: Any, train_set: SetPaths, val_set: SetPaths, *, preset: Any = None,
             size: int | Sequence[int] = DEFAULT_SIZE, lr: float = 1e-2, epochs: int = 20, seed: int = 0,
             train_batch_size: int = 8, batch_size: int = 32, device: str | torch.device = "cpu",
             cache_dir: str | Path | None = None, resample: str = "nearest", limit: int | None = None,

@@ -148,7 +148,8 @@ class DinoVisionTransformer(nn.Module):
         self.pos_embed = nn.Parameter(torch.zeros(1, 1 + grid * grid, d))
         self.register_tokens = nn.Parameter(torch.zeros(1, cfg.n_registers, d)) if cfg.n_registers else None
         self.mask_token = nn.Parameter(torch.zeros(1, d))
-        # uniform drop path (DINOv2's drop_path_uniform): every block drops with the same rate
+        # uniform drop path (DINOv2's drop_path_uniform): every block drops with the same rate. timm's per-sample
+        # DropPath; DINOv2 switches to an equivalent-in-expectation batch-subset variant above 0.1 for speed.
         self.blocks = nn.ModuleList([Block(cfg, cfg.drop_path) for _ in range(cfg.depth)])
         self.norm = nn.LayerNorm(d, eps=1e-6)
         self.init_weights()

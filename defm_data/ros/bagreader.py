@@ -32,7 +32,7 @@ import yaml
 ROS1_SUFFIXES = (".bag", ".bag.active")
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
-#: message types whose instances are small: safe to decode eagerly where needed
+#: the message types the depth converter reads (ROS 2 spelling; ROS 1 names are normalised to it)
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
@@ -143,6 +143,8 @@ class Bag:
 
     def __init__(self, path: Path):
         self.path = path
+        #: what the linear readers had to skip while indexing the bag (for :meth:`topics`); [] when indexed
+        self.problems: list[ReadProblem] = []
 
     def __enter__(self) -> "Bag":
         return self
@@ -367,9 +369,6 @@ class McapBag(Bag):
         self._files = [_McapFile(p) for p in files]
         self._scan: tuple[dict[str, TopicSummary], tuple[int, int]] | None = None
 
-    def _indexed(self) -> bool:
-        return all(f.summary is not None and f.summary.chunk_indexes for f in self._files)
-
     def _scan_topics(self) -> tuple[dict[str, TopicSummary], tuple[int, int]]:
         if self._scan is None:
             counts: Counter[str] = Counter()
@@ -387,7 +386,9 @@ class McapBag(Bag):
                         hi = max(hi, s.statistics.message_end_time)
                     continue
                 for m in self._iter_file(mf, None, None, None, decode=False):
-                    if isinstance(m, BagMessage):
+                    if isinstance(m, ReadProblem):
+                        self.problems.append(m)
+                    elif isinstance(m, BagMessage):
                         counts[m.topic] += 1
                         types.setdefault(m.topic, m.msgtype)
                         lo = m.log_ns if lo is None else min(lo, m.log_ns)
@@ -701,7 +702,9 @@ class Ros1ScanBag(Bag):
             types: dict[str, str] = {}
             lo, hi = None, 0
             for m in self._walk(None, None, None):
-                if isinstance(m, tuple):
+                if isinstance(m, ReadProblem):
+                    self.problems.append(m)
+                elif isinstance(m, tuple):
                     types.setdefault(m[0], m[1])
                 elif isinstance(m, BagMessage):
                     counts[m.topic] += 1

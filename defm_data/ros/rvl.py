@@ -106,26 +106,31 @@ def _values(body: bytes | memoryview) -> np.ndarray:
     """All complete VLE values of a word stream, in order (uint32).
 
     Legitimate values stay below 2**30 (run lengths <= MAX_PIXELS, zigzag deltas < 2**17), i.e. at most 10
-    nibbles, so uint32 arithmetic is exact; the running sum below may wrap, its differences do not.
+    nibbles, so uint32 arithmetic is exact.
     """
     # little-endian words, most significant nibble first: reverse each word's bytes, then high nibble, low nibble
     b = np.frombuffer(body, np.uint8).reshape(-1, 4)[:, ::-1].reshape(-1)
     nib = np.empty(b.size * 2, np.uint8)
     nib[0::2] = b >> 4
     nib[1::2] = b & 15
-    last = np.flatnonzero((nib & 8) == 0)  # index of every value's final nibble
-    if last.size == 0:
-        return np.zeros(0, np.uint32)
-    nib = nib[: last[-1] + 1]  # the nibbles of an unfinished value at the end are padding
-    start = np.zeros(nib.size, np.int64)
-    start[last[:-1] + 1] = last[:-1] + 1
-    np.maximum.accumulate(start, out=start)
-    pos = (np.arange(nib.size, dtype=np.int64) - start).astype(np.uint32)
-    if int(pos.max()) >= _MAX_NIBBLES:
+    last = np.flatnonzero(nib < 8)  # every value's final nibble (no continuation bit); padding ends as zeros
+    value = (nib[last] & 7).astype(np.uint32)
+    # walk back from each final nibble over the continuation nibbles before it; most values have none, so the
+    # working set shrinks fast (total work ~ number of nibbles)
+    # (index arrays via flatnonzero + take: boolean-mask indexing is several times slower on irregular masks)
+    sel = np.flatnonzero(last > 0)
+    at = last.take(sel) - 1
+    for _ in range(_MAX_NIBBLES - 1):
+        more = np.flatnonzero(nib.take(at) >= 8)
+        sel, at = sel.take(more), at.take(more)
+        if sel.size == 0:
+            return value
+        value[sel] = (value.take(sel) << np.uint32(3)) | (nib.take(at) & 7)
+        keep = np.flatnonzero(at > 0)
+        sel, at = sel.take(keep), at.take(keep) - 1
+    if sel.size and bool((nib.take(at) >= 8).any()):
         raise RVLError(f"RVL stream holds a value longer than {_MAX_NIBBLES} nibbles (corrupt data)")
-    total = np.cumsum((nib & 7).astype(np.uint32) << (pos * np.uint32(3)), dtype=np.uint32)[last]
-    total[1:] -= total[:-1].copy()
-    return total
+    return value
 
 
 def decode_rvl(data: bytes | memoryview) -> np.ndarray:
@@ -137,36 +142,35 @@ def decode_rvl(data: bytes | memoryview) -> np.ndarray:
     body = memoryview(data)[8:]
     if len(body) % 4:
         raise RVLError(f"RVL stream of {len(body)} bytes is not a whole number of 32-bit words")
-    vals = _values(body).astype(np.int64)
-    nvals = vals.size
-    zeros: list[int] = []
-    counts: list[int] = []
-    delta_at: list[int] = []
+    vals = _values(body)
+    seq = memoryview(np.ascontiguousarray(vals))  # single-item reads give Python ints, far cheaper than numpy's
+    nvals = len(seq)
+    heads: list[int] = []  # index of each pair's zero-run length in the value stream
+    starts: list[int] = []  # first pixel of each non-zero run
     i = pix = 0
     while pix < total:  # one iteration per (zero run, non-zero run) pair
         if i + 2 > nvals:
             raise RVLError(f"RVL stream ends after {pix} of {total} pixels (truncated)")
-        z, n = int(vals[i]), int(vals[i + 1])
+        z, n = seq[i], seq[i + 1]
         if pix + z + n > total:
             raise RVLError(f"RVL runs overrun the image ({pix + z + n} > {total} pixels)")
-        zeros.append(z)
-        counts.append(n)
-        delta_at.append(i + 2)
+        heads.append(i)
+        starts.append(pix + z)
         i += 2 + n
         pix += z + n
     if i > nvals:
         raise RVLError("RVL stream ends inside a run of non-zero pixels (truncated)")
-    z_arr = np.asarray(zeros, np.int64)
-    n_arr = np.asarray(counts, np.int64)
-    n_before = np.concatenate(([0], np.cumsum(n_arr)[:-1]))
-    step = np.arange(int(n_arr.sum()), dtype=np.int64)
-    # where each non-zero run's deltas sit in the value stream, and where its pixels go in the image
-    src = np.repeat(np.asarray(delta_at, np.int64) - n_before, n_arr) + step
-    run_pix = np.cumsum(z_arr + n_arr) - n_arr
-    dst = np.repeat(run_pix - n_before, n_arr) + step
-    values = np.cumsum(_unzigzag(vals[src]))
+    h = np.asarray(heads, np.int64)
+    counts = vals[h + 1].astype(np.int64)
+    # the deltas are every value up to i that is not a run header; the non-zero pixels are the runs' ranges
+    is_delta = np.ones(i, bool)
+    is_delta[h] = False
+    is_delta[h + 1] = False
+    values = np.cumsum(_unzigzag(vals.take(np.flatnonzero(is_delta)).astype(np.int64)))
     if values.size and (values.min() < 0 or values.max() > 65535):
         raise RVLError("RVL values leave the uint16 range (corrupt data)")
+    # pixel index of every non-zero value: its run's first pixel plus its place in the run
+    first = np.asarray(starts, np.int64) - (np.cumsum(counts) - counts)
     out = np.zeros(total, np.uint16)
-    out[dst] = values
+    out.put(np.repeat(first, counts) + np.arange(values.size, dtype=np.int64), values)
     return out.reshape(rows, cols)

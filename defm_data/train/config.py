@@ -246,6 +246,12 @@ def validate(cfg: Mapping[str, Any]) -> None:
         raise ConfigError("crops.n_global must be >= 1 and crops.n_local >= 0")
     if o["warmup_iters"] > o["iterations"]:
         raise ConfigError(f"optim.warmup_iters={o['warmup_iters']} exceeds optim.iterations={o['iterations']}")
+    for key in ("log_every",):
+        if t[key] < 1:
+            raise ConfigError(f"train.{key} must be >= 1, got {t[key]}")
+    for key in ("checkpoint_every", "knn_every", "keep_checkpoints"):
+        if t[key] < 0:
+            raise ConfigError(f"train.{key} must be >= 0 (0 = {'only at the end' if key == 'checkpoint_every' else 'never' if key == 'knn_every' else 'keep all'}), got {t[key]}")
     if t["batch_size_global"] < 1:
         raise ConfigError("train.batch_size_global must be >= 1")
     if cfg["compute"]["precision"] not in ("fp32", "bf16", "fp16"):
