@@ -1,6 +1,6 @@
 """Bag extraction speed beside the decode floor, and peak memory against bag size.
 
-    .venv/bin/python benchmarks/bench_rosbag.py [--frames 120] [--big 4]
+    .venv/bin/python benchmarks/bench_rosbag.py [--frames 120] [--big 4] [--repeat 3]
 
 * frames/s: the rosbag converter's ``read()`` over a bag (container reading, deserialisation, depth decoding,
   camera_info matching; no shard writing) and the full engine conversion (plus zstd + tar), beside the decode floor:
@@ -142,6 +142,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--big", type=int, default=4, help="the larger bag holds this many times more frames")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per figure (the best is shown)")
     ap.add_argument("--child")
     a = ap.parse_args()
     if a.child:
@@ -162,11 +163,17 @@ def main() -> None:
                 fn(x)
         return reps * len(items) / (time.perf_counter() - t)
 
-    png_floor = rate(lambda b: cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED), pngs)
-    rvl_floor = rate(decode_rvl, rvls)
-    print(f"decode floor, 640x480 real frames: cv2 PNG {png_floor:.0f} frames/s, RVL (numpy) {rvl_floor:.0f} "
-          f"frames/s; PNG {np.mean([len(p) for p in pngs]) / 1e3:.0f} KB, RVL {np.mean([len(r) for r in rvls]) / 1e3:.0f}"
-          " KB per frame")
+    def png_floor() -> float:
+        return rate(lambda b: cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_UNCHANGED), pngs)
+
+    def rvl_floor() -> float:
+        return rate(decode_rvl, rvls)
+
+    print(f"decode floor, 640x480 real frames: cv2 PNG {png_floor():.0f} frames/s, RVL (numpy) {rvl_floor():.0f} "
+          f"frames/s; PNG {np.mean([len(p) for p in pngs]) / 1e3:.0f} KB, "
+          f"RVL {np.mean([len(r) for r in rvls]) / 1e3:.0f} KB per frame")
+    print(f"(each figure below: best of {a.repeat} runs; the floor is re-measured beside each case, as the machine's "
+          "load varies)")
     cases = [("ros1", "raw"), ("ros2", "compressedDepth png"), ("mcap", "compressedDepth rvl"),
              ("ros1", "compressedDepth png")]
     with tempfile.TemporaryDirectory() as tmp:
@@ -176,15 +183,19 @@ def main() -> None:
         for i, (kind, payload) in enumerate(cases):
             suffix = {"ros1": ".bag", "ros2": "", "mcap": ".mcap"}[kind]
             bag = write_bag(d / f"b{i}{suffix}", kind, payload, frames, a.frames)
-            n, sec = extract(bag)
-            assert n == a.frames, (n, a.frames)
+            reads, floors = [], []
+            for _ in range(a.repeat):
+                n, sec = extract(bag)
+                assert n == a.frames, (n, a.frames)
+                reads.append(n / sec)
+                floors.append(rvl_floor() if payload.endswith("rvl") else png_floor())
             t = time.perf_counter()
             s = convert(ConvertSpec(source="rosbag", root=str(bag), out=str(d / f"o{i}")), progress=False)
             conv_rate = s.num_samples / (time.perf_counter() - t)
-            floor = rvl_floor if payload.endswith("rvl") else png_floor
-            floor_s = f"{floor:10.0f}" if payload != "raw" else f"{'(no decode)':>10s}"
-            print(f"{kind:10s} {payload:22s} {bag_bytes(bag) / 1e6:7.1f} {n / sec:11.0f} {conv_rate:12.1f} {floor_s}")
-        print(f"\npeak RSS of a process extracting a whole bag (ROS 1, raw 16UC1 640x480 frames):")
+            floor_s = f"{max(floors):10.0f}" if payload != "raw" else f"{'(no decode)':>10s}"
+            print(f"{kind:10s} {payload:22s} {bag_bytes(bag) / 1e6:7.1f} {max(reads):11.0f} {conv_rate:12.1f} "
+                  f"{floor_s}")
+        print("\npeak RSS of a process extracting a whole bag (ROS 1, raw 16UC1 640x480 frames):")
         print(f"{'frames':>7s} {'bag MB':>8s} {'peak RSS MB':>12s}")
         for n in (a.frames, a.frames * a.big):
             bag = write_bag(d / f"mem{n}.bag", "ros1", "raw", frames, n)

@@ -39,7 +39,8 @@ def peak_flops(name: str) -> float | None:
 
 
 def _head_flops(cfg_head: dict[str, Any], d: int) -> int:
-    h, bn, k, n = (int(cfg_head[x]) for x in ("head_hidden_dim", "head_bottleneck_dim", "head_n_prototypes", "head_nlayers"))
+    keys = ("head_hidden_dim", "head_bottleneck_dim", "head_n_prototypes", "head_nlayers")
+    h, bn, k, n = (int(cfg_head[x]) for x in keys)
     mats = d * h + (n - 2) * h * h + h * bn if n > 1 else d * bn
     return 2 * (mats + bn * k)
 

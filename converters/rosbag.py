@@ -23,8 +23,8 @@ stands in where a publisher leaves the header stamp at 0; ``extra.stamp_source``
 
 Bad input: a bag that does not open, or holds no depth topic, is skipped with its reason (naming what it does
 hold). Inside a bag, a damaged chunk, a truncated tail, an unknown encoding or a payload that does not decode is
-skipped per message or chunk; the frames that decode are kept, and the per-bag counts are reported as one skip
-record for the bag (reason = the single reason, or ``messages_skipped``) when the bag finishes.
+skipped per message or chunk (a ``Skipped`` marker the engine counts by reason in the manifest); the frames that
+decode are kept.
 """
 from __future__ import annotations
 
@@ -35,13 +35,14 @@ from decimal import Decimal
 from pathlib import Path
 from typing import Any, Collection, Iterator
 
-from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, Skipped, option, register
 from defm_data.ros.bagreader import (CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, Bag, BagError, BagMessage, ReadProblem,
                                      TopicSummary, bag_kind, find_bags, open_bag)
 from defm_data.ros.camera_info import (CameraInfoTrack, calibration_from_msg, camera_info_topic_for,
                                        image_topic_base, uses_rectified_matrix)
 from defm_data.ros.compressed_depth import compressed_size, decode_compressed, parse_format, png_info
-from defm_data.ros.image_decode import DEPTH_IMAGE_ENCODINGS, DecodedDepth, DepthDecodeError, canonical_encoding, decode_image
+from defm_data.ros.image_decode import (DEPTH_IMAGE_ENCODINGS, DecodedDepth, DepthDecodeError, canonical_encoding,
+                                        decode_image)
 from defm_data.sample import DepthSample
 
 #: examples kept per skip reason in a bag's summary
@@ -97,20 +98,18 @@ class BagReport:
     intrinsics: Counter = field(default_factory=Counter)
     messages: int = 0  # depth messages read in the time range
 
+    pending: list[Skipped] = field(default_factory=list)  # handed to the engine as Skipped markers
+
     def skip(self, reason: str, detail: str) -> None:
         self.skips[reason] += 1
         ex = self.examples.setdefault(reason, [])
         if len(ex) < _EXAMPLES:
             ex.append(detail)
+        self.pending.append(Skipped(reason, detail))
 
-    def as_skip(self) -> SkipInput | None:
-        """The bag's per-message skips as one SkipInput (the engine's unit of skip accounting), or None."""
-        if not self.skips:
-            return None
-        parts = [f"{r} x{n} (e.g. {'; '.join(self.examples[r])})" for r, n in self.skips.most_common()]
-        reason = next(iter(self.skips)) if len(self.skips) == 1 else "messages_skipped"
-        return SkipInput(reason, f"{sum(self.skips.values())} skipped in {self.messages} depth messages read: "
-                                 + ", ".join(parts))
+    def drain(self) -> Iterator[Skipped]:
+        while self.pending:
+            yield self.pending.pop(0)
 
 
 @dataclass
@@ -314,10 +313,14 @@ class Rosbag(Converter):
         except BagError as e:
             raise SkipInput("unreadable_bag", str(e)) from None
         with bag:
-            yield from self._read_bag(item, bag, report)
-        skipped = report.as_skip()
-        if skipped is not None:  # raised after every good frame was yielded, so the engine keeps them all
-            raise skipped
+            for sample in self._read_bag(item, bag, report):
+                yield from report.drain()  # per-message skips, counted by the engine without stopping the bag
+                yield sample
+        yield from report.drain()
+
+    def sequence_of_sample(self, item: str, sample: DepthSample) -> str:
+        # each camera of a bag is its own sequence for stride and near-duplicate removal
+        return f"{item}:{sample.origin['topic']}"
 
     def _read_bag(self, item: str, bag: Bag, report: BagReport) -> Iterator[DepthSample]:
         o = self.options

@@ -121,6 +121,14 @@ class Converter:
         parent = str(Path(item).parent)
         return parent
 
+    def sequence_of_sample(self, item: str, sample: DepthSample) -> str:
+        """The sequence of one sample; multi-stream inputs (a bag with several cameras) override this."""
+        return self.sequence_of(item)
+
+    def info(self) -> list[str] | None:
+        """Lines to print *instead of* converting (e.g. a bag's topic table for ``--list-topics``), or None."""
+        return None
+
     # helpers for subclasses
     def path(self, item: str) -> Path:
         assert self.root is not None

@@ -234,7 +234,7 @@ def run_unit(spec: ConvertSpec, u: int, items: list[str], seq_offsets: dict[str,
                 except ValueError as e:
                     _add_skip(skipped, "invalid_sample", f"{item}: {e}")
                     continue
-                reason = curator.decide(key, conv.sequence_of(item), depth_m, rec)
+                reason = curator.decide(key, conv.sequence_of_sample(item, sample), depth_m, rec)
                 if reason is not None:
                     dropped[reason] = dropped.get(reason, 0) + 1
                     continue
@@ -461,7 +461,7 @@ def _dry_run(plan: Plan, conv: Converter, t0: float) -> ConvertSummary:
                 except ValueError as e:
                     _add_skip(summary.skipped, "invalid_sample", f"{item}: {e}")
                     continue
-                reason = curator.decide(key, conv.sequence_of(item), d, rec)
+                reason = curator.decide(key, conv.sequence_of_sample(item, sample), d, rec)
                 if reason:
                     dropped[reason] = dropped.get(reason, 0) + 1
                 else:

@@ -346,7 +346,7 @@ def test_every_encoding_every_container(tmp_path: Path, frames: dict, container:
     check_scene(by_topic(out), exp, bag.name)
     # mono16 without a unit is refused per message (3 frames), counted in one record for the bag
     assert set(summary.skipped) == {"mono16_needs_unit"}
-    assert "3 skipped" in summary.skipped["mono16_needs_unit"]["examples"][0]
+    assert summary.skipped["mono16_needs_unit"]["count"] == 3  # one per message
     man = json.loads((out / "manifest.json").read_text())
     assert man["num_samples"] == 24
 
@@ -370,8 +370,9 @@ def test_explicit_topic_that_is_not_depth_or_absent(tmp_path: Path, frames: dict
     bag = write_ros1(tmp_path / "run.bag", msgs)
     summary = run(bag, tmp_path / "out", topic=["/cam_j/color/image_raw", "/nope"])
     assert summary.num_samples == 0
-    (detail,) = summary.skipped["messages_skipped"]["examples"]
-    assert "topic_not_depth" in detail and "/cam_j/color/image_raw" in detail and "topic_missing" in detail
+    assert summary.skipped["topic_not_depth"]["count"] == 1 and summary.skipped["topic_missing"]["count"] == 1
+    assert "/cam_j/color/image_raw" in summary.skipped["topic_not_depth"]["examples"][0]
+    assert "/nope" in summary.skipped["topic_missing"]["examples"][0]
 
 
 def test_camera_info_override(tmp_path: Path, frames: dict) -> None:
@@ -500,6 +501,30 @@ def test_corrupt_and_truncated_mcap(tmp_path: Path, frames: dict) -> None:
     assert list(summary.skipped) == ["truncated"]
 
 
+def test_corrupt_chunk_in_rosbag2_mcap_resumes_after_it(tmp_path: Path, frames: dict) -> None:
+    msgs = _stream(frames, n=12)
+    bag = write_ros2(tmp_path / "run", msgs, "mcap")
+    (storage,) = bag.glob("*.mcap")
+    write_mcap(tmp_path / "chunked.mcap", msgs, chunk_size=2048)  # as rosbag2's own writer: zstd chunks + CRCs
+    from mcap.reader import make_reader
+
+    with (tmp_path / "chunked.mcap").open("rb") as f:
+        idx = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    mid = idx[len(idx) // 2]
+    lost = {m.stamp_ns for m in msgs if mid.message_start_time <= m.log_ns <= mid.message_end_time}
+    raw = bytearray((tmp_path / "chunked.mcap").read_bytes())
+    for i in range(mid.chunk_start_offset + 80, mid.chunk_start_offset + 120):
+        raw[i] ^= 0x33
+    storage.write_bytes(bytes(raw))
+    from defm_data.ros.bagreader import open_bag
+
+    with open_bag(bag) as b:
+        assert b.kind == "ros2-mcap" and type(b).__name__ == "RosbagsBag"  # rosbags reads it until the bad chunk
+    summary = run(bag, tmp_path / "out")
+    assert _stamps(tmp_path / "out") == sorted({m.stamp_ns for m in msgs} - lost) and lost
+    assert list(summary.skipped) == ["corrupt_chunk"]
+
+
 def test_truncated_rosbag2_mcap_says_so(tmp_path: Path, frames: dict) -> None:
     bag = write_ros2(tmp_path / "run", _stream(frames, n=6), "mcap")
     f = next(bag.glob("*.mcap"))  # rosbags writes these few frames as one chunk: the cut loses all of them
@@ -523,10 +548,9 @@ def test_undecodable_payloads_are_skipped_per_message(tmp_path: Path, frames: di
     bag = write_ros2(tmp_path / "run", msgs, "mcap")
     summary = run(bag, tmp_path / "out")
     assert _stamps(tmp_path / "out") == [T0]
-    (detail,) = summary.skipped["messages_skipped"]["examples"]
-    assert "4 skipped in 5 depth messages" in detail
+    assert summary.num_skipped == 4  # one per bad message, the good frame kept
     for reason in ("bad_compressed_depth", "bad_rvl", "unknown_codec", "missing_config_header"):
-        assert reason in detail
+        assert summary.skipped[reason]["count"] == 1, summary.skipped
 
 
 def test_find_bags(tmp_path: Path) -> None:
@@ -610,8 +634,7 @@ def test_cli(tmp_path: Path, frames: dict) -> None:
     got = by_topic(out)
     assert sorted(got) == ["/cam_a/depth/image_raw", "/cam_c/depth/image_raw/compressedDepth"]
     assert [s["meta"]["origin"]["stamp"] for s in got["/cam_a/depth/image_raw"]] == [T0, T0 + 2 * PERIOD]
-    # --list-topics prints the table and converts nothing (exit 0 once the CLI calls Converter.info(); until then
-    # the table arrives as the error message)
-    res = CliRunner().invoke(app, ["convert", "rosbag", str(bag), "--out", str(tmp_path / "o2"), "--list-topics"])
+    # --list-topics prints the table, converts nothing and needs no --out
+    res = CliRunner().invoke(app, ["convert", "rosbag", str(bag), "--list-topics"])
+    assert res.exit_code == 0, res.output
     assert "/cam_b/depth/image_raw" in res.output and "depth topics (9)" in res.output
-    assert not (tmp_path / "o2" / "manifest.json").exists()

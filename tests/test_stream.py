@@ -394,3 +394,38 @@ def test_env_rank_world(monkeypatch, sets, tmp_path):
     monkeypatch.delenv("RANK")
     assert stream(sets, tmp_path).world_size == 1
     assert os.environ.get("RANK") is None
+
+
+@pytest.mark.parametrize("fmt", [tarfile.GNU_FORMAT, tarfile.PAX_FORMAT, tarfile.USTAR_FORMAT])
+def test_tar_member_parsing_long_names_and_formats(fmt):
+    import io
+
+    from defm_data.stream.tario import parse_sample
+
+    # > 100 bytes: GNU longname entries, pax path records, or (ustar) the name split into prefix + name
+    key = "k" * 120 if fmt != tarfile.USTAR_FORMAT else "k" * 60
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w", format=fmt) as tf:
+        for ext, data in (("json", b"{}"), ("depth.zst", b"\x01\x02"), ("pyd", b"evil"), ("__meta__", b"x")):
+            name = f"{'d' * 80}/{key}.{ext}" if fmt == tarfile.USTAR_FORMAT else f"{key}.{ext}"
+            ti = tarfile.TarInfo(name)
+            ti.size = len(data)
+            tf.addfile(ti, io.BytesIO(data))
+    raw = buf.getvalue()
+    end = raw.rfind(b"evil") + 512  # the range up to the end of the pyd member's padded data
+    got_key, members = parse_sample(raw[: end - end % 512], frozenset({"json", "depth.zst"}), "mem")
+    assert got_key == key and members == {"json": b"{}", "depth.zst": b"\x01\x02"}
+    bad = bytearray(raw)
+    bad[100] ^= 0x01  # inside the first header's mode field: checksum mismatch
+    from defm_data.stream.tario import SampleReadError
+
+    with pytest.raises(SampleReadError) as e:
+        parse_sample(bytes(bad[:1024]), frozenset({"json"}), "mem")
+    assert e.value.reason == "corrupt_tar"
+
+
+def test_long_keys_stream(tmp_path):
+    name = "a_source_name_long_enough_that_keys_exceed_the_hundred_byte_tar_name_field_of_ustar_headers_xx"
+    d = make_set(tmp_path / "long", name, [4, 3])
+    out = list(MixtureStream(d, index_cache=False))
+    assert sorted(key_index(s["key"]) for s in out) == list(range(7)) and len(out[0]["key"]) > 100

@@ -81,7 +81,8 @@ def test_ema_update_and_teacher_has_no_grad():
     torch.manual_seed(0)
     meta = SSLMetaArch(cfg)
     assert all(not p.requires_grad for p in meta.teacher.parameters())
-    assert all(torch.equal(a, b) for a, b in zip(meta.teacher.state_dict().values(), meta.student.state_dict().values()))
+    t_sd, s_sd = meta.teacher.state_dict(), meta.student.state_dict()
+    assert t_sd.keys() == s_sd.keys() and all(torch.equal(t_sd[k], s_sd[k]) for k in t_sd)
     with torch.no_grad():
         for p in meta.student.parameters():
             if p.requires_grad:

@@ -79,7 +79,7 @@ def _make_command(cls: type[Converter]) -> Callable[..., None]:
         params.append(inspect.Parameter("input", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=Path,
                                         default=typer.Argument(..., help="dataset root (see --list for the layout)")))
     params += [
-        _param("out", Path, ..., _COMMON_HELP["out"]),
+        _param("out", Optional[Path], None, _COMMON_HELP["out"] + " (required unless the source only prints info)"),
         _param("workers", int, 1, _COMMON_HELP["workers"]),
         _param("part", Optional[str], None, _COMMON_HELP["part"]),
         _param("samples_per_shard", int, 1000, _COMMON_HELP["samples_per_shard"]),
@@ -121,6 +121,18 @@ def _make_command(cls: type[Converter]) -> Callable[..., None]:
             if isinstance(v, tuple):
                 v = list(v)
             conv_opts[f.name] = v
+        try:  # a converter may answer with information instead of converting (rosbag --list-topics)
+            info = cls(Path(kw["input"]) if cls.needs_input else None, cls.Options.from_json(conv_opts)).info()
+        except ConversionError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2)
+        if info is not None:
+            for line in info:
+                typer.echo(line)
+            raise typer.Exit(0)
+        if kw["out"] is None:
+            typer.echo("error: --out is required", err=True)
+            raise typer.Exit(2)
         curation = {k[4:]: kw.pop(k) for k in list(kw) if k.startswith("cur_")}
         curation = {k: v for k, v in curation.items() if v != cur_defaults.get(k)}
         spec = ConvertSpec(source=cls.name, root=str(kw["input"]) if cls.needs_input else None, out=str(kw["out"]),

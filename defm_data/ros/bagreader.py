@@ -2,20 +2,23 @@
 
 Backends (chosen by :func:`open_bag`):
 
-* ``ros1``, ``ros2-sqlite3``, ``ros2-mcap``: ``rosbags.highlevel.AnyReader`` (a ``.bag`` file; a rosbag2 directory
-  with ``metadata.yaml``, its storage being sqlite3 ``.db3`` or ``.mcap``).
+* ``ros1``: a ``.bag`` file, read chunk by chunk through its chunk-info index (only the chunks that hold the wanted
+  topics in the time range); ``ros1-unindexed``: one without a usable index (a recording that crashed,
+  ``*.bag.active``, a truncated copy), read by a linear scan of its records. Messages are deserialised by rosbags
+  from the connection's own message definition.
+* ``ros2-sqlite3``, ``ros2-mcap``: a rosbag2 directory (``metadata.yaml`` + ``.db3`` / ``.mcap`` storage) through
+  ``rosbags.highlevel.AnyReader``.
 * ``mcap``: a bare ``.mcap`` file through the ``mcap`` library; ``ros2msg``/``cdr`` channels are decoded with
-  ``mcap_ros2``, ``ros1msg``/``ros1`` channels with the rosbags ROS 1 deserialiser built from the schema text.
-* ``ros1-unindexed``: a ROS 1 bag without a usable index (a recording that crashed, ``*.bag.active``, a truncated
-  copy), read by a linear scan of its records.
+  ``mcap_ros2``, ``ros1msg``/``ros1`` and ``ros2idl`` channels by rosbags from the schema text.
 
 Damage is reported, not raised: :meth:`Bag.messages` yields :class:`ReadProblem` items for what it had to skip
 (a chunk that does not decompress or fails its CRC, a truncated tail) and goes on with the next readable chunk.
-When the indexed rosbags reader fails mid-way through a ROS 1 bag or a rosbag2 MCAP, the same bag is re-read by the
-linear ROS 1 scanner / the chunk-wise MCAP reader from the last message already delivered.
+When rosbags fails mid-way through a rosbag2 MCAP, the bag is re-read by the chunk-wise MCAP reader from the last
+message already delivered. (An uncompressed chunk without a CRC cannot reveal damage to its payload bytes.)
 
 Memory: messages are read one chunk at a time and yielded undecoded (:meth:`BagMessage.decode` deserialises on
-demand), so frames that are not selected cost no deserialisation and nothing accumulates with bag size.
+demand), so frames that are not selected cost no deserialisation; what is kept per bag is one record per chunk
+(ROS 1, MCAP), never one per message, so memory does not grow with the bag.
 """
 from __future__ import annotations
 
@@ -38,8 +41,9 @@ COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 
 
-class BagError(Exception):
-    """A bag that cannot be opened at all; the message names the file and the reason."""
+class BagError(ValueError):
+    """A bag that cannot be opened at all; the message names the file and the reason (a ValueError, so that the
+    engine records it as a bad input wherever it surfaces)."""
 
 
 @dataclass
@@ -182,12 +186,7 @@ def open_bag(path: Path) -> Bag:
     if kind == "mcap":
         return McapBag(path, [path], kind="mcap")
     if kind == "ros1":
-        if path.name.lower().endswith(".active"):
-            return Ros1ScanBag(path)
-        try:
-            return RosbagsBag(path, "ros1")
-        except BagError:
-            return Ros1ScanBag(path)  # no or damaged index: scan the records
+        return Ros1Bag(path)
     if kind == "ros2":
         meta = _rosbag2_metadata(path)
         storage = str(meta.get("storage_identifier", ""))
@@ -210,7 +209,7 @@ def open_bag(path: Path) -> Bag:
 
 
 # ------------------------------------------------------------------------------------------------------------
-# rosbags (indexed ROS 1, rosbag2 sqlite3 / mcap)
+# rosbags (rosbag2: sqlite3 / mcap storage)
 
 class RosbagsBag(Bag):
     def __init__(self, path: Path, kind: str, sources: list[Path] | None = None):
@@ -219,9 +218,8 @@ class RosbagsBag(Bag):
         from rosbags.typesys import Stores, get_typestore
 
         self.kind = kind
-        store = Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE
         try:
-            self._reader = AnyReader(sources or [path], default_typestore=get_typestore(store))
+            self._reader = AnyReader(sources or [path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
             self._reader.open()
         except Exception as e:  # rosbags raises several types for damaged files; all mean "cannot open"
             raise BagError(f"{path}: {type(e).__name__}: {e}") from None
@@ -267,13 +265,13 @@ class RosbagsBag(Bag):
 
     def _resume(self, topics: Collection[str], start_ns: int | None, stop_ns: int | None, last_ns: int | None,
                 at_last: Counter[str], err: Exception) -> Iterator[Item]:
-        fallback: Bag
-        if self.kind == "ros1":
-            fallback = Ros1ScanBag(self.path)
-        elif self.kind == "ros2-mcap":
-            files = _rosbag2_files(self.path, _rosbag2_metadata(self.path))
-            fallback = McapBag(self.path, files, kind="ros2-mcap")
-        else:
+        fallback: Bag | None = None
+        try:
+            if self.kind == "ros2-mcap":
+                fallback = McapBag(self.path, _rosbag2_files(self.path, _rosbag2_metadata(self.path)), kind=self.kind)
+        except (BagError, OSError):
+            fallback = None  # e.g. compressed storage files: no linear reader for them
+        if fallback is None:
             yield ReadProblem("corrupt_data", f"{self.path.name}: {type(err).__name__}: {err}; rest of bag unread")
             return
         start = start_ns if last_ns is None else max(start_ns or last_ns, last_ns)
@@ -480,7 +478,8 @@ class McapBag(Bag):
                     add_channel(c)
                 want_ids = None if wanted is None else {i for i, c in channels.items() if c[0] in wanted}
                 for ci in sorted(summary.chunk_indexes, key=lambda c: (c.message_start_time, c.chunk_start_offset)):
-                    if want_ids is not None and ci.message_index_offsets and not (set(ci.message_index_offsets) & want_ids):
+                    ids = set(ci.message_index_offsets)
+                    if want_ids is not None and ids and not ids & want_ids:
                         continue
                     if (stop_ns is not None and ci.message_start_time >= stop_ns) or (
                             start_ns is not None and ci.message_end_time < start_ns):
@@ -534,10 +533,17 @@ class McapBag(Bag):
 
 
 # ------------------------------------------------------------------------------------------------------------
-# ROS 1 without an index: a linear scan of the records (format: wiki.ros.org/Bags/Format/2.0)
+# ROS 1, read by us (format: wiki.ros.org/Bags/Format/2.0); rosbags deserialises the messages.
+# rosbags' own ROS 1 reader keeps an index entry for every message of every topic (~160 bytes each, measured), so
+# memory would grow with the bag; the bag's chunk-info records (one per chunk, with per-connection counts and a
+# time range) are enough to find the chunks that hold the wanted topics.
 
 _OP_MSG, _OP_BAGHEADER, _OP_INDEX, _OP_CHUNK, _OP_CHUNKINFO, _OP_CONN = 0x02, 0x03, 0x04, 0x05, 0x06, 0x07
 _MAX_HEADER = 1 << 20
+
+
+class _Cut(ValueError):
+    """A record that runs past the end of the file."""
 
 
 def _fields(header: bytes) -> dict[str, bytes]:
@@ -556,6 +562,15 @@ def _fields(header: bytes) -> dict[str, bytes]:
     if i != len(header):
         raise ValueError("record header has trailing bytes")
     return out
+
+
+def _u32(b: bytes) -> int:
+    return struct.unpack("<I", b)[0]
+
+
+def _time(b: bytes) -> int:
+    sec, nsec = struct.unpack("<II", b)
+    return sec * 1_000_000_000 + nsec
 
 
 def _records(buf: Any, offset0: int = 0) -> Iterator[tuple[dict[str, bytes], memoryview, int]]:
@@ -577,8 +592,38 @@ def _records(buf: Any, offset0: int = 0) -> Iterator[tuple[dict[str, bytes], mem
         i = start + dl
 
 
-class Ros1ScanBag(Bag):
-    kind = "ros1-unindexed"
+def _read_record(f: io.BufferedReader, size: int) -> tuple[dict[str, bytes], bytes, int] | None:
+    """The record at the current position: ``(header fields, data, offset)``; None at the end of the file.
+    Raises :class:`_Cut` if it runs past the end, ValueError if it is garbled."""
+    off = f.tell()
+    head = f.read(4)
+    if not head:
+        return None
+    if len(head) < 4:
+        raise _Cut("record length cut short")
+    (hl,) = struct.unpack("<I", head)
+    if hl > size - off - 8:
+        raise _Cut(f"header of {hl} bytes runs past the end of the file")
+    if hl > _MAX_HEADER:
+        raise ValueError(f"header length {hl} is implausible")
+    hb = f.read(hl)
+    (dl,) = struct.unpack("<I", f.read(4))
+    if dl > size - f.tell():
+        raise _Cut(f"record claims {dl} data bytes, the file ends {size - f.tell()} bytes later")
+    return _fields(hb), f.read(dl), off
+
+
+@dataclass
+class _ChunkInfo:
+    pos: int
+    start: int  # log time of the chunk's first and last message (inclusive)
+    end: int
+    counts: dict[int, int]  # connection id -> messages in the chunk
+
+
+class Ros1Bag(Bag):
+    """A ROS 1 bag: chunk by chunk through its index when it has one (``ros1``), else by a linear scan of every
+    record (``ros1-unindexed``: a crashed recording, ``*.bag.active``, a truncated copy)."""
 
     def __init__(self, path: Path):
         super().__init__(path)
@@ -586,130 +631,183 @@ class Ros1ScanBag(Bag):
             if f.read(len(ROS1_MAGIC)) != ROS1_MAGIC:
                 raise BagError(f"{path}: not a ROS 1 bag (bad magic line)")
         self.size = path.stat().st_size
+        self._conns: dict[int, tuple[str, str, dict[str, bytes]]] = {}
+        self._stores: dict[str, Any] = {}
+        self._chunks: list[_ChunkInfo] | None = None
         self._scan: tuple[dict[str, TopicSummary], tuple[int, int]] | None = None
+        try:
+            self._read_index()
+            self.kind = "ros1"
+        except (ValueError, struct.error, KeyError):
+            # no index (index_pos 0) or a damaged / cut-off one: every record will be scanned
+            self._conns, self._chunks, self.kind = {}, None, "ros1-unindexed"
 
-    def _top_records(self, f: io.BufferedReader) -> Iterator[tuple[dict[str, bytes], bytes, int] | ReadProblem]:
-        f.seek(len(ROS1_MAGIC))
-        name = self.path.name
-        while True:
-            off = f.tell()
-            head = f.read(4)
-            if not head:
-                return
-            try:
-                if len(head) < 4:
-                    raise ValueError("record length cut short")
-                (hl,) = struct.unpack("<I", head)
-                if hl > _MAX_HEADER or hl > self.size - off:
-                    raise ValueError(f"header length {hl} is implausible")
-                hb = f.read(hl)
-                dlb = f.read(4)
-                if len(hb) < hl or len(dlb) < 4:
-                    raise ValueError("record header cut short")
-                hdr = _fields(hb)
-                (dl,) = struct.unpack("<I", dlb)
-                if dl > self.size - f.tell():
-                    raise ValueError(f"record claims {dl} data bytes, the file ends {self.size - f.tell()} bytes later")
-                data = f.read(dl)
-            except ValueError as e:
-                yield ReadProblem("truncated", f"{name}: record at byte {off}: {e}; the rest of the file is unreadable")
-                return
-            yield hdr, data, off
+    # -- index ----------------------------------------------------------------------------------------------
+    def _read_index(self) -> None:
+        with self.path.open("rb") as f:
+            f.seek(len(ROS1_MAGIC))
+            rec = _read_record(f, self.size)
+            if rec is None or rec[0].get("op", b"\0")[0] != _OP_BAGHEADER:
+                raise ValueError("no bag header record")
+            hdr = rec[0]
+            index_pos = struct.unpack("<Q", hdr["index_pos"])[0]
+            n_conn, n_chunk = _u32(hdr["conn_count"]), _u32(hdr["chunk_count"])
+            if not 0 < index_pos < self.size:
+                raise ValueError("bag is not indexed")
+            f.seek(index_pos)
+            chunks: list[_ChunkInfo] = []
+            while len(self._conns) < n_conn or len(chunks) < n_chunk:
+                rec = _read_record(f, self.size)
+                if rec is None:
+                    raise ValueError("index ends early")
+                h, data, _ = rec
+                op = h.get("op", b"\0")[0]
+                if op == _OP_CONN:
+                    self._add_conn(h, data, self._conns)
+                elif op == _OP_CHUNKINFO:
+                    if _u32(h["ver"]) != 1:
+                        raise ValueError("chunk info version is not 1")
+                    n = _u32(h["count"])
+                    pairs = struct.unpack(f"<{2 * n}I", data[:8 * n])
+                    chunks.append(_ChunkInfo(struct.unpack("<Q", h["chunk_pos"])[0], _time(h["start_time"]),
+                                             _time(h["end_time"]), dict(zip(pairs[0::2], pairs[1::2]))))
+                else:
+                    raise ValueError(f"unexpected record op {op} in the index")
+        self._chunks = sorted(chunks, key=lambda c: (c.start, c.pos))
+
+    @staticmethod
+    def _add_conn(hdr: dict[str, bytes], data: Any, conns: dict) -> tuple[str, str] | None:
+        cid = _u32(hdr["conn"])
+        if cid in conns:
+            return None
+        info = _fields(bytes(data))
+        topic = normalize_topic(hdr.get("topic", info.get("topic", b"")).decode())
+        msgtype = normalize_msgtype(info["type"].decode())
+        conns[cid] = (topic, msgtype, info)
+        return topic, msgtype
+
+    def _decoder(self, msgtype: str, info: dict[str, bytes]) -> Callable[[Any], Any]:
+        stores = self._stores
+
+        def decode(b: Any) -> Any:
+            # built on first use, so that a definition that does not parse fails that message, not the scan
+            if msgtype not in stores:
+                from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+                msgdef = info.get("message_definition", b"").decode()
+                if msgdef.strip():
+                    store = get_typestore(Stores.EMPTY)
+                    store.register(get_types_from_msg(msgdef, msgtype))
+                else:
+                    store = get_typestore(Stores.ROS1_NOETIC)
+                stores[msgtype] = store
+            return stores[msgtype].deserialize_ros1(bytes(b), msgtype)
+
+        return decode
+
+    # -- records --------------------------------------------------------------------------------------------
+    def _chunk_messages(self, hdr: dict[str, bytes], data: bytes, conns: dict, wanted: set[str] | None,
+                        start_ns: int | None, stop_ns: int | None) -> list[Any]:
+        """The wanted messages of one chunk (sorted by time), and connections first seen in it."""
+        out: list[Any] = []
+        for h2, d2, _ in _records(_decompress(hdr, data)):  # the whole chunk first: a damaged one is skipped whole
+            op2 = h2.get("op", b"\0")[0]
+            if op2 == _OP_CONN:
+                seen = self._add_conn(h2, d2, conns)
+                if seen:
+                    out.append(seen)
+            elif op2 == _OP_MSG:
+                m = self._message(h2, d2, conns, wanted, start_ns, stop_ns)
+                if m is not None:
+                    out.append(m)
+        out.sort(key=lambda m: m.log_ns if isinstance(m, BagMessage) else -1)
+        return out
+
+    def _message(self, hdr: dict[str, bytes], data: Any, conns: dict, wanted: set[str] | None,
+                 start_ns: int | None, stop_ns: int | None) -> BagMessage | ReadProblem | None:
+        cid = _u32(hdr["conn"])
+        if cid not in conns:
+            return ReadProblem("corrupt_data", f"{self.path.name}: message on unknown connection {cid}")
+        topic, msgtype, info = conns[cid]
+        if wanted is not None and topic not in wanted:
+            return None
+        t = _time(hdr["time"])
+        if (start_ns is not None and t < start_ns) or (stop_ns is not None and t >= stop_ns):
+            return None
+        return BagMessage(topic, msgtype, t, bytes(data), self._decoder(msgtype, info))
 
     def _walk(self, wanted: set[str] | None, start_ns: int | None, stop_ns: int | None
               ) -> Iterator[BagMessage | ReadProblem | tuple[str, str]]:
-        conns: dict[int, tuple[str, str, dict[str, bytes]]] = {}
-        stores: dict[str, Any] = {}
         name = self.path.name
-
-        def add_conn(hdr: dict[str, bytes], data: Any) -> tuple[str, str] | None:
-            cid = struct.unpack("<I", hdr["conn"])[0]
-            if cid in conns:
-                return None
-            info = _fields(bytes(data))
-            topic = normalize_topic(hdr.get("topic", info.get("topic", b"")).decode())
-            msgtype = normalize_msgtype(info["type"].decode())
-            conns[cid] = (topic, msgtype, info)
-            return topic, msgtype
-
-        def decoder(msgtype: str, info: dict[str, bytes]) -> Callable[[Any], Any]:
-            def decode(b: Any) -> Any:
-                # built on first use, so that a definition that does not parse fails that message, not the scan
-                if msgtype not in stores:
-                    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-                    msgdef = info.get("message_definition", b"").decode()
-                    if msgdef.strip():
-                        store = get_typestore(Stores.EMPTY)
-                        store.register(get_types_from_msg(msgdef, msgtype))
-                    else:
-                        store = get_typestore(Stores.ROS1_NOETIC)
-                    stores[msgtype] = store
-                return stores[msgtype].deserialize_ros1(bytes(b), msgtype)
-
-            return decode
-
-        def message(hdr: dict[str, bytes], data: Any) -> BagMessage | ReadProblem | None:
-            cid = struct.unpack("<I", hdr["conn"])[0]
-            if cid not in conns:
-                return ReadProblem("corrupt_data", f"{name}: message on unknown connection {cid}")
-            topic, msgtype, info = conns[cid]
-            if wanted is not None and topic not in wanted:
-                return None
-            sec, nsec = struct.unpack("<II", hdr["time"])
-            t = sec * 1_000_000_000 + nsec
-            if (start_ns is not None and t < start_ns) or (stop_ns is not None and t >= stop_ns):
-                return None
-            return BagMessage(topic, msgtype, t, bytes(data), decoder(msgtype, info))
-
         with self.path.open("rb") as f:
-            for rec in self._top_records(f):
-                if isinstance(rec, ReadProblem):
-                    yield rec
+            if self._chunks is not None:  # indexed: only the chunks that hold wanted topics in the time range
+                ids = None if wanted is None else {c for c, v in self._conns.items() if v[0] in wanted}
+                for ci in self._chunks:
+                    if ids is not None and not ids & ci.counts.keys():
+                        continue
+                    if (stop_ns is not None and ci.start >= stop_ns) or (start_ns is not None and ci.end < start_ns):
+                        continue
+                    f.seek(ci.pos)
+                    try:
+                        rec = _read_record(f, self.size)
+                        if rec is None or rec[0].get("op", b"\0")[0] != _OP_CHUNK:
+                            raise ValueError("no chunk record there")
+                        yield from self._chunk_messages(rec[0], rec[1], self._conns, wanted, start_ns, stop_ns)
+                    except Exception as e:  # bad compression, garbled records: this chunk only
+                        yield ReadProblem("corrupt_chunk", f"{name}: chunk at byte {ci.pos}: {type(e).__name__}: {e}")
+                return
+            conns: dict[int, tuple[str, str, dict[str, bytes]]] = {}
+            self._conns = conns
+            f.seek(len(ROS1_MAGIC))
+            while True:
+                try:
+                    rec = _read_record(f, self.size)
+                except (ValueError, struct.error) as e:  # no sync marker to find the next record: stop here
+                    reason = "truncated" if isinstance(e, _Cut) else "corrupt_data"
+                    yield ReadProblem(reason, f"{name}: record at byte {f.tell()}: {e}; the rest of the file is "
+                                              "unreadable")
+                    return
+                if rec is None:
                     return
                 hdr, data, off = rec
                 op = hdr.get("op", b"\0")[0]
                 try:
                     if op == _OP_CONN:
-                        seen = add_conn(hdr, data)
+                        seen = self._add_conn(hdr, data, conns)
                         if seen:
                             yield seen
                     elif op == _OP_MSG:
-                        m = message(hdr, data)
+                        m = self._message(hdr, data, conns, wanted, start_ns, stop_ns)
                         if m is not None:
                             yield m
                     elif op == _OP_CHUNK:
-                        block = _decompress(hdr, data)
-                        out: list[Any] = []
-                        for h2, d2, _ in _records(block):  # the whole chunk first: a damaged one is skipped whole
-                            op2 = h2.get("op", b"\0")[0]
-                            if op2 == _OP_CONN:
-                                seen = add_conn(h2, d2)
-                                if seen:
-                                    out.append(seen)
-                            elif op2 == _OP_MSG:
-                                m = message(h2, d2)
-                                if m is not None:
-                                    out.append(m)
-                        out.sort(key=lambda m: m.log_ns if isinstance(m, BagMessage) else -1)
-                        yield from out
+                        yield from self._chunk_messages(hdr, data, conns, wanted, start_ns, stop_ns)
                 except Exception as e:  # bad compression, cut-short or garbled records inside the chunk
                     yield ReadProblem("corrupt_chunk", f"{name}: record at byte {off}: {type(e).__name__}: {e}")
 
+    # -- the Bag interface ----------------------------------------------------------------------------------
     def _scan_topics(self) -> tuple[dict[str, TopicSummary], tuple[int, int]]:
         if self._scan is None:
             counts: Counter[str] = Counter()
             types: dict[str, str] = {}
             lo, hi = None, 0
-            for m in self._walk(None, None, None):
-                if isinstance(m, ReadProblem):
-                    self.problems.append(m)
-                elif isinstance(m, tuple):
-                    types.setdefault(m[0], m[1])
-                elif isinstance(m, BagMessage):
-                    counts[m.topic] += 1
-                    lo = m.log_ns if lo is None else min(lo, m.log_ns)
-                    hi = max(hi, m.log_ns)
+            if self._chunks is not None:
+                for cid, (topic, msgtype, _) in self._conns.items():
+                    types.setdefault(topic, msgtype)
+                    counts[topic] += sum(c.counts.get(cid, 0) for c in self._chunks)
+                spans = [c for c in self._chunks if c.counts]
+                if spans:
+                    lo, hi = min(c.start for c in spans), max(c.end for c in spans)
+            else:
+                for m in self._walk(None, None, None):
+                    if isinstance(m, ReadProblem):
+                        self.problems.append(m)
+                    elif isinstance(m, tuple):
+                        types.setdefault(m[0], m[1])
+                    elif isinstance(m, BagMessage):
+                        counts[m.topic] += 1
+                        lo = m.log_ns if lo is None else min(lo, m.log_ns)
+                        hi = max(hi, m.log_ns)
             self._scan = ({t: TopicSummary(t, types[t], counts[t]) for t in sorted(types)},
                           (lo or 0, hi if lo is not None else 0))
         return self._scan

@@ -125,6 +125,7 @@ class MixtureStream(IterableDataset):
         # never moved while they may still be starting (spawn workers can start seconds late).
         self._epoch, self._pos = int(epoch), 0
         self._ctl = torch.zeros(2, dtype=torch.int64).share_memory_()  # [epoch, start position]
+        self._ctl_np: np.ndarray | None = None  # a numpy view of _ctl (cheap per-sample writes), per process
         self._publish()
         self._err = torch.zeros(_MAX_ROWS, len(ERROR_REASONS), dtype=torch.int64).share_memory_()
         self._err_base = dict.fromkeys(ERROR_REASONS, 0)
@@ -144,9 +145,14 @@ class MixtureStream(IterableDataset):
         """Global positions of the current epoch already consumed (a prefix of the epoch)."""
         return self._pos
 
+    def _ctl_view(self) -> np.ndarray:
+        if self._ctl_np is None:
+            self._ctl_np = self._ctl.numpy()
+        return self._ctl_np
+
     def _publish(self) -> None:
-        self._ctl[0] = self._epoch
-        self._ctl[1] = self._pos
+        c = self._ctl_view()
+        c[0], c[1] = self._epoch, self._pos
 
     def __len__(self) -> int:
         """Samples per rank in a full epoch."""
@@ -231,7 +237,7 @@ class MixtureStream(IterableDataset):
         if info is None:
             epoch, start = self._epoch, self._pos
         else:  # a DataLoader worker: the start the main process published
-            epoch, start = int(self._ctl[0]), int(self._ctl[1])
+            epoch, start = (int(v) for v in self._ctl_view())
         n_local = max(0, self.epoch_samples - start) // self.world_size
         b = max(1, self.batch_size)
         if nw > 1 and b == 1 and wid == 0:
@@ -246,6 +252,7 @@ class MixtureStream(IterableDataset):
         schedule = Schedule(self.quotas, self.seed, epoch)
         orders = self._pass_orders()
         row = 0 if info is None else 1 + wid % (_MAX_ROWS - 1)
+        ctl = self._ctl_view()
         for c0 in range(0, len(local), _CHUNK):
             li = local[c0:c0 + _CHUNK]
             pos = start + self.rank + self.world_size * li
@@ -262,7 +269,7 @@ class MixtureStream(IterableDataset):
                 sample = self._read(s, int(ids[j]), int(pos[j]), epoch, row, refs[j])
                 if info is None:  # in-process: the consumer has this sample once it is yielded
                     self._pos = start + self.world_size * (int(li[j]) + 1)
-                    self._ctl[1] = self._pos
+                    ctl[1] = self._pos
                 tr = self._source_transforms.get(s, self.transform)
                 yield tr(sample) if tr is not None else sample
         if info is None:
@@ -271,6 +278,7 @@ class MixtureStream(IterableDataset):
     def __getstate__(self) -> dict[str, Any]:
         st = dict(self.__dict__)
         st["_orders"] = None
+        st["_ctl_np"] = None  # the receiver makes its own view of the shared tensor
         return st
 
     def _count(self, row: int, reason: str, message: str) -> None:

@@ -101,6 +101,33 @@ def _pax_path(data: bytes) -> str | None:
     return None
 
 
+_USTAR = b"ustar\x00"  # POSIX magic (GNU tars write "ustar  \0", which has no name prefix field)
+
+
+def _header(hdr: bytes, where: str, pos: int) -> tuple[str, int, bytes]:
+    """(name, size, type) of one header; a fast path for plain octal headers, else ``TarInfo.frombuf``.
+
+    The fast path checks the (unsigned) header checksum exactly as ``tarfile`` does; anything unusual (base-256
+    sizes, a signed checksum, bad fields) goes through ``frombuf``, which raises on a truly bad header.
+    """
+    try:
+        chk = int(hdr[148:156].split(b"\0", 1)[0].strip() or b"-1", 8)
+        size_field = hdr[124:136]
+        if chk == sum(hdr[:148]) + 256 + sum(hdr[156:]) and not size_field[0] & 0x80:
+            size = int(size_field.split(b"\0", 1)[0].strip() or b"0", 8)
+            name = hdr[:100].split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
+            if hdr[257:263] == _USTAR and hdr[345] != 0:
+                name = hdr[345:500].split(b"\0", 1)[0].decode("utf-8", "surrogateescape") + "/" + name
+            return name, size, hdr[156:157]
+    except ValueError:
+        pass
+    try:
+        ti = tarfile.TarInfo.frombuf(hdr, "utf-8", "surrogateescape")
+    except tarfile.HeaderError as e:
+        raise SampleReadError("corrupt_tar", f"{where}: bad tar header at +{pos} ({e})") from e
+    return ti.name, ti.size, ti.type
+
+
 def parse_sample(blob: bytes, keep: frozenset[str], where: str) -> tuple[str, dict[str, bytes]]:
     """``(key, {ext: bytes})`` from one sample's byte range; raises SampleReadError on any inconsistency."""
     pos, n = 0, len(blob)
@@ -111,24 +138,21 @@ def parse_sample(blob: bytes, keep: frozenset[str], where: str) -> tuple[str, di
         hdr = blob[pos:pos + BLOCK]
         if hdr.count(0) == BLOCK:
             break  # end-of-archive padding (never inside a sample's range in our shards, but harmless)
-        try:
-            ti = tarfile.TarInfo.frombuf(hdr, "utf-8", "surrogateescape")
-        except tarfile.HeaderError as e:
-            raise SampleReadError("corrupt_tar", f"{where}: bad tar header at +{pos} ({e})") from e
+        hname, size, typ = _header(hdr, where, pos)
         start = pos + BLOCK
-        end = start + ti.size
-        if ti.size < 0 or end > n:
-            raise SampleReadError("corrupt_tar", f"{where}: member {ti.name!r} runs past the sample's byte range")
-        pos = start + -(-ti.size // BLOCK) * BLOCK
-        if ti.type == tarfile.GNUTYPE_LONGNAME:
+        end = start + size
+        if size < 0 or end > n:
+            raise SampleReadError("corrupt_tar", f"{where}: member {hname!r} runs past the sample's byte range")
+        pos = start + -(-size // BLOCK) * BLOCK
+        if typ == tarfile.GNUTYPE_LONGNAME:
             long_name = blob[start:end].rstrip(b"\0").decode("utf-8", "surrogateescape")
             continue
-        if ti.type in (tarfile.XHDTYPE, tarfile.SOLARIS_XHDTYPE):
+        if typ in (tarfile.XHDTYPE, tarfile.SOLARIS_XHDTYPE):
             long_name = _pax_path(blob[start:end]) or long_name
             continue
-        name = long_name or ti.name
+        name = long_name or hname
         long_name = None
-        if ti.type not in tarfile.REGULAR_TYPES:
+        if typ not in tarfile.REGULAR_TYPES:
             continue
         base = name.rsplit("/", 1)[-1]
         if base.startswith("__") or "." not in base:

@@ -249,9 +249,10 @@ def validate(cfg: Mapping[str, Any]) -> None:
     for key in ("log_every",):
         if t[key] < 1:
             raise ConfigError(f"train.{key} must be >= 1, got {t[key]}")
-    for key in ("checkpoint_every", "knn_every", "keep_checkpoints"):
+    zero_means = {"checkpoint_every": "only at the end", "knn_every": "never", "keep_checkpoints": "keep all"}
+    for key, meaning in zero_means.items():
         if t[key] < 0:
-            raise ConfigError(f"train.{key} must be >= 0 (0 = {'only at the end' if key == 'checkpoint_every' else 'never' if key == 'knn_every' else 'keep all'}), got {t[key]}")
+            raise ConfigError(f"train.{key} must be >= 0 (0 = {meaning}), got {t[key]}")
     if t["batch_size_global"] < 1:
         raise ConfigError("train.batch_size_global must be >= 1")
     if cfg["compute"]["precision"] not in ("fp32", "bf16", "fp16"):

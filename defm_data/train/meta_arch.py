@@ -302,7 +302,8 @@ def finalize_masks(masks: torch.Tensor) -> dict[str, Any]:
     per_image = masks.sum(-1).clamp(min=1).float()
     masks_weight = (1.0 / per_image).unsqueeze(-1).expand_as(masks)[masks]
     return {"masks": masks, "mask_indices": mask_indices, "masks_weight": masks_weight,
-            "n_masked_patches": int(mask_indices.numel()), "upperbound": int(masks.sum(-1).max().item()) * masks.shape[0]}
+            "n_masked_patches": int(mask_indices.numel()),
+            "upperbound": int(masks.sum(-1).max().item()) * masks.shape[0]}
 
 
 def random_masks(n_images: int, n_patches: int, *, probability: float = 0.5, ratio: tuple[float, float] = (0.1, 0.5),

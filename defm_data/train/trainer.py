@@ -310,7 +310,8 @@ def _train(cfg: dict[str, Any], ctx: DistContext, build_loader: BuildLoader, out
     meta.wrap(strategy)
     num_layers = len(meta.student.backbone.blocks)
     groups = param_groups(meta.named_trainable(), num_layers=num_layers,
-                          layerwise_decay=float(o["layerwise_decay"]), patch_embed_lr_mult=float(o["patch_embed_lr_mult"]))
+                          layerwise_decay=float(o["layerwise_decay"]),
+                          patch_embed_lr_mult=float(o["patch_embed_lr_mult"]))
     opt = torch.optim.AdamW(groups, lr=0.0, betas=(float(o["adamw_beta1"]), float(o["adamw_beta2"])))
     scaler = _make_scaler(meta.precision, ctx.device, strategy)
     schedules = build_schedules(cfg)
@@ -324,7 +325,8 @@ def _train(cfg: dict[str, Any], ctx: DistContext, build_loader: BuildLoader, out
     if ckpt is not None:
         state = load_file(ckpt / TRAIN_FILE)
         if state.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"{ckpt / TRAIN_FILE}: checkpoint format {state.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+            raise ValueError(f"{ckpt / TRAIN_FILE}: checkpoint format {state.get('format')!r}, "
+                             f"expected {CHECKPOINT_FORMAT}")
         load_model_state(meta.student, state["student"])
         load_model_state(meta.teacher, state["teacher"])
         load_optimizer_state(meta.student, opt, state["optimizer"])
