@@ -45,8 +45,9 @@ def _compressor(level: int) -> zstandard.ZstdCompressor:
     if cache is None:
         cache = _local.cctx = {}
     if level not in cache:
-        # write_content_size lets any zstd reader size the output; no checksum: shards carry sha256.
-        cache[level] = zstandard.ZstdCompressor(level=level, write_content_size=True)
+        # write_content_size lets any zstd reader size the output; the frame checksum (xxh64, 4 bytes) makes a
+        # flipped bit inside a member fail to decode in a loader that never rehashes whole shards.
+        cache[level] = zstandard.ZstdCompressor(level=level, write_content_size=True, write_checksum=True)
     return cache[level]
 
 

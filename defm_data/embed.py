@@ -92,20 +92,44 @@ def _batches(it: Iterable[dict[str, Any]], n: int) -> Iterator[list[dict[str, An
         yield batch
 
 
+def set_labels(set_dir: str | os.PathLike, label_key: str = "class") -> list[Any]:
+    """``labels[label_key]`` of every sample, in stored order (None where absent); reads only the records."""
+    from .reader import iter_samples
+
+    return [(s["meta"].get("labels") or {}).get(label_key) for s in iter_samples(set_dir, with_seg=False)]
+
+
 def load_labelled_images(set_dir: str | os.PathLike, size: int, preset: str = "defm", *, mode: str = "resize",
+                         label_key: str = "class", classes: Sequence[Any] | None = None,
                          limit: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(images (N, 3, size, size), labels (N,)) of a labelled set — e.g. ``knn_data`` for training monitors.
-    Samples without ``labels["class"]`` are an error (a kNN needs labels)."""
-    xs, ys = [], []
-    for i, s in enumerate(iter_labelled(set_dir)):
+    """(images (N, 3, size, size), labels (N,) int64) of a labelled set — e.g. ``knn_data`` for training monitors.
+
+    ``label_key``: which ``labels`` entry (``class``; the synthetic sets also have ``regime``). Integer labels are
+    used as they are; other values become their index in ``classes`` (default: the sorted distinct values of this
+    set, so pass the train set's list when embedding a validation set). A sample without the label is an error.
+    """
+    from .reader import iter_samples
+
+    xs, raw = [], []
+    for i, s in enumerate(iter_samples(set_dir, with_seg=False)):
         if limit is not None and i >= limit:
             break
-        if s["label"] is None:
-            raise ValueError(f"{set_dir}: sample {s['key']!r} has no labels['class']")
+        v = (s["meta"].get("labels") or {}).get(label_key)
+        if v is None:
+            raise ValueError(f"{set_dir}: sample {s['key']!r} has no labels[{label_key!r}]")
         xs.append(s["depth"])
-        ys.append(s["label"])
+        raw.append(v)
     if not xs:
         raise ValueError(f"{set_dir}: no samples")
+    if all(isinstance(v, int) and not isinstance(v, bool) for v in raw):
+        ys = [int(v) for v in raw]
+    else:
+        order = list(classes) if classes is not None else sorted({str(v) for v in raw})
+        unknown = sorted({str(v) for v in raw} - {str(c) for c in order})
+        if unknown:
+            raise ValueError(f"{set_dir}: labels[{label_key!r}] values {unknown} are not in classes {order}")
+        index = {str(c): i for i, c in enumerate(order)}
+        ys = [index[str(v)] for v in raw]
     return prepare_depth(xs, size, preset, mode=mode), torch.tensor(ys, dtype=torch.int64)
 
 
@@ -246,4 +270,4 @@ def read_features(path: str | os.PathLike) -> tuple[np.ndarray, "Any"]:
     return feats, table.drop(["feature"])
 
 
-__all__ = ["embed_set", "load_labelled_images", "prepare_depth", "read_features", "iter_labelled"]
+__all__ = ["embed_set", "iter_labelled", "load_labelled_images", "prepare_depth", "read_features", "set_labels"]

@@ -94,7 +94,8 @@ def sanitize_metres(depth: np.ndarray, *, min_depth: float = 0.0, max_depth: flo
 
 def codes_to_metres(codes: np.ndarray, divisor: float) -> np.ndarray:
     """The one documented decode of integer codes: float32(codes) / float32(divisor), correctly rounded."""
-    return codes.astype(np.float32) / np.float32(divisor)
+    # integer → float32 is exact for uint16, then one correctly rounded float32 division (same bits, one pass)
+    return np.divide(codes, np.float32(divisor), dtype=np.float32)
 
 
 def depth_summary(depth_m: np.ndarray) -> dict[str, float]:

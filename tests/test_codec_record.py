@@ -137,3 +137,14 @@ def test_png16_vs_stored_size_on_real_frame(realdata):
         payload, _ = codec.encode_array(codes)
         png = cv2.imencode(".png", codes)[1]
         assert len(payload) <= len(png), p
+
+
+def test_flipped_bit_inside_a_member_fails_to_decode():
+    rng = np.random.default_rng(1)
+    s = DepthSample(origin={"path": "x"}, codes=rng.integers(1, 5000, (64, 64)).astype(np.uint16), divisor=1000.0)
+    members, _ = encode_sample(s, source="t", key="t_x")
+    for pos in (20, len(members["depth.zst"]) // 2, len(members["depth.zst"]) - 6):
+        bad = bytearray(members["depth.zst"])
+        bad[pos] ^= 0x10
+        with pytest.raises(SampleError):
+            decode_members("t_x", {**members, "depth.zst": bytes(bad)})

@@ -44,7 +44,9 @@ import yaml
 from ..manifest import MANIFEST_NAME, resolve_set_dir
 
 TOP_KEYS = {"seed", "epoch_samples", "sources", "root", "name", "description"}
-SOURCE_KEYS = {"name", "path", "weight", "repeat", "cap", "transform"}
+#: descriptive keys a mixture may carry per source (Table I's columns in manifests/defm-60m.yaml); not used
+INFO_KEYS = {"type", "domain", "size_m", "converter", "notes"}
+SOURCE_KEYS = {"name", "path", "weight", "repeat", "cap", "transform"} | INFO_KEYS
 
 
 class MixtureError(ValueError):

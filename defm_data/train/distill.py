@@ -625,20 +625,27 @@ def mixture_loader(mixture: Any, *, index_cache: Any = None, shuffle_buffer: int
 # kNN data per input size
 
 class _KnnSets:
-    """kNN monitors per input size: ``knn_data`` = {"train": X, "val": Y}, each a labelled set directory or the
-    trainer's (images, labels) tensors / batches (resized here to each student's global crop size)."""
+    """kNN monitors per input size. ``knn_data`` = ``{"train": X, "val": Y}`` with X, Y labelled set directories
+    (images made per student size with :func:`~defm_data.embed.load_labelled_images`; optional ``"label_key"``,
+    default ``class``) or the trainer's ``(images, labels)`` tensors / batches (resized here to each size)."""
 
     def __init__(self, knn_data: Mapping[str, Any], preset: str, tr: Mapping[str, Any]):
         if "train" not in knn_data or "val" not in knn_data:
             raise ValueError("knn_data must be a mapping with 'train' and 'val' entries")
         self.data, self.preset, self.tr = knn_data, preset, tr
+        self.label_key = str(knn_data.get("label_key", "class"))
+        self._classes: list[Any] | None = None
         self._monitors: dict[int, KnnMonitor] = {}
 
     def _at(self, data: Any, size: int) -> Any:
-        from ..embed import load_labelled_images
+        from ..embed import load_labelled_images, set_labels
 
         if isinstance(data, (str, os.PathLike)):
-            return load_labelled_images(data, size, self.preset)
+            if self._classes is None:
+                vals = set_labels(self.data["train"], self.label_key) if isinstance(
+                    self.data["train"], (str, os.PathLike)) else []
+                self._classes = sorted({str(v) for v in vals if v is not None})
+            return load_labelled_images(data, size, self.preset, label_key=self.label_key, classes=self._classes)
         if isinstance(data, (tuple, list)) and len(data) == 2 and isinstance(data[0], Tensor):
             return resize_crops(data[0].float(), size), data[1]
         return [(resize_crops(x.float(), size), y) for x, y in data]

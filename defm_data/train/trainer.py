@@ -341,9 +341,14 @@ def _train(cfg: dict[str, Any], ctx: DistContext, build_loader: BuildLoader, out
         if rf.is_file() and int(state.get("world_size", -1)) == ctx.world_size:
             rs = load_file(rf)
             consumed, loader_state, rng_state = int(rs["batches_consumed"]), rs.get("loader"), rs["rng"]
-        elif ctx.is_main:
-            warnings.warn(f"{ckpt}: saved with world size {state.get('world_size')}, now {ctx.world_size}: data "
-                          "position and RNG streams restart (the resume is not exact)")
+        else:
+            # another world size: a loader whose state is global (MixtureStream) continues from rank 0's
+            # state; per-rank RNG streams restart, so the continuation is not bit-exact
+            r0 = ckpt / rank_file(0)
+            loader_state = load_file(r0).get("loader") if r0.is_file() else None
+            if ctx.is_main:
+                warnings.warn(f"{ckpt}: saved with world size {state.get('world_size')}, now {ctx.world_size}: "
+                              "the loader continues from rank 0's state, RNG streams restart (not bit-exact)")
     if ctx.is_main:
         (out / "config.yaml").write_text(to_yaml(cfg))
 
