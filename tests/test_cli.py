@@ -114,3 +114,23 @@ def test_every_subpackage_is_packaged():
              for p in (REPO / "defm_data").rglob("__init__.py") if p.parent != REPO / "defm_data"}
     found |= {"defm_data", "defm_data.converters"}
     assert found <= listed, f"add to pyproject.toml packages: {sorted(found - listed)}"
+
+
+def test_stats_and_stream_commands(tmp_path):
+    import json
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    _synth(a, 12)
+    _run("convert", "synthetic", "--out", str(b), "--count", "8", "--seed", "4", "--width", "40", "--height", "32",
+         "--no-progress")
+    mix = tmp_path / "mix.yaml"
+    mix.write_text(f"seed: 1\nepoch_samples: 40\nsources:\n  - {{name: a, path: {a}, weight: 3}}\n"
+                   f"  - {{name: b, path: {b}, weight: 1}}\n")
+    out = _run("stats", str(mix), "--out", str(tmp_path / "st" / "stats.json"), "--no-progress")
+    assert "mean [" in out and (tmp_path / "st" / "stats.png").exists()
+    st = json.loads((tmp_path / "st" / "stats.json").read_text())
+    assert len(st["mean"]) == 3 and len(st["std"]) == 3 and set(st["per_source"]) == {"a", "b"}
+    out = _run("stream", str(mix), "--world-size", "2", "--show", "4")
+    assert "reads 20" in out, out
+    assert re.search(r"^\s+a\s.*quota\s+30\b", out, re.M) and re.search(r"^\s+b\s.*quota\s+10\b", out, re.M), out
+    assert "error" in _run("stream", str(tmp_path / "nope.yaml"), code=2)

@@ -91,6 +91,54 @@ def preview(set_dir: Path = typer.Argument(..., help="set directory or its manif
     typer.echo(f"wrote {path}")
 
 
+@app.command()
+def stats(mixture_or_set: Path = typer.Argument(..., help="a mixture YAML, a set directory or its manifest.json"),
+          out: Path = typer.Option(Path("stats.json"), "--out", help="stats JSON (a plot PNG is written beside it)"),
+          preset: str = typer.Option("paper", help="transform preset: paper or defm"),
+          mode: str = typer.Option("pixels", help="which mean/std goes to the top-level mean/std: pixels (over "
+                                                  "every pixel of every sample) or weighted (mixture-weighted); "
+                                                  "both are always in the file"),
+          workers: int = typer.Option(1, help="parallel processes (per-shard partials)"),
+          resume: bool = typer.Option(True, help="reuse cached per-shard partials"),
+          plot: bool = typer.Option(True, help="write the histogram / valid-fraction plot"),
+          progress: bool = typer.Option(True, help="show a progress bar")) -> None:
+    """Dataset-wide per-channel mean/std of the transformed input, depth histograms and valid fractions."""
+    from ..stats import compute_stats
+    from ..stream.mixture import MixtureError
+    from ..manifest import ManifestError
+
+    try:
+        st = compute_stats(mixture_or_set, out, preset=preset, mode=mode, workers=workers, resume=resume,
+                           plot=plot, progress=progress)
+    except (MixtureError, ManifestError, ValueError) as e:
+        _fail(str(e))
+    fmt = lambda v: "[" + ", ".join(f"{x:.6f}" for x in v) + "]"  # noqa: E731
+    typer.echo(f"preset {preset}, mode {mode}: mean {fmt(st['mean'])} std {fmt(st['std'])} "
+               f"over {st.get('num_pixels', 0):,} pixels")
+    typer.echo(f"wrote {out}" + (f" and {out.with_suffix('.png')}" if plot else ""))
+
+
+@app.command()
+def stream(mixture: Path = typer.Argument(..., help="a mixture YAML, a set directory or its manifest.json"),
+           world_size: int = typer.Option(1, help="ranks to plan for"),
+           seed: Optional[int] = typer.Option(None, help="override the mixture's seed"),
+           show: int = typer.Option(0, help="also print the first N (source, key) of rank 0")) -> None:
+    """Show how a mixture streams: sizes, per-epoch quotas, passes, what each rank reads."""
+    from ..stream import MixtureStream
+    from ..stream.mixture import MixtureError
+
+    try:
+        ds = MixtureStream(str(mixture), seed=seed, rank=0, world_size=world_size)
+    except MixtureError as e:
+        _fail(str(e))
+    for line in ds.summary_lines():
+        typer.echo(line)
+    for i, s in enumerate(ds):
+        if i >= show:
+            break
+        typer.echo(f"  {i:6d} {s['source']:16s} {s['key']}")
+
+
 def main() -> None:
     app()
 
