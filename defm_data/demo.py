@@ -13,9 +13,11 @@ from pathlib import Path
 from .engine import ConvertSpec, convert
 from .preview import preview_grid
 from .reader import iter_samples
+from .stats import compute_stats
 from .verify import verify_set
 
 REGIMES = ("tabletop", "rooms", "outdoor")
+MIXTURE_FILE = Path(__file__).resolve().parents[1] / "manifests" / "demo.yaml"
 
 
 def step(title: str) -> float:
@@ -38,6 +40,17 @@ def make_sets(out: Path, per_regime: int, val_count: int, workers: int) -> dict[
     s = convert(spec, workers=workers, overwrite=True, progress=True)
     print(f"  {'val':9s} {s.num_samples} samples, {s.total_bytes / 1e6:.1f} MB, {s.seconds:.1f} s")
     return sets
+
+
+def demo_mixture(out: Path) -> dict:
+    """manifests/demo.yaml with its set paths pointed at ``out`` (the file assumes ``demo_out``)."""
+    import yaml
+
+    mix = yaml.safe_load(MIXTURE_FILE.read_text())
+    mix.pop("root", None)
+    for s in mix["sources"]:
+        s["path"] = str(out / "sets" / s["name"])
+    return mix
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -72,6 +85,12 @@ def main(argv: list[str] | None = None) -> None:
         samples += [next(it) for _ in range(4)]
     p = preview_grid(samples, args.out / "preview.png", n=12, cols=4)
     print(f"  wrote {p}")
+
+    t = step("4. dataset statistics of the demo mixture (manifests/demo.yaml, paper preset)")
+    mixture = demo_mixture(args.out)
+    st = compute_stats(mixture, args.out / "stats.json", preset="paper", mode="pixels", progress=False)
+    print("  mean " + ", ".join(f"{v:.4f}" for v in st["mean"]) + "   std " + ", ".join(f"{v:.4f}" for v in st["std"]))
+    print(f"  wrote {args.out / 'stats.json'} and {args.out / 'stats.png'} ({time.perf_counter() - t:.1f} s)")
 
     print(f"\n== summary ({time.perf_counter() - t_all:.0f} s)")
     from .inspect_set import summary_lines
