@@ -192,6 +192,7 @@ def embed_set(set_dir: str | os.PathLike, model: Any, out: str | os.PathLike, *,
     n, dim = 0, None
     t0 = time.perf_counter()
     bar = None
+    raw_f = None
     if progress:
         from tqdm import tqdm
 
@@ -221,6 +222,7 @@ def embed_set(set_dir: str | os.PathLike, model: Any, out: str | os.PathLike, *,
                 bar.update(len(batch))
         if raw_f is not None:
             raw_f.close()
+            raw_f = None
         if n == 0:
             raise ValueError(f"{set_dir}: no readable samples to embed")
         index_path = None
@@ -243,6 +245,8 @@ def embed_set(set_dir: str | os.PathLike, model: Any, out: str | os.PathLike, *,
             writer = None
         os.replace(tmp, out)
     finally:
+        if raw_f is not None:
+            raw_f.close()
         if writer is not None:
             writer.close()
         if bar is not None:

@@ -195,6 +195,24 @@ def test_resume_false_starts_over_and_finished_run_is_a_noop(tmp_path):
     assert fresh["start_iteration"] == 0 and fresh["steps"] == 2
 
 
+class _Opaque:
+    pass
+
+
+def test_loader_state_must_be_weights_only_loadable(tmp_path):
+    class BadState(CountingLoader):
+        def state_dict(self) -> dict:
+            return {"next": self.i, "rng": _Opaque()}  # an object weights_only=True cannot read back
+
+    def build(cfg, rank, world):
+        return BadState(cfg, rank, world), None
+
+    cfg = micro("optim.iterations=2", "optim.warmup_iters=1", "optim.freeze_last_layer_iters=0")
+    with pytest.raises(TypeError, match="weights_only"):
+        train(cfg, build, tmp_path)
+    assert find_latest(tmp_path) is None  # nothing unreadable was written
+
+
 def test_bf16_autocast_step_is_finite(tmp_path):
     cfg = micro("compute.precision=bf16", "optim.iterations=2", "optim.warmup_iters=1",
                 "optim.freeze_last_layer_iters=0")

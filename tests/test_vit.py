@@ -196,7 +196,7 @@ def test_dino_head():
     # unit-norm bottleneck against unit-norm prototypes: every logit is a cosine
     z = F.normalize(h.mlp(x), dim=-1)
     proto = F.normalize(h.last_layer.parametrizations.weight.original1, dim=1)
-    assert torch.allclose(y, z @ proto.t(), atol=1e-5)
-    assert float(y.abs().max()) <= 1 + 1e-5
+    assert torch.allclose(y.detach(), (z @ proto.t()).detach(), atol=1e-5)
+    assert float(y.detach().abs().max()) <= 1 + 1e-5
     y.sum().backward()
     assert g.grad is None

@@ -6,6 +6,7 @@ from typing import List, Optional
 
 import typer
 
+from . import model_cmds
 from .convert_cmd import convert_app, register_converters
 
 app = typer.Typer(help="defm-data: curate metric-depth datasets into self-describing shards, stream them, and "
@@ -13,6 +14,7 @@ app = typer.Typer(help="defm-data: curate metric-depth datasets into self-descri
                   context_settings={"help_option_names": ["-h", "--help"]}, pretty_exceptions_enable=False, add_completion=False)
 register_converters()
 app.add_typer(convert_app, name="convert")
+model_cmds.register(app)
 
 
 def _fail(msg: str, code: int = 2) -> None:

@@ -27,6 +27,7 @@ dino:
   same_view_global: false
 ibot:
   loss_weight: 1.0
+  patch_fraction: 1.0        # paper: every patch of both global crops (lower it if the 131072-wide logits OOM)
 ema:
   momentum: 0.999            # (ours) constant EMA of each student = the exported model
   final_momentum: 0.999

@@ -167,7 +167,9 @@ def as_encoder(obj: Any, preset: Any = None, kind: str = "auto") -> EncoderAdapt
             return obj
         return EncoderAdapter(obj.module, obj.kind if kind == "auto" else kind,
                               obj.preset if preset is None else preset, obj.dense_key)
-    if isinstance(obj, nn.Module):
+    # a wrapper that says what it holds (defm_data.models.loading.Encoder is itself a Module): unwrap it first
+    wraps = isinstance(getattr(obj, "model", None), nn.Module) and getattr(obj, "kind", None) in ("vit", "cnn")
+    if isinstance(obj, nn.Module) and not wraps:
         return EncoderAdapter(obj, kind, preset if preset is not None else getattr(obj, "preset", None))
     for attr in ("module", "model", "backbone"):
         inner = getattr(obj, attr, None)

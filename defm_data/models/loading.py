@@ -397,6 +397,8 @@ def resolve(name_or_path: str | os.PathLike, student: str | None = None) -> Reso
                 if (p.parent / cfg_name).is_file():
                     return Resolved(kind, p.parent, p)
             return Resolved("weights", p.parent, p)
+        if p.name == "train.pt":  # a pretraining checkpoint's main file
+            return Resolved("trainer_ckpt", p.parent)
         if p.suffix in (".pth", ".pt"):
             return Resolved("weights", p.parent, p)
         if p.name in (EXPORT_CONFIG, TEACHER_EXPORT_CONFIG):
@@ -405,6 +407,8 @@ def resolve(name_or_path: str | os.PathLike, student: str | None = None) -> Reso
     if p.is_dir():
         if (p / EXPORT_CONFIG).is_file():
             return Resolved("export", p)
+        if (p / "train.pt").is_file():  # one pretraining checkpoint directory (ckpt-XXXXXXXX)
+            return Resolved("trainer_ckpt", p)
         if (p / TEACHER_EXPORT_CONFIG).is_file():
             return Resolved("teacher_export", p)
         students = _student_exports(p)
@@ -542,15 +546,13 @@ def load_teacher_parts(path: str | os.PathLike, *, model: str | None = None, pre
     ``defm`` for the release.
     """
     p = Path(path)
-    if p.is_dir() and (p / "train.pt").is_file():  # a checkpoint directory itself
-        r = Resolved("trainer_ckpt", p)
-    elif p.is_dir() and (p / "checkpoints").is_dir():
+    r = resolve(p)
+    if r.kind == "teacher_export" and p.is_dir() and r.path == p / "export":
         from ..train.checkpoint import find_latest
 
-        ck = find_latest(p)
-        r = Resolved("trainer_ckpt", ck) if ck is not None else resolve(p)
-    else:
-        r = resolve(p)
+        ck = find_latest(p)  # a pretraining run: its latest checkpoint has the heads, the export has not
+        if ck is not None:
+            r = Resolved("trainer_ckpt", ck)
     if r.kind == "trainer_ckpt":
         state = _trainer_state(r.path)  # type: ignore[arg-type]
         backbone, head_sds = _vit_from_trainer_state(state, str(r.path))

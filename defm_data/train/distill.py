@@ -15,7 +15,9 @@ The DeFM paper's recipe (Sec. "Distillations"), with DINOv3's multi-student arra
   global crop) + ``dino_global`` (student global crop i vs teacher crop j ≠ i, DINOv2/v3; ``dino.same_view_global``
   also pairs i with i), both ÷ the number of pairs; ``koleo`` on the student's global feature per global crop; and
   ``ibot`` = mean CE over **all** patches of both global crops between the student's F/16 map (resampled
-  bilinearly to the teacher grid when the sizes differ) and the teacher's patch tokens.
+  bilinearly to the teacher grid when the sizes differ) and the teacher's patch tokens (``ibot.patch_fraction``
+  < 1 takes a random subset of positions per image instead, shared by teacher and students, to bound the memory
+  of 131072-prototype logits; DINOv3 likewise evaluates its unmasked students at sampled positions only).
 
 Crop sizes (``crops.*``; :func:`crop_plan`). The teacher and ViT students see global crops of the teacher's size
 ``T`` (``img_size`` of the teacher, 224 for ViT-L/14: a 16×16 grid ``G``) and local crops of ``crops.local_size``
@@ -57,6 +59,7 @@ from ..models.heads import DINOHead
 from ..models.loading import Encoder, export_encoder, load_teacher_parts, model_kind
 from ..models.students import CNNStudent, count_parameters, create_student, list_students, student_outputs
 from ..models.vit import DinoVisionTransformer
+from ..stream.plan import derive
 from .checkpoint import find_latest, get_rng_state, load_file, rank_file, save_checkpoint, set_rng_state, TRAIN_FILE
 from .config import (ConfigError, _merge, _read_yaml, apply_overrides, parse_override, per_rank_batch_size,
                      to_yaml)
@@ -89,7 +92,9 @@ DISTILL_DEFAULTS: dict[str, Any] = {
     "students": [],
     "student_head": {"hidden_dim": 2048, "bottleneck_dim": 256, "nlayers": 3},  # prototypes = the teacher's
     "dino": {"loss_weight": 1.0, "koleo_loss_weight": 0.1, "same_view_global": False},
-    "ibot": {"loss_weight": 1.0},
+    # patch_fraction < 1: the iBOT loss on that fraction of each image's patches (the same random positions for
+    # the teacher and every student, redrawn each step), to bound memory at K = 131072 prototypes; 1 = all (paper)
+    "ibot": {"loss_weight": 1.0, "patch_fraction": 1.0},
     "student_temp": 0.1,
     "sinkhorn_iterations": 3,
     "ema": {"momentum": 0.999, "final_momentum": 0.999},  # cosine from momentum to final_momentum
@@ -186,6 +191,8 @@ def validate_distill(cfg: Mapping[str, Any]) -> None:
                           f"{cfg['compute']['strategy']!r}")
     if cfg["train"]["batch_size_global"] < 1:
         raise ConfigError("train.batch_size_global must be >= 1")
+    if not 0.0 < cfg["ibot"]["patch_fraction"] <= 1.0:
+        raise ConfigError(f"ibot.patch_fraction must be in (0, 1], got {cfg['ibot']['patch_fraction']}")
     for k in ("momentum", "final_momentum"):
         if not 0.0 <= cfg["ema"][k] <= 1.0:
             raise ConfigError(f"ema.{k} must be in [0, 1], got {cfg['ema'][k]}")
@@ -259,13 +266,15 @@ class FrozenTeacher(nn.Module):
         return super().train(False)  # always eval: never drop paths
 
     @torch.no_grad()
-    def forward(self, global_crops: Tensor) -> dict[str, Tensor]:
-        """(N, 3, T, T) → cls logits (N, K_dino) and patch logits (N·P, K_ibot), rows image-major."""
+    def forward(self, global_crops: Tensor, patch_index: Tensor | None = None) -> dict[str, Tensor]:
+        """(N, 3, T, T) → cls logits (N, K_dino) and patch logits (N·P, K_ibot), rows image-major (only the rows
+        ``patch_index`` of the flattened (N·P) patches when given)."""
         self.forward_count += 1
         f = self.backbone.forward_features(global_crops)
-        patches = f["x_norm_patchtokens"]
-        return {"cls_logits": self.dino_head(f["x_norm_clstoken"]),
-                "patch_logits": self.ibot_head(patches.flatten(0, 1)), "n_patches": torch.tensor(patches.shape[1])}
+        patches = f["x_norm_patchtokens"].flatten(0, 1)
+        if patch_index is not None:
+            patches = patches.index_select(0, patch_index)
+        return {"cls_logits": self.dino_head(f["x_norm_clstoken"]), "patch_logits": self.ibot_head(patches)}
 
 
 def _random_head(cfg: Mapping[str, Any], in_dim: int, seed: int) -> DINOHead:
@@ -394,7 +403,8 @@ class DistillStudent(nn.Module):
         self.kind = model_kind(backbone)
         self.global_size, self.local_size, self.target_grid = int(global_size), int(local_size), int(target_grid)
 
-    def forward(self, global_crops: Tensor, local_crops: Tensor | None = None) -> dict[str, Tensor]:
+    def forward(self, global_crops: Tensor, local_crops: Tensor | None = None,
+                patch_index: Tensor | None = None) -> dict[str, Tensor]:
         g = student_outputs(self.backbone, global_crops)
         dense = g["dense"]["p4"]
         n = self.target_grid
@@ -402,16 +412,22 @@ class DistillStudent(nn.Module):
             dense = F.interpolate(dense, size=(n, n), mode="bilinear", align_corners=False,
                                   antialias=dense.shape[-1] > n)
         tokens = dense.flatten(2).transpose(1, 2).flatten(0, 1)  # (N·P, D'), image-major, row-major patches
+        if patch_index is not None:
+            tokens = tokens.index_select(0, patch_index)
         out = {"global": g["global"], "global_logits": self.dino_head(g["global"]),
                "patch_logits": self.ibot_head(tokens)}
         if local_crops is not None and local_crops.shape[0] > 0:
-            out["local_logits"] = self.dino_head(student_outputs(self.backbone, local_crops)["global"])
+            out["local_logits"] = self.dino_head(self.global_feature(local_crops))
         return out
+
+    def global_feature(self, x: Tensor) -> Tensor:
+        """The pooled / cls feature alone (local crops feed only the DINO loss: a CNN skips its BiFPN)."""
+        if isinstance(self.backbone, CNNStudent):
+            return self.backbone.forward_no_bifpn(x)["global"]
+        return self.backbone.forward_features(x)["x_norm_clstoken"]
 
 
 def _student_seed(seed: int, sid: str) -> int:
-    from ..stream.plan import derive
-
     return derive(seed, "distill-student", sid) % (2**63)
 
 
@@ -506,6 +522,40 @@ class _Run:
     def parts(self) -> dict[str, nn.Module]:
         return {"backbone": self.model.backbone, "dino_head": self.model.dino_head, "ibot_head": self.model.ibot_head}
 
+    def step(self, it: int, global_crops: Tensor, local_crops: Tensor | None, patch_index: Tensor | None,
+             cls_t: Tensor, patch_t: Tensor, losses: "DistillLosses",
+             autocast: Callable[[], contextlib.AbstractContextManager]) -> tuple[dict[str, Tensor], dict[str, float]]:
+        """One optimiser step of this student on the shared targets (DINOv2 order); returns (losses and grad norms
+        detached, the schedule values used)."""
+        sch = self.schedules.at(it)
+        apply_schedules(self.opt, sch["lr"], sch["wd"], sch["last_layer_lr"])
+        self.opt.zero_grad(set_to_none=True)
+        with autocast():
+            out = self.forward(global_crops, local_crops, patch_index)
+        vals = losses(out, cls_t, patch_t)
+        loss = vals["loss"]
+        (self.scaler.scale(loss) if self.scaler is not None else loss).backward()
+        if it < int(self.optim["freeze_last_layer_iters"]):  # the prototypes stay put at the start
+            for n, p in self.model.named_parameters():
+                if "last_layer" in n:
+                    p.grad = None
+        if self.scaler is not None:
+            self.scaler.unscale_(self.opt)
+        clip = float(self.optim["clip_grad"])
+        norms: dict[str, Tensor] = {}
+        if clip > 0:
+            for name, part in self.parts().items():  # each part clipped on its own, as DINOv2 does
+                params = [p for p in part.parameters() if p.grad is not None]
+                if params:
+                    norms[f"grad_norm_{name}"] = torch.nn.utils.clip_grad_norm_(params, clip)
+        if self.scaler is not None:
+            self.scaler.step(self.opt)
+            self.scaler.update()
+        else:
+            self.opt.step()
+        self.update_ema(sch["momentum"])
+        return {k: v.detach() for k, v in {**vals, **norms}.items()}, sch
+
 
 # ---------------------------------------------------------------------------------------------------------
 # losses
@@ -550,12 +600,23 @@ def _autocast(device: torch.device, precision: str) -> contextlib.AbstractContex
     return torch.autocast(device_type=device.type, dtype=torch.bfloat16 if precision == "bf16" else torch.float16)
 
 
+def sample_patches(n_images: int, n_patches: int, fraction: float, generator: torch.Generator) -> Tensor | None:
+    """Sorted flat indices of ``max(1, round(fraction·P))`` random patches per image (None for fraction 1)."""
+    if fraction >= 1.0:
+        return None
+    k = max(1, int(round(fraction * n_patches)))
+    pick = torch.rand(n_images, n_patches, generator=generator).argsort(dim=1)[:, :k].sort(dim=1).values
+    return (pick + torch.arange(n_images).unsqueeze(1) * n_patches).flatten()
+
+
 @torch.no_grad()
 def teacher_targets(teacher: FrozenTeacher, global_crops: Tensor, temp: float, iterations: int,
-                    autocast: Callable[[], contextlib.AbstractContextManager]) -> tuple[Tensor, Tensor]:
-    """One teacher forward → Sinkhorn-Knopp targets for the cls (N, K) and every patch (N·P, K') (fp32)."""
+                    autocast: Callable[[], contextlib.AbstractContextManager],
+                    patch_index: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """One teacher forward → Sinkhorn-Knopp targets for the cls (N, K) and the patches (N·P or the ``patch_index``
+    rows, K') (fp32)."""
     with autocast():
-        t = teacher(global_crops)
+        t = teacher(global_crops, patch_index)
     cls_t = sinkhorn_knopp(t["cls_logits"].float(), temp, iterations)
     patch_t = sinkhorn_knopp(t["patch_logits"].float(), temp, iterations)  # every rank holds N·P rows
     return cls_t, patch_t
@@ -572,8 +633,6 @@ class DistillCropTransform:
         self.multicrop, self.stream, self.seed = multicrop, stream, int(seed)
 
     def __call__(self, sample: Mapping[str, Any]) -> dict[str, Any]:
-        from ..stream.plan import derive
-
         labels = (sample.get("meta") or {}).get("labels") or {}
         rng = np.random.default_rng(derive(self.seed, "distill-crops", self.stream.epoch, str(sample.get("source")),
                                            str(sample["key"])))
@@ -672,7 +731,7 @@ def distill(cfg: Mapping[str, Any] | str, build_loader: BuildLoader | None, out_
     :class:`FrozenTeacher`, a bare ViT (random heads), or None for ``teacher.path``. ``max_steps`` stops this
     invocation early (with a checkpoint and an export); the schedules still follow ``optim.iterations``.
     """
-    cfg = load_distill_config(cfg) if not isinstance(cfg, Mapping) else load_distill_config(cfg)
+    cfg = load_distill_config(cfg)  # a mapping is re-validated over the defaults (and copied)
     ctx = setup_distributed(cfg)
     try:
         return _distill(cfg, ctx, build_loader, Path(out_dir), teacher, resume, knn_data, max_steps, progress)
@@ -739,6 +798,7 @@ def _distill(cfg: dict[str, Any], ctx: DistContext, build_loader: BuildLoader | 
     base_sched = _schedules(cfg, cfg["optim"])
     losses_fn = DistillLosses(cfg)
     sk_iters = int(cfg["sinkhorn_iterations"])
+    patch_fraction = float(cfg["ibot"]["patch_fraction"])
 
     # -- resume ----------------------------------------------------------------------------------------------
     start_it, consumed, loader_state, rng_state = 0, 0, None, None
@@ -808,7 +868,7 @@ def _distill(cfg: dict[str, Any], ctx: DistContext, build_loader: BuildLoader | 
         if ctx.is_main:
             rec: dict[str, Any] = {"iter": it}
             for r in runs:
-                enc = Encoder(r.ema, name=r.spec.id, input_size=r.model.global_size)
+                enc = Encoder(r.ema, name=r.spec.id, input_size=r.model.global_size).eval()
                 k = knn_sets.monitor(r.model.global_size)(enc, device=ctx.device, autocast=autocast)
                 r.knn.append({"iter": it, **k})
                 rec.update({f"{r.spec.id}/{n}": v for n, v in k.items()})
@@ -844,7 +904,11 @@ def _distill(cfg: dict[str, Any], ctx: DistContext, build_loader: BuildLoader | 
     t_loop = time.perf_counter()
     ng, nl = int(c["n_global"]), int(c["n_local"])
     for it in range(start_it, end_it):
-        batch = batches.next()
+        # the loader never touches the training RNG: a DataLoader draws its base seed from torch's global RNG when
+        # its iterator starts (a generator's first next(), i.e. step 0 of a fresh run but the first step after a
+        # resume), which would otherwise shift the students' stochastic depth / drop path after a resume
+        with torch.random.fork_rng(devices=[]):
+            batch = batches.next()
         g_src = batch["global_crops"].to(ctx.device, non_blocking=True)
         l_src = batch["local_crops"].to(ctx.device, non_blocking=True) if nl else None
         _check_batch(g_src, l_src, plan, ng, nl)
@@ -856,38 +920,18 @@ def _distill(cfg: dict[str, Any], ctx: DistContext, build_loader: BuildLoader | 
                 views[(kind, size)] = resize_crops(g_src if kind == "g" else l_src, size)  # type: ignore[arg-type]
             return views[(kind, size)]
 
-        cls_t, patch_t = teacher_targets(teacher, view("g", plan.teacher_global), temp, sk_iters, autocast)
+        n_img = g_src.shape[0]
+        pidx = sample_patches(n_img, plan.teacher_grid ** 2, patch_fraction,
+                              torch.Generator().manual_seed(derive(seed, "ibot-patches", it, ctx.rank)))
+        if pidx is not None:
+            pidx = pidx.to(ctx.device)
+        cls_t, patch_t = teacher_targets(teacher, view("g", plan.teacher_global), temp, sk_iters, autocast, pidx)
         step_vals: dict[str, Tensor] = {}
         sched_vals: dict[str, float] = {}
         for r in runs:
-            sch = r.schedules.at(it)
-            apply_schedules(r.opt, sch["lr"], sch["wd"], sch["last_layer_lr"])
-            r.opt.zero_grad(set_to_none=True)
-            with autocast():
-                s = r.forward(view("g", r.model.global_size), view("l", r.model.local_size) if nl else None)
-            vals = losses_fn(s, cls_t, patch_t)
-            loss = vals["loss"]
-            (r.scaler.scale(loss) if r.scaler is not None else loss).backward()
-            if it < int(r.optim["freeze_last_layer_iters"]):
-                for n, p in r.model.named_parameters():
-                    if "last_layer" in n:
-                        p.grad = None
-            if r.scaler is not None:
-                r.scaler.unscale_(r.opt)
-            clip = float(r.optim["clip_grad"])
-            norms = {}
-            if clip > 0:
-                for pname, part in r.parts().items():
-                    params = [p for p in part.parameters() if p.grad is not None]
-                    if params:
-                        norms[f"grad_norm_{pname}"] = torch.nn.utils.clip_grad_norm_(params, clip)
-            if r.scaler is not None:
-                r.scaler.step(r.opt)
-                r.scaler.update()
-            else:
-                r.opt.step()
-            r.update_ema(sch["momentum"])
-            step_vals.update({f"{r.spec.id}/{k}": v.detach() for k, v in {**vals, **norms}.items()})
+            vals, sch = r.step(it, view("g", r.model.global_size), view("l", r.model.local_size) if nl else None,
+                               pidx, cls_t, patch_t, losses_fn, autocast)
+            step_vals.update({f"{r.spec.id}/{k}": v for k, v in vals.items()})
             sched_vals.update({f"{r.spec.id}/lr": sch["lr"], f"{r.spec.id}/wd": sch["wd"],
                                f"{r.spec.id}/ema_momentum": sch["momentum"]})
         n_log += 1
@@ -982,5 +1026,5 @@ def distill_command(teacher: str, students: str | Sequence[str] | None, data: st
 
 
 __all__ = ["DISTILL_DEFAULTS", "CropPlan", "DistillLosses", "DistillStudent", "FrozenTeacher", "StudentSpec",
-           "build_student", "student_kind", "build_teacher", "crop_plan", "distill", "distill_command", "load_distill_config",
+           "build_student", "sample_patches", "student_kind", "build_teacher", "crop_plan", "distill", "distill_command", "load_distill_config",
            "mixture_loader", "module_digest", "parse_students", "resize_crops", "teacher_targets"]

@@ -13,9 +13,10 @@ layer's gradients while frozen) → unscale → clip each student part → AdamW
 Runs single-process or under torchrun (``RANK`` / ``WORLD_SIZE`` / ``LOCAL_RANK``; gloo on CPU, nccl on CUDA),
 or inside an already-initialised process group. DDP by default when world > 1, FSDP2 with ``compute.strategy=fsdp``.
 
-Outputs under ``out_dir``: ``config.yaml``, ``metrics.jsonl`` (one JSON object per logged step and per kNN
-evaluation), ``checkpoints/`` (see :mod:`defm_data.train.checkpoint`), ``export/teacher_backbone.safetensors`` +
-``.json``, and ``tb/`` when TensorBoard is enabled and installed.
+Outputs under ``out_dir``: ``config.yaml``, ``metrics.jsonl`` (one JSON object per logged step, ``iter`` = the
+0-based step index, and per kNN evaluation, ``iter`` = steps done, 0 = the initial teacher), ``checkpoints/``
+(see :mod:`defm_data.train.checkpoint`), ``export/teacher_backbone.safetensors`` + ``.json``, and ``tb/`` when
+TensorBoard is enabled and installed.
 """
 from __future__ import annotations
 
@@ -197,6 +198,13 @@ def _split_loader(built: Any) -> tuple[Any, Any]:
 # ---------------------------------------------------------------------------------------------------------
 # logging
 
+def _keep(rec: Mapping[str, Any], start_it: int) -> bool:
+    """Records that precede the resume point: steps < start (``iter`` = step index) and kNN evaluations made
+    after ``start`` steps or fewer (``iter`` = steps done)."""
+    it = int(rec.get("iter", -1))
+    return it < start_it or ("knn_top1" in rec and it == start_it)
+
+
 class _Log:
     def __init__(self, out: Path, enabled: bool, start_it: int, *, progress: bool, total: int,
                  tensorboard: bool):
@@ -207,8 +215,7 @@ class _Log:
         if not enabled:
             return
         if self.path.exists():  # drop what a stopped run logged after its last checkpoint
-            kept = [ln for ln in self.path.read_text().splitlines()
-                    if ln.strip() and json.loads(ln).get("iter", -1) < start_it]
+            kept = [ln for ln in self.path.read_text().splitlines() if ln.strip() and _keep(json.loads(ln), start_it)]
             self.path.write_text("".join(ln + "\n" for ln in kept))
         self.f = self.path.open("a")
         if progress:
@@ -258,6 +265,20 @@ def _reduce_mean(values: dict[str, torch.Tensor], ctx: DistContext) -> dict[str,
         dist.all_reduce(t)
         t /= ctx.world_size
     return {k: float(v) for k, v in zip(keys, t.cpu().tolist())}
+
+
+def _check_weights_only(obj: Any) -> None:
+    """Fail before writing a checkpoint that ``torch.load(weights_only=True)`` could not read back."""
+    import io
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    buf.seek(0)
+    try:
+        torch.load(buf, weights_only=True)
+    except Exception as e:
+        raise TypeError("the loader's state_dict() must hold only tensors, numbers, strings, lists and dicts "
+                        f"(it goes into a weights_only checkpoint): {type(e).__name__}: {e}") from e
 
 
 def _config_diff(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> list[str]:
@@ -402,16 +423,12 @@ def _train(cfg: dict[str, Any], ctx: DistContext, build_loader: BuildLoader, out
             return st if ctx.is_main else None
 
         loader_sd = state_obj.state_dict() if state_obj is not None else None
+        if loader_sd is not None:
+            _check_weights_only(loader_sd)
         rank_state = {"rng": get_rng_state(), "loader": loader_sd, "batches_consumed": batches.consumed,
                       "rank": ctx.rank, "world_size": ctx.world_size}
-        path = save_checkpoint(out, next_it, rank=ctx.rank, world_size=ctx.world_size, train_state=train_state,
+        return save_checkpoint(out, next_it, rank=ctx.rank, world_size=ctx.world_size, train_state=train_state,
                                rank_state=rank_state, barrier=ctx.barrier, keep=int(tr["keep_checkpoints"]))
-        try:
-            load_file(path / rank_file(ctx.rank))
-        except ValueError as e:
-            raise ValueError(f"the loader's state_dict() must hold only tensors, numbers, strings, lists and dicts: "
-                             f"{e}") from e
-        return path
 
     if start_it == 0 and end_it > 0:
         run_knn(0)
