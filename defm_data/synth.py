@@ -210,8 +210,12 @@ def render(seed: int, regime: str, index: int, *, width: int = 160, height: int 
         dist = float(np.clip(h / np.tan(pitch) * rng.uniform(0.85, 1.15), *p.obj_dist))
     else:
         dist = rng.uniform(*p.obj_dist)
-    objects = [(label, dist, rng.uniform(-0.12, 0.12), rng.uniform(*p.obj_size))]
-    for _ in range(int(rng.integers(0, 4))):
+    # sized relative to its distance so it fills a good part of the view (the class must be visible in a crop):
+    # its width spans about 25-50 % of the image width
+    size = float(np.clip(dist * rng.uniform(0.17, 0.33) * np.tan(np.radians(hfov_deg) / 2) / np.tan(np.radians(35)),
+                         p.obj_size[0], p.obj_size[1] * 3))
+    objects = [(label, dist, rng.uniform(-0.08, 0.08), size)]
+    for _ in range(int(rng.integers(0, 3))):
         objects.append((int(rng.integers(len(SHAPES))), rng.uniform(p.obj_dist[0], p.obj_dist[1] * 1.6),
                         rng.uniform(-0.6, 0.6), rng.uniform(*p.obj_size) * rng.uniform(0.3, 0.55)))
     for shape_id, dist, angle, size in objects:
@@ -251,9 +255,9 @@ def _sensor_noise(depth: np.ndarray, rng: np.random.Generator, regime: str, f: f
     # a few elliptical holes
     h, w = d.shape
     yy, xx = np.mgrid[0:h, 0:w]
-    for _ in range(int(rng.poisson(1.5))):
+    for _ in range(int(rng.poisson(0.8))):
         cy, cx = rng.uniform(0, h), rng.uniform(0, w)
-        ry, rx = rng.uniform(2, h / 10), rng.uniform(2, w / 10)
+        ry, rx = rng.uniform(2, h / 14), rng.uniform(2, w / 14)
         d[((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 <= 1] = 0.0
     d[d < 0] = 0.0
     return d.astype(np.float32)
