@@ -211,11 +211,11 @@ def render(seed: int, regime: str, index: int, *, width: int = 160, height: int 
     else:
         dist = rng.uniform(*p.obj_dist)
     # sized relative to its distance so it fills a good part of the view (the class must be visible in a crop):
-    # its width spans about 25-50 % of the image width
-    size = float(np.clip(dist * rng.uniform(0.17, 0.33) * np.tan(np.radians(hfov_deg) / 2) / np.tan(np.radians(35)),
-                         p.obj_size[0], p.obj_size[1] * 3))
-    objects = [(label, dist, rng.uniform(-0.08, 0.08), size)]
-    for _ in range(int(rng.integers(0, 3))):
+    # its width spans about 40-70 % of the image width
+    size = float(np.clip(dist * rng.uniform(0.28, 0.5) * np.tan(np.radians(hfov_deg) / 2) / np.tan(np.radians(35)),
+                         p.obj_size[0], p.obj_size[1] * 4))
+    objects = [(label, dist, rng.uniform(-0.06, 0.06), size)]
+    for _ in range(int(rng.integers(0, 2))):
         objects.append((int(rng.integers(len(SHAPES))), rng.uniform(p.obj_dist[0], p.obj_dist[1] * 1.6),
                         rng.uniform(-0.6, 0.6), rng.uniform(*p.obj_size) * rng.uniform(0.3, 0.55)))
     for shape_id, dist, angle, size in objects:

@@ -6,7 +6,7 @@ from typing import List, Optional
 
 import typer
 
-from . import model_cmds
+from . import model_cmds, train_cmd
 from .convert_cmd import convert_app, register_converters
 
 app = typer.Typer(help="defm-data: curate metric-depth datasets into self-describing shards, stream them, and "
@@ -15,6 +15,7 @@ app = typer.Typer(help="defm-data: curate metric-depth datasets into self-descri
 register_converters()
 app.add_typer(convert_app, name="convert")
 model_cmds.register(app)
+app.command()(train_cmd.train)
 
 
 def _fail(msg: str, code: int = 2) -> None:

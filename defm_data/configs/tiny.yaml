@@ -3,6 +3,10 @@
 student:
   arch: vit_tiny14       # 128 wide, 4 blocks, 2 heads
   ffn: mlp
+  # 1e-5 (the DINOv2 default) starts every image at almost the same cls token; with Sinkhorn-Knopp targets the
+  # heads then sit in the uniform-output state for hundreds of steps (seen on the synthetic set). A short CPU run
+  # starts from 0.1 instead.
+  layerscale: 0.1
   drop_path: 0.0
   img_size: 112
 dino:

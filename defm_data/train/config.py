@@ -93,7 +93,7 @@ DEFAULTS: dict[str, Any] = {
     "train": {
         "seed": 0,
         "batch_size_global": 1024,  # summed over ranks; must divide by the world size
-        "num_workers": 8,
+        "num_workers": 8,  # for the caller's build_loader (the trainer does not read it)
         "log_every": 10,
         "checkpoint_every": 5000,
         "keep_checkpoints": 3,

@@ -61,6 +61,7 @@ from ..models.students import CNNStudent, count_parameters, create_student, list
 from ..models.vit import DinoVisionTransformer
 from ..stream.plan import derive
 from .checkpoint import find_latest, get_rng_state, load_file, rank_file, save_checkpoint, set_rng_state, TRAIN_FILE
+from .data import CropTransform
 from .config import (ConfigError, _merge, _read_yaml, apply_overrides, parse_override, per_rank_batch_size,
                      to_yaml)
 from .knn_monitor import KnnMonitor
@@ -625,19 +626,9 @@ def teacher_targets(teacher: FrozenTeacher, global_crops: Tensor, temp: float, i
 # ---------------------------------------------------------------------------------------------------------
 # data: a MixtureStream loader producing the crops the plan asks for
 
-class DistillCropTransform:
-    """Sample dict → ``{"crops", "label", "source", "key"}``; crop randomness from (seed, epoch, source, key), so a
-    sample's crops are reproducible (and differ between epochs) whatever the worker count."""
-
-    def __init__(self, multicrop: Any, stream: Any, seed: int):
-        self.multicrop, self.stream, self.seed = multicrop, stream, int(seed)
-
-    def __call__(self, sample: Mapping[str, Any]) -> dict[str, Any]:
-        labels = (sample.get("meta") or {}).get("labels") or {}
-        rng = np.random.default_rng(derive(self.seed, "distill-crops", self.stream.epoch, str(sample.get("source")),
-                                           str(sample["key"])))
-        return {"crops": self.multicrop(sample["depth"], rng), "label": int(labels.get("class", -1)),
-                "source": str(sample.get("source", "")), "key": str(sample["key"])}
+def DistillCropTransform(multicrop: Any, stream: Any, seed: int) -> CropTransform:
+    """The pretraining crop transform (defm_data.train.data.CropTransform) under its own seed tag."""
+    return CropTransform(multicrop, stream, seed, tag="distill-crops")
 
 
 def mixture_loader(mixture: Any, *, index_cache: Any = None, shuffle_buffer: int | None = None) -> BuildLoader:
