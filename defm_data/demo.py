@@ -60,6 +60,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--val", type=int, default=450)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--fresh", action="store_true", help="delete --out first")
+    ap.add_argument("--train-iters", type=int, default=300)
+    ap.add_argument("--distill-iters", type=int, default=120)
+    ap.add_argument("--data-only", action="store_true", help="stop after the data steps")
     args = ap.parse_args(argv)
     if args.fresh and args.out.exists():
         shutil.rmtree(args.out)
@@ -92,12 +95,93 @@ def main(argv: list[str] | None = None) -> None:
     print("  mean " + ", ".join(f"{v:.4f}" for v in st["mean"]) + "   std " + ", ".join(f"{v:.4f}" for v in st["std"]))
     print(f"  wrote {args.out / 'stats.json'} and {args.out / 'stats.png'} ({time.perf_counter() - t:.1f} s)")
 
-    print(f"\n== summary ({time.perf_counter() - t_all:.0f} s)")
-    from .inspect_set import summary_lines
+    if args.data_only:
+        print(f"\n== done ({time.perf_counter() - t_all:.0f} s; --data-only)")
+        return
+    import torch
 
-    for name, d in sets.items():
-        lines = summary_lines(d)
-        print(f"  {name}: " + lines[2].split("    ", 1)[-1].strip())
+    torch.manual_seed(0)
+    train_sets = [sets[r] for r in REGIMES]
+
+    t = step(f"5. pretrain the tiny ViT (DINO + iBOT + KoLeo, Sinkhorn-Knopp) for {args.train_iters} iterations")
+    run = pretrain(args.out / "pretrain", mixture, train_sets, sets["val"], args.train_iters)
+    for r in run["knn"]:
+        print(f"  iter {r['iter']:5d}  teacher kNN top-1 {r['knn_top1']:5.1f}  top-5 {r['knn_top5']:5.1f}")
+    print(f"  {run['iters_per_s']:.2f} it/s, {time.perf_counter() - t:.0f} s; export {run['export']}")
+
+    t = step(f"6. distil the teacher into a small ResNet-18 + BiFPN for {args.distill_iters} iterations")
+    dist = distil(args.out / "distill", args.out / "pretrain", mixture, train_sets, sets["val"], args.distill_iters)
+    print(f"  {time.perf_counter() - t:.0f} s; export {dist['export']}")
+
+    t = step("7. evaluate frozen encoders on the synthetic validation set (shape classes; seg = per-pixel shapes)")
+    rows = evaluate(args.out, train_sets, sets["val"], dist["export"])
+    from .eval import format_eval_table
+
+    print(format_eval_table(rows))
+    print(f"  ({time.perf_counter() - t:.0f} s)")
+
+    t = step("8. PCA of the teacher's patch features")
+    from .eval.pca import run_pca
+    from .models.loading import load_encoder
+
+    res = run_pca(load_encoder(args.out / "pretrain"), [str(sets["val"])], args.out / "pca.png", count=8)
+    print(f"  wrote {res['out']} ({time.perf_counter() - t:.0f} s)")
+    print(f"\n== done in {time.perf_counter() - t_all:.0f} s: {args.out}/preview.png, stats.png, pca.png")
+
+
+TINY_OVERRIDES = ["train.log_every=25", "train.checkpoint_every=1000000"]
+
+
+def pretrain(out: Path, mixture: dict, train_sets: list[Path], val: Path, iters: int) -> dict:
+    from .cli.train_cmd import knn_images
+    from .train.config import img_size, load_config
+    from .train.data import pretrain_loader
+    from .train.trainer import train
+
+    every = max(iters // 3, 1)
+    cfg = load_config("tiny", TINY_OVERRIDES + [f"optim.iterations={iters}", f"train.knn_every={every}",
+                                                f"optim.warmup_iters={max(iters // 10, 1)}"])
+    size = img_size(cfg)
+    knn = {"train": knn_images(train_sets, size, "paper"), "val": knn_images([val], size, "paper")}
+    return train(cfg, pretrain_loader(mixture), out, True, knn, progress=True)
+
+
+def distil(out: Path, teacher: Path, mixture: dict, train_sets: list[Path], val: Path, iters: int) -> dict:
+    from .train.distill import distill, load_distill_config, mixture_loader
+
+    cfg = load_distill_config("distill_tiny", [
+        "students=[{name: resnet18, width_mult: 0.5}]", f"optim.iterations={iters}",
+        f"optim.warmup_iters={max(iters // 10, 1)}", "train.knn_every=1000000", "train.checkpoint_every=1000000",
+        "train.log_every=25"])
+    cfg["teacher"]["path"] = str(teacher)
+    s = distill(cfg, mixture_loader(mixture), out, progress=True)
+    (student,) = s["students"].values()
+    return student
+
+
+def evaluate(out: Path, train_sets: list[Path], val: Path, student_export: str) -> list[dict]:
+    from .eval import evaluate_encoder
+    from .models.loading import Encoder, load_encoder
+    from .models.students import create_student
+    from .models.vit import build_vit
+    from .train.config import load_config
+    from .train.meta_arch import backbone_config
+
+    teacher = load_encoder(out / "pretrain")
+    torch_seed_model = build_vit(backbone_config(load_config("tiny"), drop_path=0.0))
+    models = [
+        ("ViT-tiny/14, random init", Encoder(torch_seed_model.eval(), name="vit random", preset=teacher.preset)),
+        ("ViT-tiny/14, pretrained (teacher)", teacher),
+        ("ResNet-18x0.5+BiFPN, random init",
+         Encoder(create_student("resnet18", width_mult=0.5).eval(), name="resnet random", preset=teacher.preset)),
+        ("ResNet-18x0.5+BiFPN, distilled", load_encoder(student_export)),
+    ]
+    rows = []
+    for name, enc in models:
+        size = 112 if enc.kind == "vit" else 128
+        rows.append(evaluate_encoder(enc, train_sets, val, name=name, size=size, cache_dir=out / "features",
+                                     linear_kwargs={"epochs": 30}, seg_kwargs={"epochs": 10}))
+    return rows
 
 
 if __name__ == "__main__":

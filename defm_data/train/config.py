@@ -116,7 +116,8 @@ class ConfigError(ValueError):
 
 def packaged_configs() -> list[str]:
     root = resources.files("defm_data") / "configs"
-    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".yaml"))
+    # distill_*.yaml are distillation configs (defm_data.train.distill.load_distill_config), not pretraining ones
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".yaml") and not p.name.startswith("distill_"))
 
 
 def _read_yaml(name_or_path: str | Path) -> tuple[dict[str, Any], str]:

@@ -895,11 +895,7 @@ def _distill(cfg: dict[str, Any], ctx: DistContext, build_loader: BuildLoader | 
     t_loop = time.perf_counter()
     ng, nl = int(c["n_global"]), int(c["n_local"])
     for it in range(start_it, end_it):
-        # the loader never touches the training RNG: a DataLoader draws its base seed from torch's global RNG when
-        # its iterator starts (a generator's first next(), i.e. step 0 of a fresh run but the first step after a
-        # resume), which would otherwise shift the students' stochastic depth / drop path after a resume
-        with torch.random.fork_rng(devices=[]):
-            batch = batches.next()
+        batch = batches.next()  # _Batches keeps the loader off the training RNG (exact resume with drop path)
         g_src = batch["global_crops"].to(ctx.device, non_blocking=True)
         l_src = batch["local_crops"].to(ctx.device, non_blocking=True) if nl else None
         _check_batch(g_src, l_src, plan, ng, nl)

@@ -171,14 +171,17 @@ class _Batches:
         self._it: Iterator[Any] = iter(loader)
 
     def next(self) -> Any:
-        try:
-            b = next(self._it)
-        except StopIteration:
-            self._it = iter(self.loader)
+        # A DataLoader draws its base seed from torch's global RNG when iteration starts, which is step 0 in a fresh
+        # run but the first step after a resume: keep the loader off the training RNG (drop path, masks) entirely.
+        with torch.random.fork_rng(devices=[]):
             try:
                 b = next(self._it)
             except StopIteration:
-                raise RuntimeError("the training loader yields no batches") from None
+                self._it = iter(self.loader)
+                try:
+                    b = next(self._it)
+                except StopIteration:
+                    raise RuntimeError("the training loader yields no batches") from None
         self.consumed += 1
         return b
 
