@@ -416,7 +416,7 @@ def _pretrain_loader(train_set: Path):
 @pytest.mark.slow
 def test_distilled_students_beat_their_random_init_on_knn(tmp_path):
     """Pretrain a tiny teacher with the trainer (60 steps; no LayerScale and a fast EMA so that its features and heads
-    are informative after so few CPU steps), then distil it into the four students in one run (40 steps) and compare
+    are informative after so few CPU steps), then distil it into the four students in one run (80 steps) and compare
     each student's EMA kNN top-1 on a synthetic validation set at step 0 (= its random init) and at the end.
 
     The label is the synthetic scene's metric regime (tabletop / rooms / outdoor), which the pretrained teacher
@@ -441,13 +441,13 @@ def test_distilled_students_beat_their_random_init_on_knn(tmp_path):
         "students=[{name: resnet18, width_mult: 0.25}, {name: regnet_y_400mf, width_mult: 0.25}, "
         "{name: efficientnet_b0, width_mult: 0.25}, {name: vit_s14, embed_dim: 64, depth: 2, num_heads: 2}]",
         "student_head.hidden_dim=128", "student_head.bottleneck_dim=64", "crops.local_size=28", "crops.n_local=2",
-        "optim.iterations=40", "optim.warmup_iters=5", "optim.base_lr=2e-3", "optim.freeze_last_layer_iters=0",
+        "optim.iterations=80", "optim.warmup_iters=5", "optim.base_lr=2e-3", "optim.freeze_last_layer_iters=0",
         "teacher.teacher_temp=0.04", "teacher.warmup_teacher_temp_iters=0", "ema.momentum=0.9",
         "ema.final_momentum=0.99", "train.batch_size_global=32", "train.log_every=10", "train.checkpoint_every=0",
         "train.knn_every=0", "train.progress=false", "compute.threads=1"])
     s = distill(cfg, mixture_loader(str(train_set), index_cache=False), tmp_path / "distill",
                 teacher=tmp_path / "teacher", knn_data=knn)
-    assert s["teacher"]["heads"] == "checkpoint" and s["teacher_forwards"] == 40
+    assert s["teacher"]["heads"] == "checkpoint" and s["teacher_forwards"] == 80
 
     from defm_data.train.distill import _KnnSets
 
