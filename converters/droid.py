@@ -27,7 +27,7 @@ import numpy as np
 from defm_data.converter import ConversionError, ConverterOptions, SkipInput, option, register
 from defm_data.datasets_common import (SideFileError, Uint16PngConverter, camera_info_intrinsics, fit_intrinsics,
                                        read_mapping_file)
-from defm_data.depthio import DepthReadError, read_npy
+from defm_data.depthio import read_npy
 from defm_data.sample import DepthSample, Intrinsics
 
 SVO_SUFFIXES = (".svo", ".svo2")
@@ -96,10 +96,7 @@ class Droid(Uint16PngConverter):
         if item.lower().endswith(".png"):
             yield from super().read(item)
             return
-        try:
-            raw = read_npy(self.path(item))
-        except DepthReadError as e:
-            raise SkipInput("unreadable", str(e)) from None
+        raw = read_npy(self.path(item))  # a DepthReadError is a SkipInput("unreadable")
         if raw.ndim != 2 or raw.dtype.kind != "f":
             raise SkipInput("bad_array", f"{item}: {raw.dtype} array of shape {raw.shape}; expected 2-D float depth")
         scale = 0.001 if self.options.depth_unit == "mm" else 1.0

@@ -7,7 +7,7 @@ from typing import Iterator
 import numpy as np
 
 from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
-from defm_data.depthio import DEPTH_SUFFIXES, DepthReadError, read_depth_file
+from defm_data.depthio import DEPTH_SUFFIXES, read_depth_file
 from defm_data.sample import DepthSample, Intrinsics, divisor_from_scale, from_raw
 
 
@@ -48,10 +48,7 @@ class Folder(Converter):
 
     def read(self, item: str) -> Iterator[DepthSample]:
         o = self.options
-        try:
-            raw = read_depth_file(self.path(item))
-        except DepthReadError as e:
-            raise SkipInput("unreadable", str(e)) from None
+        raw = read_depth_file(self.path(item))  # a DepthReadError is a SkipInput("unreadable")
         if raw.ndim != 2:
             raise SkipInput("not_2d", f"array of shape {raw.shape}")
         is_int = np.issubdtype(raw.dtype, np.integer)

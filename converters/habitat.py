@@ -23,7 +23,7 @@ import numpy as np
 from defm_data import raygeom
 from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
 from defm_data.curation import RENDERED_VIDEO_DEDUP
-from defm_data.depthio import DepthReadError, read_depth_file
+from defm_data.depthio import read_depth_file
 from defm_data.sample import DepthSample, Intrinsics
 
 SUFFIXES = (".npy", ".png", ".pfm", ".tif", ".tiff")
@@ -97,10 +97,7 @@ class Habitat(Converter):
 
     def read(self, item: str) -> Iterator[DepthSample]:
         o = self.options
-        try:
-            raw = read_depth_file(self.path(item))
-        except DepthReadError as e:
-            raise SkipInput("unreadable", str(e)) from None
+        raw = read_depth_file(self.path(item))  # a DepthReadError is a SkipInput("unreadable")
         if raw.ndim != 2:
             raise SkipInput("not_2d", f"{item}: array of shape {raw.shape}")
         depth, enc = self._metres(raw, item)

@@ -31,7 +31,7 @@ from typing import Iterator
 import numpy as np
 
 from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
-from defm_data.depthio import DepthReadError, read_pgm_raw
+from defm_data.depthio import read_pgm_raw
 from defm_data.sample import DepthSample, Intrinsics
 
 RGB_K = Intrinsics(5.1885790117450188e02, 5.1946961112127485e02, 3.2558244941119034e02, 2.5373616633400465e02)
@@ -147,10 +147,7 @@ class Nyu(Converter):
 
     def _read_pgm(self, item: str) -> DepthSample:
         order = "<" if self.options.pgm_byteorder == "little" else ">"
-        try:
-            raw = read_pgm_raw(self.base / item, byteorder=order)
-        except DepthReadError as e:
-            raise SkipInput("unreadable", str(e)) from None
+        raw = read_pgm_raw(self.base / item, byteorder=order)  # a DepthReadError is a SkipInput("unreadable")
         if raw.dtype != np.uint16:
             raise SkipInput("not_16bit", f"{item}: 8-bit PGM; NYU raw depth is 16-bit disparity")
         if raw.max(initial=0) > NO_RETURN:

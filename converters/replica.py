@@ -17,7 +17,7 @@ import numpy as np
 
 from defm_data.converter import Converter, ConverterOptions, SkipInput, option, register
 from defm_data.curation import RENDERED_VIDEO_DEDUP
-from defm_data.depthio import DepthReadError, read_png
+from defm_data.depthio import read_png
 from defm_data.sample import DepthSample, Intrinsics, from_raw
 
 WIDTH, HEIGHT = 1200, 680
@@ -50,10 +50,7 @@ class Replica(Converter):
         return self.rel_items(pattern)
 
     def read(self, item: str) -> Iterator[DepthSample]:
-        try:
-            raw = read_png(self.path(item))
-        except DepthReadError as e:
-            raise SkipInput("unreadable", str(e)) from None
+        raw = read_png(self.path(item))  # a DepthReadError is a SkipInput("unreadable")
         if raw.dtype != np.uint16:
             raise SkipInput("bad_dtype", f"{item}: {raw.dtype} PNG; Replica depth is 16-bit")
         if raw.shape != (HEIGHT, WIDTH):

@@ -20,7 +20,7 @@ import numpy as np
 
 from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
 from defm_data.curation import RENDERED_VIDEO_DEDUP
-from defm_data.depthio import DepthReadError, read_npy
+from defm_data.depthio import read_npy
 from defm_data.sample import DepthSample, Intrinsics
 
 WIDTH, HEIGHT = 640, 480
@@ -75,10 +75,7 @@ class TartanAir(Converter):
         return [it for it in self.rel_items(self.options.glob) if self._camera(it) in self.options.cameras]
 
     def read(self, item: str) -> Iterator[DepthSample]:
-        try:
-            raw = read_npy(self.path(item))
-        except DepthReadError as e:
-            raise SkipInput("unreadable", str(e)) from None
+        raw = read_npy(self.path(item))  # a DepthReadError is a SkipInput("unreadable")
         if raw.dtype.kind != "f":
             raise SkipInput("bad_dtype", f"{item}: {raw.dtype} array; TartanAir depth is float metres")
         if raw.shape != (HEIGHT, WIDTH):

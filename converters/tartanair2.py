@@ -20,7 +20,7 @@ import numpy as np
 
 from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
 from defm_data.curation import RENDERED_VIDEO_DEDUP
-from defm_data.depthio import DepthReadError, read_png
+from defm_data.depthio import read_png
 from defm_data.sample import DepthSample, Intrinsics
 
 from .tartanair import tartan_parts
@@ -32,10 +32,7 @@ CAMERAS = tuple(f"{side}_{d}" for side in ("lcam", "rcam") for d in ("front", "b
 
 def decode_float_png(path: Path, item: str) -> np.ndarray:
     """(H, W) float32 metres from a 4×8-bit PNG holding raw little-endian float32 (OpenCV channel order)."""
-    try:
-        arr = read_png(path, channels="keep")
-    except DepthReadError as e:
-        raise SkipInput("unreadable", str(e)) from None
+    arr = read_png(path, channels="keep")  # a DepthReadError is a SkipInput("unreadable")
     if arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[2] != 4:
         raise SkipInput("not_packed_float", f"{item}: expected an 8-bit 4-channel PNG holding float32, "
                                             f"got {arr.dtype} {arr.shape}")

@@ -20,7 +20,7 @@ from typing import Any, Callable, ClassVar, Iterator, TypeVar
 import numpy as np
 
 from .converter import Converter, SkipInput
-from .depthio import DepthReadError, read_png
+from .depthio import read_png
 from .sample import DEFAULT_MAX_DEPTH_M, DepthSample, Intrinsics, from_raw
 
 T = TypeVar("T")
@@ -324,10 +324,7 @@ class Uint16PngConverter(Converter):
             raise SkipInput("bad_side_file", str(e)) from None
 
     def read_uint16(self, item: str) -> np.ndarray:
-        try:
-            raw = read_png(self.path(item))
-        except DepthReadError as e:
-            raise SkipInput("unreadable", str(e)) from None
+        raw = read_png(self.path(item))  # a DepthReadError is a SkipInput("unreadable")
         if raw.dtype != np.uint16 or raw.ndim != 2:
             raise SkipInput("not_uint16", f"{item}: {raw.dtype} image of shape {raw.shape}; this source stores "
                                           "single-channel uint16 depth")

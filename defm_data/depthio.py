@@ -10,11 +10,20 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .converter import SkipInput
+
 DEPTH_SUFFIXES = (".png", ".npy", ".pfm", ".tif", ".tiff", ".pgm")
 
 
-class DepthReadError(ValueError):
-    pass
+class DepthReadError(SkipInput, ValueError):
+    """A depth file that cannot be read. It is a ``SkipInput("unreadable", ...)``, so a converter lets it
+    propagate and the engine records the input as skipped with this message."""
+
+    def __init__(self, detail: str):
+        super().__init__("unreadable", detail)
+
+    def __str__(self) -> str:
+        return self.detail
 
 
 def read_png(path: str | Path, *, channels: str = "single") -> np.ndarray:

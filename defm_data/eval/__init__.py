@@ -9,7 +9,6 @@ distilled, or one model under several presets via :func:`.baselines.compare_pres
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Any, Sequence
 
 from .baselines import RgbMinMaxTransform, compare_presets, rgb_minmax
