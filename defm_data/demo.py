@@ -60,8 +60,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--val", type=int, default=450)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--fresh", action="store_true", help="delete --out first")
-    ap.add_argument("--train-iters", type=int, default=300)
-    ap.add_argument("--distill-iters", type=int, default=120)
+    ap.add_argument("--train-iters", type=int, default=200)
+    ap.add_argument("--distill-iters", type=int, default=80)
     ap.add_argument("--data-only", action="store_true", help="stop after the data steps")
     args = ap.parse_args(argv)
     if args.fresh and args.out.exists():
