@@ -159,12 +159,16 @@ class Bag:
     def close(self) -> None:
         pass
 
-    def topics(self) -> dict[str, TopicSummary]:
+    def _scan_topics(self) -> tuple[dict[str, TopicSummary], tuple[int, int]]:
+        """Topics and time range, computed once (readers without an index override this, or the two below)."""
         raise NotImplementedError
+
+    def topics(self) -> dict[str, TopicSummary]:
+        return self._scan_topics()[0]
 
     def time_range(self) -> tuple[int, int]:
         """``(first, last)`` log time in ns of the bag's messages; ``(0, 0)`` if it has none."""
-        raise NotImplementedError
+        return self._scan_topics()[1]
 
     def messages(self, topics: Collection[str], start_ns: int | None = None,
                  stop_ns: int | None = None) -> Iterator[Item]:
@@ -396,12 +400,6 @@ class McapBag(Bag):
             topics = {t: TopicSummary(t, types[t], counts[t]) for t in sorted(types)}
             self._scan = (topics, (lo or 0, hi if lo is not None else 0))
         return self._scan
-
-    def topics(self) -> dict[str, TopicSummary]:
-        return self._scan_topics()[0]
-
-    def time_range(self) -> tuple[int, int]:
-        return self._scan_topics()[1]
 
     def messages(self, topics: Collection[str], start_ns: int | None = None,
                  stop_ns: int | None = None) -> Iterator[Item]:
@@ -811,12 +809,6 @@ class Ros1Bag(Bag):
             self._scan = ({t: TopicSummary(t, types[t], counts[t]) for t in sorted(types)},
                           (lo or 0, hi if lo is not None else 0))
         return self._scan
-
-    def topics(self) -> dict[str, TopicSummary]:
-        return self._scan_topics()[0]
-
-    def time_range(self) -> tuple[int, int]:
-        return self._scan_topics()[1]
 
     def messages(self, topics: Collection[str], start_ns: int | None = None,
                  stop_ns: int | None = None) -> Iterator[Item]:
