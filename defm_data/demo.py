@@ -138,6 +138,7 @@ def pretrain(out: Path, mixture: dict, train_sets: list[Path], val: Path, iters:
     from .train.data import pretrain_loader
     from .train.trainer import train
 
+    shutil.rmtree(out, ignore_errors=True)  # the demo starts from scratch: never resume an older demo's run
     every = max(iters // 3, 1)
     cfg = load_config("tiny", TINY_OVERRIDES + [f"optim.iterations={iters}", f"train.knn_every={every}",
                                                 f"optim.warmup_iters={max(iters // 10, 1)}"])
@@ -149,6 +150,7 @@ def pretrain(out: Path, mixture: dict, train_sets: list[Path], val: Path, iters:
 def distil(out: Path, teacher: Path, mixture: dict, train_sets: list[Path], val: Path, iters: int) -> dict:
     from .train.distill import distill, load_distill_config, mixture_loader
 
+    shutil.rmtree(out, ignore_errors=True)
     cfg = load_distill_config("distill_tiny", [
         "students=[{name: resnet18, width_mult: 0.5}]", f"optim.iterations={iters}",
         f"optim.warmup_iters={max(iters // 10, 1)}", "train.knn_every=1000000", "train.checkpoint_every=1000000",

@@ -434,7 +434,8 @@ def test_distilled_students_beat_their_random_init_on_knn(tmp_path):
         "ibot.head_n_prototypes=256", "ibot.head_hidden_dim=128", "ibot.head_bottleneck_dim=64",
         "teacher.momentum_teacher=0.9", "teacher.warmup_teacher_temp_iters=20", "optim.iterations=60",
         "optim.warmup_iters=10", "optim.freeze_last_layer_iters=5", "train.batch_size_global=32",
-        "train.checkpoint_every=0", "train.knn_every=0", "train.progress=false", "compute.threads=1"])
+        "train.checkpoint_every=0", "train.knn_every=0", "train.progress=false", "compute.threads=1",
+        "data.preset=defm"])  # what _pretrain_loader feeds it, so load_encoder / distill use the same preset
     train(pre, _pretrain_loader(train_set), tmp_path / "teacher")
     knn = {"train": str(train_set), "val": str(val_set), "label_key": "regime"}
     cfg = load_distill_config("distill_tiny", [

@@ -104,7 +104,8 @@ DEFAULTS: dict[str, Any] = {
         "tensorboard": False,
         "progress": True,
     },
-    "data": {},  # free-form: read by the caller's build_loader (mixture, transform options ...)
+    # free-form, read by the build_loader; preset is the transform every reader of a run assumes (load_encoder)
+    "data": {"preset": "paper"},
 }
 
 _FREE_FORM = ("data",)

@@ -57,7 +57,7 @@ def pretrain_loader(mixture: Any, *, index_cache: Any = None, shuffle_buffer: in
         from .config import per_rank_batch_size
 
         c, tr, data = cfg["crops"], cfg["train"], dict(cfg.get("data") or {})
-        preset = data.get("preset") or "paper"
+        preset = data.get("preset") or "paper"  # the config default (train/config.py) is paper too
         mean = std = None
         if data.get("stats"):
             mean, std = load_stats(data["stats"])
