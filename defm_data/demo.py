@@ -139,7 +139,7 @@ def pretrain(out: Path, mixture: dict, train_sets: list[Path], val: Path, iters:
     from .train.trainer import train
 
     shutil.rmtree(out, ignore_errors=True)  # the demo starts from scratch: never resume an older demo's run
-    every = max(iters // 3, 1)
+    every = max(iters // 2, 1)
     cfg = load_config("tiny", TINY_OVERRIDES + [f"optim.iterations={iters}", f"train.knn_every={every}",
                                                 f"optim.warmup_iters={max(iters // 10, 1)}"])
     size = img_size(cfg)
@@ -182,7 +182,7 @@ def evaluate(out: Path, train_sets: list[Path], val: Path, student_export: str) 
     for name, enc in models:
         size = 112 if enc.kind == "vit" else 128
         rows.append(evaluate_encoder(enc, train_sets, val, name=name, size=size, cache_dir=out / "features",
-                                     linear_kwargs={"epochs": 30}, seg_kwargs={"epochs": 10}))
+                                     linear_kwargs={"epochs": 20}, seg_kwargs={"epochs": 5}))
     return rows
 
 
