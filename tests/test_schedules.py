@@ -150,7 +150,8 @@ def test_overrides_coercion_and_errors(tmp_path):
     assert c["optim"]["base_lr"] == 1e-3 and isinstance(c["optim"]["base_lr"], float)  # YAML 1.1 reads a str
     assert c["train"]["batch_size_global"] == 64 and c["ibot"]["separate_head"] is False
     assert c["crops"]["local_scale"] == [0.1, 0.3]
-    assert c["data"] == {"mixture": "mix.yaml", "weights": {"a": 1}}  # free-form section for build_loader
+    # free-form section for build_loader, on top of the default transform preset
+    assert c["data"] == {"preset": "paper", "mixture": "mix.yaml", "weights": {"a": 1}}
     with pytest.raises(ConfigError, match="unknown key 'optim.base_rl'"):
         load_config("tiny", ["optim.base_rl=1.0"])
     with pytest.raises(ConfigError, match="must be an integer"):
