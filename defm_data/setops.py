@@ -13,9 +13,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-import pyarrow as pa
-import pyarrow.parquet as pq
-
 from . import manifest as mf
 from .engine import UNITS_DIR, _index_row, _clear_set
 from .reader import KNOWN_MEMBERS
@@ -136,8 +133,3 @@ def _write(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, 
                           skipped=skipped, curation=curation, extra={"built_by": "defm-data shard"})
     mf.atomic_write_json(od / mf.MANIFEST_NAME, man)
     return man
-
-
-def index_table(path: str | Path) -> pa.Table:
-    d = mf.resolve_set_dir(path)
-    return pq.read_table(d / mf.INDEX_NAME)
