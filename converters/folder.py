@@ -40,8 +40,6 @@ class Folder(Converter):
         o = self.options
         if o.scale is not None and not o.scale > 0:
             raise ConversionError(f"folder: --scale must be positive, got {o.scale}")
-        if ".." in o.glob.split("/") or o.glob.startswith("/"):
-            raise ConversionError(f"folder: --glob must stay inside the input folder: {o.glob!r}")
 
     def items(self) -> list[str]:
         return [p for p in self.rel_items(self.options.glob) if p.lower().endswith(DEPTH_SUFFIXES)]

@@ -65,8 +65,6 @@ class Habitat(Converter):
             raise ConversionError(f"habitat: need 0 <= --min-depth < --max-depth, got {o.min_depth}, {o.max_depth}")
         if not 0 < o.hfov < 180:
             raise ConversionError(f"habitat: --hfov must be in (0, 180) degrees, got {o.hfov}")
-        if ".." in o.glob.split("/") or o.glob.startswith("/"):
-            raise ConversionError(f"habitat: --glob must stay inside the input folder: {o.glob!r}")
 
     def items(self) -> list[str]:
         return [p for p in self.rel_items(self.options.glob) if p.lower().endswith(SUFFIXES)]

@@ -47,8 +47,6 @@ class MetaGraspNet(Converter):
 
     def validate(self) -> None:
         o = self.options
-        if ".." in o.glob.split("/") or o.glob.startswith("/"):
-            raise ConversionError(f"metagraspnet: --glob must stay inside the input folder: {o.glob!r}")
         if not o.max_depth > 0:
             raise ConversionError(f"metagraspnet: --max-depth must be positive, got {o.max_depth}")
 

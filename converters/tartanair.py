@@ -65,8 +65,6 @@ class TartanAir(Converter):
             raise ConversionError(f"tartanair: --cameras must be among {CAMERAS}, got {o.cameras}")
         if not o.max_depth > 0:
             raise ConversionError(f"tartanair: --max-depth must be positive, got {o.max_depth}")
-        if ".." in o.glob.split("/") or o.glob.startswith("/"):
-            raise ConversionError(f"tartanair: --glob must stay inside the input folder: {o.glob!r}")
 
     def _camera(self, item: str) -> str:
         return Path(item).parent.name.removeprefix("depth_")

@@ -62,8 +62,6 @@ class TartanPackedFloat(Converter):
             raise ConversionError(f"{self.name}: --cameras must be among {', '.join(CAMERAS)}; got {o.cameras}")
         if not o.max_depth > 0:
             raise ConversionError(f"{self.name}: --max-depth must be positive, got {o.max_depth}")
-        if ".." in o.glob.split("/") or o.glob.startswith("/"):
-            raise ConversionError(f"{self.name}: --glob must stay inside the input folder: {o.glob!r}")
 
     @staticmethod
     def camera_of(item: str) -> str:

@@ -137,6 +137,8 @@ class Converter:
     def rel_items(self, pattern: str, *, base: Path | None = None) -> list[str]:
         """Sorted relative paths of files under the root (or ``base``) matching a glob pattern."""
         assert self.root is not None
+        if ".." in pattern.split("/") or pattern.startswith("/"):
+            raise ConversionError(f"{self.name}: --glob {pattern!r} must stay inside the input folder")
         base = base or self.root
         if self.root.is_file():
             return [self.root.name]

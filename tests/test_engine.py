@@ -206,3 +206,12 @@ def test_dry_run_writes_nothing_and_counts_target(tmp_path):
     assert s.num_samples == 12 and s.curation["dropped"] == {"target_count": 8}
     assert not out.exists()
     assert "nothing written" in s.lines()[0]
+
+
+@pytest.mark.parametrize("source,glob", [("folder", "../*.png"), ("tartanair", "/etc/**/*.npy"),
+                                         ("metagraspnet", "a/../../*.npz")])
+def test_globs_may_not_leave_the_input_folder(tmp_path, source, glob):
+    (tmp_path / "in").mkdir()
+    with pytest.raises(ConversionError, match="must stay inside the input folder"):
+        convert(ConvertSpec(source=source, root=str(tmp_path / "in"), out=str(tmp_path / "o"),
+                            options={"glob": glob, **({"scale": 0.001} if source == "folder" else {})}), progress=False)
