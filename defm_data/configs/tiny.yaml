@@ -13,7 +13,10 @@ dino:
   head_n_prototypes: 1024
   head_hidden_dim: 512
   head_bottleneck_dim: 128
-  koleo_loss_weight: 0.1
+  # 0.1 is DINOv2's; with batch 32 and a few hundred steps it is too weak to keep the cls embeddings apart.
+  # Teacher kNN top-1 on the demo sets after 200 steps: 29.6 with 0, 42.2-43.3 with 0.1 and 44.2-46.9 with 1.0
+  # (two seeds each for 0.1 and 1.0; see the README's pretraining section and benchmarks/bench_pretrain_knn.py)
+  koleo_loss_weight: 1.0
 ibot:
   separate_head: true
   head_n_prototypes: 1024
