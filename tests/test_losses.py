@@ -229,7 +229,9 @@ def test_meta_arch_loss_assembly(centering):
     assert n_terms == 18
     local = sum(direct_mean_ce(a, c, 0.1) for a in sl for c in tg) / n_terms
     glob = (direct_mean_ce(sg[0], tg[1], 0.1) + direct_mean_ce(sg[1], tg[0], 0.1)) / n_terms
-    koleo = 0.1 * (direct_koleo(s["global_cls"][:B]) + direct_koleo(s["global_cls"][B:]))
+    w_koleo = float(cfg["dino"]["koleo_loss_weight"])
+    assert w_koleo > 0
+    koleo = w_koleo * (direct_koleo(s["global_cls"][:B]) + direct_koleo(s["global_cls"][B:]))
     w = batch["masks_weight"].double().tolist()
     ibot = sum(wi * direct_ce(a, c, 0.1) for wi, a, c in zip(w, s["masked_patch_logits"].double().tolist(),
                                                               t_patch.tolist())) / (2 * B)
