@@ -62,6 +62,13 @@ def knn_top1(embed, knn: dict) -> float:
     return weighted_knn(ftr, ytr, fva, yva, num_classes=int(max(ytr.max(), yva.max())) + 1)["top1"]
 
 
+def warmup_cosine(it: int, peak: float, final: float, total: int, warm: int) -> float:
+    """Linear warm-up to ``peak`` over ``warm`` steps, then cosine down to ``final`` at ``total``."""
+    if it < warm:
+        return peak * (it + 1) / warm
+    return final + 0.5 * (peak - final) * (1 + math.cos(math.pi * (it - warm) / max(total - warm, 1)))
+
+
 def supervised(model: torch.nn.Module, embed, dim: int, depths: list[np.ndarray], labels: np.ndarray, knn: dict,
                cfg: dict, crop_size: int, seed: int) -> dict:
     """CE on ``embed(x)`` through a linear layer; the config's optimiser, lr schedule and global-crop recipe."""
@@ -78,10 +85,8 @@ def supervised(model: torch.nn.Module, embed, dim: int, depths: list[np.ndarray]
     model.train()
     t0 = time.perf_counter()
     for it in range(iters):
-        lr = float(o["base_lr"]) * (it + 1) / warm if it < warm else \
-            float(o["min_lr"]) + 0.5 * (float(o["base_lr"]) - float(o["min_lr"])) * (1 + math.cos(math.pi * (it - warm) / max(iters - warm, 1)))
         for g in opt.param_groups:
-            g["lr"] = lr
+            g["lr"] = warmup_cosine(it, float(o["base_lr"]), float(o["min_lr"]), iters, warm)
         idx = rng.choice(len(depths), batch, replace=False)
         x = torch.stack([crop(depths[i], rng)["global"][0] for i in idx])
         loss = F.cross_entropy(head(embed(x)), torch.from_numpy(labels[idx]).long())
