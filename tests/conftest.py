@@ -19,3 +19,21 @@ def realdata() -> Path:
     if not REALDATA.exists():
         pytest.skip(f"real data not found at {REALDATA}")
     return REALDATA
+
+
+def make_synthetic_set(root: Path, name: str, count: int, seed: int, **options) -> Path:
+    """A small converted ``synthetic`` set (64×48 frames) at ``root/name``; an existing one is reused."""
+    from defm_data.engine import ConvertSpec, convert
+
+    out = root / name
+    if not out.exists():
+        convert(ConvertSpec(source="synthetic", root=None, out=str(out),
+                            options={"count": count, "seed": seed, "width": 64, "height": 48, **options}),
+                progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def synthetic_set():
+    """:func:`make_synthetic_set`, for tests and fixtures that build small labelled sets."""
+    return make_synthetic_set

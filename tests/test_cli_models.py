@@ -8,7 +8,6 @@ import pytest
 from typer.testing import CliRunner
 
 from defm_data.cli import app
-from defm_data.engine import ConvertSpec, convert
 
 runner = CliRunner()
 
@@ -20,14 +19,9 @@ def _run(*args: str, code: int = 0) -> str:
 
 
 @pytest.fixture(scope="module")
-def sets(tmp_path_factory):
+def sets(tmp_path_factory, synthetic_set):
     root = tmp_path_factory.mktemp("sets")
-    out = {}
-    for name, seed, n in (("train", 1, 36), ("val", 2, 18)):
-        out[name] = root / name
-        convert(ConvertSpec(source="synthetic", root=None, out=str(out[name]),
-                            options={"count": n, "seed": seed, "width": 64, "height": 48}), progress=False)
-    return out
+    return {name: synthetic_set(root, name, n, seed) for name, seed, n in (("train", 1, 36), ("val", 2, 18))}
 
 
 def test_eval_knn_linear_seg_and_json(sets, tmp_path):

@@ -8,7 +8,6 @@ import torch
 from typer.testing import CliRunner
 
 from defm_data.cli import app
-from defm_data.engine import ConvertSpec, convert
 from defm_data.train.config import load_config
 from defm_data.train.data import pretrain_loader
 
@@ -18,15 +17,9 @@ TINY = ["optim.iterations=6", "optim.warmup_iters=2", "train.batch_size_global=4
         "crops.n_local=2", "dino.head_n_prototypes=64", "ibot.head_n_prototypes=64"]
 
 
-def _set(root: Path, name: str, seed: int, n: int) -> Path:
-    out = root / name
-    convert(ConvertSpec(source="synthetic", root=None, out=str(out),
-                        options={"count": n, "seed": seed, "width": 64, "height": 48}), progress=False)
-    return out
-
-
-def test_train_cli_runs_resumes_and_exports(tmp_path):
-    a, b, val = _set(tmp_path, "a", 1, 16), _set(tmp_path, "b", 2, 8), _set(tmp_path, "val", 3, 12)
+def test_train_cli_runs_resumes_and_exports(tmp_path, synthetic_set):
+    a, b, val = (synthetic_set(tmp_path, "a", 16, 1), synthetic_set(tmp_path, "b", 8, 2),
+                 synthetic_set(tmp_path, "val", 12, 3))
     mix = tmp_path / "mix.yaml"
     mix.write_text(f"seed: 0\nepoch_samples: 24\nsources:\n  - {{name: a, path: {a}, weight: 2}}\n"
                    f"  - {{name: b, path: {b}, weight: 1}}\n")
@@ -48,8 +41,8 @@ def test_train_cli_runs_resumes_and_exports(tmp_path):
     assert list((tmp_path / "run" / "export").glob("*.safetensors"))
 
 
-def test_pretrain_batches_have_masks_and_are_worker_independent(tmp_path):
-    a = _set(tmp_path, "a", 1, 12)
+def test_pretrain_batches_have_masks_and_are_worker_independent(tmp_path, synthetic_set):
+    a = synthetic_set(tmp_path, "a", 12, 1)
     cfg = load_config("tiny", TINY)
     batches = []
     for workers in (0, 2):

@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 import torch
 
-from defm_data.engine import ConvertSpec, convert
 from defm_data.models.heads import DINOHead
 from defm_data.models.loading import (EncoderLoadError, load_encoder, load_teacher_parts, release_vit,
                                       split_heads)
@@ -49,18 +48,9 @@ def micro_teacher(seed: int = 0) -> FrozenTeacher:
                          heads_origin="random")
 
 
-def make_set(root: Path, name: str, count: int, seed: int, **options) -> Path:
-    out = root / name
-    if not out.exists():
-        convert(ConvertSpec(source="synthetic", root=None, out=str(out),
-                            options={"count": count, "seed": seed, "width": 64, "height": 48, **options}),
-                progress=False)
-    return out
-
-
 @pytest.fixture(scope="module")
-def data(tmp_path_factory) -> Path:
-    return make_set(tmp_path_factory.mktemp("distill_sets"), "train", 16, 3)
+def data(tmp_path_factory, synthetic_set) -> Path:
+    return synthetic_set(tmp_path_factory.mktemp("distill_sets"), "train", 16, 3)
 
 
 @pytest.fixture(scope="module")
@@ -414,7 +404,7 @@ def _pretrain_loader(train_set: Path):
 
 
 @pytest.mark.slow
-def test_distilled_students_beat_their_random_init_on_knn(tmp_path):
+def test_distilled_students_beat_their_random_init_on_knn(tmp_path, synthetic_set):
     """Pretrain a tiny teacher with the trainer (60 steps; no LayerScale and a fast EMA so that its features and heads
     are informative after so few CPU steps), then distil it into the four students in one run (80 steps) and compare
     each student's EMA kNN top-1 on a synthetic validation set at step 0 (= its random init) and at the end.
@@ -425,8 +415,8 @@ def test_distilled_students_beat_their_random_init_on_knn(tmp_path):
     from defm_data.train.config import load_config
     from defm_data.train.trainer import train
 
-    train_set = make_set(tmp_path, "train", 320, 11)
-    val_set = make_set(tmp_path, "val", 160, 12)
+    train_set = synthetic_set(tmp_path, "train", 320, 11)
+    val_set = synthetic_set(tmp_path, "val", 160, 12)
     pre = load_config("tiny", [
         "student.embed_dim=96", "student.depth=3", "student.num_heads=3", "student.layerscale=0",
         "student.img_size=56", "crops.global_size=56", "crops.local_size=28", "crops.n_local=2",

@@ -17,7 +17,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from defm_data.data.multicrop import resize_nearest
-from defm_data.engine import ConvertSpec, convert
 from defm_data.eval import (EncoderAdapter, as_encoder, compare_presets, confusion_matrix, evaluate_encoder,
                             extract_features, format_eval_table, iou_from_confusion, knn_classify, linear_probe, miou,
                             rgb_minmax, run_knn, run_linear, run_seg)
@@ -40,14 +39,9 @@ VIT_SIZE, CNN_SIZE = 56, 64  # 4x4 token grid / 4x4 F/16 map
 # fixtures
 
 @pytest.fixture(scope="module")
-def sets(tmp_path_factory) -> dict[str, Path]:
+def sets(tmp_path_factory, synthetic_set) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("eval_sets")
-    out = {}
-    for name, seed, count in (("train", 1, 60), ("val", 2, 30)):
-        out[name] = root / name
-        convert(ConvertSpec(source="synthetic", root=None, out=str(out[name]),
-                            options={"count": count, "seed": seed, "width": 64, "height": 48}), progress=False)
-    return out
+    return {name: synthetic_set(root, name, count, seed) for name, seed, count in (("train", 1, 60), ("val", 2, 30))}
 
 
 @pytest.fixture(scope="module")
