@@ -21,7 +21,6 @@ are config overrides for the ssl run (e.g. ``dino.koleo_loss_weight=1.0``). ``--
 from __future__ import annotations
 
 import argparse
-import math
 import tempfile
 import time
 from pathlib import Path
@@ -29,74 +28,77 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from defm_data.cli.train_cmd import knn_images
 from defm_data.data.multicrop import DepthMultiCrop
 from defm_data.demo import REGIMES, demo_mixture
 from defm_data.demo import main as demo_main
+from defm_data.embed import iter_labelled
 from defm_data.models.students import create_student
 from defm_data.models.vit import build_vit
-from defm_data.reader import iter_samples
 from defm_data.train.config import img_size, load_config
 from defm_data.train.data import pretrain_loader
-from defm_data.train.knn_monitor import weighted_knn
+from defm_data.train.knn_monitor import embed, weighted_knn
 from defm_data.train.meta_arch import backbone_config
+from defm_data.train.schedules import CosineScheduler
 from defm_data.train.trainer import train
 from defm_data.transforms import Log1p3Transform
 
 
 def labelled_depths(sets: list[Path]) -> tuple[list[np.ndarray], np.ndarray]:
-    depths, labels = [], []
-    for s in sets:
-        for smp in iter_samples(s, with_seg=False):
-            depths.append(smp["depth"])
-            labels.append(int(smp["meta"]["labels"]["class"]))
-    return depths, np.asarray(labels)
+    samples = [smp for s in sets for smp in iter_labelled(s)]
+    return [smp["depth"] for smp in samples], np.asarray([smp["label"] for smp in samples])
 
 
-@torch.no_grad()
-def knn_top1(embed, knn: dict) -> float:
-    (xtr, ytr), (xva, yva) = knn["train"], knn["val"]
-    ftr = torch.cat([embed(xtr[i:i + 256]) for i in range(0, len(xtr), 256)])
-    fva = torch.cat([embed(xva[i:i + 256]) for i in range(0, len(xva), 256)])
+class GlobalEmbedding(nn.Module):
+    """A CNN student as a module that returns its global embedding (what the kNN monitor's ``embed`` expects)."""
+
+    def __init__(self, cnn: nn.Module):
+        super().__init__()
+        self.cnn = cnn
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.cnn(x)["global"]
+
+
+def knn_top1(encoder: nn.Module, knn: dict) -> float:
+    ftr, ytr = embed(encoder, knn["train"], device=torch.device("cpu"))
+    fva, yva = embed(encoder, knn["val"], device=torch.device("cpu"))
     return weighted_knn(ftr, ytr, fva, yva, num_classes=int(max(ytr.max(), yva.max())) + 1)["top1"]
 
 
-def warmup_cosine(it: int, peak: float, final: float, total: int, warm: int) -> float:
-    """Linear warm-up to ``peak`` over ``warm`` steps, then cosine down to ``final`` at ``total``."""
-    if it < warm:
-        return peak * (it + 1) / warm
-    return final + 0.5 * (peak - final) * (1 + math.cos(math.pi * (it - warm) / max(total - warm, 1)))
-
-
-def supervised(model: torch.nn.Module, embed, dim: int, depths: list[np.ndarray], labels: np.ndarray, knn: dict,
-               cfg: dict, crop_size: int, seed: int) -> dict:
-    """CE on ``embed(x)`` through a linear layer; the config's optimiser, lr schedule and global-crop recipe."""
+def supervised(encoder: nn.Module, depths: list[np.ndarray], labels: np.ndarray, knn: dict, cfg: dict,
+               crop_size: int, seed: int) -> dict:
+    """CE on ``encoder(x)`` through a linear layer; the config's optimiser, lr schedule and global-crop recipe."""
     o, c = cfg["optim"], cfg["crops"]
     iters, warm, batch = int(o["iterations"]), int(o["warmup_iters"]), int(cfg["train"]["batch_size_global"])
+    peak = float(o["base_lr"])
+    # linear warm-up from peak/warm, reaching peak at step warm - 1, then cosine down to min_lr
+    lr = CosineScheduler(peak, float(o["min_lr"]), iters, warmup_iters=warm, start_warmup_value=peak / warm)
     crop = DepthMultiCrop(global_size=crop_size, local_size=crop_size, n_global=1, n_local=0,
                           global_scale=c["global_scale"], transform=Log1p3Transform(cfg["data"]["preset"]))
-    head = torch.nn.Linear(dim, int(labels.max()) + 1)
-    params = list(model.parameters()) + list(head.parameters())
-    opt = torch.optim.AdamW(params, lr=float(o["base_lr"]), weight_decay=float(o["weight_decay"]))
+    with torch.no_grad():
+        dim = int(encoder.eval()(knn["val"][0][:1]).shape[1])
+    head = nn.Linear(dim, int(labels.max()) + 1)
+    params = list(encoder.parameters()) + list(head.parameters())
+    opt = torch.optim.AdamW(params, lr=peak, weight_decay=float(o["weight_decay"]))
     rng = np.random.default_rng(seed)
-    model.eval()
-    before = knn_top1(embed, knn)
-    model.train()
+    before = knn_top1(encoder, knn)
+    encoder.train()
     t0 = time.perf_counter()
     for it in range(iters):
         for g in opt.param_groups:
-            g["lr"] = warmup_cosine(it, float(o["base_lr"]), float(o["min_lr"]), iters, warm)
+            g["lr"] = lr(it)
         idx = rng.choice(len(depths), batch, replace=False)
         x = torch.stack([crop(depths[i], rng)["global"][0] for i in idx])
-        loss = F.cross_entropy(head(embed(x)), torch.from_numpy(labels[idx]).long())
+        loss = F.cross_entropy(head(encoder(x)), torch.from_numpy(labels[idx]).long())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, float(o["clip_grad"]))
         opt.step()
     seconds = time.perf_counter() - t0
-    model.eval()
-    return {"before": before, "after": knn_top1(embed, knn), "seconds": seconds, "its": iters / seconds}
+    return {"before": before, "after": knn_top1(encoder, knn), "seconds": seconds, "its": iters / seconds}
 
 
 def main() -> None:
@@ -139,18 +141,13 @@ def main() -> None:
         ccfg = load_config(cfg, [f"optim.iterations={ctl}", f"optim.warmup_iters={max(ctl // 10, 1)}"])
         torch.manual_seed(seed)
         vit = build_vit(backbone_config(ccfg))
-        r = supervised(vit, vit, vit.embed_dim, depths, labels, knn, ccfg, size, seed)
+        r = supervised(vit, depths, labels, knn, ccfg, size, seed)
         rows.append((f"supervised ViT (same backbone, labels), {ctl} steps", r["before"], r["after"], r["seconds"],
                      r["its"]))
         knn128 = {"train": knn_images(sets, 128, preset), "val": knn_images([val], 128, preset)}
         torch.manual_seed(seed)
-        cnn = create_student("resnet18", width_mult=0.5)
-
-        def cnn_embed(x: torch.Tensor) -> torch.Tensor:
-            return cnn(x)["global"]
-
-        r = supervised(cnn, cnn_embed, int(cnn_embed(knn128["val"][0][:1]).shape[1]), depths, labels, knn128,
-                       ccfg, 128, seed)
+        cnn = GlobalEmbedding(create_student("resnet18", width_mult=0.5))
+        r = supervised(cnn, depths, labels, knn128, ccfg, 128, seed)
         rows.append((f"supervised ResNet-18x0.5 (128 px, labels), {ctl} steps", r["before"], r["after"],
                      r["seconds"], r["its"]))
     print(f"\nkNN top-1 on the synthetic shape classes ({len(knn['val'][1])} val, {len(knn['train'][1])} train), "
