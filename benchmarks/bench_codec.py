@@ -15,7 +15,7 @@ import h5py
 import numpy as np
 import zstandard
 
-from defm_data import codec
+from defm_data.format import codec
 
 
 def timed(fn, repeat: int = 30) -> float:

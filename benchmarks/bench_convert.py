@@ -16,8 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from defm_data import codec
-from defm_data.engine import ConvertSpec, convert
+from defm_data.format import codec
+from defm_data.convert.engine import ConvertSpec, convert
 
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 

@@ -31,10 +31,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from defm_data import manifest as mf  # noqa: E402
-from defm_data.record import encode_sample  # noqa: E402
-from defm_data.sample import DepthSample  # noqa: E402
-from defm_data.shards import ShardSink  # noqa: E402
+from defm_data.format import manifest as mf  # noqa: E402
+from defm_data.format.record import encode_sample  # noqa: E402
+from defm_data.format.sample import DepthSample  # noqa: E402
+from defm_data.format.shards import ShardSink  # noqa: E402
 
 H, W = 480, 640
 

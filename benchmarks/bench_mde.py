@@ -52,7 +52,7 @@ def save_random_small(path: Path) -> Path:
 
 
 def run_pipeline(root: Path, opts: dict) -> tuple[float, dict]:
-    from defm_data.converter import get_converter
+    from defm_data.convert.converter import get_converter
 
     cls = get_converter("mde")
     conv = cls(root, cls.Options(**opts))
@@ -68,7 +68,7 @@ def run_pipeline(root: Path, opts: dict) -> tuple[float, dict]:
 
 
 def run_engine(root: Path, out: Path, opts: dict) -> float:
-    from defm_data import engine
+    from defm_data.convert import engine
 
     engine._CONVERTER_CACHE.clear()
     s = engine.convert(engine.ConvertSpec(source="mde", root=str(root), out=str(out), options=opts), progress=False,
@@ -89,7 +89,7 @@ def main() -> None:
                     help="also time Depth Anything V2 Small's architecture with random weights (518 px input)")
     args = ap.parse_args()
 
-    from defm_data.mde import save_tiny_random_checkpoint
+    from defm_data.convert.sources.mde import save_tiny_random_checkpoint
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_mde_"))
     root = tmp / "images"

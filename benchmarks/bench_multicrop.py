@@ -18,10 +18,10 @@ import cv2
 import numpy as np
 import torch
 
-from defm_data import codec
+from defm_data.format import codec
 from defm_data.data.augmentations import DEFAULT_GLOBAL_AUGMENT, DEFAULT_LOCAL_AUGMENT, REGISTRY, DepthAugment
 from defm_data.data.multicrop import DepthMultiCrop, resize_hole_aware, resize_nearest
-from defm_data.transforms import Log1p3Transform, log1p3
+from defm_data.data.transforms import Log1p3Transform, log1p3
 
 
 def timed_ms(fn, repeat: int) -> float:

@@ -34,7 +34,7 @@ from defm_data.cli.train_cmd import knn_images
 from defm_data.data.multicrop import DepthMultiCrop
 from defm_data.demo import REGIMES, demo_mixture
 from defm_data.demo import main as demo_main
-from defm_data.embed import iter_labelled
+from defm_data.eval.embed import iter_labelled
 from defm_data.models.students import create_student
 from defm_data.models.vit import build_vit
 from defm_data.train.config import img_size, load_config
@@ -43,7 +43,7 @@ from defm_data.train.knn_monitor import embed, weighted_knn
 from defm_data.train.meta_arch import backbone_config
 from defm_data.train.schedules import CosineScheduler
 from defm_data.train.trainer import train
-from defm_data.transforms import Log1p3Transform
+from defm_data.data.transforms import Log1p3Transform
 
 
 def labelled_depths(sets: list[Path]) -> tuple[list[np.ndarray], np.ndarray]:

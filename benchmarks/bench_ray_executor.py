@@ -12,8 +12,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from defm_data.engine import ConvertSpec, convert
-from defm_data.manifest import load_manifest
+from defm_data.convert.engine import ConvertSpec, convert
+from defm_data.format.manifest import load_manifest
 
 
 def timed_convert(out: Path, count: int, per_unit: int, **kw) -> tuple[float, list[str]]:

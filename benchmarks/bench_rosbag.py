@@ -43,7 +43,7 @@ def write_bag(path: Path, kind: str, payload: str, frames: list[np.ndarray], n: 
     """``n`` frames (cycling) plus a static camera_info, as ROS 1 bag / rosbag2 MCAP / bare MCAP."""
     from rosbags.typesys import Stores, get_typestore
 
-    from defm_data.ros.compressed_depth import depth_format, encode_compressed_depth
+    from defm_data.convert.sources.ros.compressed_depth import depth_format, encode_compressed_depth
 
     ros1 = kind == "ros1"
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
@@ -118,7 +118,7 @@ def bag_bytes(p: Path) -> int:
 
 
 def extract(path: Path) -> tuple[int, float]:
-    from defm_data.converter import get_converter
+    from defm_data.convert.converter import get_converter
 
     cls = get_converter("rosbag")
     conv = cls(path, cls.Options())
@@ -148,8 +148,8 @@ def main() -> None:
     if a.child:
         return child(a.child)
     cv2.setNumThreads(1)
-    from defm_data.engine import ConvertSpec, convert
-    from defm_data.ros.rvl import decode_rvl, encode_rvl
+    from defm_data.convert.engine import ConvertSpec, convert
+    from defm_data.convert.sources.ros.rvl import decode_rvl, encode_rvl
 
     frames = real_frames()
     pngs = [cv2.imencode(".png", f)[1].tobytes() for f in frames]

@@ -22,9 +22,9 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 from bench_loader import base_frames, make_frame, write_ours  # noqa: E402
 
-from defm_data.reader import iter_samples  # noqa: E402
-from defm_data.stats import Moments, compute_stats, depth_partial  # noqa: E402
-from defm_data.transforms import log1p3  # noqa: E402
+from defm_data.sets.reader import iter_samples  # noqa: E402
+from defm_data.sets.stats import Moments, compute_stats, depth_partial  # noqa: E402
+from defm_data.data.transforms import log1p3  # noqa: E402
 
 
 def main() -> None:

@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from defm_data.converter import ConversionError, ConverterOptions, SkipInput, option, register
-from defm_data.datasets_common import Uint16PngConverter, fit_intrinsics, read_pincam, stem_timestamp
-from defm_data.depthio import DepthReadError, read_png
-from defm_data.sample import Intrinsics
+from defm_data.convert.converter import ConversionError, ConverterOptions, SkipInput, option, register
+from defm_data.convert.sources.common import Uint16PngConverter, fit_intrinsics, read_pincam, stem_timestamp
+from defm_data.convert.sources.depthio import DepthReadError, read_png
+from defm_data.format.sample import Intrinsics
 
 DEPTH_DIRS = {"lowres_depth": "lowres_wide_intrinsics", "highres_depth": "wide_intrinsics"}
 SENSORS = {"lowres_depth": "ipad-lidar-arkit", "highres_depth": "faro-laser-scan"}

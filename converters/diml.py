@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from defm_data.converter import ConversionError, ConverterOptions, SkipInput, option, register
-from defm_data.datasets_common import Uint16PngConverter
-from defm_data.depthio import DepthReadError, read_png
+from defm_data.convert.converter import ConversionError, ConverterOptions, SkipInput, option, register
+from defm_data.convert.sources.common import Uint16PngConverter
+from defm_data.convert.sources.depthio import DepthReadError, read_png
 
 
 @dataclass

@@ -28,10 +28,10 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from defm_data.converter import ConversionError, ConverterOptions, SkipInput, option, register
-from defm_data.datasets_common import (SideFileError, Uint16PngConverter, calib_matrix, fit_intrinsics,
+from defm_data.convert.converter import ConversionError, ConverterOptions, SkipInput, option, register
+from defm_data.convert.sources.common import (SideFileError, Uint16PngConverter, calib_matrix, fit_intrinsics,
                                        intrinsics_from_matrix, read_calib_kv)
-from defm_data.sample import DepthSample, Intrinsics
+from defm_data.format.sample import DepthSample, Intrinsics
 
 WEATHERS = ("sunny", "cloudy", "foggy", "rainy")
 

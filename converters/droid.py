@@ -24,11 +24,11 @@ from typing import Iterator
 
 import numpy as np
 
-from defm_data.converter import ConversionError, ConverterOptions, SkipInput, option, register
-from defm_data.datasets_common import (SideFileError, Uint16PngConverter, camera_info_intrinsics, fit_intrinsics,
+from defm_data.convert.converter import ConversionError, ConverterOptions, SkipInput, option, register
+from defm_data.convert.sources.common import (SideFileError, Uint16PngConverter, camera_info_intrinsics, fit_intrinsics,
                                        read_mapping_file)
-from defm_data.depthio import read_npy
-from defm_data.sample import DepthSample, Intrinsics
+from defm_data.convert.sources.depthio import read_npy
+from defm_data.format.sample import DepthSample, Intrinsics
 
 SVO_SUFFIXES = (".svo", ".svo2")
 NEEDS_EXPORT = ("DROID stores no depth, only ZED stereo recordings (.svo). Export depth first with the ZED SDK "

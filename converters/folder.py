@@ -6,9 +6,9 @@ from typing import Iterator
 
 import numpy as np
 
-from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
-from defm_data.depthio import DEPTH_SUFFIXES, read_depth_file
-from defm_data.sample import DepthSample, Intrinsics, divisor_from_scale, from_raw
+from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.convert.sources.depthio import DEPTH_SUFFIXES, read_depth_file
+from defm_data.format.sample import DepthSample, Intrinsics, divisor_from_scale, from_raw
 
 
 @dataclass

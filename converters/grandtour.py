@@ -25,10 +25,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from defm_data.converter import ConversionError, ConverterOptions, SkipInput, option, register
-from defm_data.datasets_common import (SideFileError, Uint16PngConverter, camera_info_intrinsics, fit_intrinsics,
+from defm_data.convert.converter import ConversionError, ConverterOptions, SkipInput, option, register
+from defm_data.convert.sources.common import (SideFileError, Uint16PngConverter, camera_info_intrinsics, fit_intrinsics,
                                        read_mapping_file)
-from defm_data.sample import Intrinsics
+from defm_data.format.sample import Intrinsics
 
 
 @dataclass

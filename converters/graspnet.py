@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from defm_data.converter import ConverterOptions, SkipInput, option, register
-from defm_data.datasets_common import SideFileError, Uint16PngConverter, intrinsics_from_matrix
-from defm_data.sample import Intrinsics
+from defm_data.convert.converter import ConverterOptions, SkipInput, option, register
+from defm_data.convert.sources.common import SideFileError, Uint16PngConverter, intrinsics_from_matrix
+from defm_data.format.sample import Intrinsics
 
 CAMERAS = {"realsense": "realsense-d435", "kinect": "azure-kinect"}
 SPLITS = ((100, "train"), (130, "test_seen"), (160, "test_similar"), (190, "test_novel"))

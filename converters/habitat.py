@@ -20,11 +20,11 @@ from typing import Iterator
 
 import numpy as np
 
-from defm_data import raygeom
-from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
-from defm_data.curation import RENDERED_VIDEO_DEDUP
-from defm_data.depthio import read_depth_file
-from defm_data.sample import DepthSample, Intrinsics
+from defm_data.convert.sources import raygeom
+from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.convert.curation import RENDERED_VIDEO_DEDUP
+from defm_data.convert.sources.depthio import read_depth_file
+from defm_data.format.sample import DepthSample, Intrinsics
 
 SUFFIXES = (".npy", ".png", ".pfm", ".tif", ".tiff")
 

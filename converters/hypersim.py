@@ -26,9 +26,9 @@ from typing import Iterator
 
 import numpy as np
 
-from defm_data import raygeom
-from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
-from defm_data.sample import DepthSample, Intrinsics
+from defm_data.convert.sources import raygeom
+from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.format.sample import DepthSample, Intrinsics
 
 DEPTH_GLOB = "*/images/scene_cam_*_geometry_hdf5/frame.*.depth_meters.hdf5"
 M_COLUMNS = [f"M_cam_from_uv_{i}{j}" for i in range(3) for j in range(3)]

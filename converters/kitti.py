@@ -17,10 +17,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from defm_data.converter import ConversionError, ConverterOptions, SkipInput, option, register
-from defm_data.datasets_common import (SideFileError, Uint16PngConverter, calib_matrix, find_part, fit_intrinsics,
+from defm_data.convert.converter import ConversionError, ConverterOptions, SkipInput, option, register
+from defm_data.convert.sources.common import (SideFileError, Uint16PngConverter, calib_matrix, find_part, fit_intrinsics,
                                        intrinsics_from_matrix, read_calib_kv)
-from defm_data.sample import Intrinsics
+from defm_data.format.sample import Intrinsics
 
 MAPS = ("groundtruth", "velodyne_raw")
 SENSORS = {"groundtruth": "velodyne-hdl64e-accumulated", "velodyne_raw": "velodyne-hdl64e"}

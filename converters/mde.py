@@ -18,7 +18,7 @@ folder or one ``.tar``):
 Image suffixes: .jpg .jpeg .png .webp .bmp .tif .tiff (any case). Names starting with ``.`` are ignored.
 Decoding uses OpenCV (EXIF orientation applied; 16-bit and alpha images become 8-bit RGB).
 
-Depth (see :mod:`defm_data.mde`): relative checkpoints go through DeFM's ``D = 10·exp(-5·n)`` metres, with
+Depth (see :mod:`defm_data.convert.sources.mde`): relative checkpoints go through DeFM's ``D = 10·exp(-5·n)`` metres, with
 n = the per-image min-max of the predicted inverse depth, so n = 1 (nearest) → 0.067 m and n = 0 → 10 m.
 Metric checkpoints give metres directly. The output has the input's aspect, and its long side is the
 prediction's (or the image's, or ``--max-side``, whichever is smallest). Every record's ``extra.mde`` holds the
@@ -52,8 +52,8 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
-from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
-from defm_data.sample import DepthSample
+from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.format.sample import DepthSample
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff")
 _IMAGE_EXTS = {s[1:] for s in IMAGE_SUFFIXES}
@@ -220,7 +220,7 @@ class Mde(Converter):
 
     # -- setup ------------------------------------------------------------------------------------------
     def validate(self) -> None:
-        from defm_data import mde
+        from defm_data.convert.sources import mde
 
         o = self.options
         if o.batch_size < 1 or o.loader_threads < 1 or o.torch_threads < 0 or o.max_side < 0:
@@ -266,7 +266,7 @@ class Mde(Converter):
     def estimator(self) -> Any:
         """The model, loaded on first use (so planning in the main process never loads it)."""
         if self._estimator is None:
-            from defm_data.mde import DepthEstimator, ModelLoadError
+            from defm_data.convert.sources.mde import DepthEstimator, ModelLoadError
 
             o = self.options
             try:
@@ -461,6 +461,6 @@ def _emit(outcome: DepthSample | SkipInput) -> Iterator[DepthSample]:
 
 
 def _mapping_record(kind: str, mapping: str, scale: float, rate: float) -> dict[str, Any]:
-    from defm_data.mde import describe_mapping
+    from defm_data.convert.sources.mde import describe_mapping
 
     return describe_mapping(kind, mapping, scale, rate)

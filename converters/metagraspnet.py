@@ -19,8 +19,8 @@ from typing import Iterator
 
 import numpy as np
 
-from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
-from defm_data.sample import DepthSample, Intrinsics
+from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.format.sample import DepthSample, Intrinsics
 
 
 @dataclass

@@ -30,9 +30,9 @@ from typing import Iterator
 
 import numpy as np
 
-from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
-from defm_data.depthio import read_pgm_raw
-from defm_data.sample import DepthSample, Intrinsics
+from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.convert.sources.depthio import read_pgm_raw
+from defm_data.format.sample import DepthSample, Intrinsics
 
 RGB_K = Intrinsics(5.1885790117450188e02, 5.1946961112127485e02, 3.2558244941119034e02, 2.5373616633400465e02)
 DEPTH_K = Intrinsics(5.8262448167737955e02, 5.8269103270988637e02, 3.1304475870804731e02, 2.3844389626620386e02)

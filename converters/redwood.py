@@ -15,9 +15,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from defm_data.converter import ConverterOptions, option, register
-from defm_data.datasets_common import Uint16PngConverter, fit_intrinsics, read_open3d_intrinsics
-from defm_data.sample import Intrinsics
+from defm_data.convert.converter import ConverterOptions, option, register
+from defm_data.convert.sources.common import Uint16PngConverter, fit_intrinsics, read_open3d_intrinsics
+from defm_data.format.sample import Intrinsics
 
 PRIMESENSE_DEFAULT = Intrinsics(525.0, 525.0, 319.5, 239.5)
 

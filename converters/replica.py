@@ -15,10 +15,10 @@ from typing import Iterator
 
 import numpy as np
 
-from defm_data.converter import Converter, ConverterOptions, SkipInput, option, register
-from defm_data.curation import RENDERED_VIDEO_DEDUP
-from defm_data.depthio import read_png
-from defm_data.sample import DepthSample, Intrinsics, from_raw
+from defm_data.convert.converter import Converter, ConverterOptions, SkipInput, option, register
+from defm_data.convert.curation import RENDERED_VIDEO_DEDUP
+from defm_data.convert.sources.depthio import read_png
+from defm_data.format.sample import DepthSample, Intrinsics, from_raw
 
 WIDTH, HEIGHT = 1200, 680
 DIVISOR = 6553.5

@@ -16,7 +16,7 @@ header stamp is at least S seconds after the last kept frame of its topic.
 
 Intrinsics: from the ``camera_info`` beside the depth topic (or ``--camera-info DEPTH=INFO``), matched by exact
 header stamp, else the nearest stamp within half a frame period, else the latest one received (see
-:mod:`defm_data.ros.camera_info`). ``--intrinsics auto`` takes ``P[:3,:3]`` for ``image_rect*`` topics, else ``K``.
+:mod:`defm_data.convert.sources.ros.camera_info`). ``--intrinsics auto`` takes ``P[:3,:3]`` for ``image_rect*`` topics, else ``K``.
 
 Origin of each sample: ``{"bag": relative path, "topic", "stamp": header stamp in ns, "frame_id"}`` (the log time
 stands in where a publisher leaves the header stamp at 0; ``extra.stamp_source`` says so).
@@ -35,15 +35,15 @@ from decimal import Decimal
 from pathlib import Path
 from typing import Any, Collection, Iterator
 
-from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, Skipped, option, register
-from defm_data.ros.bagreader import (CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, Bag, BagError, BagMessage, ReadProblem,
+from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, Skipped, option, register
+from defm_data.convert.sources.ros.bagreader import (CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, Bag, BagError, BagMessage, ReadProblem,
                                      TopicSummary, bag_kind, find_bags, open_bag)
-from defm_data.ros.camera_info import (CameraInfoTrack, calibration_from_msg, camera_info_topic_for,
+from defm_data.convert.sources.ros.camera_info import (CameraInfoTrack, calibration_from_msg, camera_info_topic_for,
                                        image_topic_base, uses_rectified_matrix)
-from defm_data.ros.compressed_depth import compressed_size, decode_compressed, parse_format, png_info
-from defm_data.ros.image_decode import (DEPTH_IMAGE_ENCODINGS, DecodedDepth, DepthDecodeError, canonical_encoding,
+from defm_data.convert.sources.ros.compressed_depth import compressed_size, decode_compressed, parse_format, png_info
+from defm_data.convert.sources.ros.image_decode import (DEPTH_IMAGE_ENCODINGS, DecodedDepth, DepthDecodeError, canonical_encoding,
                                         decode_image)
-from defm_data.sample import DepthSample
+from defm_data.format.sample import DepthSample
 
 #: examples kept per skip reason in a bag's summary
 _EXAMPLES = 2

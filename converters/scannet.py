@@ -29,10 +29,10 @@ from typing import BinaryIO, Iterator
 
 import numpy as np
 
-from defm_data.converter import ConversionError, ConverterOptions, SkipInput, option, register
-from defm_data.datasets_common import (SideFileError, Uint16PngConverter, intrinsics_from_matrix, natural_key,
+from defm_data.convert.converter import ConversionError, ConverterOptions, SkipInput, option, register
+from defm_data.convert.sources.common import (SideFileError, Uint16PngConverter, intrinsics_from_matrix, natural_key,
                                        read_matrix_intrinsics)
-from defm_data.sample import DepthSample, Intrinsics, from_raw
+from defm_data.format.sample import DepthSample, Intrinsics, from_raw
 
 SENS_VERSION = 4
 COLOR_COMPRESSION = {-1: "unknown", 0: "raw", 1: "png", 2: "jpeg"}

@@ -22,9 +22,9 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
-from defm_data.curation import RENDERED_VIDEO_DEDUP
-from defm_data.sample import DepthSample, Intrinsics
+from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.convert.curation import RENDERED_VIDEO_DEDUP
+from defm_data.format.sample import DepthSample, Intrinsics
 
 SEP = "::"
 FAR_M = 1000.0

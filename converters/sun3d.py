@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from defm_data.converter import ConverterOptions, option, register
-from defm_data.datasets_common import Uint16PngConverter, read_matrix_intrinsics, rotate_right_3
-from defm_data.sample import Intrinsics
+from defm_data.convert.converter import ConverterOptions, option, register
+from defm_data.convert.sources.common import Uint16PngConverter, read_matrix_intrinsics, rotate_right_3
+from defm_data.format.sample import Intrinsics
 
 
 @dataclass

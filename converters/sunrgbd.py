@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from defm_data.converter import ConversionError, ConverterOptions, option, register
-from defm_data.datasets_common import Uint16PngConverter, find_part, read_matrix_intrinsics, rotate_right_3
-from defm_data.sample import Intrinsics
+from defm_data.convert.converter import ConversionError, ConverterOptions, option, register
+from defm_data.convert.sources.common import Uint16PngConverter, find_part, read_matrix_intrinsics, rotate_right_3
+from defm_data.format.sample import Intrinsics
 
 SENSORS = {"kv1": "kinect-v1", "kv2": "kinect-v2", "realsense": "intel-realsense", "xtion": "asus-xtion"}
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Iterator
 
-from defm_data.converter import ConversionError, Converter, ConverterOptions, option, register
-from defm_data.sample import DepthSample, Intrinsics
-from defm_data.synth import REGIME_PARAMS, REGIMES, SEG_CLASSES, SEG_IGNORE, SHAPES, render
+from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, option, register
+from defm_data.format.sample import DepthSample, Intrinsics
+from defm_data.convert.sources.synth import REGIME_PARAMS, REGIMES, SEG_CLASSES, SEG_IGNORE, SHAPES, render
 
 
 @dataclass

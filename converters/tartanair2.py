@@ -18,10 +18,10 @@ from typing import Iterator
 
 import numpy as np
 
-from defm_data.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
-from defm_data.curation import RENDERED_VIDEO_DEDUP
-from defm_data.depthio import read_png
-from defm_data.sample import DepthSample, Intrinsics
+from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.convert.curation import RENDERED_VIDEO_DEDUP
+from defm_data.convert.sources.depthio import read_png
+from defm_data.format.sample import DepthSample, Intrinsics
 
 from .tartanair import tartan_parts
 

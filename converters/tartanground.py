@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from defm_data.converter import option, register
+from defm_data.convert.converter import option, register
 
 from .tartanair2 import TartanAir2Options, TartanPackedFloat
 

@@ -26,10 +26,10 @@ from typing import Iterator
 
 import numpy as np
 
-from defm_data import raygeom
-from defm_data.converter import ConverterOptions, SkipInput, option, register
-from defm_data.datasets_common import SideFileError, Uint16PngConverter, find_part, read_text
-from defm_data.sample import DepthSample, Intrinsics
+from defm_data.convert.sources import raygeom
+from defm_data.convert.converter import ConverterOptions, SkipInput, option, register
+from defm_data.convert.sources.common import SideFileError, Uint16PngConverter, find_part, read_text
+from defm_data.format.sample import DepthSample, Intrinsics
 
 DOMAINS = {"zbuffer": "depth_zbuffer", "euclidean": "depth_euclidean"}
 INVALID = 65535

@@ -27,9 +27,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from defm_data.converter import ConversionError, ConverterOptions, SkipInput, option, register
-from defm_data.datasets_common import SideFileError, Uint16PngConverter, read_text
-from defm_data.sample import Intrinsics
+from defm_data.convert.converter import ConversionError, ConverterOptions, SkipInput, option, register
+from defm_data.convert.sources.common import SideFileError, Uint16PngConverter, read_text
+from defm_data.format.sample import Intrinsics
 
 CALIBRATED = {
     "freiburg1": Intrinsics(517.3, 516.5, 318.6, 255.3),

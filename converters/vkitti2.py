@@ -17,9 +17,9 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from defm_data.converter import ConversionError, ConverterOptions, option, register
-from defm_data.datasets_common import SideFileError, Uint16PngConverter, find_part, read_text
-from defm_data.sample import Intrinsics
+from defm_data.convert.converter import ConversionError, ConverterOptions, option, register
+from defm_data.convert.sources.common import SideFileError, Uint16PngConverter, find_part, read_text
+from defm_data.format.sample import Intrinsics
 
 _FRAME = re.compile(r"depth_(\d+)\.png$")
 

@@ -10,13 +10,13 @@ from typing import Any
 __version__ = "0.1.0"
 
 _LAZY = {
-    "iter_samples": ("defm_data.reader", "iter_samples"),
-    "iter_shard": ("defm_data.reader", "iter_shard"),
-    "DepthSample": ("defm_data.sample", "DepthSample"),
-    "Intrinsics": ("defm_data.sample", "Intrinsics"),
-    "load_manifest": ("defm_data.manifest", "load_manifest"),
+    "iter_samples": ("defm_data.sets.reader", "iter_samples"),
+    "iter_shard": ("defm_data.sets.reader", "iter_shard"),
+    "DepthSample": ("defm_data.format.sample", "DepthSample"),
+    "Intrinsics": ("defm_data.format.sample", "Intrinsics"),
+    "load_manifest": ("defm_data.format.manifest", "load_manifest"),
     "MixtureStream": ("defm_data.stream", "MixtureStream"),
-    "log1p3": ("defm_data.transforms", "log1p3"),
+    "log1p3": ("defm_data.data.transforms", "log1p3"),
     "load_encoder": ("defm_data.models.loading", "load_encoder"),
 }
 

@@ -10,11 +10,11 @@ import shutil
 import time
 from pathlib import Path
 
-from .engine import ConvertSpec, convert
-from .preview import preview_grid
-from .reader import iter_samples
-from .stats import compute_stats
-from .verify import verify_set
+from .convert.engine import ConvertSpec, convert
+from .sets.preview import preview_grid
+from .sets.reader import iter_samples
+from .sets.stats import compute_stats
+from .sets.verify import verify_set
 
 REGIMES = ("tabletop", "rooms", "outdoor")
 MIXTURE_FILE = Path(__file__).resolve().parents[1] / "manifests" / "demo.yaml"

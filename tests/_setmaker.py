@@ -10,10 +10,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from defm_data import manifest as mf
-from defm_data.record import encode_sample
-from defm_data.sample import DepthSample
-from defm_data.shards import ShardSink
+from defm_data.format import manifest as mf
+from defm_data.format.record import encode_sample
+from defm_data.format.sample import DepthSample
+from defm_data.format.shards import ShardSink
 
 
 def sample_key(name: str, i: int) -> str:

@@ -23,7 +23,7 @@ def realdata() -> Path:
 
 def make_synthetic_set(root: Path, name: str, count: int, seed: int, **options) -> Path:
     """A small converted ``synthetic`` set (64×48 frames) at ``root/name``; an existing one is reused."""
-    from defm_data.engine import ConvertSpec, convert
+    from defm_data.convert.engine import ConvertSpec, convert
 
     out = root / name
     if not out.exists():

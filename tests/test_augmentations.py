@@ -24,7 +24,7 @@ from defm_data.data.augmentations import (
     Sticks,
 )
 from defm_data.data.multicrop import DepthMultiCrop, random_resized_crop_params, resize_hole_aware, resize_nearest
-from defm_data.transforms import Log1p3Transform, log1p3
+from defm_data.data.transforms import Log1p3Transform, log1p3
 
 torch.set_num_threads(1)
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from defm_data import iter_samples
 from defm_data.cli import app
-from defm_data.manifest import load_manifest
+from defm_data.format.manifest import load_manifest
 
 REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()

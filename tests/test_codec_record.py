@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import zstandard
 
-from defm_data import codec
-from defm_data.keys import check_key, make_key, sanitize_component
-from defm_data.record import SampleError, decode_members, encode_sample
-from defm_data.sample import DepthSample, Intrinsics, codes_to_metres, divisor_from_scale, from_raw
+from defm_data.format import codec
+from defm_data.format.keys import check_key, make_key, sanitize_component
+from defm_data.format.record import SampleError, decode_members, encode_sample
+from defm_data.format.sample import DepthSample, Intrinsics, codes_to_metres, divisor_from_scale, from_raw
 
 
 def _decode_like_a_stranger(payload: bytes, storage: dict) -> np.ndarray:

@@ -20,10 +20,10 @@ import pytest
 import scipy.io
 
 from defm_data import iter_samples
-from defm_data.converter import ConversionError, all_converters
-from defm_data.datasets_common import (SideFileError, camera_info_intrinsics, read_calib_kv, read_matrix_intrinsics,
+from defm_data.convert.converter import ConversionError, all_converters
+from defm_data.convert.sources.common import (SideFileError, camera_info_intrinsics, read_calib_kv, read_matrix_intrinsics,
                                        read_open3d_intrinsics, read_pincam, rotate_right_3)
-from defm_data.engine import ConvertSpec, convert, iter_plan_items
+from defm_data.convert.engine import ConvertSpec, convert, iter_plan_items
 
 REAL_SOURCES = ("taskonomy", "arkitscenes", "scannet", "graspnet", "sun3d", "droid", "grandtour", "diml",
                 "drivingstereo", "kitti", "nyu", "tum", "vkitti2", "sunrgbd", "redwood")

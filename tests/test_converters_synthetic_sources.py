@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 import defm_data
-from defm_data import raygeom
-from defm_data.engine import ConvertSpec, convert
-from defm_data.manifest import load_manifest
+from defm_data.convert.sources import raygeom
+from defm_data.convert.engine import ConvertSpec, convert
+from defm_data.format.manifest import load_manifest
 
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 HYPERSIM_REAL = REALDATA / "hypersim"

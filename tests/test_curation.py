@@ -10,10 +10,10 @@ from typer.testing import CliRunner
 
 import defm_data
 from defm_data.cli import app
-from defm_data.curation import REASONS, CurationOptions, Curator, sequence_offsets
-from defm_data.engine import ConvertSpec, convert
-from defm_data.keys import make_key
-from defm_data.manifest import load_manifest
+from defm_data.convert.curation import REASONS, CurationOptions, Curator, sequence_offsets
+from defm_data.convert.engine import ConvertSpec, convert
+from defm_data.format.keys import make_key
+from defm_data.format.manifest import load_manifest
 
 H, W = 48, 64
 

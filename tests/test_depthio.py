@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from defm_data import iter_samples
-from defm_data.depthio import DepthReadError, read_depth_file, read_pfm, read_pgm_raw
-from defm_data.engine import ConvertSpec, convert
+from defm_data.convert.sources.depthio import DepthReadError, read_depth_file, read_pfm, read_pgm_raw
+from defm_data.convert.engine import ConvertSpec, convert
 
 
 def _write_pfm(path, arr: np.ndarray, little: bool = True) -> None:

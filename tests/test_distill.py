@@ -352,7 +352,7 @@ def _renamed(tmp: Path, name: str) -> Path:
 
 
 def test_embed_set_parquet_and_npy(run_a, data, tmp_path):
-    from defm_data.embed import embed_set, iter_labelled, prepare_depth, read_features
+    from defm_data.eval.embed import embed_set, iter_labelled, prepare_depth, read_features
 
     _, s = run_a
     enc = load_encoder(s["students"]["regnet_y_400mf"]["export"])
@@ -386,7 +386,7 @@ def _pretrain_loader(train_set: Path):
     from defm_data.stream import MixtureStream
     from defm_data.train.config import per_rank_batch_size
     from defm_data.train.distill import DistillCropTransform
-    from defm_data.transforms import Log1p3Transform
+    from defm_data.data.transforms import Log1p3Transform
 
     def build(cfg, rank, world):
         c = cfg["crops"]

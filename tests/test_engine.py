@@ -17,10 +17,10 @@ import pytest
 import scipy.io
 
 from defm_data import iter_samples
-from defm_data.converter import ConversionError
-from defm_data.engine import ConvertSpec, convert
-from defm_data.manifest import load_manifest, read_index
-from defm_data.verify import verify_set
+from defm_data.convert.converter import ConversionError
+from defm_data.convert.engine import ConvertSpec, convert
+from defm_data.format.manifest import load_manifest, read_index
+from defm_data.sets.verify import verify_set
 
 REPO = Path(__file__).resolve().parents[1]
 

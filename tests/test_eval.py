@@ -26,9 +26,9 @@ from defm_data.eval.pca import load_depth_inputs, pca_rgb, run_pca
 from defm_data.eval.seg import train_seg_probe
 from defm_data.models.students import count_parameters, create_student
 from defm_data.models.vit import build_vit
-from defm_data.reader import iter_samples
-from defm_data.synth import SEG_CLASSES, SEG_IGNORE
-from defm_data.transforms import log1p3
+from defm_data.sets.reader import iter_samples
+from defm_data.convert.sources.synth import SEG_CLASSES, SEG_IGNORE
+from defm_data.data.transforms import log1p3
 
 torch.set_num_threads(1)
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"

@@ -26,10 +26,10 @@ from typer.testing import CliRunner  # noqa: E402
 
 import defm_data  # noqa: E402
 from defm_data.cli import app as cli_app  # noqa: E402
-from defm_data import engine  # noqa: E402
-from defm_data.converter import ConversionError  # noqa: E402
-from defm_data.engine import ConvertSpec, convert  # noqa: E402
-from defm_data.mde import (FlatPrediction, exp_pseudo_metric, minmax_normalise, output_size,  # noqa: E402
+from defm_data.convert import engine  # noqa: E402
+from defm_data.convert.converter import ConversionError  # noqa: E402
+from defm_data.convert.engine import ConvertSpec, convert  # noqa: E402
+from defm_data.convert.sources.mde import (FlatPrediction, exp_pseudo_metric, minmax_normalise, output_size,  # noqa: E402
                            save_tiny_random_checkpoint)
 
 torch.set_num_threads(1)

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import yaml
 
-from defm_data.engine import ConvertSpec, convert
+from defm_data.convert.engine import ConvertSpec, convert
 from defm_data.stream.mixture import compute_quotas, parse_mixture
 
 REPO = Path(__file__).resolve().parents[1]

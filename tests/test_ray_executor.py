@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 import defm_data
-from defm_data.engine import ConvertSpec, convert
-from defm_data.manifest import load_manifest
-from defm_data.shards import sha256_file
+from defm_data.convert.engine import ConvertSpec, convert
+from defm_data.format.manifest import load_manifest
+from defm_data.format.shards import sha256_file
 
 ray = pytest.importorskip("ray")
 
@@ -49,8 +49,8 @@ def test_ray_conversion_equals_local_sample_for_sample(tmp_path, monkeypatch):
 
 
 def test_driver_refuses_shards_it_cannot_see(tmp_path):
-    from defm_data.converter import ConversionError
-    from defm_data.ray_executor import _check_visible
+    from defm_data.convert.converter import ConversionError
+    from defm_data.convert.ray_executor import _check_visible
 
     (tmp_path / "a.tar").write_bytes(b"x" * 10)
     _check_visible(tmp_path, {"unit": 0, "shards": [{"path": "a.tar", "bytes": 10}]})

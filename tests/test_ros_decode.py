@@ -8,12 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
-from defm_data.ros.camera_info import (Calibration, CameraInfoTrack, calibration_from_msg, camera_info_topic_for,
+from defm_data.convert.sources.ros.camera_info import (Calibration, CameraInfoTrack, calibration_from_msg, camera_info_topic_for,
                                        image_topic_base, uses_rectified_matrix)
-from defm_data.ros.compressed_depth import (CONFIG_HEADER, decode_compressed, encode_compressed_depth, encode_png16,
+from defm_data.convert.sources.ros.compressed_depth import (CONFIG_HEADER, decode_compressed, encode_compressed_depth, encode_png16,
                                             inverse_depth_to_metres, parse_format, quantisation)
-from defm_data.ros.image_decode import DepthDecodeError, decode_image, image_array
-from defm_data.ros.rvl import RVLError, decode_rvl, encode_rvl
+from defm_data.convert.sources.ros.image_decode import DepthDecodeError, decode_image, image_array
+from defm_data.convert.sources.ros.rvl import RVLError, decode_rvl, encode_rvl
 
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 import defm_data
-from defm_data.converter import get_converter
-from defm_data.engine import ConvertSpec, convert
-from defm_data.ros.compressed_depth import (depth_format, encode_compressed_depth, encode_png16,
+from defm_data.convert.converter import get_converter
+from defm_data.convert.engine import ConvertSpec, convert
+from defm_data.convert.sources.ros.compressed_depth import (depth_format, encode_compressed_depth, encode_png16,
                                             quantisation)
 
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
@@ -422,7 +422,7 @@ def test_every_min_interval_and_time_range(tmp_path: Path, frames: dict) -> None
 
 
 def test_options_are_validated(tmp_path: Path) -> None:
-    from defm_data.converter import ConversionError
+    from defm_data.convert.converter import ConversionError
 
     cls = get_converter("rosbag")
     for bad in ({"every": 0}, {"start": 2.0, "end": 1.0}, {"intrinsics": "Q"}, {"mono16_scale": -1.0},
@@ -516,7 +516,7 @@ def test_corrupt_chunk_in_rosbag2_mcap_resumes_after_it(tmp_path: Path, frames: 
     for i in range(mid.chunk_start_offset + 80, mid.chunk_start_offset + 120):
         raw[i] ^= 0x33
     storage.write_bytes(bytes(raw))
-    from defm_data.ros.bagreader import open_bag
+    from defm_data.convert.sources.ros.bagreader import open_bag
 
     with open_bag(bag) as b:
         assert b.kind == "ros2-mcap" and type(b).__name__ == "RosbagsBag"  # rosbags reads it until the bad chunk
@@ -554,7 +554,7 @@ def test_undecodable_payloads_are_skipped_per_message(tmp_path: Path, frames: di
 
 
 def test_find_bags(tmp_path: Path) -> None:
-    from defm_data.ros.bagreader import find_bags
+    from defm_data.convert.sources.ros.bagreader import find_bags
 
     (tmp_path / "a" / "r2").mkdir(parents=True)
     (tmp_path / "a" / "r2" / "metadata.yaml").write_text("rosbag2_bagfile_information: {}")
@@ -583,7 +583,7 @@ def test_unreadable_bag_and_bag_without_depth(tmp_path: Path, frames: dict) -> N
 def test_real_rosbag2_bags_have_no_depth_topics(tmp_path: Path) -> None:
     if not ROS2_BAGS.exists():
         pytest.skip("shared/realdata/ros2_bags is absent")
-    from defm_data.ros.bagreader import open_bag
+    from defm_data.convert.sources.ros.bagreader import open_bag
 
     for name in ("talker_mcap", "talker_sqlite3"):  # the reader really reads them
         with open_bag(ROS2_BAGS / name) as bag:

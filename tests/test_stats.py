@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from _setmaker import make_set
-from defm_data.reader import iter_samples
-from defm_data.stats import HIST_BINS, Moments, compute_stats, transform_fingerprint
-from defm_data.transforms import log1p3
+from defm_data.sets.reader import iter_samples
+from defm_data.sets.stats import HIST_BINS, Moments, compute_stats, transform_fingerprint
+from defm_data.data.transforms import log1p3
 
 torch.set_num_threads(1)
 

@@ -225,8 +225,8 @@ def test_collated_depth_batch_trains():
     np = pytest.importorskip("numpy")
     collate = pytest.importorskip("defm_data.data.collate")
     multicrop = pytest.importorskip("defm_data.data.multicrop")
-    from defm_data.synth import render
-    from defm_data.transforms import Log1p3Transform
+    from defm_data.convert.sources.synth import render
+    from defm_data.data.transforms import Log1p3Transform
 
     cfg = micro("crops.global_size=56", "student.drop_path=0.0")
     mc = multicrop.DepthMultiCrop(global_size=56, local_size=14, n_global=2, n_local=2,

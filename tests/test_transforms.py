@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from defm_data.transforms import DEFM_MEAN, DEFM_STD, Log1p3Transform, load_stats, log1p3
+from defm_data.data.transforms import DEFM_MEAN, DEFM_STD, Log1p3Transform, load_stats, log1p3
 
 torch.set_num_threads(1)
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"

@@ -35,8 +35,8 @@ def shard(inputs: List[Path] = typer.Argument(..., help="set directories (or con
           name: Optional[str] = typer.Option(None, help="source name of the new set (default: the inputs')"),
           overwrite: bool = typer.Option(False, help="replace finished sets at --out / --val-out")) -> None:
     """Build a new set from existing sets or parts: merge, split off validation, subsample, re-pack."""
-    from ..setops import SetOpError, build_set
-    from ..manifest import ManifestError
+    from ..sets.setops import SetOpError, build_set
+    from ..format.manifest import ManifestError
 
     try:
         written = build_set(inputs, out, samples_per_shard=samples_per_shard, max_shard_bytes=max_shard_bytes,
@@ -53,7 +53,7 @@ def verify(set_dir: Path = typer.Argument(..., help="set directory or its manife
            no_decode: bool = typer.Option(False, "--no-decode", help="only recount and rehash, do not decode"),
            progress: bool = typer.Option(True, help="show a progress bar")) -> None:
     """Recount, rehash and decode every sample; exit 1 on any mismatch."""
-    from ..verify import verify_set
+    from ..sets.verify import verify_set
 
     rep = verify_set(set_dir, decode=not no_decode, progress=progress)
     for p in rep.problems:
@@ -67,8 +67,8 @@ def verify(set_dir: Path = typer.Argument(..., help="set directory or its manife
 @app.command("inspect")
 def inspect_cmd(set_dir: Path = typer.Argument(..., help="set directory or its manifest.json")) -> None:
     """A summary table: counts, bytes, depth ranges, labels, skips and curation decisions."""
-    from ..inspect_set import summary_lines
-    from ..manifest import ManifestError
+    from ..sets.inspect_set import summary_lines
+    from ..format.manifest import ManifestError
 
     try:
         for line in summary_lines(set_dir):
@@ -83,9 +83,9 @@ def preview(set_dir: Path = typer.Argument(..., help="set directory or its manif
             n: int = typer.Option(16, help="number of samples"),
             cols: int = typer.Option(4, help="grid columns")) -> None:
     """A colour-mapped depth grid (turbo, log-scaled, holes black) of the first samples."""
-    from ..manifest import ManifestError
-    from ..preview import preview_grid
-    from ..reader import iter_samples
+    from ..format.manifest import ManifestError
+    from ..sets.preview import preview_grid
+    from ..sets.reader import iter_samples
 
     try:
         path = preview_grid(iter_samples(set_dir), out, n=n, cols=cols)
@@ -106,9 +106,9 @@ def stats(mixture_or_set: Path = typer.Argument(..., help="a mixture YAML, a set
           plot: bool = typer.Option(True, help="write the histogram / valid-fraction plot"),
           progress: bool = typer.Option(True, help="show a progress bar")) -> None:
     """Dataset-wide per-channel mean/std of the transformed input, depth histograms and valid fractions."""
-    from ..stats import compute_stats
+    from ..sets.stats import compute_stats
     from ..stream.mixture import MixtureError
-    from ..manifest import ManifestError
+    from ..format.manifest import ManifestError
 
     try:
         st = compute_stats(mixture_or_set, out, preset=preset, mode=mode, workers=workers, resume=resume,

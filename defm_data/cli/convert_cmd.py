@@ -10,8 +10,8 @@ from typing import Any, Callable, List, Optional
 
 import typer
 
-from ..converter import ConversionError, Converter, all_converters
-from ..curation import CurationOptions
+from ..convert.converter import ConversionError, Converter, all_converters
+from ..convert.curation import CurationOptions
 
 convert_app = typer.Typer(help="Convert a dataset into a curated set of depth shards (one subcommand per source; "
                                "`defm-data convert --list` shows them with their expected layouts).",
@@ -111,7 +111,7 @@ def _make_command(cls: type[Converter]) -> Callable[..., None]:
                              flag="--curation-seed" if f.name == "seed" else "--" + f.name.replace("_", "-")))
 
     def command(**kw: Any) -> None:
-        from ..engine import ConvertSpec, convert
+        from ..convert.engine import ConvertSpec, convert
 
         conv_opts = {}
         for f in conv_fields:

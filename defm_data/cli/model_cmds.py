@@ -92,7 +92,7 @@ def embed(set_dir: Path = typer.Argument(..., help="set directory"),
           mode: str = typer.Option("resize", help="resize or center_crop"),
           device: str = typer.Option("cpu")) -> None:
     """Extract the global (cls / pooled) feature of every sample in batches."""
-    from ..embed import embed_set
+    from ..eval.embed import embed_set
 
     enc = _encoder(model, checkpoint, None, device)
     res = embed_set(set_dir, enc, out, batch_size=batch_size, preset=preset, size=size, mode=mode, device=device,

@@ -11,7 +11,7 @@ def knn_images(sets: List[Path], size: int, preset: str, limit: Optional[int] = 
     """Labelled images of one or more sets, concatenated (for the trainer's kNN monitor)."""
     import torch
 
-    from ..embed import load_labelled_images
+    from ..eval.embed import load_labelled_images
 
     parts = [load_labelled_images(s, size, preset, limit=limit) for s in sets]
     return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])

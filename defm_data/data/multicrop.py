@@ -12,7 +12,7 @@ reproducible from its seed):
      nearest source pixel is a hole, so both modes give the same hole mask and holes are never blended in;
 3. horizontal flip with ``hflip_p``;
 4. depth augmentations of the crop type (global crop *i* may have its own list, as DINOv2 does);
-5. the transform (default: :class:`~defm_data.transforms.Log1p3Transform` ``defm``) per crop, so its min-max
+5. the transform (default: :class:`~defm_data.data.transforms.Log1p3Transform` ``defm``) per crop, so its min-max
    channel is per crop.
 
 The input is float metres (H, W) with 0 = hole; NaN, ±inf and negative values are treated as holes.
@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..transforms import Log1p3Transform
+from .transforms import Log1p3Transform
 from .augmentations import DepthAugment
 
 RESAMPLE = ("nearest", "hole_aware")

@@ -9,7 +9,7 @@ Definition (per image): with ``V`` the valid pixels (finite and > 0),
 ``x = (D - min_V D) / (max_V D - min_V D)`` on ``V``; a flat image (max == min, or one valid pixel) gives 0;
 holes are set to 0 (the usual black of an RGB image) *before* the ImageNet normalisation
 ``(x - mean_c) / std_c``. The paper does not say how it treats holes; min-max over valid pixels only keeps a hole
-from pinning the minimum to 0 (same reasoning as the ``paper`` preset of :mod:`defm_data.transforms`).
+from pinning the minimum to 0 (same reasoning as the ``paper`` preset of :mod:`defm_data.data.transforms`).
 """
 from __future__ import annotations
 

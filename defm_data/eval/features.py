@@ -15,7 +15,7 @@
 
 **Input.** A depth frame (metres, 0 = hole) is resized *in metres* to ``size`` x ``size`` (the whole frame, aspect
 not kept, so every pixel of a label map stays covered) with the multi-crop's resampling (``nearest`` by default,
-or ``hole_aware``), then the preset's transform runs on the batch: ``paper`` / ``defm`` (:mod:`defm_data.transforms`)
+or ``hole_aware``), then the preset's transform runs on the batch: ``paper`` / ``defm`` (:mod:`defm_data.data.transforms`)
 or ``rgb_minmax`` (:mod:`defm_data.eval.baselines`). The size must be a multiple of the encoder's input multiple
 (ViT: its patch size; CNN student: 32); 224 is both.
 
@@ -42,11 +42,11 @@ import torch
 from torch import nn
 
 from ..data.multicrop import resize_hole_aware, resize_nearest
-from ..manifest import load_manifest, resolve_set_dir
+from ..format.manifest import load_manifest, resolve_set_dir
 from ..models.bifpn import INPUT_MULTIPLE as CNN_INPUT_MULTIPLE
-from ..reader import iter_samples
-from ..transforms import PRESETS as LOG1P3_PRESETS
-from ..transforms import Log1p3Transform
+from ..sets.reader import iter_samples
+from ..data.transforms import PRESETS as LOG1P3_PRESETS
+from ..data.transforms import Log1p3Transform
 from .baselines import RGB_PRESET, RgbMinMaxTransform
 
 #: every preset name accepted wherever an evaluation takes ``preset``

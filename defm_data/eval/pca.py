@@ -25,10 +25,10 @@ import cv2
 import numpy as np
 import torch
 
-from ..depthio import DEPTH_SUFFIXES, read_depth_file
-from ..manifest import MANIFEST_NAME
-from ..preview import colorize
-from ..reader import iter_samples
+from ..convert.sources.depthio import DEPTH_SUFFIXES, read_depth_file
+from ..format.manifest import MANIFEST_NAME
+from ..sets.preview import colorize
+from ..sets.reader import iter_samples
 from .features import DEFAULT_SIZE, as_encoder, check_size, encode_batches, prepare_batch, resolve_transform
 
 FOREGROUND = ("auto", "positive", "negative")

@@ -75,7 +75,7 @@ def model_kind(model: nn.Module) -> str:
 
 
 class Encoder(nn.Module):
-    """An encoder with what is needed to feed it: ``kind``, ``preset`` (:class:`~defm_data.transforms.Log1p3Transform`
+    """An encoder with what is needed to feed it: ``kind``, ``preset`` (:class:`~defm_data.data.transforms.Log1p3Transform`
     preset), ``input_size`` (native square input side), ``input_multiple`` (patch size / 32), ``embed_dim``."""
 
     def __init__(self, model: nn.Module, *, name: str, preset: str = DEFAULT_PRESET, input_size: int | None = None,
@@ -106,7 +106,7 @@ class Encoder(nn.Module):
 
     @property
     def transform(self):
-        from ..transforms import Log1p3Transform
+        from ..data.transforms import Log1p3Transform
 
         return Log1p3Transform(self.preset)
 
@@ -120,8 +120,8 @@ class Encoder(nn.Module):
     @torch.no_grad()
     def prepare(self, depths: Any, size: int | None = None, mode: str = "resize") -> Tensor:
         """Metric depth (a list of (H, W) arrays or a (B, H, W) array, metres, 0 = hole) → the (B, 3, S, S) input
-        (nearest resize of the metres, then the preset; see :func:`defm_data.embed.prepare_depth`)."""
-        from ..embed import prepare_depth
+        (nearest resize of the metres, then the preset; see :func:`defm_data.eval.embed.prepare_depth`)."""
+        from ..eval.embed import prepare_depth
 
         p = next(self.model.parameters())
         return prepare_depth(depths, size or self.input_size, self.preset, mode=mode).to(p.device)
@@ -511,7 +511,7 @@ def load_encoder(name_or_path: str | os.PathLike, *, checkpoint: str | os.PathLi
             src = str(checkpoint)
         enc = Encoder(model.eval(), name=name, preset=DEFAULT_PRESET, source=src)
     if preset is not None:
-        from ..transforms import PRESETS
+        from ..data.transforms import PRESETS
 
         if preset not in PRESETS:
             raise EncoderLoadError(f"unknown preset {preset!r}; expected one of {PRESETS}")

@@ -25,8 +25,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from ..codec import DEPTH_MEMBER, SEG_MEMBER
-from ..record import SampleError, decode_members
+from ..format.codec import DEPTH_MEMBER, SEG_MEMBER
+from ..format.record import SampleError, decode_members
 from .index import SourceIndex
 from .mixture import MixtureConfig, compute_quotas, fingerprint, load_mixture
 from .plan import PassOrder, Schedule, derive, draws_to_samples

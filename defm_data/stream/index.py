@@ -18,7 +18,7 @@ from typing import Any, Sequence
 import numpy as np
 import pyarrow.parquet as pq
 
-from ..manifest import INDEX_NAME, ManifestError, load_manifest
+from ..format.manifest import INDEX_NAME, ManifestError, load_manifest
 
 log = logging.getLogger("defm_data.stream")
 

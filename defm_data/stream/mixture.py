@@ -41,7 +41,7 @@ from typing import Any, Mapping, Sequence
 
 import yaml
 
-from ..manifest import MANIFEST_NAME, resolve_set_dir
+from ..format.manifest import MANIFEST_NAME, resolve_set_dir
 
 TOP_KEYS = {"seed", "epoch_samples", "sources", "root", "name", "description"}
 #: descriptive keys a mixture may carry per source (Table I's columns in manifests/defm-60m.yaml); not used

@@ -53,7 +53,7 @@ def pretrain_loader(mixture: Any, *, index_cache: Any = None, shuffle_buffer: in
     def build(cfg: Mapping[str, Any], rank: int, world_size: int) -> Any:
         from ..data.multicrop import DepthMultiCrop
         from ..stream import MixtureStream
-        from ..transforms import Log1p3Transform, load_stats
+        from ..data.transforms import Log1p3Transform, load_stats
         from .config import per_rank_batch_size
 
         c, tr, data = cfg["crops"], cfg["train"], dict(cfg.get("data") or {})

@@ -643,7 +643,7 @@ def mixture_loader(mixture: Any, *, index_cache: Any = None, shuffle_buffer: int
         from ..data.collate import CropCollator
         from ..data.multicrop import DepthMultiCrop
         from ..stream import MixtureStream
-        from ..transforms import Log1p3Transform
+        from ..data.transforms import Log1p3Transform
 
         c, tr = cfg["crops"], cfg["train"]
         s, loc, grid = int(c["loader_global_size"]), int(c["loader_local_size"]), int(c["teacher_grid"])
@@ -676,7 +676,7 @@ def mixture_loader(mixture: Any, *, index_cache: Any = None, shuffle_buffer: int
 
 class _KnnSets:
     """kNN monitors per input size. ``knn_data`` = ``{"train": X, "val": Y}`` with X, Y labelled set directories
-    (images made per student size with :func:`~defm_data.embed.load_labelled_images`; optional ``"label_key"``,
+    (images made per student size with :func:`~defm_data.eval.embed.load_labelled_images`; optional ``"label_key"``,
     default ``class``) or the trainer's ``(images, labels)`` tensors / batches (resized here to each size)."""
 
     def __init__(self, knn_data: Mapping[str, Any], preset: str, tr: Mapping[str, Any]):
@@ -688,7 +688,7 @@ class _KnnSets:
         self._monitors: dict[int, KnnMonitor] = {}
 
     def _at(self, data: Any, size: int) -> Any:
-        from ..embed import load_labelled_images, set_labels
+        from ..eval.embed import load_labelled_images, set_labels
 
         if isinstance(data, (str, os.PathLike)):
             if self._classes is None:

@@ -5,7 +5,7 @@ train embeddings vote for their label with weight ``exp(sim / T)``; top-1 / top-
 
 ``knn_data`` for :class:`KnnMonitor` is a mapping ``{"train": X, "val": Y}`` where each of X, Y is either a pair
 ``(images (N, 3, H, W) float tensor, labels (N,) int tensor)`` or an iterable of such pairs (batches), already
-normalised the way the model's input is (e.g. with :func:`defm_data.transforms.log1p3`) at a size that is a
+normalised the way the model's input is (e.g. with :func:`defm_data.data.transforms.log1p3`) at a size that is a
 multiple of the patch size.
 """
 from __future__ import annotations

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from .manifest import load_manifest, resolve_set_dir
+from ..format.manifest import load_manifest, resolve_set_dir
 
 
 def _q(a: np.ndarray, q: float) -> float:

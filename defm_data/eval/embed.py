@@ -3,7 +3,7 @@
 Input pipeline (the same as the distillation crops and the kNN monitor, so features are comparable):
 ``metres (H, W)`` → squash-resize (``mode="resize"``) or largest centred square then resize (``"center_crop"``) to
 ``size × size`` with centre-aligned **nearest** neighbour (holes are never blended into valid depth) → the encoder's
-:class:`~defm_data.transforms.Log1p3Transform` preset (``defm`` for the released weights) → the encoder's global
+:class:`~defm_data.data.transforms.Log1p3Transform` preset (``defm`` for the released weights) → the encoder's global
 feature (normalised cls token of a ViT, LayerNorm'd pooled C5 of a CNN), fp32.
 
 Outputs (written to ``<out>.part`` and renamed, so a crash never leaves a truncated file under the final name):
@@ -14,7 +14,7 @@ Outputs (written to ``<out>.part`` and renamed, so a crash never leaves a trunca
 * ``.npy``: the (N, D) float32 matrix, plus ``<out stem>.index.parquet`` with the same columns minus ``feature``
   (row i of the matrix is row i of the index). Rows are streamed to disk, so memory stays at one batch.
 
-Samples are read in stored order (:func:`defm_data.reader.iter_samples`); unreadable samples are skipped and counted
+Samples are read in stored order (:func:`defm_data.sets.reader.iter_samples`); unreadable samples are skipped and counted
 in the returned summary (``skipped``), as the reader does.
 """
 from __future__ import annotations
@@ -46,8 +46,8 @@ def _square(depth: np.ndarray, mode: str) -> np.ndarray:
 def prepare_depth(depths: Sequence[np.ndarray] | np.ndarray | torch.Tensor, size: int, preset: str,
                   mode: str = "resize") -> torch.Tensor:
     """Metric depth images (metres, 0 / NaN / inf = hole) → the (B, 3, size, size) normalised encoder input."""
-    from .data.multicrop import resize_nearest
-    from .transforms import log1p3
+    from ..data.multicrop import resize_nearest
+    from ..data.transforms import log1p3
 
     if isinstance(depths, torch.Tensor):
         depths = depths.detach().cpu().numpy()
@@ -72,7 +72,7 @@ def _label_fields(meta: dict[str, Any]) -> tuple[int | None, str | None]:
 
 def iter_labelled(set_dir: str | os.PathLike, errors: Any = None) -> Iterator[dict[str, Any]]:
     """The set's samples in stored order, as ``{"key", "depth", "source", "split", "label", "class_name"}``."""
-    from .reader import iter_samples
+    from ..sets.reader import iter_samples
 
     for s in iter_samples(set_dir, errors=errors, with_seg=False):
         meta = s["meta"]
@@ -94,7 +94,7 @@ def _batches(it: Iterable[dict[str, Any]], n: int) -> Iterator[list[dict[str, An
 
 def set_labels(set_dir: str | os.PathLike, label_key: str = "class") -> list[Any]:
     """``labels[label_key]`` of every sample, in stored order (None where absent); reads only the records."""
-    from .reader import iter_samples
+    from ..sets.reader import iter_samples
 
     return [(s["meta"].get("labels") or {}).get(label_key) for s in iter_samples(set_dir, with_seg=False)]
 
@@ -108,7 +108,7 @@ def load_labelled_images(set_dir: str | os.PathLike, size: int, preset: str = "d
     used as they are; other values become their index in ``classes`` (default: the sorted distinct values of this
     set, so pass the train set's list when embedding a validation set). A sample without the label is an error.
     """
-    from .reader import iter_samples
+    from ..sets.reader import iter_samples
 
     xs, raw = [], []
     for i, s in enumerate(iter_samples(set_dir, with_seg=False)):
@@ -160,8 +160,8 @@ def embed_set(set_dir: str | os.PathLike, model: Any, out: str | os.PathLike, *,
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from .models.loading import Encoder, load_encoder
-    from .reader import ReadErrors
+    from ..models.loading import Encoder, load_encoder
+    from ..sets.reader import ReadErrors
 
     out = Path(out)
     if out.suffix not in (".parquet", ".npy"):

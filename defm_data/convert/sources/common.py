@@ -19,9 +19,9 @@ from typing import Any, Callable, ClassVar, Iterator, TypeVar
 
 import numpy as np
 
-from .converter import Converter, SkipInput
+from ..converter import Converter, SkipInput
 from .depthio import read_png
-from .sample import DEFAULT_MAX_DEPTH_M, DepthSample, Intrinsics, from_raw
+from ...format.sample import DEFAULT_MAX_DEPTH_M, DepthSample, Intrinsics, from_raw
 
 T = TypeVar("T")
 

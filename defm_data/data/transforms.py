@@ -96,7 +96,7 @@ def _as_batch(depth: torch.Tensor) -> tuple[torch.Tensor, tuple[int, ...]]:
     """(N, H, W) float32 view of the input and the leading shape to restore."""
     if not depth.is_floating_point():
         raise TypeError(f"log1p3: depth must be float metres, got dtype {depth.dtype} (convert integer codes with "
-                        "defm_data.sample.codes_to_metres first)")
+                        "defm_data.format.sample.codes_to_metres first)")
     if depth.ndim == 2:
         lead: tuple[int, ...] = ()
         t = depth.unsqueeze(0)
@@ -171,7 +171,7 @@ def log1p3(
     if is_numpy:
         if depth.dtype.kind != "f":
             raise TypeError(f"log1p3: depth must be float metres, got dtype {depth.dtype} (convert integer codes "
-                            "with defm_data.sample.codes_to_metres first)")
+                            "with defm_data.format.sample.codes_to_metres first)")
         if depth.ndim not in (2, 3):
             raise ValueError(f"log1p3: numpy depth must be (H,W) or (B,H,W), got shape {depth.shape}")
         src = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))

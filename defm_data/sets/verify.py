@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from .manifest import INDEX_NAME, ManifestError, load_manifest, resolve_set_dir
+from ..format.manifest import INDEX_NAME, ManifestError, load_manifest, resolve_set_dir
 from .reader import ReadErrors, iter_shard
-from .shards import sha256_file
+from ..format.shards import sha256_file
 
 
 @dataclass

@@ -12,7 +12,7 @@ Facts (``shared/reference/depth_formats.md`` Part 2):
   meaningless and ignored.
 * ``32FC1``: the payload holds ``q = A / d + B`` (uint16), with A, B in depthParam; decode ``d = A / (q - B)``,
   ``q = 0`` invalid. Without the header A and B are unknown, so such a message is refused, not guessed.
-* RVL payloads: :mod:`defm_data.ros.rvl`.
+* RVL payloads: :mod:`defm_data.convert.sources.ros.rvl`.
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from defm_data.sample import divisor_from_scale
+from defm_data.format.sample import divisor_from_scale
 
 from .image_decode import DecodedDepth, DepthDecodeError, canonical_encoding
 from .rvl import RVLError, decode_rvl, encode_rvl, rvl_shape

@@ -1,6 +1,6 @@
 """``--executor ray``: the engine's work units as Ray tasks.
 
-Each task runs :func:`defm_data.engine.run_unit` — the very function the local executor runs — so it writes the
+Each task runs :func:`defm_data.convert.engine.run_unit` — the very function the local executor runs — so it writes the
 unit's shards, index rows and record (the commit marker) straight into ``--out``; the driver only collects the
 records as tasks finish and hands them to the engine's ``on_done``. Units are deterministic, so a Ray conversion
 gives the same shard bytes as a local one, and an interrupted one resumes like any other (finished units have

@@ -20,7 +20,7 @@ from typing import Any, Iterable
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from . import __version__
+from .. import __version__
 from .record import RECORD_VERSION
 
 FORMAT_NAME = "defm-depth-shards"

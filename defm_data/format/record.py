@@ -2,7 +2,7 @@
 
 Members of one sample (webdataset convention: ``<key>.<ext>``):
 
-* ``<key>.depth.zst`` — the depth array (see :mod:`defm_data.codec`);
+* ``<key>.depth.zst`` — the depth array (see :mod:`defm_data.format.codec`);
 * ``<key>.json``      — the record (source, origin, intrinsics, storage, summary, labels);
 * ``<key>.seg.zst``   — optional per-pixel label map (same codec, integer dtype).
 """

@@ -13,10 +13,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-from . import manifest as mf
-from .engine import UNITS_DIR, _index_row, _clear_set
+from ..format import manifest as mf
+from ..convert.engine import UNITS_DIR, _index_row, _clear_set
 from .reader import KNOWN_MEMBERS
-from .shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardReadError, ShardSink, iter_tar_groups
+from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardReadError, ShardSink, iter_tar_groups
 
 
 class SetOpError(Exception):

@@ -8,5 +8,5 @@
 * :mod:`.rvl` — the RVL codec (vectorised decoder and encoder);
 * :mod:`.camera_info` — intrinsics from ``sensor_msgs/CameraInfo`` and the stamp matching rules.
 
-Nothing is imported here, so ``import defm_data.ros`` stays cheap.
+Nothing is imported here, so ``import defm_data.convert.sources.ros`` stays cheap.
 """

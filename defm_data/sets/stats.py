@@ -37,9 +37,9 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
-from .manifest import atomic_write_json, load_manifest
+from ..format.manifest import atomic_write_json, load_manifest
 
-log = logging.getLogger("defm_data.stats")
+log = logging.getLogger("defm_data.sets.stats")
 
 STATS_VERSION = 1
 MODES = ("pixels", "weighted")
@@ -148,7 +148,7 @@ class Partial:
 # ------------------------------------------------------------------------------------------------- one shard
 
 def _transform(preset: str) -> Callable[[np.ndarray], np.ndarray]:
-    from .transforms import log1p3
+    from ..data.transforms import log1p3
 
     return lambda depth: np.asarray(log1p3(depth, preset, normalize=False))
 
@@ -267,7 +267,7 @@ def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = 
     ``mixture_or_set``: a set directory or manifest.json, a mixture YAML, dict or MixtureConfig.
     ``plot``: True writes ``<out without .json>.png``; a path writes there; False skips it.
     """
-    from .stream.mixture import MixtureError, compute_quotas, load_mixture
+    from ..stream.mixture import MixtureError, compute_quotas, load_mixture
 
     if mode not in MODES:
         raise ValueError(f"stats: mode must be one of {MODES}, got {mode!r}")

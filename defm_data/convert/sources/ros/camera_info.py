@@ -22,7 +22,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from defm_data.sample import Intrinsics
+from defm_data.format.sample import Intrinsics
 
 TRANSPORT_SUFFIXES = ("compressedDepth", "compressed", "theora", "zstd")
 

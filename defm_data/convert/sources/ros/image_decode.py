@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from defm_data.sample import divisor_from_scale
+from defm_data.format.sample import divisor_from_scale
 
 #: Image encodings that carry depth; mono16 only with an explicit unit
 DEPTH_IMAGE_ENCODINGS = ("16UC1", "32FC1", "mono16")

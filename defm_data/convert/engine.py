@@ -24,13 +24,13 @@ from typing import Any, Callable, Iterable, Iterator
 
 import pyarrow.parquet as pq
 
-from . import manifest as mf
+from ..format import manifest as mf
 from .converter import ConversionError, Converter, SkipInput, Skipped, get_converter
 from .curation import CurationOptions, Curator, sequence_offsets
-from .keys import make_key
-from .record import encode_sample_with_depth
-from .sample import DepthSample
-from .shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardSink
+from ..format.keys import make_key
+from ..format.record import encode_sample_with_depth
+from ..format.sample import DepthSample
+from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardSink
 
 PLAN_DIR = ".plan"
 UNITS_DIR = "units"

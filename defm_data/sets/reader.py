@@ -7,10 +7,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
-from .codec import DEPTH_MEMBER, SEG_MEMBER
-from .manifest import load_manifest, resolve_set_dir
-from .record import SampleError, decode_members
-from .shards import ShardReadError, iter_tar_groups
+from ..format.codec import DEPTH_MEMBER, SEG_MEMBER
+from ..format.manifest import load_manifest, resolve_set_dir
+from ..format.record import SampleError, decode_members
+from ..format.shards import ShardReadError, iter_tar_groups
 
 #: the only member extensions a reader ever looks at; anything else in a shard is ignored unread
 KNOWN_MEMBERS = ("json", DEPTH_MEMBER, SEG_MEMBER)

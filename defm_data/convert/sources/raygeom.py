@@ -4,7 +4,7 @@ Some renderers store the **Euclidean distance from the optical centre** along ea
 Taskonomy ``depth_euclidean``) rather than **planar depth** (z along the optical axis), which is what every set
 written by this project holds. For a pixel whose ray direction is ``r`` (any length), ``z = dist · |r_z| / ‖r‖``.
 
-Pixel convention (the one :class:`defm_data.sample.Intrinsics` uses): integer pixel indices ``(x, y)`` are pixel
+Pixel convention (the one :class:`defm_data.format.sample.Intrinsics` uses): integer pixel indices ``(x, y)`` are pixel
 *centres*, ``x`` grows to the right, ``y`` downwards, and a pinhole ray is ``((x − cx)/fx, (y − cy)/fy, 1)``. An
 image whose principal point sits at its geometric centre therefore has ``cx = (W − 1)/2``, ``cy = (H − 1)/2``
 (e.g. Hypersim's ``u = x + 0.5 − W/2`` offsets).
@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from .sample import Intrinsics
+from ...format.sample import Intrinsics
 
 
 def _as_f64(a: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""What a converter is: one class per source in ``converters/``, on the shared engine (:mod:`defm_data.engine`).
+"""What a converter is: one class per source in ``converters/``, on the shared engine (:mod:`defm_data.convert.engine`).
 
 A converter only knows its dataset: how to enumerate inputs (``items``) and how to read one input into depth
 samples (``read``). Work units, workers, shards, manifests, curation, resume and progress are the engine's.
@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Iterator
 
-from .sample import DepthSample
+from ..format.sample import DepthSample
 
 
 class SkipInput(Exception):
@@ -87,7 +87,7 @@ class Converter:
     needs_input: ClassVar[bool] = True
     #: inputs per work unit; None = samples_per_shard (one input ≈ one sample). Sequence files set 1.
     items_per_unit: ClassVar[int | None] = None
-    #: per-source curation defaults (see defm_data.curation.CurationOptions)
+    #: per-source curation defaults (see defm_data.convert.curation.CurationOptions)
     curation_defaults: ClassVar[dict[str, Any]] = {}
     Options: ClassVar[type[ConverterOptions]] = ConverterOptions
 
@@ -158,7 +158,7 @@ def register(cls: type[Converter]) -> type[Converter]:
 
 
 def _import_all() -> None:
-    from . import converters as pkg
+    from .. import converters as pkg
 
     for mod in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
         if not mod.name.startswith("_"):
