@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Iterator
 
 from ..format.sample import DepthSample
+from ..errors import DefmError
 
 
 class SkipInput(Exception):
@@ -51,7 +52,7 @@ class Skipped:
     detail: str = ""
 
 
-class ConversionError(Exception):
+class ConversionError(DefmError):
     """A problem with the whole conversion (bad root, bad options), not with one input."""
 
 

@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 
 from .. import __version__
 from .record import RECORD_VERSION
+from ..errors import DefmError
 
 FORMAT_NAME = "defm-depth-shards"
 FORMAT_VERSION = 1
@@ -37,7 +38,7 @@ INDEX_SCHEMA = pa.schema([
 ])
 
 
-class ManifestError(Exception):
+class ManifestError(DefmError):
     pass
 
 

@@ -37,6 +37,7 @@ from torch import Tensor, nn
 from .heads import DINOHead
 from .students import CNNStudent, create_student, list_students, student_outputs
 from .vit import ARCHS, DinoVisionTransformer, ViTConfig, build_vit, load_backbone_state_dict
+from ..errors import DefmError
 
 ENCODER_FORMAT = "defm-encoder"
 ENCODER_FORMAT_VERSION = 1
@@ -58,7 +59,7 @@ RELEASE_VIT_COMMON: dict[str, Any] = {"patch_size": 14, "img_size": 224, "layers
                                       "interpolate_offset": 0.1, "interpolate_antialias": False, "drop_path": 0.0}
 
 
-class EncoderLoadError(ValueError):
+class EncoderLoadError(DefmError, ValueError):
     """A path or name that cannot be turned into an encoder; the message names the file and the reason."""
 
 

@@ -35,6 +35,7 @@ from torch import Tensor, nn
 
 from .cnn import FAMILY_TAPS, backbone_spec
 from .students import CNN_STUDENTS, create_student
+from ..errors import DefmError
 
 #: release hub / file name (``<name>.pth``) -> our student name
 RELEASE_CNN_MODELS: dict[str, str] = {
@@ -61,7 +62,7 @@ _DROPPED_MODULES: dict[str, tuple[str, ...]] = {
 _BATCHNORM_BUFFERS = ("running_mean", "running_var", "num_batches_tracked")
 
 
-class ReleaseLoadError(ValueError):
+class ReleaseLoadError(DefmError, ValueError):
     """A checkpoint does not match the model key for key and shape for shape."""
 
     def __init__(self, source: str, missing: list[str], unexpected: list[str],

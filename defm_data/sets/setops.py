@@ -17,9 +17,10 @@ from ..format import manifest as mf
 from ..convert.engine import UNITS_DIR, _index_row, _clear_set
 from .reader import KNOWN_MEMBERS
 from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardReadError, ShardSink, iter_tar_groups
+from ..errors import DefmError
 
 
-class SetOpError(Exception):
+class SetOpError(DefmError):
     pass
 
 

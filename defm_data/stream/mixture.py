@@ -42,6 +42,7 @@ from typing import Any, Mapping, Sequence
 import yaml
 
 from ..format.manifest import MANIFEST_NAME, resolve_set_dir
+from ..errors import DefmError
 
 TOP_KEYS = {"seed", "epoch_samples", "sources", "root", "name", "description"}
 #: descriptive keys a mixture may carry per source (Table I's columns in manifests/defm-60m.yaml); not used
@@ -49,7 +50,7 @@ INFO_KEYS = {"type", "domain", "size_m", "converter", "notes"}
 SOURCE_KEYS = {"name", "path", "weight", "repeat", "cap", "transform"} | INFO_KEYS
 
 
-class MixtureError(ValueError):
+class MixtureError(DefmError, ValueError):
     """A mixture config that cannot be used; the message names the file (or ``<dict>``) and the reason."""
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 import yaml
+from ..errors import DefmError
 
 DEFAULTS: dict[str, Any] = {
     "student": {
@@ -111,7 +112,7 @@ DEFAULTS: dict[str, Any] = {
 _FREE_FORM = ("data",)
 
 
-class ConfigError(ValueError):
+class ConfigError(DefmError, ValueError):
     pass
 
 

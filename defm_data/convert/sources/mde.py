@@ -31,6 +31,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
+from ...errors import DefmError
 
 #: DeFM's pseudo-metric mapping for relative MDE output: D = EXP_SCALE · exp(-EXP_RATE · n)
 EXP_SCALE_M = 10.0
@@ -41,7 +42,7 @@ KINDS = ("auto", "relative", "metric")
 _DTYPES = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
 
 
-class ModelLoadError(ValueError):
+class ModelLoadError(DefmError, ValueError):
     """The checkpoint cannot be found, read or understood; the message names it and says why."""
 
 
