@@ -68,9 +68,9 @@ def run_pipeline(root: Path, opts: dict) -> tuple[float, dict]:
 
 
 def run_engine(root: Path, out: Path, opts: dict) -> float:
-    from defm_data.convert import engine
+    from defm_data.convert import engine, units
 
-    engine._CONVERTER_CACHE.clear()
+    units.reset_converter_cache()
     s = engine.convert(engine.ConvertSpec(source="mde", root=str(root), out=str(out), options=opts), progress=False,
                        overwrite=True)
     return s.num_samples / s.seconds

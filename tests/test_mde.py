@@ -26,7 +26,7 @@ from typer.testing import CliRunner  # noqa: E402
 
 import defm_data  # noqa: E402
 from defm_data.cli import app as cli_app  # noqa: E402
-from defm_data.convert import engine  # noqa: E402
+from defm_data.convert import units  # noqa: E402
 from defm_data.convert.converter import ConversionError  # noqa: E402
 from defm_data.convert.engine import ConvertSpec, convert  # noqa: E402
 from defm_data.convert.sources.mde import (FlatPrediction, exp_pseudo_metric, minmax_normalise, output_size,  # noqa: E402
@@ -265,13 +265,13 @@ def test_interrupted_conversion_completes_identically(imagenet, ckpt, tmp_path, 
         return real_sample(self, p, depth)
 
     broken = tmp_path / "broken"
-    engine._CONVERTER_CACHE.clear()
+    units.reset_converter_cache()
     monkeypatch.setattr(Mde, "_sample", dying_sample)
     with pytest.raises(KeyboardInterrupt):
         convert(ConvertSpec(out=str(broken), **spec), progress=False)
     monkeypatch.setattr(Mde, "_sample", real_sample)
     assert not (broken / "manifest.json").exists() and (broken / "units" / "unit-000000.json").exists()
-    engine._CONVERTER_CACHE.clear()  # a fresh process: nothing cached from the first attempt
+    units.reset_converter_cache()  # a fresh process: nothing cached from the first attempt
     resumed = convert(ConvertSpec(out=str(broken), **spec), progress=False)
     assert resumed.finished and resumed.units_done_before == 1
     tars = sorted(p.name for p in clean.glob("*.tar"))

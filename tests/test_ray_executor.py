@@ -50,7 +50,7 @@ def test_ray_conversion_equals_local_sample_for_sample(tmp_path, monkeypatch):
 
 def test_driver_refuses_shards_it_cannot_see(tmp_path):
     from defm_data.convert.converter import ConversionError
-    from defm_data.convert.ray_executor import _check_visible
+    from defm_data.convert.executors.ray import _check_visible
 
     (tmp_path / "a.tar").write_bytes(b"x" * 10)
     _check_visible(tmp_path, {"unit": 0, "shards": [{"path": "a.tar", "bytes": 10}]})

@@ -14,7 +14,8 @@ from pathlib import Path
 from typing import Iterable
 
 from ..format import manifest as mf
-from ..convert.engine import UNITS_DIR, _index_row, _clear_set
+from ..convert.engine import clear_set
+from ..convert.units import UNITS_DIR, index_row
 from .reader import KNOWN_MEMBERS
 from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardReadError, ShardSink, iter_tar_groups
 from ..errors import DefmError
@@ -105,7 +106,7 @@ def _write(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, 
         if not overwrite:
             raise SetOpError(f"{od} already holds a finished set; pass --overwrite to replace it")
     if od.exists():
-        _clear_set(od)
+        clear_set(od)
     od.mkdir(parents=True, exist_ok=True)
     sink = ShardSink(od, f"{src.replace('+', '_')}", max_count=sps, max_bytes=msb)
     try:
@@ -116,7 +117,7 @@ def _write(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, 
                         if key not in wanted:
                             continue
                         rec = json.loads(members["json"])
-                        sink.add(key, members, _index_row(rec))
+                        sink.add(key, members, index_row(rec))
                 except ShardReadError as e:
                     raise SetOpError(f"{sp}: unreadable shard ({e}); run `defm-data verify` on the input") from e
         shards, rows = sink.close()

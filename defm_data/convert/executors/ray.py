@@ -1,6 +1,6 @@
 """``--executor ray``: the engine's work units as Ray tasks.
 
-Each task runs :func:`defm_data.convert.engine.run_unit` — the very function the local executor runs — so it writes the
+Each task runs :func:`defm_data.convert.units.run_unit` — the very function the local executor runs — so it writes the
 unit's shards, index rows and record (the commit marker) straight into ``--out``; the driver only collects the
 records as tasks finish and hands them to the engine's ``on_done``. Units are deterministic, so a Ray conversion
 gives the same shard bytes as a local one, and an interrupted one resumes like any other (finished units have
@@ -19,22 +19,17 @@ from __future__ import annotations
 import os
 from collections import deque
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from dataclasses import dataclass
+from typing import Any
 
-from .converter import ConversionError
-
-if TYPE_CHECKING:  # engine imports this module lazily; avoid a cycle at import time
-    from .engine import ConvertSpec, Plan
+from ..converter import ConversionError
+from ..plan import ConvertSpec, Plan
+from ..units import run_unit
+from . import OnDone
 
 LOCAL_NUM_CPUS = 2
 #: tasks kept in flight per cluster CPU: enough to hide scheduling gaps, few enough to keep the driver light
 IN_FLIGHT_PER_CPU = 2
-
-
-def _run_unit_task(spec: "ConvertSpec", u: int, items: list[str], seq_offsets: dict[str, int]) -> dict[str, Any]:
-    from .engine import run_unit
-
-    return run_unit(spec, u, items, seq_offsets)
 
 
 def _import_ray():
@@ -70,8 +65,15 @@ def _check_visible(out: Path, rec: dict[str, Any]) -> None:
                 f"does not see it in {out}; the Ray workers must write to a file system the driver shares")
 
 
-def run_units_ray(spec: "ConvertSpec", plan: "Plan", todo: list[int], on_done: Callable[[dict], None],
-                  address: str | None = None) -> None:
+@dataclass
+class RayExecutor:
+    address: str | None = None
+
+    def __call__(self, spec: ConvertSpec, plan: Plan, todo: list[int], on_done: OnDone) -> None:
+        run_units_ray(spec, plan, todo, on_done, address=self.address)
+
+
+def run_units_ray(spec: ConvertSpec, plan: Plan, todo: list[int], on_done: OnDone, address: str | None = None) -> None:
     """Run the units ``todo`` of ``plan`` as Ray tasks; ``on_done(record)`` for each, in completion order."""
     if not todo:
         return
@@ -79,7 +81,7 @@ def run_units_ray(spec: "ConvertSpec", plan: "Plan", todo: list[int], on_done: C
     started = _connect(ray, address)
     out = Path(spec.out)
     try:
-        task = ray.remote(num_cpus=1, max_retries=0)(_run_unit_task)
+        task = ray.remote(num_cpus=1, max_retries=0)(run_unit)
         spec_ref = ray.put(spec)  # one copy in the object store, not one per task
         cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
         window = max(2, IN_FLIGHT_PER_CPU * cpus)

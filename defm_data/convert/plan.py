@@ -1,0 +1,144 @@
+"""Planning a conversion: the spec, the frozen input list and its cut into work units.
+
+The converter's inputs are enumerated once, sorted, and frozen in ``.plan/`` (so a resume, a worker, a Ray task
+or another ``--part`` sees exactly the same list). Unit ``u`` is ``items[u*K:(u+1)*K]``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+from ..format import manifest as mf
+from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT
+from .converter import ConversionError, Converter, get_converter
+from .curation import CurationOptions, sequence_offsets
+
+PLAN_DIR = ".plan"
+
+
+@dataclass
+class ConvertSpec:
+    """Everything a worker needs to convert one unit; plain data, so it pickles to processes and Ray."""
+
+    source: str
+    root: str | None
+    out: str
+    options: dict[str, Any] = field(default_factory=dict)
+    curation: dict[str, Any] = field(default_factory=dict)
+    samples_per_shard: int = DEFAULT_MAX_COUNT
+    max_shard_bytes: int = DEFAULT_MAX_BYTES
+    float_storage: str = "f16"
+    zstd_level: int = 12
+    items_per_unit: int | None = None
+    #: keep exactly this many inputs, chosen by a seeded hash of their names (before anything is decoded)
+    target_count: int | None = None
+    target_seed: int = 0
+
+    def fingerprint(self) -> dict[str, Any]:
+        """What must match for a rerun to continue an unfinished conversion."""
+        d = dataclasses.asdict(self)
+        d.pop("out")
+        d["root"] = str(Path(self.root).resolve()) if self.root else None
+        return d
+
+
+def converter_for(spec: ConvertSpec) -> Converter:
+    cls = get_converter(spec.source)
+    opts = cls.Options.from_json(spec.options)
+    return cls(Path(spec.root) if spec.root else None, opts)
+
+
+def curation_for(cls: type[Converter], overrides: dict[str, Any]) -> CurationOptions:
+    return CurationOptions.from_json({**cls.curation_defaults, **overrides})
+
+
+@dataclass
+class Plan:
+    spec: ConvertSpec
+    items: list[str]
+    items_per_unit: int
+    dropped_by_target: int = 0
+    #: per unit, frames of each sequence in earlier units (so --stride ignores unit boundaries)
+    seq_offsets: list[dict[str, int]] = field(default_factory=list)
+
+    def unit_offsets(self, u: int) -> dict[str, int]:
+        return self.seq_offsets[u] if self.seq_offsets else {}
+
+    @property
+    def num_units(self) -> int:
+        return max(1, -(-len(self.items) // self.items_per_unit)) if self.items else 0
+
+    def unit_items(self, u: int) -> list[str]:
+        return self.items[u * self.items_per_unit:(u + 1) * self.items_per_unit]
+
+
+def make_plan(spec: ConvertSpec, conv: Converter) -> Plan:
+    items = list(conv.items())
+    if items != sorted(items) and not getattr(conv, "ordered_items", False):
+        items = sorted(items)
+    for it in items:
+        if "\n" in it:
+            raise ConversionError(f"{spec.source}: input name with a newline: {it!r}")
+    if len(set(items)) != len(items):
+        raise ConversionError(f"{spec.source}: duplicate inputs in enumeration")
+    dropped = 0
+    if spec.target_count is not None and spec.target_count < len(items):
+        if spec.target_count < 0:
+            raise ConversionError("--target-count must be >= 0")
+        ranked = sorted(items, key=lambda it: (_hash_item(it, spec.target_seed), it))
+        keep = set(ranked[:spec.target_count])
+        dropped = len(items) - len(keep)
+        items = [it for it in items if it in keep]
+    k = max(1, int(spec.items_per_unit or conv.items_per_unit or spec.samples_per_shard))
+    plan = Plan(spec, items, k, dropped_by_target=dropped)
+    plan.seq_offsets = sequence_offsets([plan.unit_items(u) for u in range(plan.num_units)], conv.sequence_of)
+    return plan
+
+
+def _hash_item(item: str, seed: int) -> int:
+    return int.from_bytes(hashlib.blake2b(f"{seed}:{item}".encode(), digest_size=8).digest(), "little")
+
+
+def _plan_paths(out: Path) -> tuple[Path, Path]:
+    return out / PLAN_DIR / "plan.json", out / PLAN_DIR / "items.txt"
+
+
+def save_or_check_plan(out: Path, plan: Plan) -> None:
+    pj, pi = _plan_paths(out)
+    body = "\n".join(plan.items).encode()
+    digest = hashlib.sha256(body).hexdigest()
+    record = {"spec": plan.spec.fingerprint(), "num_items": len(plan.items), "items_sha256": digest,
+              "items_per_unit": plan.items_per_unit, "num_units": plan.num_units}
+    if pj.exists():
+        old = json.loads(pj.read_text())
+        if old != record:
+            diff = sorted(k for k in set(old) | set(record) if old.get(k) != record.get(k))
+            raise ConversionError(
+                f"{out} holds an unfinished conversion with different inputs or options ({', '.join(diff)} differ); "
+                "rerun with the same arguments to finish it, or pass --overwrite to start again")
+        return
+    pj.parent.mkdir(parents=True, exist_ok=True)
+    mf.atomic_write_bytes(pi, body)
+    mf.atomic_write_json(pj, record)
+
+
+def parse_part(part: str | None) -> tuple[int, int] | None:
+    if part is None:
+        return None
+    try:
+        i, n = (int(x) for x in part.split("/"))
+    except ValueError:
+        raise ConversionError(f"--part must look like i/N (e.g. 0/4), got {part!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise ConversionError(f"--part {part}: need 0 <= i < N")
+    return i, n
+
+
+
+def iter_plan_items(out: Path) -> Iterable[str]:
+    _, pi = _plan_paths(out)
+    return pi.read_text().split("\n") if pi.exists() else []
