@@ -18,12 +18,13 @@ Per-source defaults live on each converter (``Converter.curation_defaults``); co
 """
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass, fields
 from typing import Any
 
 import cv2
 import numpy as np
+
+from ..util import seeded_hash64
 
 
 #: every reason :meth:`Curator.decide` can return, in the order they are tested
@@ -115,5 +116,4 @@ def sequence_offsets(unit_items: list[list[str]], sequence_of) -> list[dict[str,
 
 
 def _hash01(key: str, seed: int) -> float:
-    h = hashlib.blake2b(f"{seed}:{key}".encode(), digest_size=8).digest()
-    return int.from_bytes(h, "little") / 2**64
+    return seeded_hash64(seed, key) / 2**64

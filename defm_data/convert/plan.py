@@ -14,6 +14,7 @@ from typing import Any, Iterable
 
 from ..format import manifest as mf
 from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT
+from ..util import seeded_hash64
 from .converter import ConversionError, Converter, get_converter
 from .curation import CurationOptions, sequence_offsets
 
@@ -100,7 +101,7 @@ def make_plan(spec: ConvertSpec, conv: Converter) -> Plan:
 
 
 def _hash_item(item: str, seed: int) -> int:
-    return int.from_bytes(hashlib.blake2b(f"{seed}:{item}".encode(), digest_size=8).digest(), "little")
+    return seeded_hash64(seed, item)
 
 
 def _plan_paths(out: Path) -> tuple[Path, Path]:

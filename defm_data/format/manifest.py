@@ -23,6 +23,7 @@ import pyarrow.parquet as pq
 from .. import __version__
 from .record import RECORD_VERSION
 from ..errors import DefmError
+from ..util import atomic_write_bytes as _atomic_write_bytes
 
 FORMAT_NAME = "defm-depth-shards"
 FORMAT_VERSION = 1
@@ -47,12 +48,7 @@ def utc_now() -> str:
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    _atomic_write_bytes(path, data, fsync=True, tmp_name=f".{path.name}.tmp")
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:

@@ -7,7 +7,6 @@ the key, so it does not depend on input order or shard layout.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +18,7 @@ from ..convert.units import UNITS_DIR, index_row
 from .reader import KNOWN_MEMBERS
 from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardReadError, ShardSink, iter_tar_groups
 from ..errors import DefmError
+from ..util import seeded_hash64
 
 
 class SetOpError(DefmError):
@@ -52,7 +52,7 @@ def open_input(path: str | Path) -> SetInput:
 
 
 def _h(key: str, seed: int) -> int:
-    return int.from_bytes(hashlib.blake2b(f"{seed}:{key}".encode(), digest_size=8).digest(), "little")
+    return seeded_hash64(seed, key)
 
 
 def _keys_of(inp: SetInput) -> list[str]:

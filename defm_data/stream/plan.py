@@ -22,11 +22,12 @@ share without talking to the others.
 """
 from __future__ import annotations
 
-import hashlib
 from collections import OrderedDict
 from typing import Sequence
 
 import numpy as np
+
+from ..util import hash64
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
@@ -35,8 +36,7 @@ _ROUNDS = 6
 
 def derive(seed: int, *labels: int | str) -> int:
     """A 64-bit seed from ``seed`` and labels; stable across platforms, Python versions and processes."""
-    h = hashlib.blake2b(repr((int(seed),) + tuple(labels)).encode(), digest_size=8)
-    return int.from_bytes(h.digest(), "little")
+    return hash64(repr((int(seed),) + tuple(labels)))
 
 
 def mix64(x: np.ndarray) -> np.ndarray:
