@@ -9,6 +9,7 @@ import argparse
 import shutil
 import time
 from pathlib import Path
+from typing import Any
 
 from .convert.engine import ConvertSpec, convert
 from .sets.preview import preview_grid
@@ -105,16 +106,16 @@ def main(argv: list[str] | None = None) -> None:
 
     t = step(f"5. pretrain the tiny ViT (DINO + iBOT + KoLeo, Sinkhorn-Knopp) for {args.train_iters} iterations")
     run = pretrain(args.out / "pretrain", mixture, train_sets, sets["val"], args.train_iters)
-    for r in run["knn"]:
-        print(f"  iter {r['iter']:5d}  teacher kNN top-1 {r['knn_top1']:5.1f}  top-5 {r['knn_top5']:5.1f}")
-    print(f"  {run['iters_per_s']:.2f} it/s, {time.perf_counter() - t:.0f} s; export {run['export']}")
+    for r in run.knn:
+        print(f"  iter {r.iter:5d}  teacher kNN top-1 {r.knn_top1:5.1f}  top-5 {r.knn_top5:5.1f}")
+    print(f"  {run.iters_per_s:.2f} it/s, {time.perf_counter() - t:.0f} s; export {run.export}")
 
     t = step(f"6. distil the teacher into a small ResNet-18 + BiFPN for {args.distill_iters} iterations")
     dist = distil(args.out / "distill", args.out / "pretrain", mixture, train_sets, sets["val"], args.distill_iters)
-    print(f"  {time.perf_counter() - t:.0f} s; export {dist['export']}")
+    print(f"  {time.perf_counter() - t:.0f} s; export {dist.export}")
 
     t = step("7. evaluate frozen encoders on the synthetic validation set (shape classes; seg = per-pixel shapes)")
-    rows = evaluate(args.out, train_sets, sets["val"], dist["export"])
+    rows = evaluate(args.out, train_sets, sets["val"], dist.export)
     from .eval import format_eval_table
 
     print(format_eval_table(rows))
@@ -132,8 +133,8 @@ def main(argv: list[str] | None = None) -> None:
 TINY_OVERRIDES = ["train.log_every=25", "train.checkpoint_every=1000000"]
 
 
-def pretrain(out: Path, mixture: dict, train_sets: list[Path], val: Path, iters: int) -> dict:
-    from .cli.train_cmd import knn_images
+def pretrain(out: Path, mixture: dict, train_sets: list[Path], val: Path, iters: int) -> Any:
+    from .eval.embed import labelled_images
     from .train.config import img_size, load_config
     from .train.data import pretrain_loader
     from .train.trainer import train
@@ -143,11 +144,11 @@ def pretrain(out: Path, mixture: dict, train_sets: list[Path], val: Path, iters:
     cfg = load_config("tiny", TINY_OVERRIDES + [f"optim.iterations={iters}", f"train.knn_every={every}",
                                                 f"optim.warmup_iters={max(iters // 10, 1)}"])
     size = img_size(cfg)
-    knn = {"train": knn_images(train_sets, size, "paper"), "val": knn_images([val], size, "paper")}
+    knn = {"train": labelled_images(train_sets, size, "paper"), "val": labelled_images([val], size, "paper")}
     return train(cfg, pretrain_loader(mixture), out, True, knn, progress=True)
 
 
-def distil(out: Path, teacher: Path, mixture: dict, train_sets: list[Path], val: Path, iters: int) -> dict:
+def distil(out: Path, teacher: Path, mixture: dict, train_sets: list[Path], val: Path, iters: int) -> Any:
     from .train.distill import distill, load_distill_config, mixture_loader
 
     shutil.rmtree(out, ignore_errors=True)
@@ -157,25 +158,26 @@ def distil(out: Path, teacher: Path, mixture: dict, train_sets: list[Path], val:
         "train.log_every=25"])
     cfg["teacher"]["path"] = str(teacher)
     s = distill(cfg, mixture_loader(mixture), out, progress=True)
-    (student,) = s["students"].values()
+    (student,) = s.students.values()
     return student
 
 
-def evaluate(out: Path, train_sets: list[Path], val: Path, student_export: str) -> list[dict]:
+def evaluate(out: Path, train_sets: list[Path], val: Path, student_export: str) -> list[Any]:
     from .eval import evaluate_encoder
-    from .models.loading import Encoder, load_encoder
-    from .models.students import create_student
+    from .models.checkpoints import pretrain_vit_config
+    from .models.encoder import Encoder
+    from .models.loading import load_encoder
+    from .models.registry import create_model
     from .models.vit import build_vit
     from .train.config import load_config
-    from .train.meta_arch import backbone_config
 
     teacher = load_encoder(out / "pretrain")
-    torch_seed_model = build_vit(backbone_config(load_config("tiny"), drop_path=0.0))
+    torch_seed_model = build_vit(pretrain_vit_config(load_config("tiny"), drop_path=0.0))
     models = [
         ("ViT-tiny/14, random init", Encoder(torch_seed_model.eval(), name="vit random", preset=teacher.preset)),
         ("ViT-tiny/14, pretrained (teacher)", teacher),
         ("ResNet-18x0.5+BiFPN, random init",
-         Encoder(create_student("resnet18", width_mult=0.5).eval(), name="resnet random", preset=teacher.preset)),
+         Encoder(create_model("resnet18", width_mult=0.5).eval(), name="resnet random", preset=teacher.preset)),
         ("ResNet-18x0.5+BiFPN, distilled", load_encoder(student_export)),
     ]
     rows = []

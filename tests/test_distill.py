@@ -57,7 +57,8 @@ def data(tmp_path_factory, synthetic_set) -> Path:
 def run_a(tmp_path_factory, data) -> tuple[Path, dict]:
     """The reference multi-student run: 4 steps straight through (checkpoints at 2 and 4)."""
     out = tmp_path_factory.mktemp("run_a")
-    summary = distill(micro_cfg(), mixture_loader(str(data), index_cache=False), out, teacher=micro_teacher())
+    summary = distill(micro_cfg(), mixture_loader(str(data), index_cache=False), out,
+                      teacher=micro_teacher()).to_dict()
     return out, summary
 
 
@@ -175,9 +176,9 @@ def test_ema_export_loads_back_bit_exactly(run_a):
 def test_exact_resume_and_teacher_guard(run_a, data, tmp_path):
     ref_out, _ = run_a
     build = mixture_loader(str(data), index_cache=False)
-    first = distill(micro_cfg(), build, tmp_path, teacher=micro_teacher(), max_steps=2)
+    first = distill(micro_cfg(), build, tmp_path, teacher=micro_teacher(), max_steps=2).to_dict()
     assert first["iteration"] == 2 and not first["finished"]
-    second = distill(micro_cfg(), build, tmp_path, teacher=micro_teacher())
+    second = distill(micro_cfg(), build, tmp_path, teacher=micro_teacher()).to_dict()
     assert second["start_iteration"] == 2 and second["iteration"] == 4 and second["teacher_forwards"] == 2
     a = load_file(find_latest(ref_out) / TRAIN_FILE)["students"]
     b = load_file(find_latest(tmp_path) / TRAIN_FILE)["students"]
@@ -226,19 +227,27 @@ def test_teacher_from_our_trainer_run_and_export(tmp_path, data, monkeypatch):
     # one bf16 step with half of the patches in the iBOT loss, no local crops, a plain list as the loader
     s = distill(micro_cfg("optim.iterations=1", "optim.warmup_iters=0", "crops.n_local=0", "ibot.patch_fraction=0.5",
                           "compute.precision=bf16"),
-                lambda c, rank, w: [_batch_for(c)], tmp_path / "d", teacher=tmp_path / "pre")
+                lambda c, rank, w: [_batch_for(c)], tmp_path / "d", teacher=tmp_path / "pre").to_dict()
     assert s["teacher"]["heads"] == "checkpoint" and s["teacher_forwards"] == 1
     for v in s["students"].values():
         assert math.isfinite(v["last"]["ibot_loss"]) and v["last"]["dino_local_crops_loss"] == 0.0
-    # the CLI entry: teacher path, data set (mixture), kNN sets, key=value overrides
-    from defm_data.train.distill import distill_command
+    # the CLI: teacher path, data set (mixture), kNN sets, key=value overrides; it prints each student's kNN
+    from typer.testing import CliRunner
+
+    from defm_data.cli import app
 
     monkeypatch.setenv("DEFM_STREAM_CACHE", str(tmp_path / "index-cache"))  # not the user's ~/.cache
-    c = distill_command(str(tmp_path / "pre"), None, str(data), tmp_path / "cli", config="distill_tiny",
-                        overrides=[*MICRO, "optim.iterations=1", "optim.warmup_iters=0",
-                                   "students=[{name: resnet18, width_mult: 0.25}]"],
-                        knn_train=str(data), knn_val=str(data))
-    assert list(c["students"]) == ["resnet18"] and [r["iter"] for r in c["students"]["resnet18"]["knn"]] == [0, 1]
+    args = ["distill", "--teacher", str(tmp_path / "pre"), "--data", str(data), "--out", str(tmp_path / "cli"),
+            "--config", "distill_tiny", "--knn-train", str(data), "--knn-val", str(data), *MICRO,
+            "optim.iterations=1", "optim.warmup_iters=0", "students=[{name: resnet18, width_mult: 0.25}]"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    knn = [r for r in (json.loads(ln) for ln in (tmp_path / "cli" / "metrics.jsonl").read_text().splitlines())
+           if "resnet18/knn_top1" in r]
+    assert [r["iter"] for r in knn] == [0, 1]
+    line = next(ln for ln in res.output.splitlines() if ln.startswith("resnet18 "))
+    assert f"kNN top-1 {knn[-1]['resnet18/knn_top1']:.1f}  top-5 {knn[-1]['resnet18/knn_top5']:.1f}" in line
+    assert "1/1 iterations" in res.output and "teacher forwards 1" in res.output
     assert load_encoder(tmp_path / "cli").kind == "cnn"
 
 
@@ -352,7 +361,8 @@ def _renamed(tmp: Path, name: str) -> Path:
 
 
 def test_embed_set_parquet_and_npy(run_a, data, tmp_path):
-    from defm_data.eval.embed import embed_set, iter_labelled, prepare_depth, read_features
+    from defm_data.data.transforms import prepare_input
+    from defm_data.eval.embed import embed_set, iter_labelled, read_features
 
     _, s = run_a
     enc = load_encoder(s["students"]["regnet_y_400mf"]["export"])
@@ -366,11 +376,11 @@ def test_embed_set_parquet_and_npy(run_a, data, tmp_path):
     assert t1.column("key").to_pylist() == t2.column("key").to_pylist() == [x["key"] for x in samples]
     assert t1.column("label").to_pylist() == [x["label"] for x in samples]
     with torch.no_grad():
-        direct = enc(prepare_depth([x["depth"] for x in samples[:3]], enc.input_size, "defm")).numpy()
+        direct = enc(prepare_input([x["depth"] for x in samples[:3]], enc.input_size, "defm")).numpy()
     np.testing.assert_allclose(f1[:3], direct, rtol=1e-4, atol=1e-5)  # batch size changes only the rounding
     prepared = enc.prepare([x["depth"] for x in samples[:3]])
     assert prepared.shape == (3, 3, enc.input_size, enc.input_size)
-    assert torch.equal(prepared, prepare_depth([x["depth"] for x in samples[:3]], enc.input_size, "defm"))
+    assert torch.equal(prepared, prepare_input([x["depth"] for x in samples[:3]], enc.input_size, "defm"))
     meta = json.loads(t1.schema.metadata[b"defm_embed"])
     assert meta["kind"] == "cnn" and meta["preset"] == "defm" and meta["dim"] == enc.embed_dim
     assert not list(tmp_path.glob("*.part"))
@@ -437,13 +447,13 @@ def test_distilled_students_beat_their_random_init_on_knn(tmp_path, synthetic_se
         "ema.final_momentum=0.99", "train.batch_size_global=32", "train.log_every=10", "train.checkpoint_every=0",
         "train.knn_every=0", "train.progress=false", "compute.threads=1"])
     s = distill(cfg, mixture_loader(str(train_set), index_cache=False), tmp_path / "distill",
-                teacher=tmp_path / "teacher", knn_data=knn)
+                teacher=tmp_path / "teacher", knn_data=knn).to_dict()
     assert s["teacher"]["heads"] == "checkpoint" and s["teacher_forwards"] == 80
 
-    from defm_data.train.distill import _KnnSets
+    from defm_data.train.distill import KnnSets
 
     teacher_enc = load_encoder(tmp_path / "teacher")
-    teacher_knn = _KnnSets(knn, "defm", cfg["train"]).monitor(56)(teacher_enc, device=torch.device("cpu"))
+    teacher_knn = KnnSets(knn, "defm", cfg["train"]).monitor(56)(teacher_enc, device=torch.device("cpu"))
     assert teacher_knn["knn_top1"] >= 90.0, teacher_knn  # the premise: the teacher knows the regime
     rows = {sid: (v["knn"][0]["knn_top1"], v["knn"][-1]["knn_top1"]) for sid, v in s["students"].items()}
     print("\nkNN top-1 (regime), random init -> distilled:", rows, "teacher:", teacher_knn["knn_top1"])
@@ -464,7 +474,7 @@ def _ddp_worker(rank: int, world: int, data: str, out: str, port: int) -> None:
     os.environ.update({"RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": str(world),
                        "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
     s = distill(micro_cfg(*DDP_CFG, "compute.strategy=ddp"), mixture_loader(data, index_cache=False), out,
-                teacher=micro_teacher())
+                teacher=micro_teacher()).to_dict()
     Path(out, f"rank{rank}.json").write_text(json.dumps({k: s[k] for k in ("world_size", "strategy", "students")}))
 
 
@@ -484,7 +494,7 @@ def test_two_process_ddp_equals_one_process_on_the_whole_batch(data, tmp_path):
     assert r0["world_size"] == 2 and r0["strategy"] == "ddp"
     assert r0["students"]["resnet18"]["last"]["loss"] == r1["students"]["resnet18"]["last"]["loss"]  # all-reduced
     single = distill(micro_cfg(*DDP_CFG), mixture_loader(str(data), index_cache=False), tmp_path / "one",
-                     teacher=micro_teacher())
+                     teacher=micro_teacher()).to_dict()
     for sid in ("resnet18", "vit_s14"):
         a = load_encoder(tmp_path / "ddp" / "export" / sid).model.state_dict()
         b = load_encoder(single["students"][sid]["export"]).model.state_dict()

@@ -90,7 +90,7 @@ def test_knn_top5_hand_case() -> None:
 def test_run_knn_cache_and_extraction(sets, vit, tmp_path) -> None:
     cache = tmp_path / "cache"
     first = run_knn(vit, sets["train"], sets["val"], preset="defm", size=VIT_SIZE, cache_dir=cache, k=5)
-    assert first["cache"] == ["miss", "miss"] and first["n_train"] == 60 and first["n_val"] == 30
+    assert first.cache == ["miss", "miss"] and first.n_train == 60 and first.n_val == 30
     def no_forward(*args, **kwargs):
         raise AssertionError("a cache hit must not run the model")
 
@@ -99,8 +99,8 @@ def test_run_knn_cache_and_extraction(sets, vit, tmp_path) -> None:
         again = run_knn(vit, sets["train"], sets["val"], preset="defm", size=VIT_SIZE, cache_dir=cache, k=5)
     finally:
         del vit.forward_features
-    assert again["cache"] == ["hit", "hit"]  # served from the .npy files
-    assert {k: again[k] for k in ("top1", "top5")} == {k: first[k] for k in ("top1", "top5")}
+    assert again.cache == ["hit", "hit"]  # served from the .npy files
+    assert (again.top1, again.top5) == (first.top1, first.top5)
     # the cached features are the model's cls tokens of the resized, defm-transformed frames
     fs = extract_features(vit, sets["val"], preset="defm", size=VIT_SIZE, cache_dir=cache)
     samples = list(iter_samples(sets["val"]))
@@ -153,7 +153,7 @@ def test_adapter_shapes_and_detection(vit, cnn) -> None:
             self.module, self.preset = vit, "defm"
 
     held = as_encoder(Holder())
-    assert held.module is vit and held.preset == "defm" and as_encoder(Holder(), preset="paper").preset == "paper"
+    assert held.model is vit and held.preset == "defm" and as_encoder(Holder(), preset="paper").preset == "paper"
     with pytest.raises(TypeError, match="cannot use"):
         as_encoder(object())
     with pytest.raises(ValueError, match="multiple of 14"):
@@ -190,11 +190,11 @@ def test_linear_probe_beats_knn_and_is_deterministic() -> None:
 def test_run_linear_on_sets(sets, cnn, tmp_path) -> None:
     r = run_linear(cnn, sets["train"], sets["val"], preset="defm", size=CNN_SIZE, cache_dir=tmp_path, epochs=5,
                    lrs=(0.01, 0.1))
-    assert len(r["grid"]) == 4 and {g["feature"] for g in r["grid"]} == {"global", "global+pooled"}
-    assert 0.0 <= r["top1"] <= r["top5"] <= 100.0 and r["n_val"] == 30 and r["num_classes"] <= 9
+    assert len(r.grid) == 4 and {g["feature"] for g in r.grid} == {"global", "global+pooled"}
+    assert 0.0 <= r.top1 <= r.top5 <= 100.0 and r.n_val == 30 and r.num_classes <= 9
     again = run_linear(cnn, sets["train"], sets["val"], preset="defm", size=CNN_SIZE, cache_dir=tmp_path, epochs=5,
                        lrs=(0.01, 0.1))
-    assert again["cache"] == ["hit", "hit"] and again["top1"] == r["top1"] and again["grid"] == r["grid"]
+    assert again.cache == ["hit", "hit"] and again.top1 == r.top1 and again.grid == r.grid
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -247,15 +247,15 @@ def test_seg_probe_learns_constructed_features() -> None:
 
 def test_run_seg_on_synthetic_sets(sets, cnn, tmp_path) -> None:
     r = run_seg(cnn, sets["train"], sets["val"], preset="defm", size=CNN_SIZE, cache_dir=tmp_path, epochs=2)
-    assert r["classes"] == list(SEG_CLASSES) and len(r["per_class"]) == len(SEG_CLASSES)
-    assert r["ignore_index"] == SEG_IGNORE and 0.0 <= r["miou"] <= 100.0
+    assert r.classes == list(SEG_CLASSES) and len(r.per_class) == len(SEG_CLASSES)
+    assert r.ignore_index == SEG_IGNORE and 0.0 <= r.miou <= 100.0
     # scored at the label maps' full stored resolution (64x48), ignored pixels excluded
     expected = sum(int((s["seg"] != SEG_IGNORE).sum()) for s in iter_samples(sets["val"]))
-    assert r["n_pixels"] == expected
+    assert r.n_pixels == expected
     again = run_seg(cnn, sets["train"], sets["val"], preset="defm", size=CNN_SIZE, cache_dir=tmp_path, epochs=2)
-    assert again["cache"] == ["hit", "hit"]  # dense maps (memory-mapped float16) and label maps from the cache
+    assert again.cache == ["hit", "hit"]  # dense maps (memory-mapped float16) and label maps from the cache
     fields = ("miou", "per_class", "n_pixels")
-    assert {k: again[k] for k in fields} == {k: r[k] for k in fields}
+    assert {k: getattr(again, k) for k in fields} == {k: getattr(r, k) for k in fields}
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -319,7 +319,7 @@ def test_rgb_minmax_hand_values() -> None:
 def test_presets_side_by_side(sets, vit, tmp_path) -> None:
     rows = compare_presets(vit, sets["train"], sets["val"], presets=("defm", "rgb_minmax"), probes=("knn",),
                            name="tiny", size=VIT_SIZE, cache_dir=tmp_path, knn_kwargs={"k": 5})
-    assert [r["preset"] for r in rows] == ["defm", "rgb_minmax"]
+    assert [r.preset for r in rows] == ["defm", "rgb_minmax"]
     # the preset reaches the encoder: each has its own cache entry, and the features differ
     a = extract_features(vit, sets["val"], preset="defm", size=VIT_SIZE, cache_dir=tmp_path)
     b = extract_features(vit, sets["val"], preset="rgb_minmax", size=VIT_SIZE, cache_dir=tmp_path)
@@ -328,8 +328,8 @@ def test_presets_side_by_side(sets, vit, tmp_path) -> None:
                            cache_dir=tmp_path, knn_kwargs={"k": 5}, linear_kwargs={"epochs": 3, "lrs": (0.1,)},
                            seg_kwargs={"epochs": 1})
     table = format_eval_table(rows + [row])
-    assert "tiny [rgb_minmax]" in table and f"{row['seg_miou']:.2f}" in table
-    assert f"{row['linear_top1']:.2f}" in table and row["details"]["knn"]["k"] == 5
+    assert "tiny [rgb_minmax]" in table and f"{row.seg_miou:.2f}" in table
+    assert f"{row.linear_top1:.2f}" in table and row.details["knn"].k == 5
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -145,12 +145,12 @@ def test_last_layer_frozen_at_start():
 def test_exact_resume(tmp_path, centering, build):
     cfg = micro(f"centering={centering}")
     full, part = tmp_path / "full", tmp_path / "part"
-    a = train(cfg, build, full, digest=True)
-    s1 = train(cfg, build, part, max_steps=4, digest=True)  # stopped mid-way (checkpoint at 3, then 4)
+    a = train(cfg, build, full, digest=True).to_dict()
+    s1 = train(cfg, build, part, max_steps=4, digest=True).to_dict()  # stopped mid-way (checkpoint at 3, then 4)
     assert s1["iteration"] == 4 and not s1["finished"]
     (part / CKPT_DIR / "ckpt-00000004").rename(part / "stale")  # resume from the interval checkpoint at 3
     (part / CKPT_DIR / LATEST).write_text("ckpt-00000003\n")
-    b = train(cfg, build, part, digest=True)
+    b = train(cfg, build, part, digest=True).to_dict()
     assert b["start_iteration"] == 3 and b["finished"]
     ma, mb = read_metrics(full), read_metrics(part)
     assert sorted(ma) == sorted(mb) == list(range(6))
@@ -163,7 +163,7 @@ def test_exact_resume(tmp_path, centering, build):
 
 def test_checkpoint_contents_weights_only_and_export(tmp_path):
     cfg = micro("train.keep_checkpoints=1")
-    s = train(cfg, stateful_loader, tmp_path)
+    s = train(cfg, stateful_loader, tmp_path).to_dict()
     ck = find_latest(tmp_path)
     assert ck.name == "ckpt-00000006" and Path(s["checkpoint"]) == ck
     assert [p.name for p in (tmp_path / CKPT_DIR).glob("ckpt-*")] == ["ckpt-00000006"]  # pruned to 1
@@ -189,9 +189,9 @@ def test_checkpoint_contents_weights_only_and_export(tmp_path):
 def test_resume_false_starts_over_and_finished_run_is_a_noop(tmp_path):
     cfg = micro("optim.iterations=2", "optim.warmup_iters=1", "optim.freeze_last_layer_iters=0")
     train(cfg, stateful_loader, tmp_path)
-    again = train(cfg, stateful_loader, tmp_path)
+    again = train(cfg, stateful_loader, tmp_path).to_dict()
     assert again["steps"] == 0 and again["iteration"] == 2
-    fresh = train(cfg, stateful_loader, tmp_path, resume=False)
+    fresh = train(cfg, stateful_loader, tmp_path, resume=False).to_dict()
     assert fresh["start_iteration"] == 0 and fresh["steps"] == 2
 
 
@@ -216,7 +216,7 @@ def test_loader_state_must_be_weights_only_loadable(tmp_path):
 def test_bf16_autocast_step_is_finite(tmp_path):
     cfg = micro("compute.precision=bf16", "optim.iterations=2", "optim.warmup_iters=1",
                 "optim.freeze_last_layer_iters=0")
-    s = train(cfg, stateful_loader, tmp_path)
+    s = train(cfg, stateful_loader, tmp_path).to_dict()
     assert math.isfinite(s["last"]["loss"])
 
 
@@ -280,7 +280,8 @@ def test_knn_monitor_logs(tmp_path):
     cfg = micro("optim.iterations=2", "optim.warmup_iters=1", "optim.freeze_last_layer_iters=0", "train.knn_every=1")
     g = torch.Generator().manual_seed(0)
     x, y = torch.randn(20, 3, 28, 28, generator=g), torch.arange(20) % 4
-    s = train(cfg, stateful_loader, tmp_path, knn_data={"train": (x, y), "val": [(x[:8], y[:8]), (x[8:], y[8:])]})
+    s = train(cfg, stateful_loader, tmp_path,
+              knn_data={"train": (x, y), "val": [(x[:8], y[:8]), (x[8:], y[8:])]}).to_dict()
     assert [r["iter"] for r in s["knn"]] == [0, 1, 2]
     recs = [json.loads(ln) for ln in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     knn = [r for r in recs if "knn_top1" in r]
@@ -311,7 +312,7 @@ def _dist_worker(rank: int, world: int, init: str, out: str, port: int) -> None:
 
     def run(strategy: str) -> None:
         cfg = micro(f"compute.strategy={strategy}", "optim.iterations=3", "train.checkpoint_every=2")
-        s = train(cfg, stateful_loader, Path(out) / strategy, digest=True, knn_data=knn)
+        s = train(cfg, stateful_loader, Path(out) / strategy, digest=True, knn_data=knn).to_dict()
         Path(out, f"{strategy}{rank}.json").write_text(json.dumps(s))
 
     os.environ.update({"RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": str(world),
@@ -337,7 +338,8 @@ def _free_port() -> int:
 def test_two_process_gloo_runs_ddp_and_fsdp():
     with tempfile.TemporaryDirectory() as d:
         mp.spawn(_dist_worker, args=(2, f"file://{d}/init", d, _free_port()), nprocs=2, join=True)
-        single = train(micro("optim.iterations=3"), stateful_loader, Path(d) / "single", digest=True)
+        single = train(micro("optim.iterations=3"), stateful_loader, Path(d) / "single",
+                       digest=True).to_dict()
         for strategy in STRATEGIES:
             s0, s1 = (json.loads(Path(d, f"{strategy}{r}.json").read_text()) for r in range(2))
             assert s0["world_size"] == s1["world_size"] == 2 and s0["strategy"] == strategy

@@ -21,7 +21,8 @@ def _fail(msg: str, code: int = 2) -> None:
 
 
 def _encoder(model: str, checkpoint: Optional[Path], preset: Optional[str], device: str) -> Any:
-    from ..models.loading import EncoderLoadError, load_encoder
+    from ..models.exports import EncoderLoadError
+    from ..models.loading import load_encoder
 
     try:
         return load_encoder(model, checkpoint=checkpoint, preset=preset, device=device)
@@ -33,7 +34,8 @@ def _sets(values: List[Path]) -> Any:
     return [str(v) for v in values] if len(values) > 1 else str(values[0])
 
 
-def _print_result(res: dict[str, Any], keys: tuple[str, ...], out_json: Optional[Path]) -> None:
+def _print_result(result: Any, keys: tuple[str, ...], out_json: Optional[Path]) -> None:
+    res = result.to_dict() if hasattr(result, "to_dict") else dict(result)
     typer.echo("  ".join(f"{k} {res[k]:.2f}" if isinstance(res.get(k), float) else f"{k} {res.get(k)}"
                          for k in keys if k in res))
     if out_json is not None:
@@ -66,21 +68,36 @@ def distill(teacher: str = typer.Option(..., help="teacher: our run dir / export
     """Distil a frozen teacher into several students at once (one teacher forward per batch); each student's EMA
     is exported as safetensors + config, loadable with `defm_data.load_encoder`."""
     from ..train.config import ConfigError
-    from ..train.distill import distill_command
+    from ..train.distill import distill as run_distill
+    from ..train.distill import load_distill_config
 
+    ov = list(overrides or [])
+    if students:
+        ov.append("students=[" + ",".join(n.strip() for n in students.split(",") if n.strip()) + "]")
     try:
-        summary = distill_command(teacher, students, str(data) if data else None, out, config=config,
-                                  overrides=overrides or [], teacher_model=teacher_model,
-                                  knn_train=str(knn_train) if knn_train else None,
-                                  knn_val=str(knn_val) if knn_val else None, max_steps=max_steps, resume=resume)
+        cfg = load_distill_config(config, ov)
+        cfg["teacher"]["path"] = str(teacher)
+        if teacher_model:
+            cfg["teacher"]["model"] = teacher_model
+        if data:
+            cfg["data"]["mixture"] = str(data)
+        knn = {"train": str(knn_train), "val": str(knn_val)} if knn_train and knn_val else None
+        summary = run_distill(cfg, None, out, resume=resume, knn_data=knn, max_steps=max_steps)
     except (ConfigError, FileNotFoundError) as e:
         _fail(str(e))
-    for sid, s in summary["students"].items():
-        knn = s.get("knn") or {}
-        top1 = f"kNN top-1 {knn['top1']:.1f}" if "top1" in knn else ""
-        typer.echo(f"{sid:24s} {s['params'] / 1e6:7.2f} M params  {top1}  export {s['export']}")
-    typer.echo(f"{summary['iteration']}/{summary['total_iterations']} iterations, "
-               f"{summary['iters_per_s']:.2f} it/s, teacher forwards {summary['teacher_forwards']}")
+    for line in distill_summary_lines(summary):
+        typer.echo(line)
+
+
+def distill_summary_lines(summary: Any) -> list[str]:
+    """One line per student (parameters, last kNN of its EMA, export) and the run's totals."""
+    lines = []
+    for sid, s in summary.students.items():
+        knn = f"kNN top-1 {s.knn[-1].knn_top1:.1f}  top-5 {s.knn[-1].knn_top5:.1f}" if s.knn else "kNN -"
+        lines.append(f"{sid:24s} {s.params / 1e6:7.2f} M params  {knn}  export {s.export}")
+    lines.append(f"{summary.iteration}/{summary.total_iterations} iterations, {summary.iters_per_s:.2f} it/s, "
+                 f"teacher forwards {summary.teacher_forwards}")
+    return lines
 
 
 def embed(set_dir: Path = typer.Argument(..., help="set directory"),

@@ -2,19 +2,9 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, List, Optional
+from typing import List, Optional
 
 import typer
-
-
-def knn_images(sets: List[Path], size: int, preset: str, limit: Optional[int] = None) -> tuple[Any, Any]:
-    """Labelled images of one or more sets, concatenated (for the trainer's kNN monitor)."""
-    import torch
-
-    from ..eval.embed import load_labelled_images
-
-    parts = [load_labelled_images(s, size, preset, limit=limit) for s in sets]
-    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
 
 
 def train(config: str = typer.Option("tiny", help="packaged config (tiny, vits14, vitl14) or a YAML path"),
@@ -31,6 +21,7 @@ def train(config: str = typer.Option("tiny", help="packaged config (tiny, vits14
     """Pretrain a ViT with DINO + iBOT + KoLeo (Sinkhorn-Knopp teacher, EMA). Works on CPU (gloo) and CUDA; run
     multi-process with `torchrun --nproc-per-node N -m defm_data.cli train ...`. Checkpoints resume exactly; the
     teacher backbone is exported as safetensors + config under OUT/export/."""
+    from ..eval.embed import labelled_images
     from ..train.config import ConfigError, img_size, load_config
     from ..train.data import pretrain_loader
     from ..train.trainer import train as run_train
@@ -47,10 +38,10 @@ def train(config: str = typer.Option("tiny", help="packaged config (tiny, vits14
             raise typer.Exit(2)
         preset = (cfg.get("data") or {}).get("preset") or "paper"
         size = img_size(cfg)
-        knn = {"train": knn_images(knn_train, size, preset, knn_limit), "val": knn_images(knn_val, size, preset, knn_limit)}
+        knn = {"train": labelled_images(knn_train, size, preset, knn_limit),
+               "val": labelled_images(knn_val, size, preset, knn_limit)}
     summary = run_train(cfg, pretrain_loader(str(data)), out, resume, knn, max_steps=max_steps, progress=progress)
-    knn_res = summary.get("knn") or []  # one record per evaluation: {"iter", "knn_top1", "knn_top5"}
-    typer.echo(f"{summary['iteration']}/{summary['total_iterations']} iterations, {summary['iters_per_s']:.2f} it/s")
-    for r in knn_res:
-        typer.echo(f"  iter {r['iter']:6d}  teacher kNN top-1 {r['knn_top1']:.1f}  top-5 {r['knn_top5']:.1f}")
+    typer.echo(f"{summary.iteration}/{summary.total_iterations} iterations, {summary.iters_per_s:.2f} it/s")
+    for r in summary.knn:
+        typer.echo(f"  iter {r.iter:6d}  teacher kNN top-1 {r.knn_top1:.1f}  top-5 {r.knn_top5:.1f}")
     typer.echo(f"run directory: {out}")

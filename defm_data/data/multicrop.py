@@ -22,14 +22,12 @@ from __future__ import annotations
 import math
 from typing import Any, Callable, Mapping, Sequence
 
-import cv2
 import numpy as np
 import torch
 
-from .transforms import Log1p3Transform
 from .augmentations import DepthAugment
-
-RESAMPLE = ("nearest", "hole_aware")
+from .resample import RESAMPLE, resize_depth, resize_hole_aware, resize_nearest  # noqa: F401 (public names)
+from .transforms import Log1p3Transform
 
 
 def random_resized_crop_params(
@@ -59,36 +57,8 @@ def random_resized_crop_params(
     return (h - ch) // 2, (w - cw) // 2, ch, cw
 
 
-def _nearest_index(n_in: int, n_out: int) -> np.ndarray:
-    """Centre-aligned nearest source index for each output pixel."""
-    idx = np.floor((np.arange(n_out, dtype=np.float64) + 0.5) * (n_in / n_out)).astype(np.int64)
-    return np.minimum(idx, n_in - 1)
-
-
-def resize_nearest(crop: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
-    """Nearest-neighbour resize of a depth crop; every output value is one of the input values."""
-    rows = _nearest_index(crop.shape[0], out_h)
-    cols = _nearest_index(crop.shape[1], out_w)
-    return np.ascontiguousarray(crop[rows[:, None], cols[None, :]], dtype=np.float32)
-
-
-def resize_hole_aware(crop: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
-    """Average of valid source pixels only; hole where the nearest source pixel is a hole (see module doc)."""
-    crop = np.ascontiguousarray(crop, dtype=np.float32)
-    valid = (crop > 0).astype(np.float32)
-    h, w = crop.shape
-    interp = cv2.INTER_AREA if (out_h <= h and out_w <= w) else cv2.INTER_LINEAR
-    num = cv2.resize(crop * valid, (out_w, out_h), interpolation=interp)
-    den = cv2.resize(valid, (out_w, out_h), interpolation=interp)
-    near_valid = resize_nearest(valid, out_h, out_w) > 0
-    keep = near_valid & (den > 1e-6)
-    out = np.where(keep, num / np.where(keep, den, 1.0), 0.0).astype(np.float32)
-    out[out <= 0] = 0.0  # float rounding can never make a valid average non-positive, but keep the invariant hard
-    return out
-
-
 def _resize(crop: np.ndarray, size: int, mode: str) -> np.ndarray:
-    return resize_nearest(crop, size, size) if mode == "nearest" else resize_hole_aware(crop, size, size)
+    return resize_depth(crop, size, size, mode)
 
 
 def _pair(v: Sequence[float], name: str, low: float, high: float) -> tuple[float, float]:

@@ -24,10 +24,23 @@ Two presets, both on metric depth in metres with 0 = invalid:
 
 The defm preset runs the release's vectorised op sequence in float32 torch (``nan_to_num`` → ``clamp`` →
 ``log1p`` → division by the Python-float constants → ``cat`` → torchvision-style ``sub(mean).div(std)`` with float32
-mean/std), so at native resolution it reproduces ``preprocess_depth_batch`` bit for bit. The release resizes
-*after* the channel math; our multi-crop resizes metres first (nearest / hole-aware) and then applies this per crop.
+mean/std), so at native resolution it reproduces ``preprocess_depth_batch`` bit for bit.
 
 numpy input goes through the same torch kernels, so numpy and torch results are identical.
+
+**Depth → model input** (:func:`prepare_input`, the one path every consumer uses: ``embed``, the evaluation probes,
+the kNN monitors, :meth:`defm_data.models.encoder.Encoder.prepare`), in one of two orders:
+
+* ``metres`` (the default for training crops and for models trained here): resize the metres with a hole-preserving
+  resampler (:mod:`defm_data.data.resample`, nearest by default), then the transform at the target size — what the
+  multi-crop does, so a probe sees its inputs the way training did;
+* ``release`` (the default for released DeFM checkpoints): the transform's channels at the frame's native size,
+  a bilinear antialiased resize of the 3-channel tensor (torchvision's ``Resize``), the normalisation, then zero
+  padding on the right and bottom to ``pad_multiple`` (32 for the CNNs) — the authors' inference order, so
+  features of a released model equal theirs.
+
+The two agree exactly when no resize is needed; with a resize they differ near holes and edges (figures in
+``docs/model_input.md``).
 """
 from __future__ import annotations
 
@@ -234,6 +247,14 @@ class Log1p3Transform:
     def __call__(self, depth: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
         return log1p3(depth, self.preset, normalize=self.normalize, mean=self.mean, std=self.std)
 
+    def channels(self, depth: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
+        """The three channels before the mean/std normalisation."""
+        return log1p3(depth, self.preset, normalize=False)
+
+    def normalize_channels(self, x: torch.Tensor) -> torch.Tensor:
+        """``(x - mean) / std`` per channel of a (B, 3, H, W) tensor (identity when none applies)."""
+        return apply_mean_std(x, self._effective)
+
     def to_json(self) -> dict[str, Any]:
         """Settings with the mean/std that are actually applied (None = identity), for run records."""
         eff = self._effective
@@ -246,3 +267,114 @@ class Log1p3Transform:
 
     def __repr__(self) -> str:
         return f"Log1p3Transform({self.to_json()})"
+
+
+# ---------------------------------------------------------------------------------------------------------
+# depth -> model input (see the module docstring)
+
+INPUT_ORDERS = ("metres", "release")
+SQUARE_MODES = ("resize", "center_crop")
+
+
+def apply_mean_std(x: torch.Tensor, norm: Any) -> torch.Tensor:
+    """``(x - mean) / std`` per channel of a (B, 3, H, W) tensor, ``norm = (mean, std)``; identity for None."""
+    if norm is None:
+        return x
+    m = torch.as_tensor(norm[0], dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+    s = torch.as_tensor(norm[1], dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+    return x.sub(m).div_(s)  # torchvision Normalize's order of operations
+
+
+def resize_channels(x: torch.Tensor, size: int | Sequence[int], *, antialias: bool | None = None) -> torch.Tensor:
+    """(N, C, h, w) → (N, C, H, W), bilinear (``align_corners=False``); antialiased when shrinking (``None``) or as
+    given (``True`` is torchvision's ``Resize``). The input itself when the size is already right."""
+    hw = (int(size), int(size)) if isinstance(size, int) else (int(size[0]), int(size[1]))
+    if tuple(x.shape[-2:]) == hw:
+        return x
+    aa = (hw[0] < x.shape[-2] or hw[1] < x.shape[-1]) if antialias is None else bool(antialias)
+    return torch.nn.functional.interpolate(x, size=hw, mode="bilinear", align_corners=False, antialias=aa)
+
+
+def pad_to_multiple(x: torch.Tensor, multiple: int, value: float = 0.0) -> torch.Tensor:
+    """Pad (..., H, W) on the right and bottom with ``value`` to multiples of ``multiple`` (the release zero-pads
+    after the normalisation). The input itself when nothing is needed."""
+    h, w = x.shape[-2:]
+    ph, pw = (-h) % multiple, (-w) % multiple
+    if ph == 0 and pw == 0:
+        return x
+    return torch.nn.functional.pad(x, (0, pw, 0, ph), mode="constant", value=value)
+
+
+def _frames(depths: Any) -> list[np.ndarray]:
+    """Metric depth frames as float32 (H, W) arrays with holes (0, negative, NaN, ±inf) set to 0."""
+    if isinstance(depths, torch.Tensor):
+        depths = depths.detach().cpu().numpy()
+    if isinstance(depths, np.ndarray) and depths.ndim == 2:
+        depths = depths[None]
+    out = []
+    for i, d in enumerate(depths):
+        d = np.asarray(d, dtype=np.float32)
+        if d.ndim != 2 or 0 in d.shape:
+            raise ValueError(f"depth frame {i} has shape {d.shape}, expected (H, W) metres")
+        out.append(np.where(np.isfinite(d) & (d > 0), d, np.float32(0.0)).astype(np.float32, copy=False))
+    if not out:
+        raise ValueError("no depth frames given")
+    return out
+
+
+def _square(depth: np.ndarray, mode: str) -> np.ndarray:
+    if mode == "resize":
+        return depth
+    if mode == "center_crop":
+        h, w = depth.shape
+        s = min(h, w)
+        top, left = (h - s) // 2, (w - s) // 2
+        return depth[top:top + s, left:left + s]
+    raise ValueError(f"unknown resize mode {mode!r}; expected one of {SQUARE_MODES}")
+
+
+def as_transform(transform: Any) -> Any:
+    """A preset name (``paper`` / ``defm``) → its :class:`Log1p3Transform`; a transform object passes through."""
+    if isinstance(transform, str):
+        return Log1p3Transform(transform)
+    if not callable(transform):
+        raise TypeError(f"transform must be a preset name or a callable, got {type(transform).__name__}")
+    return transform
+
+
+def prepare_input(depths: Any, size: int | Sequence[int], transform: Any, *, order: str = "metres",
+                  resample: str = "nearest", mode: str = "resize", pad_multiple: int = 1) -> torch.Tensor:
+    """Metric depth frames (a list of (H, W) arrays, a (B, H, W) array or tensor; metres, holes 0 / NaN / inf /
+    negative) → the (B, 3, h, w) float32 model input, in ``order`` (see the module docstring).
+
+    ``transform``: a preset name or a transform (``(B, H, W)`` metres → ``(B, 3, H, W)``; the ``release`` order also
+    needs its ``channels`` / ``normalize_channels`` split, as :class:`Log1p3Transform` has). ``mode``:
+    ``resize`` squashes the whole frame to the size, ``center_crop`` first takes the largest centred square.
+    ``resample``: the metres resampler (``metres`` order only). ``pad_multiple``: zero padding on the right and
+    bottom to this multiple after the normalisation (``release`` order; 32 for the CNN students).
+    """
+    from .resample import RESAMPLE, resize_depth
+
+    if order not in INPUT_ORDERS:
+        raise ValueError(f"unknown input order {order!r}; expected one of {INPUT_ORDERS}")
+    if resample not in RESAMPLE:
+        raise ValueError(f"resample must be one of {RESAMPLE}, got {resample!r}")
+    h, w = (int(size), int(size)) if isinstance(size, int) else (int(size[0]), int(size[1]))
+    if h < 1 or w < 1:
+        raise ValueError(f"input size must be positive, got {(h, w)}")
+    tf = as_transform(transform)
+    frames = [_square(d, mode) for d in _frames(depths)]
+    if order == "metres":
+        resized = [d if d.shape == (h, w) else resize_depth(d, h, w, resample) for d in frames]
+        x = tf(torch.from_numpy(np.stack(resized)))
+        if not isinstance(x, torch.Tensor) or x.ndim != 4 or x.shape[1] != 3:
+            raise ValueError(f"transform {tf!r} must map (B,H,W) metres to a (B,3,H,W) tensor")
+        return x.float()
+    if not (callable(getattr(tf, "channels", None)) and callable(getattr(tf, "normalize_channels", None))):
+        raise TypeError(f"the release input order needs a transform with channels() and normalize_channels(), "
+                        f"got {tf!r}")
+    # frames may differ in size: channels and resize per frame, then one batch
+    chans = [resize_channels(torch.as_tensor(tf.channels(torch.from_numpy(d)))[None].float(), (h, w),
+                             antialias=True) for d in frames]
+    x = tf.normalize_channels(torch.cat(chans))
+    return pad_to_multiple(x, int(pad_multiple)) if pad_multiple > 1 else x

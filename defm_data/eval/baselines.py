@@ -1,4 +1,4 @@
-"""The RGB-style baseline input, and the same probes run once per input preset.
+"""The RGB-style baseline input (:func:`defm_data.eval.compare_presets` runs the probes once per input preset).
 
 The DeFM paper feeds RGB-pretrained baselines (DINOv2, DINOv3, ...) a depth image that is min-max normalised,
 stacked into three identical channels and normalised with the ImageNet mean/std. :class:`RgbMinMaxTransform`
@@ -13,17 +13,16 @@ from pinning the minimum to 0 (same reasoning as the ``paper`` preset of :mod:`d
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
+from ..data.transforms import apply_mean_std
+
 IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
 IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
 RGB_PRESET = "rgb_minmax"
-
-if TYPE_CHECKING:  # features imports this module at run time
-    from .features import SetPaths
 
 
 def rgb_minmax(depth: np.ndarray | torch.Tensor, *, normalize: bool = True) -> np.ndarray | torch.Tensor:
@@ -59,9 +58,7 @@ def rgb_minmax(depth: np.ndarray | torch.Tensor, *, normalize: bool = True) -> n
     x = torch.where(ok & valid, (d - base) / span, torch.zeros_like(d))
     x = x.unsqueeze(1).expand(n, 3, *x.shape[-2:]).contiguous()
     if normalize:
-        mean = torch.tensor(IMAGENET_MEAN, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
-        std = torch.tensor(IMAGENET_STD, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
-        x = x.sub(mean).div_(std)
+        x = apply_mean_std(x, (IMAGENET_MEAN, IMAGENET_STD))
     x = x[0] if single else x
     return x.numpy() if is_numpy else x
 
@@ -77,6 +74,13 @@ class RgbMinMaxTransform:
     def __call__(self, depth: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
         return rgb_minmax(depth, normalize=self.normalize)
 
+    def channels(self, depth: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
+        """The three channels before the ImageNet normalisation."""
+        return rgb_minmax(depth, normalize=False)
+
+    def normalize_channels(self, x: torch.Tensor) -> torch.Tensor:
+        return apply_mean_std(x, (IMAGENET_MEAN, IMAGENET_STD)) if self.normalize else x
+
     def to_json(self) -> dict[str, Any]:
         return {"preset": RGB_PRESET, "normalize": self.normalize,
                 "mean": list(IMAGENET_MEAN) if self.normalize else None,
@@ -84,18 +88,3 @@ class RgbMinMaxTransform:
 
     def __repr__(self) -> str:
         return f"RgbMinMaxTransform({self.to_json()})"
-
-
-def compare_presets(model: Any, train_set: SetPaths, val_set: SetPaths, *,
-                    presets: Sequence[str] = ("defm", RGB_PRESET), probes: Sequence[str] = ("knn", "linear"),
-                    name: str = "model", **kwargs: Any) -> list[dict[str, Any]]:
-    """One row per preset: :func:`defm_data.eval.evaluate_encoder` with that input preset, everything else equal.
-
-    ``kwargs`` go to :func:`~defm_data.eval.evaluate_encoder` (size, k, T, cache_dir, seg_train/seg_val, ...).
-    """
-    from . import evaluate_encoder  # the package front door imports this module: import late, no cycle
-
-    if not presets:
-        raise ValueError("compare_presets: give at least one preset")
-    return [evaluate_encoder(model, train_set, val_set, preset=p, probes=probes, name=f"{name} [{p}]", **kwargs)
-            for p in presets]

@@ -33,7 +33,8 @@ import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
-from ..models.students import CNN_STUDENTS, PAPER_PARAMS_M, count_parameters, create_student
+from ..models.measure import count_parameters
+from ..models.students import CNN_STUDENTS, PAPER_PARAMS_M, create_student
 
 #: family → models in the paper's table order
 FAMILIES: dict[str, tuple[str, ...]] = {

@@ -1,10 +1,11 @@
 """Feature extraction: ``embed_set(set_dir, model, out)`` writes one global feature per sample of a converted set.
 
-Input pipeline (the same as the distillation crops and the kNN monitor, so features are comparable):
-``metres (H, W)`` → squash-resize (``mode="resize"``) or largest centred square then resize (``"center_crop"``) to
-``size × size`` with centre-aligned **nearest** neighbour (holes are never blended into valid depth) → the encoder's
-:class:`~defm_data.data.transforms.Log1p3Transform` preset (``defm`` for the released weights) → the encoder's global
-feature (normalised cls token of a ViT, LayerNorm'd pooled C5 of a CNN), fp32.
+Input pipeline: the one depth → input path (:func:`defm_data.data.transforms.prepare_input`) in the encoder's input
+order: for a released DeFM checkpoint the authors' order (the preset's channels at the frame's native size, a
+bilinear antialiased resize of the 3-channel tensor, a CNN's zero padding to a multiple of 32), for a model trained
+here the multi-crop's order (the metres squash-resized, ``mode="resize"``, or cut to the largest centred square,
+``"center_crop"``, with centre-aligned **nearest** neighbour so holes are never blended into valid depth, then the
+preset); then the encoder's global feature (normalised cls token of a ViT, LayerNorm'd pooled C5 of a CNN), fp32.
 
 Outputs (written to ``<out>.part`` and renamed, so a crash never leaves a truncated file under the final name):
 
@@ -28,39 +29,10 @@ from typing import Any, Iterable, Iterator, Sequence
 import numpy as np
 import torch
 
-MODES = ("resize", "center_crop")
+from ..data.transforms import SQUARE_MODES, prepare_input
+
+MODES = SQUARE_MODES
 INDEX_SUFFIX = ".index.parquet"
-
-
-def _square(depth: np.ndarray, mode: str) -> np.ndarray:
-    if mode == "resize":
-        return depth
-    if mode == "center_crop":
-        h, w = depth.shape
-        s = min(h, w)
-        top, left = (h - s) // 2, (w - s) // 2
-        return depth[top:top + s, left:left + s]
-    raise ValueError(f"unknown resize mode {mode!r}; expected one of {MODES}")
-
-
-def prepare_depth(depths: Sequence[np.ndarray] | np.ndarray | torch.Tensor, size: int, preset: str,
-                  mode: str = "resize") -> torch.Tensor:
-    """Metric depth images (metres, 0 / NaN / inf = hole) → the (B, 3, size, size) normalised encoder input."""
-    from ..data.multicrop import resize_nearest
-    from ..data.transforms import log1p3
-
-    if isinstance(depths, torch.Tensor):
-        depths = depths.detach().cpu().numpy()
-    if isinstance(depths, np.ndarray) and depths.ndim == 2:
-        depths = depths[None]
-    out = np.empty((len(depths), int(size), int(size)), np.float32)
-    for i, d in enumerate(depths):
-        d = np.asarray(d, dtype=np.float32)
-        if d.ndim != 2:
-            raise ValueError(f"prepare_depth: image {i} has shape {d.shape}, expected (H, W) metres")
-        d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
-        out[i] = resize_nearest(_square(d, mode), int(size), int(size))
-    return torch.from_numpy(np.ascontiguousarray(log1p3(out, preset)))
 
 
 def _label_fields(meta: dict[str, Any]) -> tuple[int | None, str | None]:
@@ -102,7 +74,8 @@ def set_labels(set_dir: str | os.PathLike, label_key: str = "class") -> list[Any
 def load_labelled_images(set_dir: str | os.PathLike, size: int, preset: str = "defm", *, mode: str = "resize",
                          label_key: str = "class", classes: Sequence[Any] | None = None,
                          limit: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(images (N, 3, size, size), labels (N,) int64) of a labelled set — e.g. ``knn_data`` for training monitors.
+    """(images (N, 3, size, size), labels (N,) int64) of a labelled set — e.g. ``knn_data`` for training monitors
+    (the metres-first order of the training crops).
 
     ``label_key``: which ``labels`` entry (``class``; the synthetic sets also have ``regime``). Integer labels are
     used as they are; other values become their index in ``classes`` (default: the sorted distinct values of this
@@ -130,7 +103,14 @@ def load_labelled_images(set_dir: str | os.PathLike, size: int, preset: str = "d
             raise ValueError(f"{set_dir}: labels[{label_key!r}] values {unknown} are not in classes {order}")
         index = {str(c): i for i, c in enumerate(order)}
         ys = [index[str(v)] for v in raw]
-    return prepare_depth(xs, size, preset, mode=mode), torch.tensor(ys, dtype=torch.int64)
+    return prepare_input(xs, int(size), preset, mode=mode), torch.tensor(ys, dtype=torch.int64)
+
+
+def labelled_images(sets: Sequence[str | os.PathLike], size: int, preset: str, limit: int | None = None,
+                    label_key: str = "class") -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`load_labelled_images` of one or more sets, concatenated (e.g. a training run's kNN monitor data)."""
+    parts = [load_labelled_images(s, size, preset, limit=limit, label_key=label_key) for s in sets]
+    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
 
 
 def _index_table(rows: list[dict[str, Any]]):
@@ -149,18 +129,20 @@ def _index_table(rows: list[dict[str, Any]]):
 @torch.no_grad()
 def embed_set(set_dir: str | os.PathLike, model: Any, out: str | os.PathLike, *, batch_size: int = 64,
               preset: str | None = None, size: int | None = None, mode: str = "resize",
-              device: str | torch.device | None = None, progress: bool = False,
-              overwrite: bool = True) -> dict[str, Any]:
+              device: str | torch.device | None = None, progress: bool = False, overwrite: bool = True,
+              order: str | None = None) -> dict[str, Any]:
     """Embed every sample of ``set_dir`` with ``model`` and write ``out`` (``.parquet`` or ``.npy``).
 
-    ``model``: an :class:`~defm_data.models.loading.Encoder`, or anything :func:`~defm_data.load_encoder` accepts.
-    ``preset`` / ``size`` override the encoder's own. Returns ``{"out", "index", "rows", "dim", "skipped",
+    ``model``: an :class:`~defm_data.models.encoder.Encoder`, or anything :func:`~defm_data.load_encoder` accepts.
+    ``preset`` / ``size`` / ``order`` override the encoder's own (a released CNN in the release order takes any
+    size: its input is zero-padded to a multiple of 32). Returns ``{"out", "index", "rows", "dim", "skipped",
     "seconds", "model"}``.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from ..models.loading import Encoder, load_encoder
+    from ..models.encoder import Encoder, as_encoder
+    from ..models.loading import load_encoder
     from ..sets.reader import ReadErrors
 
     out = Path(out)
@@ -172,16 +154,15 @@ def embed_set(set_dir: str | os.PathLike, model: Any, out: str | os.PathLike, *,
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists (pass overwrite=True)")
-    enc: Encoder = model if isinstance(model, Encoder) else load_encoder(model)
+    enc: Encoder = as_encoder(model if isinstance(model, Encoder) else load_encoder(model), preset=preset)
     if device is not None:
         enc = enc.to(device)
     enc.eval()
-    dev = next(enc.parameters()).device
-    use_preset = preset or enc.preset
+    use_order = order or enc.input_order
     s = int(size or enc.input_size)
-    if s % enc.input_multiple:
+    if s % enc.input_multiple and enc.pad_multiple(use_order) == 1:
         raise ValueError(f"size {s} is not a multiple of {enc.input_multiple} ({enc.name})")
-    desc = {**enc.describe(), "preset": use_preset, "input_size": s, "mode": mode, "set": str(set_dir)}
+    desc = {**enc.describe(), "input_size": s, "input_order": use_order, "mode": mode, "set": str(set_dir)}
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".part")
@@ -200,7 +181,7 @@ def embed_set(set_dir: str | os.PathLike, model: Any, out: str | os.PathLike, *,
     try:
         raw_f = raw.open("wb") if out.suffix == ".npy" else None
         for batch in _batches(iter_labelled(set_dir, errors), int(batch_size)):
-            x = prepare_depth([b["depth"] for b in batch], s, use_preset, mode=mode).to(dev)
+            x = enc.prepare([b["depth"] for b in batch], s, mode, order=use_order)
             f = enc(x).float().cpu().numpy()
             if dim is None:
                 dim = int(f.shape[1])
@@ -274,4 +255,4 @@ def read_features(path: str | os.PathLike) -> tuple[np.ndarray, "Any"]:
     return feats, table.drop(["feature"])
 
 
-__all__ = ["embed_set", "iter_labelled", "load_labelled_images", "prepare_depth", "read_features", "set_labels"]
+__all__ = ["embed_set", "iter_labelled", "labelled_images", "load_labelled_images", "read_features", "set_labels"]

@@ -1,33 +1,32 @@
-"""Frozen-encoder features for evaluation: the encoder protocol, input presets, extraction and a feature cache.
+"""Frozen-encoder features for evaluation: input presets, the feature options every probe shares, extraction and
+a feature cache.
 
-**Encoder protocol.** Every probe talks to an :class:`EncoderAdapter`, which wraps an ``nn.Module`` and gives
+**Encoder.** Every probe talks to a :class:`~defm_data.models.encoder.Encoder` (a module is wrapped with
+:func:`~defm_data.models.encoder.as_encoder`): its global features (B, D) and dense features (B, h, w, C) come
+from one forward pass.
 
-* ``global_features(x) -> (B, D)``: the ViT's normalised cls token / the CNN student's pooled, normalised C5;
-* ``dense_features(x) -> (B, h, w, C)``: the ViT's normalised patch tokens on their grid (h = H/patch) / the CNN
-  student's F/16 BiFPN map ``dense["p4"]`` moved channels-last;
-* ``features(x)``: both from one forward pass; ``preset``: the input transform the encoder expects.
+**Input.** A depth frame (metres, 0 = hole) becomes the model input through the one depth → input path,
+:func:`defm_data.data.transforms.prepare_input`, in the encoder's input order (``release`` for released DeFM
+checkpoints: channels at native size, then a bilinear resize; ``metres`` otherwise: the metres resized with the
+multi-crop's resampling, ``nearest`` by default or ``hole_aware``, then the transform), to ``size`` x ``size`` (the
+whole frame, aspect not kept, so every pixel of a label map stays covered). Presets: ``paper`` / ``defm``
+(:mod:`defm_data.data.transforms`) or ``rgb_minmax`` (:mod:`defm_data.eval.baselines`). The size must be a
+multiple of the encoder's input multiple (ViT: its patch size; CNN student: 32); 224 is both.
 
-``kind="vit"`` needs ``forward_features(x)`` returning ``{"x_norm_clstoken", "x_norm_patchtokens"}`` and a
-``patch_size``; ``kind="cnn"`` needs ``forward(x)`` returning ``{"global": (B,D), "dense": {"p4": (B,C,h,w)}}``;
-``"auto"`` picks ``vit`` when the module has ``forward_features`` and ``patch_size``, else ``cnn``.
-:func:`as_encoder` also accepts an object holding the module (``.module`` / ``.model`` / ``.backbone``) and a
-``.preset`` (what ``defm_data.load_encoder`` returns).
+**Options.** :class:`FeatureOptions` holds what every probe passes to :func:`extract_features` (preset, size,
+order, resampling, batch size, device, cache, limit, kind); each probe takes ``options=`` and / or those names as
+keyword arguments.
 
-**Input.** A depth frame (metres, 0 = hole) is resized *in metres* to ``size`` x ``size`` (the whole frame, aspect
-not kept, so every pixel of a label map stays covered) with the multi-crop's resampling (``nearest`` by default,
-or ``hole_aware``), then the preset's transform runs on the batch: ``paper`` / ``defm`` (:mod:`defm_data.data.transforms`)
-or ``rgb_minmax`` (:mod:`defm_data.eval.baselines`). The size must be a multiple of the encoder's input multiple
-(ViT: its patch size; CNN student: 32); 224 is both.
-
-**Cache.** Features of one (model weights, set contents, transform, size, resampling, limit) are stored under
-``cache_dir/<24 hex digits of the sha256 of those>/`` as ``.npy`` arrays (read with ``allow_pickle=False``) plus
-``meta.json`` (every input of the key, so a hit is checked field by field) and ``keys.json``. The model is
+**Cache.** Features of one (model weights, set contents, transform, size, order, resampling, limit) are stored
+under ``cache_dir/<24 hex digits of the sha256 of those>/`` as ``.npy`` arrays (read with ``allow_pickle=False``)
+plus ``meta.json`` (every input of the key, so a hit is checked field by field) and ``keys.json``. The model is
 identified by a sha256 over its state dict (names, dtypes, shapes, bytes), the set by the sha256 of its manifest's
 shard list (each shard's sha256), so renaming or copying a set keeps its cache and retraining a model does not.
 Dense maps are cached as float16 (a ViT-L grid at 224 is 512 KiB per image), everything else as float32.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -39,20 +38,18 @@ from typing import Any, Callable, Iterable, Iterator, Sequence, Union
 
 import numpy as np
 import torch
-from torch import nn
 
-from ..data.multicrop import resize_hole_aware, resize_nearest
-from ..format.manifest import load_manifest, resolve_set_dir
-from ..models.bifpn import INPUT_MULTIPLE as CNN_INPUT_MULTIPLE
-from ..sets.reader import iter_samples
+from ..data.resample import RESAMPLE
+from ..data.transforms import INPUT_ORDERS
 from ..data.transforms import PRESETS as LOG1P3_PRESETS
-from ..data.transforms import Log1p3Transform
+from ..data.transforms import prepare_input
+from ..format.manifest import load_manifest, resolve_set_dir
+from ..models.encoder import KINDS, Encoder, as_encoder, make_transform
+from ..sets.reader import iter_samples
 from .baselines import RGB_PRESET, RgbMinMaxTransform
 
 #: every preset name accepted wherever an evaluation takes ``preset``
 PRESETS: tuple[str, ...] = (*LOG1P3_PRESETS, RGB_PRESET)
-KINDS = ("vit", "cnn", "auto")
-RESAMPLE = ("nearest", "hole_aware")
 CACHE_VERSION = 1
 DEFAULT_SIZE = 224
 
@@ -68,22 +65,16 @@ def resolve_transform(preset: Any) -> Transform:
     """A preset name, a ``Log1p3Transform`` config dict, or a transform object → the callable applied to a batch."""
     if preset is None:
         raise ValueError(f"no input preset: pass preset= (one of {PRESETS}) or use an encoder that carries one")
-    if isinstance(preset, str):
-        if preset == RGB_PRESET:
-            return RgbMinMaxTransform()
-        if preset in LOG1P3_PRESETS:
-            return Log1p3Transform(preset)
+    if preset == RGB_PRESET:
+        return RgbMinMaxTransform()
+    if isinstance(preset, dict) and preset.get("preset") == RGB_PRESET:
+        unknown = set(preset) - {"preset", "normalize", "mean", "std"}
+        if unknown:
+            raise ValueError(f"rgb_minmax preset config: unknown keys {sorted(unknown)}")
+        return RgbMinMaxTransform(normalize=preset.get("normalize", True))
+    if isinstance(preset, str) and preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; expected one of {PRESETS}")
-    if isinstance(preset, dict):
-        if preset.get("preset") == RGB_PRESET:
-            unknown = set(preset) - {"preset", "normalize", "mean", "std"}
-            if unknown:
-                raise ValueError(f"rgb_minmax preset config: unknown keys {sorted(unknown)}")
-            return RgbMinMaxTransform(normalize=preset.get("normalize", True))
-        return Log1p3Transform.from_dict(preset)
-    if callable(preset):
-        return preset
-    raise TypeError(f"preset must be a name, a config dict or a callable, got {type(preset).__name__}")
+    return make_transform(preset)
 
 
 def transform_descriptor(transform: Transform) -> dict[str, Any] | None:
@@ -98,108 +89,40 @@ def _preset_name(transform: Transform) -> str:
 
 
 # ---------------------------------------------------------------------------------------------------------
-# the encoder protocol
+# options shared by every probe
 
-def _detect_kind(module: nn.Module) -> str:
-    if callable(getattr(module, "forward_features", None)) and hasattr(module, "patch_size"):
-        return "vit"
-    return "cnn"
+@dataclass(frozen=True)
+class FeatureOptions:
+    """How features are extracted (see the module docstring). ``preset`` / ``order`` None: the encoder's own."""
 
+    preset: Any = None
+    size: int | tuple[int, int] = DEFAULT_SIZE
+    order: str | None = None
+    resample: str = "nearest"
+    batch_size: int = 32
+    device: Any = "cpu"
+    cache_dir: str | Path | None = None
+    limit: int | None = None
+    kind: str = "auto"
 
-class EncoderAdapter:
-    """Global (B, D) and dense (B, h, w, C) features of a ViT or CNN-student module; see the module docstring."""
+    def __post_init__(self) -> None:
+        if self.order is not None and self.order not in INPUT_ORDERS:
+            raise ValueError(f"unknown input order {self.order!r}; expected one of {INPUT_ORDERS}")
+        if self.resample not in RESAMPLE:
+            raise ValueError(f"resample must be one of {RESAMPLE}, got {self.resample!r}")
+        if int(self.batch_size) < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.kind not in KINDS:
+            raise ValueError(f"unknown encoder kind {self.kind!r}; expected one of {KINDS}")
 
-    def __init__(self, module: nn.Module, kind: str = "auto", preset: Any = None, dense_key: str = "p4") -> None:
-        if not isinstance(module, nn.Module):
-            raise TypeError(f"EncoderAdapter needs an nn.Module, got {type(module).__name__}")
-        if kind not in KINDS:
-            raise ValueError(f"unknown encoder kind {kind!r}; expected one of {KINDS}")
-        self.module = module
-        self.kind = _detect_kind(module) if kind == "auto" else kind
-        self.preset = preset
-        self.dense_key = dense_key
-
-    @property
-    def input_multiple(self) -> int:
-        if self.kind == "vit":
-            return int(self.module.patch_size)
-        return int(getattr(self.module, "input_multiple", CNN_INPUT_MULTIPLE))
-
-    def features(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(global (B, D), dense (B, h, w, C)) from one forward pass."""
-        if self.kind == "vit":
-            out = self.module.forward_features(x)
-            if not isinstance(out, dict) or "x_norm_clstoken" not in out or "x_norm_patchtokens" not in out:
-                raise TypeError(f"{type(self.module).__name__}.forward_features must return a dict with "
-                                "'x_norm_clstoken' and 'x_norm_patchtokens' (kind='vit')")
-            tokens = out["x_norm_patchtokens"]
-            p = int(self.module.patch_size)
-            h, w = x.shape[-2] // p, x.shape[-1] // p
-            if tokens.shape[1] != h * w:
-                raise ValueError(f"{type(self.module).__name__}: {tokens.shape[1]} patch tokens for a {h}x{w} grid")
-            return out["x_norm_clstoken"], tokens.reshape(tokens.shape[0], h, w, tokens.shape[-1])
-        out = self.module(x)
-        if not isinstance(out, dict) or "global" not in out or not isinstance(out.get("dense"), dict):
-            raise TypeError(f"{type(self.module).__name__}.forward must return {{'global': (B,D), 'dense': "
-                            "{'p4': (B,C,h,w), ...}} (kind='cnn'); pass kind='vit' for a ViT")
-        if self.dense_key not in out["dense"]:
-            raise KeyError(f"{type(self.module).__name__}: no dense map {self.dense_key!r}; "
-                           f"has {sorted(out['dense'])}")
-        return out["global"], out["dense"][self.dense_key].permute(0, 2, 3, 1)
-
-    def global_features(self, x: torch.Tensor) -> torch.Tensor:
-        return self.features(x)[0]
-
-    def dense_features(self, x: torch.Tensor) -> torch.Tensor:
-        return self.features(x)[1]
-
-    def checksum(self) -> str:
-        """sha256 over the module's kind, class and state dict. Recomputed on every call (never memoised): the
-        weights may have changed since, and a stale checksum would serve another model's cached features."""
-        return model_checksum(self.module, extra=f"{self.kind}:{self.dense_key}")
-
-
-def as_encoder(obj: Any, preset: Any = None, kind: str = "auto") -> EncoderAdapter:
-    """An :class:`EncoderAdapter` for a module, an adapter, or an object holding ``.module``/``.model``/``.backbone``
-    (and optionally ``.preset`` / ``.transform`` / ``.kind``). An explicit ``preset`` wins over the object's."""
-    if isinstance(obj, EncoderAdapter):
-        if preset is None and kind in ("auto", obj.kind):
-            return obj
-        return EncoderAdapter(obj.module, obj.kind if kind == "auto" else kind,
-                              obj.preset if preset is None else preset, obj.dense_key)
-    # a wrapper that says what it holds (defm_data.models.loading.Encoder is itself a Module): unwrap it first
-    wraps = isinstance(getattr(obj, "model", None), nn.Module) and getattr(obj, "kind", None) in ("vit", "cnn")
-    if isinstance(obj, nn.Module) and not wraps:
-        return EncoderAdapter(obj, kind, preset if preset is not None else getattr(obj, "preset", None))
-    for attr in ("module", "model", "backbone"):
-        inner = getattr(obj, attr, None)
-        if isinstance(inner, nn.Module):
-            own = getattr(obj, "preset", None) or getattr(obj, "transform", None)
-            obj_kind = getattr(obj, "kind", None)
-            k = kind if kind != "auto" or obj_kind not in KINDS else obj_kind
-            return EncoderAdapter(inner, k, preset if preset is not None else own)
-    raise TypeError(f"cannot use a {type(obj).__name__} as an encoder: expected an nn.Module or an object with a "
-                    "'module', 'model' or 'backbone' attribute holding one")
-
-
-def model_checksum(module: nn.Module, extra: str = "") -> str:
-    """sha256 hex digest of ``extra``, the class name and every state-dict entry (name, dtype, shape, bytes)."""
-    h = hashlib.sha256()
-    h.update(f"{extra}|{type(module).__module__}.{type(module).__qualname__}".encode())
-    for name, t in sorted(module.state_dict().items()):
-        if not isinstance(t, torch.Tensor):
-            continue
-        t = t.detach().to("cpu").contiguous()
-        h.update(f"|{name}|{t.dtype}|{tuple(t.shape)}|".encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
-
-
-def set_fingerprint(set_dir: str | Path) -> str:
-    """sha256 of a set's shard list (path, sample count, shard sha256): the set's contents, not its location."""
-    m = load_manifest(set_dir)
-    shards = [[s.get("path"), s.get("num_samples"), s.get("sha256")] for s in m.get("shards", [])]
-    return hashlib.sha256(json.dumps(shards, sort_keys=True).encode()).hexdigest()
+    @classmethod
+    def of(cls, options: "FeatureOptions | None" = None, **overrides: Any) -> "FeatureOptions":
+        """``options`` (default: the defaults) with ``overrides`` (field names only; unknown names are an error)."""
+        unknown = set(overrides) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise TypeError(f"unexpected feature option(s) {sorted(unknown)}; expected some of "
+                            f"{[f.name for f in dataclasses.fields(cls)]}")
+        return dataclasses.replace(options or cls(), **overrides)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -214,40 +137,36 @@ def _size_hw(size: int | Sequence[int]) -> tuple[int, int]:
     return hw  # type: ignore[return-value]
 
 
-def check_size(encoder: EncoderAdapter, size: int | Sequence[int]) -> tuple[int, int]:
+def check_size(encoder: Encoder, size: int | Sequence[int]) -> tuple[int, int]:
     h, w = _size_hw(size)
     m = encoder.input_multiple
     if h <= 0 or w <= 0 or h % m or w % m:
         raise ValueError(f"input size {h}x{w} is not a positive multiple of {m}, which this {encoder.kind} encoder "
-                         f"needs ({type(encoder.module).__name__}); 224 suits every DeFM model")
+                         f"needs ({type(encoder.model).__name__}); 224 suits every DeFM model")
     return h, w
 
 
-def prepare_batch(depths: Sequence[np.ndarray], size: tuple[int, int], transform: Transform,
-                  resample: str = "nearest") -> torch.Tensor:
-    """Metres (list of (H_i, W_i)) → resized in metres → transformed (B, 3, h, w) float32 tensor."""
-    if resample not in RESAMPLE:
-        raise ValueError(f"resample must be one of {RESAMPLE}, got {resample!r}")
-    fn = resize_nearest if resample == "nearest" else resize_hole_aware
-    h, w = size
-    resized = []
-    for d in depths:
-        d = np.asarray(d, dtype=np.float32)
-        if d.ndim != 2:
-            raise ValueError(f"a depth frame must be (H, W), got shape {d.shape}")
-        resized.append(d if d.shape == (h, w) else fn(d, h, w))
-    x = transform(torch.from_numpy(np.stack(resized)))
-    if not isinstance(x, torch.Tensor) or x.ndim != 4 or x.shape[1] != 3:
-        raise ValueError(f"transform {transform!r} must map (B,H,W) metres to a (B,3,H,W) tensor")
-    return x.float()
+class InputPipeline:
+    """Depth frames → input batches for one encoder under one :class:`FeatureOptions`."""
+
+    def __init__(self, encoder: Encoder, opts: FeatureOptions):
+        self.transform = resolve_transform(encoder.preset)
+        self.hw = check_size(encoder, opts.size)
+        self.order = opts.order or encoder.input_order
+        self.resample = opts.resample
+        self.pad = encoder.pad_multiple(self.order)
+
+    def __call__(self, depths: Sequence[np.ndarray]) -> torch.Tensor:
+        return prepare_input(depths, self.hw, self.transform, order=self.order, resample=self.resample,
+                             pad_multiple=self.pad)
 
 
 @torch.no_grad()
-def encode_batches(encoder: EncoderAdapter, batches: Iterable[torch.Tensor], *, device: str | torch.device = "cpu",
+def encode_batches(encoder: Encoder, batches: Iterable[torch.Tensor], *, device: str | torch.device = "cpu",
                    dense: bool = True) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
     """(global, pooled dense mean, dense or None) as float32 numpy per input batch; module in eval mode, then
     its training flag is restored. The module is moved to ``device`` (and left there)."""
-    module = encoder.module.to(device)
+    module = encoder.model.to(device)
     was_training = module.training
     module.eval()
     try:
@@ -257,6 +176,13 @@ def encode_batches(encoder: EncoderAdapter, batches: Iterable[torch.Tensor], *, 
                    d.float().cpu().numpy() if dense else None)
     finally:
         module.train(was_training)
+
+
+def set_fingerprint(set_dir: str | Path) -> str:
+    """sha256 of a set's shard list (path, sample count, shard sha256): the set's contents, not its location."""
+    m = load_manifest(set_dir)
+    shards = [[s.get("path"), s.get("num_samples"), s.get("sha256")] for s in m.get("shards", [])]
+    return hashlib.sha256(json.dumps(shards, sort_keys=True).encode()).hexdigest()
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -320,8 +246,8 @@ def _iter_chunks(set_dir: Path, batch_size: int, limit: int | None) -> Iterator[
         yield chunk
 
 
-def _compute(encoder: EncoderAdapter, set_dir: Path, transform: Transform, size: tuple[int, int], resample: str,
-             batch_size: int, device: str | torch.device, dense: bool, limit: int | None) -> FeatureSet:
+def _compute(encoder: Encoder, set_dir: Path, pipeline: InputPipeline, opts: FeatureOptions,
+             dense: bool) -> FeatureSet:
     keys: list[str] = []
     labels: list[int] = []
     segs: list[np.ndarray] = []
@@ -331,7 +257,7 @@ def _compute(encoder: EncoderAdapter, set_dir: Path, transform: Transform, size:
 
     def batches() -> Iterator[torch.Tensor]:
         nonlocal seg_classes, seg_ignore, seg_missing
-        for chunk in _iter_chunks(set_dir, batch_size, limit):
+        for chunk in _iter_chunks(set_dir, int(opts.batch_size), opts.limit):
             for s in chunk:
                 keys.append(s["key"])
                 labels.append(_class_of(s))
@@ -347,10 +273,10 @@ def _compute(encoder: EncoderAdapter, set_dir: Path, transform: Transform, size:
                         segs.append(np.asarray(s["seg"]))
                     elif seg_missing is None:
                         seg_missing = s["key"]
-            yield prepare_batch([s["depth"] for s in chunk], size, transform, resample)
+            yield pipeline([s["depth"] for s in chunk])
 
     g_parts, p_parts, d_parts = [], [], []
-    for g, p, d in encode_batches(encoder, batches(), device=device, dense=dense):
+    for g, p, d in encode_batches(encoder, batches(), device=opts.device, dense=dense):
         g_parts.append(g)
         p_parts.append(p)
         if d is not None:
@@ -456,46 +382,39 @@ def concat_feature_sets(parts: Sequence[FeatureSet]) -> FeatureSet:
         cache=caches.pop() if len(caches) == 1 else "partial")
 
 
-def extract_features(model: Any, set_dir: SetPaths, *, preset: Any = None,
-                     size: int | Sequence[int] = DEFAULT_SIZE, resample: str = "nearest", batch_size: int = 32,
-                     device: str | torch.device = "cpu", dense: bool = False, cache_dir: str | Path | None = None,
-                     limit: int | None = None, kind: str = "auto") -> FeatureSet:
+def extract_features(model: Any, set_dir: SetPaths, options: FeatureOptions | None = None, *, dense: bool = False,
+                     **overrides: Any) -> FeatureSet:
     """Features of every sample of ``set_dir`` (or the first ``limit``), from the cache when it holds them.
 
     ``set_dir`` may be a list of sets: each is extracted (and cached) on its own, then concatenated in order
-    (``limit`` applies per set). ``model``: anything :func:`as_encoder` accepts; ``preset`` overrides the
-    encoder's own. ``dense=True`` also returns the dense maps and the samples' label maps (for the segmentation
-    probe and PCA). ``cache_dir=None`` disables the cache; a transform that cannot describe itself (no
-    ``to_json``) is never cached. ``FeatureSet.cache`` is ``hit``, ``miss``, ``off`` (or ``partial`` for a list).
+    (``limit`` applies per set). ``model``: anything :func:`~defm_data.models.encoder.as_encoder` accepts.
+    ``options`` / ``overrides``: :class:`FeatureOptions` (``preset`` overrides the encoder's own). ``dense=True``
+    also returns the dense maps and the samples' label maps (for the segmentation probe and PCA).
+    ``cache_dir=None`` disables the cache; a transform that cannot describe itself (no ``to_json``) is never
+    cached. ``FeatureSet.cache`` is ``hit``, ``miss``, ``off`` (or ``partial`` for a list).
     """
+    opts = FeatureOptions.of(options, **overrides)
     if not isinstance(set_dir, (str, os.PathLike)):
         sets = list(set_dir)
         if not sets:
             raise ValueError("extract_features: an empty list of sets")
-        return concat_feature_sets([
-            extract_features(model, s, preset=preset, size=size, resample=resample, batch_size=batch_size,
-                             device=device, dense=dense, cache_dir=cache_dir, limit=limit, kind=kind) for s in sets])
-    encoder = as_encoder(model, preset=preset, kind=kind)
-    transform = resolve_transform(encoder.preset)
-    hw = check_size(encoder, size)
-    if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    if resample not in RESAMPLE:
-        raise ValueError(f"resample must be one of {RESAMPLE}, got {resample!r}")
+        return concat_feature_sets([extract_features(model, s, opts, dense=dense) for s in sets])
+    encoder = as_encoder(model, preset=opts.preset, kind=opts.kind)
+    pipeline = InputPipeline(encoder, opts)
     d = resolve_set_dir(set_dir)
-    desc = transform_descriptor(transform)
-    info = {"set_path": str(d), "preset": _preset_name(transform), "kind": encoder.kind,
-            "model_class": type(encoder.module).__name__}
-    if cache_dir is None or desc is None:
-        fs = _compute(encoder, d, transform, hw, resample, batch_size, device, dense, limit)
+    desc = transform_descriptor(pipeline.transform)
+    info = {"set_path": str(d), "preset": _preset_name(pipeline.transform), "kind": encoder.kind,
+            "model_class": type(encoder.model).__name__, "order": pipeline.order}
+    if opts.cache_dir is None or desc is None:
+        fs = _compute(encoder, d, pipeline, opts, dense)
         fs.meta.update(info)
         return fs
     inputs = {"version": CACHE_VERSION, "model": encoder.checksum(), "set": set_fingerprint(d), "transform": desc,
-              "size": list(hw), "resample": resample, "limit": limit}
-    entry = Path(cache_dir) / _cache_key(inputs)
+              "size": list(pipeline.hw), "order": pipeline.order, "resample": opts.resample, "limit": opts.limit}
+    entry = Path(opts.cache_dir) / _cache_key(inputs)
     fs = _load(entry, inputs, dense)
     if fs is None:
-        fs = _compute(encoder, d, transform, hw, resample, batch_size, device, dense, limit)
+        fs = _compute(encoder, d, pipeline, opts, dense)
         fs.meta.update(info)
         _save(entry, fs, inputs)
         fs.cache = "miss"

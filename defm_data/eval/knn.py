@@ -2,20 +2,48 @@
 
 For each validation embedding the ``k`` most cosine-similar train embeddings (both L2-normalised) vote for their
 class with weight ``exp(similarity / T)``; the classes are ranked by their summed votes (DINO, Caron et al. 2021,
-``eval_knn.py``; defaults k = 20, T = 0.07). The classifier itself is
-:func:`defm_data.train.knn_monitor.weighted_knn` (shared with the trainer's monitor); this module adds numpy
-inputs, checks and the set-level entry point :func:`run_knn`.
+``eval_knn.py``; defaults k = 20, T = 0.07). The classifier is
+:func:`weighted_knn` (the trainers' kNN monitors use it too); :func:`knn_classify` adds numpy inputs and checks,
+:func:`run_knn` the set-level entry point.
 """
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
-from ..train.knn_monitor import weighted_knn
-from .features import DEFAULT_SIZE, FEATURES, SetPaths, extract_features
+from .features import FEATURES, FeatureOptions, SetPaths, extract_features
+from .results import KnnProbeResult
+
+
+@torch.no_grad()
+def weighted_knn(train_feats: torch.Tensor, train_labels: torch.Tensor, val_feats: torch.Tensor,
+                 val_labels: torch.Tensor, k: int = 20, T: float = 0.07, num_classes: int | None = None,
+                 chunk: int = 1024) -> dict[str, float]:
+    """DINO's weighted kNN classifier. Features are L2-normalised here; returns ``{"top1", "top5"}`` in %."""
+    if train_feats.shape[0] == 0 or val_feats.shape[0] == 0:
+        raise ValueError("weighted_knn needs at least one train and one validation embedding")
+    if train_feats.shape[0] != train_labels.shape[0] or val_feats.shape[0] != val_labels.shape[0]:
+        raise ValueError("weighted_knn: features and labels differ in length")
+    train = F.normalize(train_feats.float(), dim=1)
+    val = F.normalize(val_feats.float(), dim=1)
+    train_labels, val_labels = train_labels.long(), val_labels.long()
+    c = int(num_classes if num_classes is not None else int(max(train_labels.max(), val_labels.max())) + 1)
+    k = min(k, train.shape[0])
+    top1 = top5 = 0
+    for s in range(0, val.shape[0], chunk):
+        q, y = val[s:s + chunk], val_labels[s:s + chunk]
+        sim, idx = (q @ train.t()).topk(k, dim=1)  # (b, k)
+        votes = F.one_hot(train_labels[idx], c).float() * (sim / T).exp().unsqueeze(-1)  # (b, k, C)
+        scores = votes.sum(dim=1)
+        pred = scores.topk(min(5, c), dim=1).indices
+        hit = pred == y.unsqueeze(1)
+        top1 += int(hit[:, 0].sum())
+        top5 += int(hit.any(dim=1).sum())
+    n = val.shape[0]
+    return {"top1": 100.0 * top1 / n, "top5": 100.0 * top5 / n}
 
 
 def knn_classify(train_feats: np.ndarray | torch.Tensor, train_labels: np.ndarray | torch.Tensor,
@@ -38,22 +66,20 @@ def knn_classify(train_feats: np.ndarray | torch.Tensor, train_labels: np.ndarra
 
 
 def run_knn(model: Any, train_set: SetPaths, val_set: SetPaths, *, k: int = 20, T: float = 0.07,
-            preset: Any = None, size: int | Sequence[int] = DEFAULT_SIZE, feature: str = "global",
-            batch_size: int = 32, device: str | torch.device = "cpu", cache_dir: str | Path | None = None,
-            resample: str = "nearest", limit: int | None = None, kind: str = "auto") -> dict[str, Any]:
+            feature: str = "global", options: FeatureOptions | None = None, **feature_options: Any) -> KnnProbeResult:
     """Weighted kNN of ``val_set`` against ``train_set`` with ``model``'s frozen features.
 
     ``feature``: ``global`` (cls token / pooled C5, the paper's kNN), ``pooled`` or ``global+pooled``.
-    Returns ``{"top1", "top5", "k", "T", "feature", "n_train", "n_val", "num_classes", "cache"}``.
+    ``options`` / ``feature_options``: :class:`~defm_data.eval.features.FeatureOptions`.
     """
     if feature not in FEATURES:
         raise ValueError(f"unknown feature {feature!r}; expected one of {FEATURES}")
-    common = dict(preset=preset, size=size, batch_size=batch_size, device=device, cache_dir=cache_dir,
-                  resample=resample, limit=limit, kind=kind)
-    tr = extract_features(model, train_set, **common)
-    va = extract_features(model, val_set, **common)
+    opts = FeatureOptions.of(options, **feature_options)
+    tr = extract_features(model, train_set, opts)
+    va = extract_features(model, val_set, opts)
     ytr, yva = tr.class_labels(), va.class_labels()
     num_classes = int(max(ytr.max(), yva.max())) + 1
     res = knn_classify(tr.select(feature), ytr, va.select(feature), yva, k=k, T=T, num_classes=num_classes)
-    return {**res, "k": int(min(k, len(tr))), "T": float(T), "feature": feature, "n_train": len(tr), "n_val": len(va),
-            "num_classes": num_classes, "preset": tr.meta.get("preset"), "cache": [tr.cache, va.cache]}
+    return KnnProbeResult(top1=res["top1"], top5=res["top5"], k=int(min(k, len(tr))), T=float(T), feature=feature,
+                          n_train=len(tr), n_val=len(va), num_classes=num_classes, preset=tr.meta.get("preset"),
+                          cache=[tr.cache, va.cache])

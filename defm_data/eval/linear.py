@@ -16,7 +16,6 @@ and seed, same result.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -24,7 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .features import DEFAULT_SIZE, FEATURES, SetPaths, extract_features
+from .features import FEATURES, FeatureOptions, SetPaths, extract_features
+from .results import LinearProbeResult
 
 #: 6 learning rates (DINOv2 sweeps 13 from 1e-5 to 0.1, over a far longer schedule than this probe's default)
 DEFAULT_LRS: tuple[float, ...] = (1e-3, 1e-2, 3e-2, 1e-1, 3e-1, 1.0)
@@ -127,25 +127,23 @@ def linear_probe(train: Mapping[str, np.ndarray], train_labels: np.ndarray, val:
             "n_holdout": n_hold, "n_val": int(yva.shape[0]), "num_classes": c}
 
 
-def run_linear(model: Any, train_set: SetPaths, val_set: SetPaths, *, preset: Any = None,
-               size: int | Sequence[int] = DEFAULT_SIZE, features: Sequence[str] = DEFAULT_FEATURES,
+def run_linear(model: Any, train_set: SetPaths, val_set: SetPaths, *, features: Sequence[str] = DEFAULT_FEATURES,
                lrs: Sequence[float] = DEFAULT_LRS, epochs: int = 100, holdout: float = 0.1, seed: int = 0,
-               batch_size: int = 32, train_batch_size: int = 256, device: str | torch.device = "cpu",
-               cache_dir: str | Path | None = None, resample: str = "nearest", limit: int | None = None,
-               kind: str = "auto") -> dict[str, Any]:
+               train_batch_size: int = 256, options: FeatureOptions | None = None,
+               **feature_options: Any) -> LinearProbeResult:
     """Linear probe of ``model``'s frozen features: train on ``train_set``, top-1/top-5 on ``val_set``.
 
-    ``batch_size`` is the feature-extraction batch, ``train_batch_size`` the probe's SGD batch.
+    ``train_batch_size`` is the probe's SGD batch; ``options`` / ``feature_options``
+    (:class:`~defm_data.eval.features.FeatureOptions`) how the features are extracted (``batch_size`` there).
     """
     bad = [f for f in features if f not in FEATURES]
     if bad or not features:
         raise ValueError(f"unknown feature(s) {bad}; expected some of {FEATURES}")
-    common = dict(preset=preset, size=size, batch_size=batch_size, device=device, cache_dir=cache_dir,
-                  resample=resample, limit=limit, kind=kind)
-    tr = extract_features(model, train_set, **common)
-    va = extract_features(model, val_set, **common)
+    opts = FeatureOptions.of(options, **feature_options)
+    tr = extract_features(model, train_set, opts)
+    va = extract_features(model, val_set, opts)
     ytr, yva = tr.class_labels(), va.class_labels()
     res = linear_probe({f: tr.select(f) for f in features}, ytr, {f: va.select(f) for f in features}, yva, lrs=lrs,
-                       epochs=epochs, batch_size=train_batch_size, holdout=holdout, seed=seed, device=device,
+                       epochs=epochs, batch_size=train_batch_size, holdout=holdout, seed=seed, device=opts.device,
                        num_classes=int(max(ytr.max(), yva.max())) + 1)
-    return {**res, "preset": tr.meta.get("preset"), "cache": [tr.cache, va.cache]}
+    return LinearProbeResult(**res, preset=tr.meta.get("preset"), cache=[tr.cache, va.cache])

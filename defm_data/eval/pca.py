@@ -29,7 +29,8 @@ from ..convert.sources.depthio import DEPTH_SUFFIXES, read_depth_file
 from ..format.manifest import MANIFEST_NAME
 from ..sets.preview import colorize
 from ..sets.reader import iter_samples
-from .features import DEFAULT_SIZE, as_encoder, check_size, encode_batches, prepare_batch, resolve_transform
+from ..models.encoder import as_encoder
+from .features import FeatureOptions, InputPipeline, encode_batches
 
 FOREGROUND = ("auto", "positive", "negative")
 MIN_FOREGROUND = 4
@@ -99,18 +100,17 @@ def pca_rgb(dense: np.ndarray, *, remove_background: bool = True, threshold: flo
                      explained_ratio=ratio2.astype(np.float32), fell_back=fell_back)
 
 
-def dense_of(model: Any, depths: Sequence[np.ndarray], *, preset: Any = None, size: int | Sequence[int] = DEFAULT_SIZE,
-             resample: str = "nearest", batch_size: int = 16, device: str | torch.device = "cpu",
-             kind: str = "auto") -> np.ndarray:
-    """(N, h, w, C) float32 dense features of metric depth frames (resized in metres, then the preset)."""
+def dense_of(model: Any, depths: Sequence[np.ndarray], options: FeatureOptions | None = None,
+             **feature_options: Any) -> np.ndarray:
+    """(N, h, w, C) float32 dense features of metric depth frames (through the encoder's input path)."""
     if not depths:
         raise ValueError("PCA: no depth frames given")
-    encoder = as_encoder(model, preset=preset, kind=kind)
-    transform = resolve_transform(encoder.preset)
-    hw = check_size(encoder, size)
-    batches = (prepare_batch(depths[i:i + batch_size], hw, transform, resample)
-               for i in range(0, len(depths), batch_size))
-    return np.concatenate([d for _, _, d in encode_batches(encoder, batches, device=device, dense=True)])
+    opts = FeatureOptions.of(options, **feature_options)
+    encoder = as_encoder(model, preset=opts.preset, kind=opts.kind)
+    pipeline = InputPipeline(encoder, opts)
+    n = int(opts.batch_size)
+    batches = (pipeline(depths[i:i + n]) for i in range(0, len(depths), n))
+    return np.concatenate([d for _, _, d in encode_batches(encoder, batches, device=opts.device, dense=True)])
 
 
 def load_depth_inputs(paths: Sequence[str | Path], *, count: int = 8, divisor: float = 1000.0
@@ -188,15 +188,13 @@ def write_pca_grid(depths: Sequence[np.ndarray], result: PcaImages, out: str | P
     return out
 
 
-def run_pca(model: Any, images: Sequence[str | Path], out: str | Path, *, preset: Any = None,
-            size: int | Sequence[int] = DEFAULT_SIZE, count: int = 8, divisor: float = 1000.0,
-            threshold: float = 0.0, foreground: str = "auto", remove_background: bool = True,
-            resample: str = "nearest", batch_size: int = 16, device: str | torch.device = "cpu",
-            kind: str = "auto", tile: int = 192, cols: int = 2) -> dict[str, Any]:
-    """Load frames (:func:`load_depth_inputs`), one PCA across the batch, write the PNG grid to ``out``."""
+def run_pca(model: Any, images: Sequence[str | Path], out: str | Path, *, count: int = 8, divisor: float = 1000.0,
+            threshold: float = 0.0, foreground: str = "auto", remove_background: bool = True, tile: int = 192,
+            cols: int = 2, options: FeatureOptions | None = None, **feature_options: Any) -> dict[str, Any]:
+    """Load frames (:func:`load_depth_inputs`), one PCA across the batch, write the PNG grid to ``out``.
+    ``options`` / ``feature_options``: :class:`~defm_data.eval.features.FeatureOptions`."""
     depths, names = load_depth_inputs(images, count=count, divisor=divisor)
-    dense = dense_of(model, depths, preset=preset, size=size, resample=resample, batch_size=batch_size,
-                     device=device, kind=kind)
+    dense = dense_of(model, depths, options, **feature_options)
     res = pca_rgb(dense, remove_background=remove_background, threshold=threshold, foreground=foreground)
     path = write_pca_grid(depths, res, out, tile=tile, cols=cols)
     return {"out": str(path), "images": names, "grid": list(dense.shape[1:3]),

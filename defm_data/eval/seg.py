@@ -20,7 +20,6 @@ making one learning rate fit every encoder. AdamW (weight decay 1e-4), cosine de
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -28,7 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .features import DEFAULT_SIZE, FeatureSet, SetPaths, extract_features
+from .features import FeatureOptions, FeatureSet, SetPaths, extract_features
+from .results import SegProbeResult
 
 
 def confusion_matrix(pred: np.ndarray | torch.Tensor, gt: np.ndarray | torch.Tensor, num_classes: int,
@@ -193,19 +193,17 @@ def _seg_info(fs: FeatureSet, what: str) -> tuple[list[np.ndarray], list[str] | 
     return fs.seg, fs.seg_classes, fs.seg_ignore
 
 
-def run_seg(model: Any, train_set: SetPaths, val_set: SetPaths, *, preset: Any = None,
-            size: int | Sequence[int] = DEFAULT_SIZE, lr: float = 1e-2, epochs: int = 20, seed: int = 0,
-            train_batch_size: int = 8, batch_size: int = 32, device: str | torch.device = "cpu",
-            cache_dir: str | Path | None = None, resample: str = "nearest", limit: int | None = None,
-            kind: str = "auto", num_classes: int | None = None, ignore_index: int | None = None) -> dict[str, Any]:
+def run_seg(model: Any, train_set: SetPaths, val_set: SetPaths, *, lr: float = 1e-2, epochs: int = 20, seed: int = 0,
+            train_batch_size: int = 8, num_classes: int | None = None, ignore_index: int | None = None,
+            options: FeatureOptions | None = None, **feature_options: Any) -> SegProbeResult:
     """Linear segmentation probe: train on ``train_set``'s label maps, mIoU on ``val_set``'s.
 
-    ``num_classes`` / ``ignore_index`` default to the sets' ``meta["seg"]`` (``classes`` list, ``ignore``).
+    ``num_classes`` / ``ignore_index`` default to the sets' ``meta["seg"]`` (``classes`` list, ``ignore``);
+    ``options`` / ``feature_options``: :class:`~defm_data.eval.features.FeatureOptions`.
     """
-    common = dict(preset=preset, size=size, batch_size=batch_size, device=device, cache_dir=cache_dir,
-                  resample=resample, limit=limit, kind=kind, dense=True)
-    tr = extract_features(model, train_set, **common)
-    va = extract_features(model, val_set, **common)
+    opts = FeatureOptions.of(options, **feature_options)
+    tr = extract_features(model, train_set, opts, dense=True)
+    va = extract_features(model, val_set, opts, dense=True)
     tr_seg, tr_classes, tr_ignore = _seg_info(tr, "train")
     va_seg, va_classes, va_ignore = _seg_info(va, "val")
     if tr_classes != va_classes or tr_ignore != va_ignore:
@@ -221,5 +219,5 @@ def run_seg(model: Any, train_set: SetPaths, val_set: SetPaths, *, preset: Any =
     assert tr.dense is not None and va.dense is not None
     res = train_seg_probe(tr.dense, tr_seg, va.dense, va_seg, num_classes=num_classes, ignore_index=ign,
                           class_names=tr_classes, lr=lr, epochs=epochs, batch_size=train_batch_size, seed=seed,
-                          device=device)
-    return {**res, "preset": tr.meta.get("preset"), "cache": [tr.cache, va.cache]}
+                          device=opts.device)
+    return SegProbeResult(**res, preset=tr.meta.get("preset"), cache=[tr.cache, va.cache])

@@ -24,6 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..data.transforms import pad_to_multiple as _pad_to_multiple
+
 FUSION_EPS = 1e-6
 #: the input side must be a multiple of this (the deepest tap's stride)
 INPUT_MULTIPLE = 32
@@ -31,12 +33,8 @@ INPUT_MULTIPLE = 32
 
 def pad_to_multiple(x: Tensor, multiple: int = INPUT_MULTIPLE, value: float = 0.0) -> Tensor:
     """Pad a (..., H, W) tensor on the right and bottom with ``value`` (zeros, as the release does after input
-    normalisation) so that H and W become multiples of ``multiple``. Returns ``x`` itself when nothing is needed."""
-    h, w = x.shape[-2:]
-    pad_h, pad_w = (-h) % multiple, (-w) % multiple
-    if pad_h == 0 and pad_w == 0:
-        return x
-    return F.pad(x, (0, pad_w, 0, pad_h), mode="constant", value=value)
+    normalisation) so that H and W become multiples of ``multiple`` (32: the BiFPN's input multiple)."""
+    return _pad_to_multiple(x, multiple, value)
 
 
 class WeightedFusion(nn.Module):

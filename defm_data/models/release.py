@@ -1,4 +1,9 @@
-"""Released DeFM CNN checkpoints: their key layout, and strict loading with a report of what did not match.
+"""Released DeFM models: their architectures (registered as ``defm_<name>``), the CNN checkpoints' key layout,
+and strict loading with a report of what did not match.
+
+Released ViTs (``defm/configs/defm_vit_*.yaml``): :data:`RELEASE_VIT_MODELS` gives each one's arch and the options
+that differ from :class:`~defm_data.models.vit.ViTConfig`'s defaults; :data:`RELEASE_VIT_COMMON` what they share.
+Their checkpoints load through :func:`~defm_data.models.weights.remap_release_state_dict`.
 
 Assumed layout of ``leggedrobotics/defm`` ``defm_<student>.pth`` (hub names in :data:`RELEASE_CNN_MODELS`), read
 off the release's module definitions (``defm/models/{resnet,regnet,efficientnet}_bifpn.py``, ``defm/models/bifpn.py``,
@@ -18,24 +23,26 @@ off the release's module definitions (``defm/models/{resnet,regnet,efficientnet}
 
 W is the BiFPN width of the release config (``students.CNN_STUDENTS``). Our :class:`~.students.CNNStudent` uses these
 same module names (``backbone``, ``fpn``, ``norm_cls``, ``norm_patch``), so no parameter needs renaming; the one
-explicit rename table, :data:`KEY_RENAMES`, only strips training wrappers (DDP ``module.``, ``torch.compile``
-``_orig_mod.``). :func:`release_cnn_layout` writes the layout above down as {key: shape} from a plain torchvision
+explicit rename table, :data:`~defm_data.models.weights.KEY_RENAMES`, only strips training wrappers (DDP
+``module.``, ``torch.compile`` ``_orig_mod.``). :func:`release_cnn_layout` writes the layout above down as {key: shape} from a plain torchvision
 network plus the BiFPN/norm table, independently of :class:`~.students.CNNStudent`.
 
 Never unpickles: ``.pth`` files are read with ``torch.load(weights_only=True)``.
 """
 from __future__ import annotations
 
-import re
+from functools import partial
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-import torch
 from torch import Tensor, nn
 
-from .cnn import FAMILY_TAPS, backbone_spec
-from .students import CNN_STUDENTS, create_student
 from ..errors import DefmError
+from .cnn import FAMILY_TAPS, backbone_spec
+from .registry import register_model
+from .students import CNN_STUDENTS, make_cnn_student
+from .vit import DinoVisionTransformer, build_vit
+from .weights import KEY_RENAMES, read_weights, rename_keys, unwrap_state_dict
 
 #: release hub / file name (``<name>.pth``) -> our student name
 RELEASE_CNN_MODELS: dict[str, str] = {
@@ -47,11 +54,14 @@ RELEASE_CNN_MODELS: dict[str, str] = {
     )
 }
 
-#: the single rename table applied to checkpoint keys before matching: (regex on the release key, replacement)
-KEY_RENAMES: tuple[tuple[str, str], ...] = (
-    (r"^module\.", ""),      # saved from a DistributedDataParallel wrapper
-    (r"^_orig_mod\.", ""),   # saved from a torch.compile'd module
-)
+#: released DeFM ViTs: arch and the options that differ from ViTConfig's defaults
+RELEASE_VIT_MODELS: dict[str, tuple[str, dict[str, Any]]] = {
+    "defm_vit_s14": ("vit_small14", {"ffn": "swiglu"}),
+    "defm_vit_l14": ("vit_large14", {"ffn": "swiglu"}),
+}
+#: what every released ViT shares (patch 14, LayerScale 1e-5, biases, no registers, 16x16 pos-embed grid, offset 0.1)
+RELEASE_VIT_COMMON: dict[str, Any] = {"patch_size": 14, "img_size": 224, "layerscale": 1e-5, "n_registers": 0,
+                                      "interpolate_offset": 0.1, "interpolate_antialias": False, "drop_path": 0.0}
 
 #: torchvision modules past the C5 tap, absent from the release (create_feature_extractor never reaches them)
 _DROPPED_MODULES: dict[str, tuple[str, ...]] = {
@@ -85,31 +95,6 @@ class ReleaseLoadError(DefmError, ValueError):
         super().__init__(msg)
 
 
-def unwrap_state_dict(obj: Any, source: str = "checkpoint") -> dict[str, Tensor]:
-    """The flat {key: tensor} dict inside a loaded checkpoint (``{"model": sd}`` or ``sd`` itself)."""
-    if isinstance(obj, Mapping) and "model" in obj and isinstance(obj["model"], Mapping):
-        obj = obj["model"]
-    if not isinstance(obj, Mapping):
-        raise TypeError(f"defm_data/models/release.py: {source} is a {type(obj).__name__}, not a state dict")
-    bad = [str(k) for k, v in obj.items() if not isinstance(k, str) or not isinstance(v, Tensor)]
-    if bad:
-        raise TypeError(f"defm_data/models/release.py: {source} has non-tensor entries: {bad[:10]}")
-    return dict(obj)
-
-
-def rename_keys(sd: Mapping[str, Tensor], renames: Sequence[tuple[str, str]] = KEY_RENAMES) -> dict[str, Tensor]:
-    """Apply every (regex, replacement) of ``renames`` in order to each key; two keys may not collide."""
-    out: dict[str, Tensor] = {}
-    for key, value in sd.items():
-        new = key
-        for pattern, repl in renames:
-            new = re.sub(pattern, repl, new)
-        if new in out:
-            raise ValueError(f"defm_data/models/release.py: keys collide after renaming: {key!r} -> {new!r}")
-        out[new] = value
-    return out
-
-
 def load_release_state_dict(model: nn.Module, sd: Any, renames: Sequence[tuple[str, str]] = KEY_RENAMES,
                             source: str = "state dict") -> None:
     """Unwrap ``{"model": ...}``, rename with ``renames``, and load strictly into ``model``.
@@ -131,20 +116,13 @@ def load_release_state_dict(model: nn.Module, sd: Any, renames: Sequence[tuple[s
 
 def read_checkpoint(path: str | Path) -> dict[str, Tensor]:
     """Tensors of a ``.safetensors`` or ``.pth`` file (the latter with ``weights_only=True``: never unpickles code)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"defm_data/models/release.py: no checkpoint at {path}")
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
+    return unwrap_state_dict(read_weights(path), str(path))
 
-        return load_file(str(path))
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # the unpickler's error does not say which file
-        raise ValueError(
-            f"defm_data/models/release.py: cannot read {path} as a weights-only checkpoint: {exc}"
-        ) from exc
-    return unwrap_state_dict(obj, str(path))
+
+def release_vit(name: str, **overrides: Any) -> DinoVisionTransformer:
+    """The released ViT architecture ``name`` (random init); ``overrides`` change single options (tests)."""
+    arch, opts = RELEASE_VIT_MODELS[name]
+    return build_vit(arch, **{**RELEASE_VIT_COMMON, **opts, **overrides})
 
 
 def student_name(name: str) -> str:
@@ -160,7 +138,7 @@ def student_name(name: str) -> str:
 
 def load_release_cnn(name: str, path: str | Path) -> nn.Module:
     """Build the full-size student for a release name and load ``path`` into it strictly."""
-    model = create_student(student_name(name))
+    model = make_cnn_student(CNN_STUDENTS[student_name(name)])
     load_release_state_dict(model, read_checkpoint(path), source=str(path))
     return model
 
@@ -200,3 +178,9 @@ def release_cnn_layout(name: str) -> dict[str, tuple[int, ...]]:
     layout["norm_cls.weight"] = layout["norm_cls.bias"] = (channels[-1],)
     layout["norm_patch.weight"] = layout["norm_patch.bias"] = (w,)
     return layout
+
+
+for _name in RELEASE_VIT_MODELS:
+    register_model(_name, partial(release_vit, _name), kind="vit", release=True)
+for _name, _student in RELEASE_CNN_MODELS.items():
+    register_model(_name, partial(make_cnn_student, CNN_STUDENTS[_student]), kind="cnn", release=True)

@@ -1,8 +1,8 @@
-"""Student registry (timm-style: a name maps to a constructor) and the CNN+BiFPN student module.
+"""The distillation students: the CNN+BiFPN student module and the student names of the model registry.
 
     model = create_student("resnet18")                     # full size, as released
     model = create_student("resnet18", width_mult=0.25)    # narrow, for CPU tests (cannot load released weights)
-    model = create_student("vit_s14")                      # delegates to defm_data.models.vit
+    model = create_student("vit_s14")                      # a ViT student (defm_data.models.vit, SwiGLU)
 
 CNN student (reference §1 "CNN students"; names match the released checkpoints, see release.py):
 
@@ -17,58 +17,40 @@ at 224. ``forward_no_bifpn(x)`` returns the same structure with the raw backbone
 :func:`student_outputs` gives ViT students the same format (``p4`` = their patch-token grid), so a
 distillation loop needs no branches.
 
-Parameter counts (:func:`count_parameters`) are everything the student holds: the backbone up to the C5 tap (no
-classifier; for EfficientNet also no ``features.7``/``features.8``), the BiFPN and the two LayerNorms. This is the
-interpretation that reproduces the paper's table (e.g. ResNet-18 11.74 M vs 11.7 M; counting the torchvision
-classifier and tail would give 12.2 M for ResNet-18 and 5.4 M instead of 3.01 M for EfficientNet-B0).
+Parameter counts (:func:`~defm_data.models.measure.count_parameters`) are everything the student holds: the
+backbone up to the C5 tap (no classifier; for EfficientNet also no ``features.7``/``features.8``), the BiFPN and the
+two LayerNorms. This is the interpretation that reproduces the paper's table (e.g. ResNet-18 11.74 M vs 11.7 M;
+counting the torchvision classifier and tail would give 12.2 M for ResNet-18 and 5.4 M instead of 3.01 M for
+EfficientNet-B0).
 """
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass
 from functools import partial
-from typing import Callable
+from typing import Any
 
 from torch import Tensor, nn
 
 from .bifpn import INPUT_MULTIPLE, BiFPN
 from .cnn import TAP_NAMES, backbone_spec, build_tapped_backbone, scale_width
-
-StudentFactory = Callable[..., nn.Module]
-_REGISTRY: dict[str, StudentFactory] = {}
+from .measure import count_parameters
+from .registry import UnknownModelError, get_model, list_models, register_model
+from .vit import build_vit
 
 LN_EPS = 1e-6
 DENSE_KEYS: tuple[str, str, str] = ("p3", "p4", "p5")
 
 
-def register_student(name: str) -> Callable[[StudentFactory], StudentFactory]:
-    """Decorator: register ``fn(**kwargs) -> nn.Module`` under ``name``."""
-
-    def deco(fn: StudentFactory) -> StudentFactory:
-        if name in _REGISTRY:
-            raise ValueError(f"defm_data/models/students.py: student {name!r} is already registered")
-        _REGISTRY[name] = fn
-        return fn
-
-    return deco
-
-
 def list_students() -> list[str]:
-    return sorted(_REGISTRY)
+    """Every registered student name (what a distillation config's ``students:`` accepts)."""
+    return list_models(student=True)
 
 
-def create_student(name: str, **kwargs) -> nn.Module:
+def create_student(name: str, **kwargs: Any) -> nn.Module:
     """Build the student ``name`` with random init (never downloads anything)."""
-    try:
-        factory = _REGISTRY[name]
-    except KeyError:
-        raise KeyError(f"defm_data/models/students.py: unknown student {name!r}; known: {list_students()}") from None
-    return factory(**kwargs)
-
-
-def count_parameters(model: nn.Module) -> int:
-    """Number of parameters the model holds (shared tensors counted once)."""
-    return sum(p.numel() for p in {id(p): p for p in model.parameters()}.values())
+    if name not in list_students():
+        raise UnknownModelError(f"unknown student {name!r}; known: {list_students()}")
+    return get_model(name).constructor(**kwargs)
 
 
 @dataclass(frozen=True)
@@ -159,8 +141,9 @@ class CNNStudent(nn.Module):
         return {"global": self._global(taps[-1], norm), "dense": dict(zip(DENSE_KEYS, taps))}
 
 
-def _make_cnn(spec: CNNStudentSpec, width_mult: float = 1.0, bifpn_width: int | None = None,
-              n_blocks: int = 1) -> CNNStudent:
+def make_cnn_student(spec: CNNStudentSpec, width_mult: float = 1.0, bifpn_width: int | None = None,
+                     n_blocks: int = 1) -> CNNStudent:
+    """The CNN student of ``spec``; full size (the release's) unless ``width_mult`` narrows it."""
     if bifpn_width is None:
         # narrow builds shrink the BiFPN with the backbone, multiple of 8 like the backbones' widths
         bifpn_width = spec.bifpn_width if width_mult == 1.0 else scale_width(spec.bifpn_width * width_mult)
@@ -168,37 +151,22 @@ def _make_cnn(spec: CNNStudentSpec, width_mult: float = 1.0, bifpn_width: int | 
     return CNNStudent(spec.backbone, bifpn_width, width_mult=width_mult, n_blocks=n_blocks, name=spec.name)
 
 
-for _spec in CNN_STUDENTS.values():
-    register_student(_spec.name)(partial(_make_cnn, _spec))
-
-
-def _make_vit(vit_name: str, defaults: dict, **kwargs) -> nn.Module:
-    """Delegate to defm_data.models.vit: a module-level constructor named ``vit_name`` (timm style) or
-    ``create_vit(vit_name, **kwargs)``; ``defaults`` (the DeFM release config) can be overridden by ``kwargs``."""
-    try:
-        vit = importlib.import_module("defm_data.models.vit")
-    except ImportError as exc:
-        raise ImportError(f"defm_data/models/students.py: ViT students need defm_data.models.vit ({exc})") from exc
-    kwargs = {**defaults, **kwargs}
-    factory = getattr(vit, vit_name, None)
-    if callable(factory):
-        return factory(**kwargs)
-    create = getattr(vit, "create_vit", None)
-    if callable(create):
-        return create(vit_name, **kwargs)
-    raise AttributeError(
-        f"defm_data/models/students.py: defm_data.models.vit has neither {vit_name}() nor create_vit(name)"
-    )
-
-
-#: ViT students -> (defm_data.models.vit constructor, default overrides). The released DeFM ViT-S/14 uses the fused
-#: SwiGLU FFN (``mlp.w12``/``mlp.w3``); ``vit_t14`` is the CPU-test stand-in (not in the paper).
-VIT_STUDENTS: dict[str, tuple[str, dict]] = {
+#: ViT students -> (defm_data.models.vit arch, default options). The released DeFM ViT-S/14 uses the fused SwiGLU
+#: FFN (``mlp.w12``/``mlp.w3``); ``vit_t14`` is the CPU-test stand-in (not in the paper).
+VIT_STUDENTS: dict[str, tuple[str, dict[str, Any]]] = {
     "vit_s14": ("vit_small14", {"ffn": "swiglu"}),
     "vit_t14": ("vit_tiny14", {"ffn": "swiglu"}),
 }
-for _name, (_vit, _defaults) in VIT_STUDENTS.items():
-    register_student(_name)(partial(_make_vit, _vit, _defaults))
+
+
+def _make_vit_student(arch: str, defaults: dict[str, Any], **kwargs: Any) -> nn.Module:
+    return build_vit(arch, **{**defaults, **kwargs})
+
+
+for _spec in CNN_STUDENTS.values():
+    register_model(_spec.name, partial(make_cnn_student, _spec), kind="cnn", student=True)
+for _name, (_arch, _defaults) in VIT_STUDENTS.items():
+    register_model(_name, partial(_make_vit_student, _arch, _defaults), kind="vit", student=True)
 
 
 def student_outputs(model: nn.Module, x: Tensor) -> dict:
@@ -219,5 +187,5 @@ def student_outputs(model: nn.Module, x: Tensor) -> dict:
 
 __all__ = [
     "CNNStudent", "CNNStudentSpec", "CNN_STUDENTS", "PAPER_PARAMS_M", "VIT_STUDENTS", "count_parameters",
-    "create_student", "list_students", "register_student", "student_outputs",
+    "create_student", "list_students", "make_cnn_student", "student_outputs",
 ]

@@ -15,14 +15,19 @@ Positional embeddings are resampled for other input sizes the way DINOv2 does it
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import asdict, dataclass, replace
+from functools import partial
 from typing import Any, Mapping
 
 import torch
 import torch.nn.functional as F
 from timm.layers import Attention, DropPath, LayerScale, Mlp
 from torch import nn
+
+from ..errors import DefmError
+from .measure import count_parameters
+from .registry import register_model
+from .weights import format_report, remap_release_state_dict, shape_report
 
 FFN_TYPES = ("mlp", "swiglu")
 
@@ -276,44 +281,46 @@ def vit_giant14(**kw: Any) -> DinoVisionTransformer:
     return build_vit("vit_giant14", **kw)
 
 
-def count_parameters(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters())
+for _arch in ARCHS:
+    register_model(_arch, partial(build_vit, _arch), kind="vit")
+
+
+def vit_state_shapes(cfg: ViTConfig) -> dict[str, tuple[int, ...]]:
+    """{state-dict key: shape} of :func:`build_vit` ``(cfg)``, computed without building it (so a config can be
+    checked against a weights file before any tensor is allocated)."""
+    d, p, g = cfg.embed_dim, cfg.patch_size, cfg.img_size // cfg.patch_size
+    out: dict[str, tuple[int, ...]] = {"cls_token": (1, 1, d), "pos_embed": (1, 1 + g * g, d), "mask_token": (1, d),
+                                       "patch_embed.proj.weight": (d, cfg.in_chans, p, p),
+                                       "patch_embed.proj.bias": (d,), "norm.weight": (d,), "norm.bias": (d,)}
+    if cfg.n_registers:
+        out["register_tokens"] = (1, cfg.n_registers, d)
+    if cfg.ffn == "swiglu":
+        h = swiglu_hidden_dim(d, cfg.mlp_ratio)
+        ffn = {"mlp.w12.weight": (2 * h, d), "mlp.w3.weight": (d, h)}
+        ffn_bias = {"mlp.w12.bias": (2 * h,), "mlp.w3.bias": (d,)}
+    else:
+        h = int(d * cfg.mlp_ratio)
+        ffn = {"mlp.fc1.weight": (h, d), "mlp.fc2.weight": (d, h)}
+        ffn_bias = {"mlp.fc1.bias": (h,), "mlp.fc2.bias": (d,)}
+    block = {"norm1.weight": (d,), "norm1.bias": (d,), "attn.qkv.weight": (3 * d, d), "attn.proj.weight": (d, d),
+             "norm2.weight": (d,), "norm2.bias": (d,), **ffn}
+    if cfg.qkv_bias:
+        block["attn.qkv.bias"] = (3 * d,)
+    if cfg.proj_bias:
+        block["attn.proj.bias"] = (d,)
+    if cfg.ffn_bias:
+        block.update(ffn_bias)
+    if cfg.layerscale:
+        block.update({"ls1.gamma": (d,), "ls2.gamma": (d,)})
+    for i in range(cfg.depth):
+        out.update({f"blocks.{i}.{k}": v for k, v in block.items()})
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------------
 # loading released weights
 
-_CHUNKED = re.compile(r"^blocks\.(\d+)\.(\d+)\.(.+)$")
-
-
-def remap_release_state_dict(sd: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-    """A release / DINOv2 checkpoint → this module's keys.
-
-    Unwraps ``{"model": ...}`` / ``{"teacher": ...}``, strips ``module.`` / ``teacher.`` / ``backbone.`` prefixes
-    (keeping only the backbone when heads are present) and turns chunked ``blocks.<chunk>.<i>.*`` (DINOv2's
-    ``block_chunks``; ``i`` is already the global block index) into ``blocks.<i>.*``.
-    """
-    for wrapper in ("model", "teacher", "state_dict"):
-        if wrapper in sd and isinstance(sd[wrapper], Mapping):
-            sd = sd[wrapper]
-    out: dict[str, torch.Tensor] = dict(sd)
-    for prefix in ("module.", "teacher.", "backbone."):
-        if out and any(k.startswith(prefix) for k in out):
-            if prefix == "backbone.":  # a full student/teacher: keep the backbone, drop dino_head / ibot_head
-                out = {k[len(prefix):]: v for k, v in out.items() if k.startswith(prefix)}
-            elif all(k.startswith(prefix) for k in out):
-                out = {k[len(prefix):]: v for k, v in out.items()}
-    remapped: dict[str, torch.Tensor] = {}
-    for k, v in out.items():
-        m = _CHUNKED.match(k)
-        nk = f"blocks.{m.group(2)}.{m.group(3)}" if m else k
-        if nk in remapped:
-            raise ValueError(f"checkpoint key {k!r} collides with another key after remapping to {nk!r}")
-        remapped[nk] = v
-    return remapped
-
-
-class CheckpointMismatch(ValueError):
+class CheckpointMismatch(DefmError, ValueError):
     """A state dict that does not fit the model; the message lists every problem."""
 
 
@@ -326,18 +333,10 @@ def load_backbone_state_dict(model: nn.Module, sd: Mapping[str, Any], *, strict:
     """
     sd = remap_release_state_dict(sd)
     own = model.state_dict()
-    missing = sorted(set(own) - set(sd))
-    unexpected = sorted(set(sd) - set(own))
-    mismatched = sorted(f"{k}: checkpoint {tuple(sd[k].shape)} vs model {tuple(own[k].shape)}"
-                        for k in set(own) & set(sd) if tuple(sd[k].shape) != tuple(own[k].shape))
-    report = {"missing": missing, "unexpected": unexpected, "shape_mismatch": mismatched}
-    if strict and (missing or unexpected or mismatched):
-        lines = [f"{source}: state dict does not match the model"]
-        for name, items in report.items():
-            if items:
-                shown = items[:20] + ([f"... and {len(items) - 20} more"] if len(items) > 20 else [])
-                lines.append(f"  {name} ({len(items)}): " + ", ".join(shown))
-        raise CheckpointMismatch("\n".join(lines))
+    report = shape_report({k: v.shape for k, v in own.items()}, {k: v.shape for k, v in sd.items()})
+    if strict and any(report.values()):
+        raise CheckpointMismatch(format_report(source, report))
+    mismatched = report["shape_mismatch"]
     bad = {m.split(":")[0] for m in mismatched}
     model.load_state_dict({k: v for k, v in sd.items() if k in own and k not in bad}, strict=False)
     return report

@@ -1,5 +1,10 @@
-"""DINOv2-style self-distillation pretraining on depth (config, schedules, meta-architecture, trainer) and the
-multi-student distillation loop."""
+"""DINOv2-style self-distillation pretraining on depth and multi-student distillation, both on one training-run
+scaffold (:mod:`.scaffold`: resume, data position, RNG, logging, cadence, checkpoints, export).
+
+Pretraining: :mod:`.config` (the schema), :mod:`.schedules`, :mod:`.param_groups`, :mod:`.meta_arch` (student, EMA
+teacher, losses), :mod:`.data` (its loader), :mod:`.trainer` (the task and :func:`train`). Distillation: the
+:mod:`.distill` package. Shared: :mod:`.distributed`, :mod:`.state`, :mod:`.batches`, :mod:`.step`,
+:mod:`.metrics_log`, :mod:`.checkpoint`, :mod:`.knn_monitor`, :mod:`.summary` (typed results)."""
 from __future__ import annotations
 
 import importlib

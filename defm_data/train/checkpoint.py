@@ -1,8 +1,9 @@
-"""Checkpoints that load with ``torch.load(weights_only=True)``, RNG capture, and the teacher-backbone export.
+"""Checkpoints that load with ``torch.load(weights_only=True)``, and RNG capture (write side; the layout and its
+reader are :mod:`defm_data.models.checkpoints`).
 
 Layout under ``<run>/checkpoints/``::
 
-    ckpt-00005000/train.pt        student, teacher, optimiser, scaler, centres, iteration, config (rank 0)
+    ckpt-00005000/train.pt        the run's state: models, optimisers, scalers, iteration, config (rank 0)
     ckpt-00005000/rank-00000.pt   that rank's RNG states and loader state (one file per rank)
     latest                        the name of the newest complete checkpoint (written last, atomically)
 
@@ -12,7 +13,6 @@ dicts (numpy's RNG state is converted to a tensor), so no pickle is needed to lo
 """
 from __future__ import annotations
 
-import json
 import os
 import random
 import shutil
@@ -22,18 +22,15 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import torch
 
-CKPT_DIR = "checkpoints"
-LATEST = "latest"
-TRAIN_FILE = "train.pt"
+from ..models.checkpoints import CKPT_DIR, LATEST, TRAIN_FILE, ckpt_name, find_latest, load_file, rank_file
+from ..models.exports import BACKBONE_CONFIG as EXPORT_CONFIG
+from ..models.exports import BACKBONE_WEIGHTS as EXPORT_WEIGHTS
+from ..models.exports import export_backbone, read_backbone_export
+from ..util import atomic_path, atomic_write_text
 
-
-def ckpt_name(iteration: int) -> str:
-    return f"ckpt-{iteration:08d}"
-
-
-def rank_file(rank: int) -> str:
-    return f"rank-{rank:05d}.pt"
-
+__all__ = ["CKPT_DIR", "EXPORT_CONFIG", "EXPORT_WEIGHTS", "LATEST", "TRAIN_FILE", "ckpt_name", "export_backbone",
+           "find_latest", "get_rng_state", "load_exported_backbone", "load_file", "rank_file", "save_checkpoint",
+           "set_rng_state"]
 
 # -- RNG ---------------------------------------------------------------------------------------------------
 
@@ -65,9 +62,8 @@ def set_rng_state(state: Mapping[str, Any]) -> None:
 # -- save / find / load --------------------------------------------------------------------------------------
 
 def _atomic_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(path.name + ".part")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def save_checkpoint(run_dir: str | Path, iteration: int, *, rank: int, world_size: int,
@@ -93,16 +89,10 @@ def save_checkpoint(run_dir: str | Path, iteration: int, *, rank: int, world_siz
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)
-        _write_text_atomic(root / LATEST, final.name + "\n")
+        atomic_write_text(root / LATEST, final.name + "\n")
         _prune(root, keep)
     barrier()
     return final
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _prune(root: Path, keep: int) -> None:
@@ -113,63 +103,12 @@ def _prune(root: Path, keep: int) -> None:
         shutil.rmtree(p, ignore_errors=True)
 
 
-def find_latest(run_dir: str | Path) -> Path | None:
-    """The newest complete checkpoint of a run (``latest`` pointer, else the highest complete directory)."""
-    root = Path(run_dir) / CKPT_DIR
-    ptr = root / LATEST
-    if ptr.is_file():
-        cand = root / ptr.read_text().strip()
-        if (cand / TRAIN_FILE).is_file():
-            return cand
-    done = sorted(p for p in root.glob("ckpt-*") if (p / TRAIN_FILE).is_file())
-    return done[-1] if done else None
-
-
-def load_file(path: str | Path) -> dict[str, Any]:
-    p = Path(path)
-    try:
-        return torch.load(p, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise
-    except Exception as e:  # weights_only refuses anything but tensors and plain containers
-        raise ValueError(f"{p}: cannot load checkpoint with weights_only=True ({type(e).__name__}: {e})") from e
-
-
-# -- teacher backbone export -------------------------------------------------------------------------------
-
-EXPORT_WEIGHTS = "teacher_backbone.safetensors"
-EXPORT_CONFIG = "teacher_backbone.json"
-
-
-def export_backbone(out_dir: str | Path, state_dict: Mapping[str, torch.Tensor], vit_cfg: Mapping[str, Any],
-                    meta: Mapping[str, Any] | None = None) -> Path:
-    """Write ``teacher_backbone.safetensors`` (DINOv2 / release key layout) and ``teacher_backbone.json``."""
-    from safetensors.torch import save_file
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().to("cpu").contiguous().clone() for k, v in state_dict.items()}
-    tmp = out / (EXPORT_WEIGHTS + ".part")
-    save_file(tensors, str(tmp), metadata={"format": "pt", "layout": "dinov2"})
-    os.replace(tmp, out / EXPORT_WEIGHTS)
-    _write_text_atomic(out / EXPORT_CONFIG, json.dumps({"model": dict(vit_cfg), **(meta or {})}, indent=2) + "\n")
-    return out / EXPORT_WEIGHTS
-
-
 def load_exported_backbone(path: str | Path):
     """Rebuild a :class:`~defm_data.models.vit.DinoVisionTransformer` from an export directory (or its
     ``.safetensors`` file with the JSON beside it), loading the weights strictly."""
-    from safetensors.torch import load_file as st_load
-
-    from ..models.vit import build_vit, load_backbone_state_dict
-
     p = Path(path)
     d = p if p.is_dir() else p.parent
-    cfg_path, w_path = d / EXPORT_CONFIG, (p if p.is_file() else d / EXPORT_WEIGHTS)
-    if not cfg_path.is_file() or not w_path.is_file():
+    w_path = p if p.is_file() else d / EXPORT_WEIGHTS
+    if not (d / EXPORT_CONFIG).is_file() or not w_path.is_file():
         raise FileNotFoundError(f"{d}: expected {EXPORT_WEIGHTS} and {EXPORT_CONFIG}")
-    model_cfg = dict(json.loads(cfg_path.read_text())["model"])
-    model_cfg["drop_path"] = 0.0
-    model = build_vit(model_cfg)
-    load_backbone_state_dict(model, st_load(str(w_path)), strict=True, source=str(w_path))
-    return model.eval()
+    return read_backbone_export(d, w_path)[0]

@@ -1,10 +1,13 @@
-"""Training configs: packaged YAML (``tiny``, ``vits14``, ``vitl14``) over code defaults, plus ``key=value``
-overrides.
+"""Training configs: packaged YAML (``tiny``, ``vits14``, ``vitl14``; ``distill_*`` for distillation) over code
+defaults, plus ``key=value`` overrides.
 
-:data:`DEFAULTS` is the schema (DINOv2's ``ssl_default_config`` semantics, in iterations rather than epochs:
-DINOv2's "epoch" is 1250 iterations). A YAML file or an override may only set keys that exist here, and values
-are coerced to the default's type, so a typo (``optim.base_rl``) or ``optim.base_lr=1e-3`` read by YAML as a
-string fails or converts instead of silently training with the wrong setting.
+One schema with shared sections: :func:`optim_section`, :func:`compute_section` and :func:`train_section` are the
+optimiser, device and run-bookkeeping sections of both the pretraining schema :data:`DEFAULTS` (DINOv2's
+``ssl_default_config`` semantics, in iterations rather than epochs: DINOv2's "epoch" is 1250 iterations) and the
+distillation schema (:data:`defm_data.train.distill.DISTILL_DEFAULTS`), which only change a few defaults. A YAML file
+or an override may only set keys that exist in the schema, and values are coerced to the default's type, so a typo
+(``optim.base_rl``) or ``optim.base_lr=1e-3`` read by YAML as a string fails or converts instead of silently
+training with the wrong setting.
 """
 from __future__ import annotations
 
@@ -15,7 +18,63 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 import yaml
+
 from ..errors import DefmError
+from ..models.checkpoints import train_img_size as img_size
+
+
+def optim_section(**overrides: Any) -> dict[str, Any]:
+    """AdamW, schedules and clipping (DINOv2's defaults; ``overrides`` change single defaults)."""
+    return _section({
+        "iterations": 125000,
+        "base_lr": 0.004,
+        "scaling_rule": "sqrt_wrt_1024",  # | "none": base_lr is the peak lr
+        "min_lr": 1.0e-6,
+        "warmup_iters": 12500,
+        "weight_decay": 0.04,
+        "weight_decay_end": 0.4,
+        "layerwise_decay": 0.9,
+        "patch_embed_lr_mult": 0.2,
+        "clip_grad": 3.0,
+        "freeze_last_layer_iters": 1250,
+        "adamw_beta1": 0.9,
+        "adamw_beta2": 0.999,
+    }, overrides, "optim")
+
+
+def compute_section(**overrides: Any) -> dict[str, Any]:
+    return _section({
+        "precision": "fp16",  # fp32 | bf16 (autocast) | fp16 (autocast + grad scaler; CUDA only, fp32 on CPU)
+        "strategy": "auto",  # auto (ddp when world > 1) | none | ddp | fsdp
+        "device": "auto",  # auto (cuda when available) | cpu | cuda
+        "threads": 0,  # torch CPU threads per process; 0 = leave torch's default
+    }, overrides, "compute")
+
+
+def train_section(**overrides: Any) -> dict[str, Any]:
+    """Seed, batch, loader workers and the run's cadence (logging, checkpoints, kNN monitor)."""
+    return _section({
+        "seed": 0,
+        "batch_size_global": 1024,  # summed over ranks; must divide by the world size
+        "num_workers": 8,  # for the caller's build_loader (the loop does not read it)
+        "log_every": 10,
+        "checkpoint_every": 5000,
+        "keep_checkpoints": 3,
+        "knn_every": 10000,  # 0: never (the end-of-run evaluation still runs when knn data is given)
+        "knn_k": 20,
+        "knn_temperature": 0.07,
+        "knn_batch_size": 256,
+        "tensorboard": False,
+        "progress": True,
+    }, overrides, "train")
+
+
+def _section(defaults: dict[str, Any], overrides: Mapping[str, Any], name: str) -> dict[str, Any]:
+    unknown = set(overrides) - set(defaults)
+    if unknown:
+        raise KeyError(f"{name} section: no keys {sorted(unknown)}")
+    return {**defaults, **overrides}
+
 
 DEFAULTS: dict[str, Any] = {
     "student": {
@@ -62,21 +121,7 @@ DEFAULTS: dict[str, Any] = {
         "teacher_temp": 0.07,
         "warmup_teacher_temp_iters": 37500,  # 30 DINOv2 epochs
     },
-    "optim": {
-        "iterations": 125000,
-        "base_lr": 0.004,
-        "scaling_rule": "sqrt_wrt_1024",  # | "none": base_lr is the peak lr
-        "min_lr": 1.0e-6,
-        "warmup_iters": 12500,
-        "weight_decay": 0.04,
-        "weight_decay_end": 0.4,
-        "layerwise_decay": 0.9,
-        "patch_embed_lr_mult": 0.2,
-        "clip_grad": 3.0,
-        "freeze_last_layer_iters": 1250,
-        "adamw_beta1": 0.9,
-        "adamw_beta2": 0.999,
-    },
+    "optim": optim_section(),
     "crops": {
         "n_global": 2,
         "global_size": 224,
@@ -85,26 +130,8 @@ DEFAULTS: dict[str, Any] = {
         "local_size": 98,
         "local_scale": [0.05, 0.32],
     },
-    "compute": {
-        "precision": "fp16",  # fp32 | bf16 (autocast) | fp16 (autocast + grad scaler)
-        "strategy": "auto",  # auto (ddp when world > 1) | none | ddp | fsdp
-        "device": "auto",  # auto (cuda when available) | cpu | cuda
-        "threads": 0,  # torch CPU threads per process; 0 = leave torch's default
-    },
-    "train": {
-        "seed": 0,
-        "batch_size_global": 1024,  # summed over ranks; must divide by the world size
-        "num_workers": 8,  # for the caller's build_loader (the trainer does not read it)
-        "log_every": 10,
-        "checkpoint_every": 5000,
-        "keep_checkpoints": 3,
-        "knn_every": 10000,  # 0: never (the end-of-run evaluation still runs when knn data is given)
-        "knn_k": 20,
-        "knn_temperature": 0.07,
-        "knn_batch_size": 256,
-        "tensorboard": False,
-        "progress": True,
-    },
+    "compute": compute_section(),
+    "train": train_section(),
     # free-form, read by the build_loader; preset is the transform every reader of a run assumes (load_encoder)
     "data": {"preset": "paper"},
 }
@@ -226,32 +253,34 @@ def apply_overrides(cfg: dict[str, Any], overrides: Iterable[str]) -> dict[str, 
     return cfg
 
 
-def load_config(name_or_path: str | Path | Mapping[str, Any] = "tiny", overrides: Iterable[str] = ()) -> dict[str, Any]:
-    """DEFAULTS ← packaged YAML name / YAML path / mapping ← ``key=value`` overrides; validated."""
-    cfg = copy.deepcopy(DEFAULTS)
+def merge_config(defaults: Mapping[str, Any], name_or_path: str | Path | Mapping[str, Any]) -> dict[str, Any]:
+    """A copy of ``defaults`` ← a packaged YAML name / YAML path / mapping (keys checked, values coerced)."""
+    cfg = copy.deepcopy(dict(defaults))
     if isinstance(name_or_path, Mapping):
         _merge(cfg, name_or_path, "config mapping")
     else:
         data, where = _read_yaml(name_or_path)
         _merge(cfg, data, where)
+    return cfg
+
+
+def load_config(name_or_path: str | Path | Mapping[str, Any] = "tiny", overrides: Iterable[str] = ()) -> dict[str, Any]:
+    """DEFAULTS ← packaged YAML name / YAML path / mapping ← ``key=value`` overrides; validated."""
+    cfg = merge_config(DEFAULTS, name_or_path)
     apply_overrides(cfg, overrides)
     validate(cfg)
     return cfg
 
 
-def validate(cfg: Mapping[str, Any]) -> None:
+def validate_shared(cfg: Mapping[str, Any], strategies: tuple[str, ...]) -> None:
+    """Checks of the shared sections (and ``crops.n_*``, which both schemas have)."""
     c, o, t = cfg["crops"], cfg["optim"], cfg["train"]
-    p = int(cfg["student"]["patch_size"])
-    for key in ("global_size", "local_size"):
-        if c[key] % p:
-            raise ConfigError(f"crops.{key}={c[key]} must be a multiple of the patch size {p}")
     if c["n_global"] < 1 or c["n_local"] < 0:
         raise ConfigError("crops.n_global must be >= 1 and crops.n_local >= 0")
     if o["warmup_iters"] > o["iterations"]:
         raise ConfigError(f"optim.warmup_iters={o['warmup_iters']} exceeds optim.iterations={o['iterations']}")
-    for key in ("log_every",):
-        if t[key] < 1:
-            raise ConfigError(f"train.{key} must be >= 1, got {t[key]}")
+    if t["log_every"] < 1:
+        raise ConfigError(f"train.log_every must be >= 1, got {t['log_every']}")
     zero_means = {"checkpoint_every": "only at the end", "knn_every": "never", "keep_checkpoints": "keep all"}
     for key, meaning in zero_means.items():
         if t[key] < 0:
@@ -260,8 +289,18 @@ def validate(cfg: Mapping[str, Any]) -> None:
         raise ConfigError("train.batch_size_global must be >= 1")
     if cfg["compute"]["precision"] not in ("fp32", "bf16", "fp16"):
         raise ConfigError(f"compute.precision must be fp32, bf16 or fp16, got {cfg['compute']['precision']!r}")
-    if cfg["compute"]["strategy"] not in ("auto", "none", "ddp", "fsdp"):
-        raise ConfigError(f"compute.strategy must be auto, none, ddp or fsdp, got {cfg['compute']['strategy']!r}")
+    if cfg["compute"]["strategy"] not in strategies:
+        raise ConfigError(f"compute.strategy must be {', '.join(strategies[:-1])} or {strategies[-1]}, got "
+                          f"{cfg['compute']['strategy']!r}")
+
+
+def validate(cfg: Mapping[str, Any]) -> None:
+    c = cfg["crops"]
+    p = int(cfg["student"]["patch_size"])
+    for key in ("global_size", "local_size"):
+        if c[key] % p:
+            raise ConfigError(f"crops.{key}={c[key]} must be a multiple of the patch size {p}")
+    validate_shared(cfg, ("auto", "none", "ddp", "fsdp"))
     if cfg["centering"] not in ("sinkhorn_knopp", "centering"):
         raise ConfigError(f"centering must be sinkhorn_knopp or centering, got {cfg['centering']!r}")
     lo, hi = cfg["ibot"]["mask_ratio_min_max"]
@@ -274,10 +313,6 @@ def per_rank_batch_size(cfg: Mapping[str, Any], world_size: int) -> int:
     if b % world_size:
         raise ConfigError(f"train.batch_size_global={b} does not divide by the world size {world_size}")
     return b // world_size
-
-
-def img_size(cfg: Mapping[str, Any]) -> int:
-    return int(cfg["student"]["img_size"]) or int(cfg["crops"]["global_size"])
 
 
 def to_yaml(cfg: Mapping[str, Any]) -> str:

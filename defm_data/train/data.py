@@ -6,16 +6,16 @@ small state is all a checkpoint needs (see docs/loader.md).
 """
 from __future__ import annotations
 
-import hashlib
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from ..data.collate import CropCollator
+from ..util import hash64
 
 
 def _derive(*parts: Any) -> int:
-    return int.from_bytes(hashlib.blake2b("|".join(map(str, parts)).encode(), digest_size=8).digest(), "little")
+    return hash64("|".join(map(str, parts)))
 
 
 class CropTransform:

@@ -1,7 +1,5 @@
-"""kNN monitor: embed a labelled set with the teacher backbone's cls token and score weighted kNN (DINO's).
-
-:func:`weighted_knn` is a pure function (reused by the evaluation code): for each query, the k most cosine-similar
-train embeddings vote for their label with weight ``exp(sim / T)``; top-1 / top-5 accuracy in percent.
+"""kNN monitor: embed a labelled set with the teacher backbone's cls token and score DINO's weighted kNN
+(:func:`defm_data.eval.knn.weighted_knn`, the evaluation's classifier).
 
 ``knn_data`` for :class:`KnnMonitor` is a mapping ``{"train": X, "val": Y}`` where each of X, Y is either a pair
 ``(images (N, 3, H, W) float tensor, labels (N,) int tensor)`` or an iterable of such pairs (batches), already
@@ -13,36 +11,11 @@ from __future__ import annotations
 from typing import Any, Iterable, Mapping
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
+from ..eval.knn import weighted_knn
 
-@torch.no_grad()
-def weighted_knn(train_feats: torch.Tensor, train_labels: torch.Tensor, val_feats: torch.Tensor,
-                 val_labels: torch.Tensor, k: int = 20, T: float = 0.07, num_classes: int | None = None,
-                 chunk: int = 1024) -> dict[str, float]:
-    """DINO's weighted kNN classifier. Features are L2-normalised here; returns ``{"top1", "top5"}`` in %."""
-    if train_feats.shape[0] == 0 or val_feats.shape[0] == 0:
-        raise ValueError("weighted_knn needs at least one train and one validation embedding")
-    if train_feats.shape[0] != train_labels.shape[0] or val_feats.shape[0] != val_labels.shape[0]:
-        raise ValueError("weighted_knn: features and labels differ in length")
-    train = F.normalize(train_feats.float(), dim=1)
-    val = F.normalize(val_feats.float(), dim=1)
-    train_labels, val_labels = train_labels.long(), val_labels.long()
-    c = int(num_classes if num_classes is not None else int(max(train_labels.max(), val_labels.max())) + 1)
-    k = min(k, train.shape[0])
-    top1 = top5 = 0
-    for s in range(0, val.shape[0], chunk):
-        q, y = val[s:s + chunk], val_labels[s:s + chunk]
-        sim, idx = (q @ train.t()).topk(k, dim=1)  # (b, k)
-        votes = F.one_hot(train_labels[idx], c).float() * (sim / T).exp().unsqueeze(-1)  # (b, k, C)
-        scores = votes.sum(dim=1)
-        pred = scores.topk(min(5, c), dim=1).indices
-        hit = pred == y.unsqueeze(1)
-        top1 += int(hit[:, 0].sum())
-        top5 += int(hit.any(dim=1).sum())
-    n = val.shape[0]
-    return {"top1": 100.0 * top1 / n, "top5": 100.0 * top5 / n}
+__all__ = ["KnnMonitor", "embed", "weighted_knn"]
 
 
 def _batches(data: Any, batch_size: int) -> Iterable[tuple[torch.Tensor, torch.Tensor]]:

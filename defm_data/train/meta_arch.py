@@ -33,9 +33,11 @@ from torch import nn
 
 from ..loss import DINOLoss, KoLeoLoss, TeacherCentering, iBOTPatchLoss
 from ..loss.sinkhorn import all_reduce_
+from ..models.checkpoints import pretrain_vit_config as backbone_config
 from ..models.heads import DINOHead
-from ..models.vit import DinoVisionTransformer, ViTConfig, build_vit, vit_config
-from .config import img_size
+from ..models.vit import DinoVisionTransformer, build_vit
+from .distributed import autocast_context
+from .step import clip_parts, drop_last_layer_gradients
 
 BATCH_KEYS = ("global_crops", "local_crops", "masks", "mask_indices", "masks_weight", "n_masked_patches")
 
@@ -90,17 +92,6 @@ class _ClsEmbedder(nn.Module):
         return self.model(x, embed_only=True)["global_cls"]
 
 
-def backbone_config(cfg: Mapping[str, Any], *, drop_path: float | None = None) -> ViTConfig:
-    s = cfg["student"]
-    custom = {k: int(s[k]) for k in ("embed_dim", "depth", "num_heads") if int(s[k]) > 0}
-    return vit_config(s["arch"], **custom, ffn=s["ffn"], n_registers=int(s["n_registers"]),
-                      layerscale=float(s["layerscale"]) or None,
-                      drop_path=float(s["drop_path"] if drop_path is None else drop_path), img_size=img_size(cfg),
-                      patch_size=int(s["patch_size"]), qkv_bias=bool(s["qkv_bias"]),
-                      interpolate_offset=float(s["interpolate_offset"]),
-                      interpolate_antialias=bool(s["interpolate_antialias"]))
-
-
 def _head(cfg: Mapping[str, Any], section: str, in_dim: int) -> DINOHead:
     h = cfg[section]
     return DINOHead(in_dim, int(h["head_n_prototypes"]), nlayers=int(h["head_nlayers"]),
@@ -114,20 +105,13 @@ def build_ssl_model(cfg: Mapping[str, Any], *, drop_path: float | None = None) -
     return SSLModel(backbone, dino, ibot)
 
 
-def _autocast(device: torch.device, precision: str) -> contextlib.AbstractContextManager:
-    if precision == "fp32":
-        return contextlib.nullcontext()
-    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
-    return torch.autocast(device_type=device.type, dtype=dtype)
-
-
 class SSLMetaArch:
     """Student (trained), teacher (EMA of the student, no grad) and the losses' state (the centres)."""
 
-    def __init__(self, cfg: Mapping[str, Any], device: torch.device | str = "cpu"):
+    def __init__(self, cfg: Mapping[str, Any], device: torch.device | str = "cpu", precision: str | None = None):
         self.cfg = cfg
         self.device = torch.device(device)
-        self.precision = cfg["compute"]["precision"]
+        self.precision = precision or cfg["compute"]["precision"]
         self.n_global = int(cfg["crops"]["n_global"])
         self.n_local = int(cfg["crops"]["n_local"])
         self.student = build_ssl_model(cfg).to(self.device)
@@ -181,7 +165,7 @@ class SSLMetaArch:
 
     # -- step ----------------------------------------------------------------------------------------------
     def autocast(self) -> contextlib.AbstractContextManager:
-        return _autocast(self.device, self.precision)
+        return autocast_context(self.device, self.precision)
 
     def _to_device(self, batch: Mapping[str, Any]) -> dict[str, Any]:
         missing = [k for k in BATCH_KEYS if k not in batch]
@@ -254,19 +238,11 @@ class SSLMetaArch:
 
     def cancel_last_layer_gradients(self) -> None:
         """While the last layer is frozen its gradients are dropped (AdamW then skips it entirely)."""
-        for name, p in self.student.named_parameters():
-            if "last_layer" in name:
-                p.grad = None
+        drop_last_layer_gradients(self.student)
 
     def clip_gradients(self, max_norm: float) -> dict[str, torch.Tensor]:
         """Clip each student part separately (DINOv2); returns the pre-clip norms."""
-        norms = {}
-        for name, part in self.student_parts().items():
-            params = [p for p in part.parameters() if p.grad is not None]
-            if params:
-                n = torch.nn.utils.clip_grad_norm_(params, max_norm)
-                norms[f"grad_norm_{name}"] = n.full_tensor() if hasattr(n, "full_tensor") else n
-        return norms
+        return clip_parts(self.student_parts(), max_norm)
 
     @torch.no_grad()
     def update_teacher(self, momentum: float) -> None:

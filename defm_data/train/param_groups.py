@@ -41,18 +41,19 @@ def is_last_layer(name: str) -> bool:
 
 
 def param_groups(named_params: Iterable[tuple[str, nn.Parameter]], *, num_layers: int, layerwise_decay: float,
-                 patch_embed_lr_mult: float) -> list[dict[str, Any]]:
+                 patch_embed_lr_mult: float, decay_1d: bool = True) -> list[dict[str, Any]]:
     """Trainable parameters grouped by (lr multiplier, wd multiplier, last layer), in first-seen order.
 
     Each group carries ``lr_multiplier``, ``wd_multiplier`` and ``is_last_layer``; :func:`apply_schedules`
-    turns them into ``lr`` / ``weight_decay`` every step.
+    turns them into ``lr`` / ``weight_decay`` every step. ``decay_1d=False`` also exempts every 1-D tensor from
+    weight decay (the CNN students' norms are named ``bn*``, their fusion weights ``weights``).
     """
     groups: dict[tuple[float, float, bool], dict[str, Any]] = {}
     for name, p in named_params:
         if not p.requires_grad:
             continue
-        key = (lr_multiplier(name, num_layers, layerwise_decay, patch_embed_lr_mult), wd_multiplier(name),
-               is_last_layer(name))
+        wd = 0.0 if not decay_1d and p.ndim <= 1 else wd_multiplier(name)
+        key = (lr_multiplier(name, num_layers, layerwise_decay, patch_embed_lr_mult), wd, is_last_layer(name))
         g = groups.setdefault(key, {"params": [], "lr_multiplier": key[0], "wd_multiplier": key[1],
                                     "is_last_layer": key[2]})
         g["params"].append(p)
