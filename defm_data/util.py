@@ -1,4 +1,4 @@
-"""Small helpers every layer uses: a stable 64-bit hash and atomic file writes. Standard library only.
+"""Small helpers every layer uses: a stable 64-bit hash, atomic file writes, batching. Standard library only.
 
 The hash is blake2b with an 8-byte digest read little-endian: stable across platforms, Python versions and
 processes (unlike ``hash()``), so every decision made from it (curation, splits, plan order, seeds) is
@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import itertools
 import os
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator, TypeVar
+
+T = TypeVar("T")
 
 
 def hash64(text: str) -> int:
@@ -53,3 +56,12 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, fsync: bool = Fa
 def atomic_write_text(path: str | os.PathLike, text: str, *, fsync: bool = False,
                       tmp_name: str | None = None) -> None:
     atomic_write_bytes(path, text.encode(), fsync=fsync, tmp_name=tmp_name)
+
+
+def batched(items: Iterable[T], n: int) -> Iterator[list[T]]:
+    """Consecutive lists of ``n`` items (the last one shorter) of ``items``."""
+    if n < 1:
+        raise ValueError(f"batch size must be >= 1, got {n}")
+    it = iter(items)
+    while batch := list(itertools.islice(it, n)):
+        yield batch

@@ -500,3 +500,69 @@ def test_two_process_ddp_equals_one_process_on_the_whole_batch(data, tmp_path):
         b = load_encoder(single["students"][sid]["export"]).model.state_dict()
         for k in a:
             torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=f"{sid} {k}")
+
+
+# -- the scaffold's reconciled behaviours, seen from distillation ------------------------------------------------
+
+ONE_CNN = "students=[{name: resnet18, width_mult: 0.25}]"  # no stochastic depth: the steps draw no training RNG
+
+
+def test_resume_after_a_world_size_change_keeps_the_data_position(data, tmp_path):
+    """A checkpoint saved with another world size: the loader continues from rank 0's saved state (the data
+    position is kept, a warning says the RNG streams restart), so a student that draws no training randomness
+    ends exactly where the straight run ends."""
+    build = mixture_loader(str(data), index_cache=False)
+    straight = distill(micro_cfg(ONE_CNN), build, tmp_path / "straight", teacher=micro_teacher())
+    distill(micro_cfg(ONE_CNN), build, tmp_path / "moved", teacher=micro_teacher(), max_steps=2)
+    ck = find_latest(tmp_path / "moved")
+    state = load_file(ck / TRAIN_FILE)
+    state["world_size"] = 2  # as if two ranks had written it
+    torch.save(state, ck / TRAIN_FILE)
+    with pytest.warns(UserWarning, match="saved with world size 2, now 1: the loader continues from rank 0"):
+        moved = distill(micro_cfg(ONE_CNN), build, tmp_path / "moved", teacher=micro_teacher())
+    assert moved.start_iteration == 2 and moved.finished
+    a, b = metrics(tmp_path / "straight"), metrics(tmp_path / "moved")
+    assert [a[i]["resnet18/loss"] for i in (2, 3)] == [b[i]["resnet18/loss"] for i in (2, 3)]
+    assert straight.students["resnet18"].last["loss"] == moved.students["resnet18"].last["loss"]
+
+
+class _Unpicklable:
+    pass
+
+
+def test_a_loader_state_must_load_with_weights_only(tmp_path):
+    """Checked before the checkpoint is written, for distillation as for pretraining."""
+
+    class Loader(list):
+        def state_dict(self):
+            return {"position": _Unpicklable()}
+
+        def load_state_dict(self, state):
+            pass
+
+    def build(cfg, rank, world):
+        return Loader([_batch_for(cfg)])
+
+    with pytest.raises(TypeError, match="weights_only checkpoint"):
+        distill(micro_cfg(ONE_CNN, "optim.iterations=1", "optim.warmup_iters=0", "crops.n_local=0"), build,
+                tmp_path, teacher=micro_teacher())
+
+
+def test_typed_summary_and_the_printed_lines(run_a):
+    from defm_data.cli.model_cmds import distill_summary_lines
+    from defm_data.train.summary import DistillSummary, KnnResult, StudentSummary
+
+    out, s = run_a
+    assert set(s["students"]) == {"resnet18", "regnet_y_400mf", "efficientnet_b0", "vit_s14"}
+    student = StudentSummary(name="resnet18", kind="cnn", params=1_234_567, global_size=32, local_size=32,
+                             export="/x/export/resnet18",
+                             knn=[KnnResult(0, 11.0, 50.0), KnnResult(4, 42.25, 91.5)])
+    summary = DistillSummary(**{**{k: s[k] for k in ("out_dir", "start_iteration", "iteration", "total_iterations",
+                                                      "finished", "steps", "seconds", "loop_seconds", "iters_per_s",
+                                                      "checkpoint", "rank", "world_size", "strategy", "device",
+                                                      "teacher_forwards", "plan")},
+                                "teacher": s["teacher"], "students": {"resnet18": student}})
+    lines = distill_summary_lines(summary)
+    assert lines[0].split() == ["resnet18", "1.23", "M", "params", "kNN", "top-1", "42.2", "top-5", "91.5",
+                                "export", "/x/export/resnet18"]
+    assert lines[-1].startswith("4/4 iterations") and lines[-1].endswith("teacher forwards 4")

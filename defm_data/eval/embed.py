@@ -24,12 +24,13 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
 
 from ..data.transforms import SQUARE_MODES, prepare_input
+from ..util import batched
 
 MODES = SQUARE_MODES
 INDEX_SUFFIX = ".index.parquet"
@@ -51,17 +52,6 @@ def iter_labelled(set_dir: str | os.PathLike, errors: Any = None) -> Iterator[di
         label, cname = _label_fields(meta)
         yield {"key": s["key"], "depth": s["depth"], "source": str(meta.get("source", "")),
                "split": str(meta.get("split", "")), "label": label, "class_name": cname}
-
-
-def _batches(it: Iterable[dict[str, Any]], n: int) -> Iterator[list[dict[str, Any]]]:
-    batch: list[dict[str, Any]] = []
-    for s in it:
-        batch.append(s)
-        if len(batch) == n:
-            yield batch
-            batch = []
-    if batch:
-        yield batch
 
 
 def set_labels(set_dir: str | os.PathLike, label_key: str = "class") -> list[Any]:
@@ -180,7 +170,7 @@ def embed_set(set_dir: str | os.PathLike, model: Any, out: str | os.PathLike, *,
         bar = tqdm(desc="embed", unit="img", dynamic_ncols=True)
     try:
         raw_f = raw.open("wb") if out.suffix == ".npy" else None
-        for batch in _batches(iter_labelled(set_dir, errors), int(batch_size)):
+        for batch in batched(iter_labelled(set_dir, errors), int(batch_size)):
             x = enc.prepare([b["depth"] for b in batch], s, mode, order=use_order)
             f = enc(x).float().cpu().numpy()
             if dim is None:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import json
 import os
 import shutil
@@ -46,6 +47,7 @@ from ..data.transforms import prepare_input
 from ..format.manifest import load_manifest, resolve_set_dir
 from ..models.encoder import KINDS, Encoder, as_encoder, make_transform
 from ..sets.reader import iter_samples
+from ..util import batched
 from .baselines import RGB_PRESET, RgbMinMaxTransform
 
 #: every preset name accepted wherever an evaluation takes ``preset``
@@ -233,19 +235,6 @@ def _class_of(sample: dict[str, Any]) -> int:
     return int(c) if isinstance(c, (int, np.integer)) and not isinstance(c, bool) else -1
 
 
-def _iter_chunks(set_dir: Path, batch_size: int, limit: int | None) -> Iterator[list[dict[str, Any]]]:
-    chunk: list[dict[str, Any]] = []
-    for i, s in enumerate(iter_samples(set_dir)):
-        if limit is not None and i >= limit:
-            break
-        chunk.append(s)
-        if len(chunk) == batch_size:
-            yield chunk
-            chunk = []
-    if chunk:
-        yield chunk
-
-
 def _compute(encoder: Encoder, set_dir: Path, pipeline: InputPipeline, opts: FeatureOptions,
              dense: bool) -> FeatureSet:
     keys: list[str] = []
@@ -257,7 +246,7 @@ def _compute(encoder: Encoder, set_dir: Path, pipeline: InputPipeline, opts: Fea
 
     def batches() -> Iterator[torch.Tensor]:
         nonlocal seg_classes, seg_ignore, seg_missing
-        for chunk in _iter_chunks(set_dir, int(opts.batch_size), opts.limit):
+        for chunk in batched(itertools.islice(iter_samples(set_dir), opts.limit), int(opts.batch_size)):
             for s in chunk:
                 keys.append(s["key"])
                 labels.append(_class_of(s))
@@ -420,3 +409,12 @@ def extract_features(model: Any, set_dir: SetPaths, options: FeatureOptions | No
         fs.cache = "miss"
     fs.meta.update(info, cache_entry=str(entry))
     return fs
+
+
+def labelled_features(model: Any, train_set: SetPaths, val_set: SetPaths,
+                      opts: FeatureOptions) -> tuple[FeatureSet, FeatureSet, int]:
+    """Train and val features for a classification probe, and the number of classes both sets' labels span
+    (every sample must have an integer ``labels.class``)."""
+    tr = extract_features(model, train_set, opts)
+    va = extract_features(model, val_set, opts)
+    return tr, va, int(max(tr.class_labels().max(), va.class_labels().max())) + 1

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .features import FEATURES, FeatureOptions, SetPaths, extract_features
+from .features import FEATURES, FeatureOptions, SetPaths, labelled_features
 from .results import KnnProbeResult
 
 
@@ -74,12 +74,9 @@ def run_knn(model: Any, train_set: SetPaths, val_set: SetPaths, *, k: int = 20, 
     """
     if feature not in FEATURES:
         raise ValueError(f"unknown feature {feature!r}; expected one of {FEATURES}")
-    opts = FeatureOptions.of(options, **feature_options)
-    tr = extract_features(model, train_set, opts)
-    va = extract_features(model, val_set, opts)
-    ytr, yva = tr.class_labels(), va.class_labels()
-    num_classes = int(max(ytr.max(), yva.max())) + 1
-    res = knn_classify(tr.select(feature), ytr, va.select(feature), yva, k=k, T=T, num_classes=num_classes)
+    tr, va, num_classes = labelled_features(model, train_set, val_set, FeatureOptions.of(options, **feature_options))
+    res = knn_classify(tr.select(feature), tr.labels, va.select(feature), va.labels, k=k, T=T,
+                       num_classes=num_classes)
     return KnnProbeResult(top1=res["top1"], top5=res["top5"], k=int(min(k, len(tr))), T=float(T), feature=feature,
                           n_train=len(tr), n_val=len(va), num_classes=num_classes, preset=tr.meta.get("preset"),
                           cache=[tr.cache, va.cache])

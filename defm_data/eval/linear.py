@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .features import FEATURES, FeatureOptions, SetPaths, extract_features
+from .features import FEATURES, FeatureOptions, SetPaths, labelled_features
 from .results import LinearProbeResult
 
 #: 6 learning rates (DINOv2 sweeps 13 from 1e-5 to 0.1, over a far longer schedule than this probe's default)
@@ -140,10 +140,8 @@ def run_linear(model: Any, train_set: SetPaths, val_set: SetPaths, *, features: 
     if bad or not features:
         raise ValueError(f"unknown feature(s) {bad}; expected some of {FEATURES}")
     opts = FeatureOptions.of(options, **feature_options)
-    tr = extract_features(model, train_set, opts)
-    va = extract_features(model, val_set, opts)
-    ytr, yva = tr.class_labels(), va.class_labels()
-    res = linear_probe({f: tr.select(f) for f in features}, ytr, {f: va.select(f) for f in features}, yva, lrs=lrs,
-                       epochs=epochs, batch_size=train_batch_size, holdout=holdout, seed=seed, device=opts.device,
-                       num_classes=int(max(ytr.max(), yva.max())) + 1)
+    tr, va, num_classes = labelled_features(model, train_set, val_set, opts)
+    res = linear_probe({f: tr.select(f) for f in features}, tr.labels, {f: va.select(f) for f in features},
+                       va.labels, lrs=lrs, epochs=epochs, batch_size=train_batch_size, holdout=holdout, seed=seed,
+                       device=opts.device, num_classes=num_classes)
     return LinearProbeResult(**res, preset=tr.meta.get("preset"), cache=[tr.cache, va.cache])

@@ -23,7 +23,6 @@ from typing import Any, Sequence
 
 import cv2
 import numpy as np
-import torch
 
 from ..convert.sources.depthio import DEPTH_SUFFIXES, read_depth_file
 from ..format.manifest import MANIFEST_NAME

@@ -37,8 +37,8 @@ from torch import Tensor, nn
 from ..data.transforms import PRESETS
 from .checkpoints import TRAIN_FILE, find_latest, load_file, pretrain_vit_config
 from .encoder import DEFAULT_PRESET, Encoder, model_kind
-from .exports import (BACKBONE_CONFIG, BACKBONE_WEIGHTS, EXPORT_CONFIG, EXPORT_WEIGHTS, EncoderLoadError,
-                      export_encoder, read_backbone_export, read_encoder_export)
+from .exports import (BACKBONE_CONFIG, BACKBONE_WEIGHTS, EXPORT_CONFIG, EXPORT_WEIGHTS,  # noqa: F401
+                      EncoderLoadError, export_encoder, read_backbone_export, read_encoder_export)
 from .heads import DINOHead
 from .registry import UnknownModelError, create_model, get_model, is_model, list_models
 from .release import RELEASE_VIT_MODELS, load_release_state_dict, release_vit

@@ -25,7 +25,7 @@ from timm.layers import Attention, DropPath, LayerScale, Mlp
 from torch import nn
 
 from ..errors import DefmError
-from .measure import count_parameters
+from .measure import count_parameters  # noqa: F401  (part of this module's names)
 from .registry import register_model
 from .weights import format_report, remap_release_state_dict, shape_report
 

@@ -20,7 +20,7 @@ from typing import Any, Iterable, Mapping
 import yaml
 
 from ..errors import DefmError
-from ..models.checkpoints import train_img_size as img_size
+from ..models.checkpoints import train_img_size as img_size  # noqa: F401  (the CLI and the demo read it here)
 
 
 def optim_section(**overrides: Any) -> dict[str, Any]:

@@ -36,7 +36,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Protocol
+from typing import Any, Callable, Mapping, Protocol
 
 import numpy as np
 import torch
@@ -44,7 +44,7 @@ import torch
 from .batches import Batches, BuildLoader, open_batches
 from .checkpoint import TRAIN_FILE, find_latest, get_rng_state, load_file, rank_file, save_checkpoint, set_rng_state
 from .config import per_rank_batch_size, to_yaml
-from .distributed import DistContext, reduce_mean
+from .distributed import DistContext, distributed, reduce_mean, resolve_strategy
 from .metrics_log import MetricsLog
 from .state import check_weights_only
 
@@ -85,6 +85,9 @@ class Task(Protocol):
 
     def export(self, done: int, finished: bool) -> None:
         """Write the run's exports (called on every rank after the last checkpoint)."""
+
+    def summary(self, progress: "Progress", seconds: float) -> Any:
+        """The run's typed result."""
 
 
 @dataclass
@@ -271,3 +274,19 @@ def run(cfg: Mapping[str, Any], ctx: DistContext, task: Task, build_loader: Buil
     ctx.barrier()
     log.close()
     return Progress(start_it, done, total, max(end_it - start_it, 0), loop_seconds, last_ckpt, last)
+
+
+def execute(cfg: Mapping[str, Any], out_dir: Any, make_task: Callable[[DistContext, str, Path], Task],
+            build_loader: BuildLoader, *, resume: bool = True, max_steps: int | None = None,
+            progress: bool | None = None) -> Any:
+    """A whole run: the process group, :func:`prepare`, the strategy, ``make_task(ctx, strategy, out)``, :func:`run`,
+    and the task's summary (the group is torn down afterwards when this call created it)."""
+    with distributed(cfg) as ctx:
+        t_start = time.perf_counter()
+        out = Path(out_dir)
+        prepare(cfg, ctx, out)
+        strategy = resolve_strategy(cfg["compute"]["strategy"], ctx.world_size)
+        task = make_task(ctx, strategy, out)
+        p = run(cfg, ctx, task, build_loader, out, strategy=strategy, resume=resume, max_steps=max_steps,
+                progress=progress)
+        return task.summary(p, time.perf_counter() - t_start)

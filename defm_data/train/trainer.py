@@ -14,7 +14,6 @@ DDP by default when world > 1, FSDP2 with ``compute.strategy=fsdp``. Outputs und
 from __future__ import annotations
 
 import os
-import time
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -24,11 +23,11 @@ from ..models.measure import state_digest
 from .batches import BuildLoader
 from .checkpoint import export_backbone
 from .config import load_config
-from .distributed import DistContext, distributed, make_scaler, resolve_precision, resolve_strategy
+from .distributed import DistContext, make_scaler, resolve_precision
 from .knn_monitor import KnnMonitor
 from .meta_arch import SSLMetaArch, backbone_config
 from .param_groups import apply_schedules, param_groups
-from .scaffold import Progress, StepOutput, prepare, run
+from .scaffold import Progress, StepOutput, execute
 from .schedules import build_schedules
 from .state import load_model_state, load_optimizer_state, model_state, optimizer_state
 from .step import finish_step
@@ -142,12 +141,5 @@ def train(cfg: Mapping[str, Any] | str, build_loader: BuildLoader, out_dir: str 
     :class:`~defm_data.train.knn_monitor.KnnMonitor`.
     """
     cfg = load_config(cfg)
-    with distributed(cfg) as ctx:
-        t_start = time.perf_counter()
-        out = Path(out_dir)
-        prepare(cfg, ctx, out)
-        strategy = resolve_strategy(cfg["compute"]["strategy"], ctx.world_size)
-        task = PretrainTask(cfg, ctx, strategy, knn_data, out, digest)
-        p = run(cfg, ctx, task, build_loader, out, strategy=strategy, resume=resume, max_steps=max_steps,
-                progress=progress)
-        return task.summary(p, time.perf_counter() - t_start)
+    return execute(cfg, out_dir, lambda ctx, strategy, out: PretrainTask(cfg, ctx, strategy, knn_data, out, digest),
+                   build_loader, resume=resume, max_steps=max_steps, progress=progress)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import os
-import time
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -23,9 +22,8 @@ from ...models.measure import count_parameters, state_digest
 from ...stream.plan import derive
 from ..batches import BuildLoader
 from ..config import ConfigError, _merge
-from ..distributed import (DistContext, autocast_context, distributed, make_scaler, resolve_precision,
-                           resolve_strategy)
-from ..scaffold import Progress, StepOutput, prepare, run
+from ..distributed import DistContext, autocast_context, make_scaler, resolve_precision
+from ..scaffold import Progress, StepOutput, execute
 from ..summary import DistillSummary, KnnResult, StudentSummary, TeacherSummary
 from .config import load_distill_config, parse_students
 from .crops import CropPlan, check_batch, crop_plan, resize_crops, sample_patches
@@ -202,17 +200,10 @@ def distill(cfg: Mapping[str, Any] | str, build_loader: BuildLoader | None, out_
     invocation early (with a checkpoint and an export); the schedules still follow ``optim.iterations``.
     """
     cfg = load_distill_config(cfg)  # a mapping is re-validated over the defaults (and copied)
-    with distributed(cfg) as ctx:
-        t_start = time.perf_counter()
-        out = Path(out_dir)
-        prepare(cfg, ctx, out)
-        strategy = resolve_strategy(cfg["compute"]["strategy"], ctx.world_size)
-        task = DistillTask(cfg, ctx, teacher, strategy, knn_data, out)
-        if build_loader is None:
-            mixture = (cfg.get("data") or {}).get("mixture")
-            if not mixture:
-                raise ConfigError("no build_loader and no data.mixture: pass a loader or set data.mixture=PATH")
-            build_loader = mixture_loader(mixture)
-        p = run(cfg, ctx, task, build_loader, out, strategy=strategy, resume=resume, max_steps=max_steps,
-                progress=progress)
-        return task.summary(p, time.perf_counter() - t_start)
+    if build_loader is None:
+        mixture = (cfg.get("data") or {}).get("mixture")
+        if not mixture:
+            raise ConfigError("no build_loader and no data.mixture: pass a loader or set data.mixture=PATH")
+        build_loader = mixture_loader(mixture)
+    return execute(cfg, out_dir, lambda ctx, strategy, out: DistillTask(cfg, ctx, teacher, strategy, knn_data, out),
+                   build_loader, resume=resume, max_steps=max_steps, progress=progress)
