@@ -1,4 +1,4 @@
-"""CNN+BiFPN students, the student registry and released-DeFM CNN checkpoint compatibility (issue 7, model half).
+"""CNN+BiFPN students, the student registry and released-DeFM CNN checkpoint compatibility.
 
 Full-size models are built only where sizes matter (parameter counts, tap channels, key layouts) and never run at
 224; forward checks use narrow models (``width_mult``) on 64x64 inputs.

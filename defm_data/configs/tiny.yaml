@@ -3,20 +3,14 @@
 student:
   arch: vit_tiny14       # 128 wide, 4 blocks, 2 heads
   ffn: mlp
-  # 1e-5 (the DINOv2 default) starts every image at almost the same cls token; with Sinkhorn-Knopp targets the
-  # heads then sit in the uniform-output state for hundreds of steps (seen on the synthetic set). A short CPU run
-  # starts from 0.1 instead.
-  layerscale: 0.1
+  layerscale: 0.1        # not DINOv2's 1e-5, which stalls a short CPU run (docs/training.md, "the tiny recipe")
   drop_path: 0.0
   img_size: 112
 dino:
   head_n_prototypes: 1024
   head_hidden_dim: 512
   head_bottleneck_dim: 128
-  # 0.1 is DINOv2's; with batch 32 and a few hundred steps it is too weak to keep the cls embeddings apart.
-  # Teacher kNN top-1 on the demo sets after 200 steps: 29.6 with 0, 42.2-43.3 with 0.1 and 44.2-46.9 with 1.0
-  # (two seeds each for 0.1 and 1.0; see the README's pretraining section and benchmarks/bench_pretrain_knn.py)
-  koleo_loss_weight: 1.0
+  koleo_loss_weight: 1.0 # DINOv2's 0.1 is too weak at batch 32 (measured: docs/training.md, "the tiny recipe")
 ibot:
   separate_head: true
   head_n_prototypes: 1024

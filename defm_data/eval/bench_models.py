@@ -3,12 +3,11 @@
 The DeFM paper's inference-time table, measured for the user's hardware. For each model (random init, full size
 unless ``width_mult`` shrinks the CNNs):
 
-* ``params_m``: every parameter the encoder holds, in millions (:func:`defm_data.models.students.count_parameters`);
+* ``params_m``: every parameter the encoder holds, in millions (:func:`defm_data.models.measure.count_parameters`);
 * ``gflops``: FLOPs of one forward pass of one image at ``image_size``², counted by
   ``torch.utils.flop_counter.FlopCounterMode`` (a multiply-add is 2 FLOPs; convolutions, matmuls and attention —
   the CPU flash-attention kernel has no built-in formula, so one is registered here: ``4·B·heads·N²·d``);
-  ``gmacs = gflops / 2``. The paper's "GFLOPs" column is close to ``128 x gmacs`` *without* attention (ViT-S/14:
-  paper 707.5, ours 705.9 without / 783.8 with attention), i.e. multiply-adds for the batch of 128;
+  ``gmacs = gflops / 2``. How this relates to the paper's "GFLOPs" column (measured): ``docs/models.md``;
 * ``latency_ms[bs]``: median wall time of ``repeats`` forward passes of a (bs, 3, S, S) batch after ``warmup``
   passes, under ``torch.inference_mode`` (CUDA: synchronised before and after each pass);
 * ``memory_mb[bs]``: CUDA — ``torch.cuda.max_memory_allocated`` during the timed passes (weights, input and

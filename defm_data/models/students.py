@@ -19,9 +19,7 @@ distillation loop needs no branches.
 
 Parameter counts (:func:`~defm_data.models.measure.count_parameters`) are everything the student holds: the
 backbone up to the C5 tap (no classifier; for EfficientNet also no ``features.7``/``features.8``), the BiFPN and the
-two LayerNorms. This is the interpretation that reproduces the paper's table (e.g. ResNet-18 11.74 M vs 11.7 M;
-counting the torchvision classifier and tail would give 12.2 M for ResNet-18 and 5.4 M instead of 3.01 M for
-EfficientNet-B0).
+two LayerNorms, the interpretation that reproduces the paper's table (the figures: ``docs/models.md``).
 """
 from __future__ import annotations
 
