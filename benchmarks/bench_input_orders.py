@@ -47,7 +47,7 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
-    print(f"| frame | holes | preset | max abs diff | mean abs diff | pixels > 0.1 | metres ms | release ms |")
+    print("| frame | holes | preset | max abs diff | mean abs diff | pixels > 0.1 | metres ms | release ms |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for rel, scale in FRAMES.items():
         raw = cv2.imread(str(a.realdata / rel), cv2.IMREAD_UNCHANGED)

@@ -30,11 +30,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from defm_data.cli.train_cmd import knn_images
 from defm_data.data.multicrop import DepthMultiCrop
 from defm_data.demo import REGIMES, demo_mixture
 from defm_data.demo import main as demo_main
-from defm_data.eval.embed import iter_labelled
+from defm_data.eval.embed import iter_labelled, labelled_images
 from defm_data.models.students import create_student
 from defm_data.models.vit import build_vit
 from defm_data.train.config import img_size, load_config
@@ -124,15 +123,15 @@ def main() -> None:
                                "train.log_every=1000000000"] + args.overrides)
     size = img_size(cfg)
     preset = cfg["data"]["preset"]
-    knn = {"train": knn_images(sets, size, preset), "val": knn_images([val], size, preset)}
+    knn = {"train": labelled_images(sets, size, preset), "val": labelled_images([val], size, preset)}
     rows = []
     if not args.skip_ssl:
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             s = train(cfg, pretrain_loader(demo_mixture(args.data)), Path(tmp) / "ssl", False, knn, progress=True)
-        curve = ", ".join(f"{r['iter']}: {r['knn_top1']:.1f}" for r in s["knn"])
-        rows.append((f"ssl tiny (DINO+iBOT+KoLeo), teacher, {it} steps", s["knn"][0]["knn_top1"],
-                     s["knn"][-1]["knn_top1"], time.perf_counter() - t0, s["iters_per_s"]))
+        curve = ", ".join(f"{r.iter}: {r.knn_top1:.1f}" for r in s.knn)
+        rows.append((f"ssl tiny (DINO+iBOT+KoLeo), teacher, {it} steps", s.knn[0].knn_top1,
+                     s.knn[-1].knn_top1, time.perf_counter() - t0, s.iters_per_s))
         print(f"ssl kNN curve (iteration: top-1): {curve}")
     if not args.skip_controls:
         depths, labels = labelled_depths(sets)
@@ -144,7 +143,7 @@ def main() -> None:
         r = supervised(vit, depths, labels, knn, ccfg, size, seed)
         rows.append((f"supervised ViT (same backbone, labels), {ctl} steps", r["before"], r["after"], r["seconds"],
                      r["its"]))
-        knn128 = {"train": knn_images(sets, 128, preset), "val": knn_images([val], 128, preset)}
+        knn128 = {"train": labelled_images(sets, 128, preset), "val": labelled_images([val], 128, preset)}
         torch.manual_seed(seed)
         cnn = GlobalEmbedding(create_student("resnet18", width_mult=0.5))
         r = supervised(cnn, depths, labels, knn128, ccfg, 128, seed)
