@@ -17,7 +17,7 @@ from .results import EvalRow, KnnProbeResult, LinearProbeResult, ProbeResult, Se
 from .seg import confusion_matrix, iou_from_confusion, miou, run_seg
 from .suite import PROBES, compare_presets, evaluate_encoder, format_eval_table
 
-#: the one encoder type under the name the evaluation API used first
+#: another name of the one encoder type
 EncoderAdapter = Encoder
 
 __all__ = [

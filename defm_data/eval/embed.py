@@ -30,6 +30,9 @@ import numpy as np
 import torch
 
 from ..data.transforms import SQUARE_MODES, prepare_input
+from ..models.encoder import Encoder, as_encoder
+from ..models.loading import load_encoder
+from ..sets.reader import ReadErrors, iter_samples
 from ..util import batched
 
 MODES = SQUARE_MODES
@@ -45,7 +48,6 @@ def _label_fields(meta: dict[str, Any]) -> tuple[int | None, str | None]:
 
 def iter_labelled(set_dir: str | os.PathLike, errors: Any = None) -> Iterator[dict[str, Any]]:
     """The set's samples in stored order, as ``{"key", "depth", "source", "split", "label", "class_name"}``."""
-    from ..sets.reader import iter_samples
 
     for s in iter_samples(set_dir, errors=errors, with_seg=False):
         meta = s["meta"]
@@ -56,7 +58,6 @@ def iter_labelled(set_dir: str | os.PathLike, errors: Any = None) -> Iterator[di
 
 def set_labels(set_dir: str | os.PathLike, label_key: str = "class") -> list[Any]:
     """``labels[label_key]`` of every sample, in stored order (None where absent); reads only the records."""
-    from ..sets.reader import iter_samples
 
     return [(s["meta"].get("labels") or {}).get(label_key) for s in iter_samples(set_dir, with_seg=False)]
 
@@ -71,7 +72,6 @@ def load_labelled_images(set_dir: str | os.PathLike, size: int, preset: str = "d
     used as they are; other values become their index in ``classes`` (default: the sorted distinct values of this
     set, so pass the train set's list when embedding a validation set). A sample without the label is an error.
     """
-    from ..sets.reader import iter_samples
 
     xs, raw = [], []
     for i, s in enumerate(iter_samples(set_dir, with_seg=False)):
@@ -131,9 +131,6 @@ def embed_set(set_dir: str | os.PathLike, model: Any, out: str | os.PathLike, *,
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from ..models.encoder import Encoder, as_encoder
-    from ..models.loading import load_encoder
-    from ..sets.reader import ReadErrors
 
     out = Path(out)
     if out.suffix not in (".parquet", ".npy"):

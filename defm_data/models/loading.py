@@ -101,7 +101,8 @@ def build_named(name: str, **model_kwargs: Any) -> nn.Module:
         raise EncoderLoadError(f"unknown encoder name {name!r}: not a path and not one of {known_names()}") from None
 
 
-def load_state_into(model: nn.Module, ckpt: str | os.PathLike, source: str | None = None) -> dict[str, dict[str, Tensor]]:
+def load_state_into(model: nn.Module, ckpt: str | os.PathLike,
+                    source: str | None = None) -> dict[str, dict[str, Tensor]]:
     """Load a raw / release checkpoint file strictly into ``model``; returns the head states it also held."""
     src = source or str(ckpt)
     try:

@@ -24,8 +24,9 @@ off the release's module definitions (``defm/models/{resnet,regnet,efficientnet}
 W is the BiFPN width of the release config (``students.CNN_STUDENTS``). Our :class:`~.students.CNNStudent` uses these
 same module names (``backbone``, ``fpn``, ``norm_cls``, ``norm_patch``), so no parameter needs renaming; the one
 explicit rename table, :data:`~defm_data.models.weights.KEY_RENAMES`, only strips training wrappers (DDP
-``module.``, ``torch.compile`` ``_orig_mod.``). :func:`release_cnn_layout` writes the layout above down as {key: shape} from a plain torchvision
-network plus the BiFPN/norm table, independently of :class:`~.students.CNNStudent`.
+``module.``, ``torch.compile`` ``_orig_mod.``). :func:`release_cnn_layout` writes the layout above down as
+{key: shape} from a plain torchvision network plus the BiFPN/norm table, independently of
+:class:`~.students.CNNStudent`.
 
 Never unpickles: ``.pth`` files are read with ``torch.load(weights_only=True)``.
 """
