@@ -212,7 +212,9 @@ def _coerce(value: Any, default: Any, key: str, where: str) -> Any:
     return value
 
 
-def _merge(base: dict[str, Any], update: Mapping[str, Any], where: str, prefix: str = "") -> None:
+def merge_into(base: dict[str, Any], update: Mapping[str, Any], where: str, prefix: str = "") -> None:
+    """``update`` into ``base`` in place: known keys only (free-form sections excepted), values coerced to the
+    default's type; ``where`` names the source in errors."""
     free = prefix.split(".")[0] in _FREE_FORM
     for k, v in update.items():
         key = f"{prefix}{k}"
@@ -224,7 +226,7 @@ def _merge(base: dict[str, Any], update: Mapping[str, Any], where: str, prefix: 
         if isinstance(base[k], dict):
             if not isinstance(v, Mapping):
                 raise ConfigError(f"{where}: {key} must be a mapping, got {v!r}")
-            _merge(base[k], v, where, key + ".")
+            merge_into(base[k], v, where, key + ".")
         else:
             base[k] = _coerce(v, base[k], key, where)
 
@@ -249,7 +251,7 @@ def apply_overrides(cfg: dict[str, Any], overrides: Iterable[str]) -> dict[str, 
         nested: Any = value
         for p in reversed(path):
             nested = {p: nested}
-        _merge(cfg, nested, f"override {text!r}")
+        merge_into(cfg, nested, f"override {text!r}")
     return cfg
 
 
@@ -257,10 +259,10 @@ def merge_config(defaults: Mapping[str, Any], name_or_path: str | Path | Mapping
     """A copy of ``defaults`` ← a packaged YAML name / YAML path / mapping (keys checked, values coerced)."""
     cfg = copy.deepcopy(dict(defaults))
     if isinstance(name_or_path, Mapping):
-        _merge(cfg, name_or_path, "config mapping")
+        merge_into(cfg, name_or_path, "config mapping")
     else:
         data, where = _read_yaml(name_or_path)
-        _merge(cfg, data, where)
+        merge_into(cfg, data, where)
     return cfg
 
 

@@ -10,7 +10,7 @@ from typing import Any, Iterable, Mapping
 
 from ...models.students import list_students
 from ..config import (ConfigError, apply_overrides, compute_section, merge_config, optim_section, parse_override,
-                      train_section, validate_shared, _merge)
+                      train_section, validate_shared, merge_into)
 
 DISTILL_DEFAULTS: dict[str, Any] = {
     "teacher": {
@@ -126,6 +126,6 @@ def parse_students(cfg: Mapping[str, Any]) -> list[StudentSpec]:
         seen.add(sid)
         optim = dict(item.get("optim") or {})
         o = copy.deepcopy(DISTILL_DEFAULTS["optim"])
-        _merge(o, optim, f"students[{i}].optim")  # unknown keys fail here
+        merge_into(o, optim, f"students[{i}].optim")  # unknown keys fail here
         specs.append(StudentSpec(sid, name, {k: v for k, v in item.items() if k not in _STUDENT_KEYS}, optim))
     return specs

@@ -21,7 +21,7 @@ from ...models.exports import export_encoder
 from ...models.measure import count_parameters, state_digest
 from ...stream.plan import derive
 from ..batches import BuildLoader
-from ..config import ConfigError, _merge
+from ..config import ConfigError, merge_into
 from ..distributed import DistContext, autocast_context, make_scaler, resolve_precision
 from ..scaffold import Progress, StepOutput, execute
 from ..summary import DistillSummary, KnnResult, StudentSummary, TeacherSummary
@@ -68,7 +68,7 @@ class DistillTask:
         ctx = self.ctx
         m = build_student(spec, self.cfg, self.teacher, self.plan, self.seed).to(ctx.device)
         o = copy.deepcopy(self.cfg["optim"])
-        _merge(o, spec.optim, f"student {spec.id} optim")
+        merge_into(o, spec.optim, f"student {spec.id} optim")
         fwd: nn.Module = m
         if self.strategy == "ddp":
             from torch.nn.parallel import DistributedDataParallel as DDP
