@@ -11,13 +11,13 @@ checkpoints). Differences are in normalised input units (the model sees them dir
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
+from bench_multicrop import timed_ms  # the sibling benchmark's median-of-N timer
 from defm_data.data.transforms import prepare_input
 
 FRAMES = {  # file under realdata: metres per code
@@ -27,16 +27,6 @@ FRAMES = {  # file under realdata: metres per code
     "open3d_rgbd/other_formats/TUM_depth.png": 1 / 5000,
     "open3d_rgbd/other_formats/SUN_depth.png": 1e-3,
 }
-
-
-def timed_ms(fn, repeat: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)) * 1e3
 
 
 def main() -> None:
