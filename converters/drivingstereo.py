@@ -42,7 +42,8 @@ class DrivingStereoOptions(ConverterOptions):
                        choices=("depth", "disparity", "both"))
     disparity_divisor: float = option(256.0, "stored disparity units per pixel (U: 256; 128 reported for full size)")
     bf: float | None = option(None, "focal length x baseline in pixel*metres for disparity maps (default: calib)")
-    calib_dir: str | None = option(None, "folder of <seq>.txt calibration files (default: ROOT/*calib*/**)")
+    calib_dir: str | None = option(None, "folder of <seq>.txt calibration files (default: ROOT/*calib*/**)",
+                                   path=True)
     max_depth: float = option(1000.0, "depth beyond this many metres becomes invalid")
 
 

@@ -34,7 +34,7 @@ from defm_data.format.sample import Intrinsics
 @dataclass
 class GrandTourOptions(ConverterOptions):
     tags: list[str] = option([], "image tags to convert (repeatable); default every images/*depth* tag")
-    camera_info: str | None = option(None, "one JSON/YAML camera_info file used for every tag")
+    camera_info: str | None = option(None, "one JSON/YAML camera_info file used for every tag", path=True)
     split: str = option("train", "split recorded in each sample")
     max_depth: float = option(1000.0, "depth beyond this many metres becomes invalid")
 

@@ -30,7 +30,8 @@ SENSORS = {"groundtruth": "velodyne-hdl64e-accumulated", "velodyne_raw": "velody
 class KittiOptions(ConverterOptions):
     maps: str = option("groundtruth", "groundtruth (accumulated, cleaned), velodyne_raw (one sweep) or both",
                        choices=("groundtruth", "velodyne_raw", "both"))
-    calib_root: str | None = option(None, "folder with <date>/calib_cam_to_cam.txt (KITTI raw); default the input")
+    calib_root: str | None = option(None, "folder with <date>/calib_cam_to_cam.txt (KITTI raw); default the input",
+                                    path=True)
     max_depth: float = option(1000.0, "depth beyond this many metres becomes invalid")
 
 

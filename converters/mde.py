@@ -66,7 +66,7 @@ _IMAGE_ERRORS = (OSError, ValueError, KeyError, IndexError, TypeError, RuntimeEr
 @dataclass
 class MdeOptions(ConverterOptions):
     model: str = option("", "checkpoint directory (config.json, *.safetensors, preprocessor_config.json) or, "
-                            "online, a hub id such as depth-anything/Depth-Anything-V2-Small-hf")
+                            "online, a hub id such as depth-anything/Depth-Anything-V2-Small-hf", path=True)
     revision: str | None = option(None, "hub revision (branch, tag or commit) of a hub id; ignored for directories")
     model_kind: str = option("auto", "auto (from config.depth_estimation_type) | relative | metric",
                              choices=("auto", "relative", "metric"))
@@ -89,7 +89,7 @@ class MdeOptions(ConverterOptions):
     tar_classes: str = option("cls", "labels of tar members: cls (webdataset <key>.cls) | stem (archive name) | "
                                      "none", choices=("cls", "stem", "none"))
     classes: str | None = option(None, "file of class names, one per line; index = line number (default: "
-                                       "sorted top-level folder names)")
+                                       "sorted top-level folder names)", path=True)
     split: str = option("train", "split recorded in each sample")
 
 

@@ -24,7 +24,9 @@ Adding a dataset = adding ``converters/<name>.py`` with::
 from __future__ import annotations
 
 import dataclasses
+import errno
 import importlib
+import inspect
 import pkgutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +34,7 @@ from typing import Any, ClassVar, Iterator
 
 from ..format.sample import DepthSample
 from ..errors import DefmError
+from .inputs import InputPolicy, InputTree
 
 
 class SkipInput(Exception):
@@ -41,6 +44,28 @@ class SkipInput(Exception):
         super().__init__(f"{reason}: {detail}" if detail else reason)
         self.reason = reason
         self.detail = detail
+
+
+#: errnos that mean our machine, not the input, is in trouble: they stop the run wherever they are raised
+ENVIRONMENT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.ENOMEM, errno.EMFILE, errno.ENFILE})
+
+
+def as_skip(exc: BaseException) -> SkipInput | None:
+    """The skip an exception raised while reading one input stands for, or None when it must stop the run.
+
+    Any ``Exception`` is the input's failure (a library's ``cv2.error``, an ``AttributeError`` from a file that is
+    not what its name says, ...) except: our own memory running out, a full disk or quota and descriptor
+    exhaustion (the environment), and a :class:`~defm_data.errors.DefmError` (a problem of the whole conversion).
+    ``KeyboardInterrupt`` and ``SystemExit`` are not ``Exception`` and always stop.
+    """
+    if isinstance(exc, SkipInput):
+        return exc
+    if not isinstance(exc, Exception) or isinstance(exc, (MemoryError, DefmError)):
+        return None
+    if isinstance(exc, OSError) and exc.errno in ENVIRONMENT_ERRNOS:
+        return None
+    text = str(exc).strip() or type(exc).__name__
+    return SkipInput(f"error_{type(exc).__name__}", text.splitlines()[-1] if "\n" in text else text)
 
 
 @dataclass(frozen=True)
@@ -56,9 +81,18 @@ class ConversionError(DefmError):
     """A problem with the whole conversion (bad root, bad options), not with one input."""
 
 
-def option(default: Any, help: str, *, flag: str | None = None, choices: tuple[str, ...] | None = None) -> Any:
-    """A converter option: a dataclass field carrying its CLI help."""
-    meta = {"help": help, "flag": flag, "choices": choices}
+class NothingToConvert(ConversionError):
+    """The input holds nothing this converter reads. Exit status 1: a run that converts nothing is not a success,
+    but the command itself was well-formed."""
+
+    exit_code = 1
+
+
+def option(default: Any, help: str, *, flag: str | None = None, choices: tuple[str, ...] | None = None,
+           path: bool = False) -> Any:
+    """A converter option: a dataclass field carrying its CLI help. ``path=True`` marks a file or folder the
+    converter reads (an input, like the root: the output may not overlap it)."""
+    meta = {"help": help, "flag": flag, "choices": choices, "path": path}
     if isinstance(default, (list, dict, set)):
         return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
     return field(default=default, metadata=meta)
@@ -91,6 +125,8 @@ class Converter:
     #: per-source curation defaults (see defm_data.convert.curation.CurationOptions)
     curation_defaults: ClassVar[dict[str, Any]] = {}
     Options: ClassVar[type[ConverterOptions]] = ConverterOptions
+    #: how enumeration treats links leaving the root; the engine sets it from ``--follow-external-links``
+    input_policy: InputPolicy = InputPolicy()
 
     def __init__(self, root: Path | None, options: ConverterOptions | None = None):
         self.root = Path(root) if root is not None else None
@@ -135,15 +171,60 @@ class Converter:
         assert self.root is not None
         return self.root / item if self.root.is_dir() else self.root
 
+    def input_paths(self) -> list[Path]:
+        """Every file or folder this conversion reads: the root and the options marked ``path=True``."""
+        paths = [self.root] if self.root is not None else []
+        for f in dataclasses.fields(self.options):
+            value = getattr(self.options, f.name, None)
+            if f.metadata.get("path") and value:
+                paths.append(Path(value))
+        return [p for p in paths if p.exists()]
+
+    def input_tree(self) -> InputTree:
+        """The root's files under the shared enumeration policy (see :mod:`defm_data.convert.inputs`)."""
+        assert self.root is not None
+        tree = self.__dict__.get("_input_tree")
+        if tree is None or tree.policy != self.input_policy:
+            tree = self.__dict__["_input_tree"] = InputTree(self.root, self.input_policy)
+        return tree
+
     def rel_items(self, pattern: str, *, base: Path | None = None) -> list[str]:
-        """Sorted relative paths of files under the root (or ``base``) matching a glob pattern."""
+        """Sorted relative paths of files under the root (or ``base``) matching a glob pattern, enumerated by the
+        shared policy for links, metadata files and odd names (skips are counted, see :meth:`input_report`)."""
         assert self.root is not None
         if ".." in pattern.split("/") or pattern.startswith("/"):
             raise ConversionError(f"{self.name}: --glob {pattern!r} must stay inside the input folder")
-        base = base or self.root
+        tried = self.__dict__.setdefault("_patterns_tried", [])
+        shown = pattern if base is None else f"{Path(base).relative_to(self.root).as_posix()}/{pattern}"
+        if shown not in tried:
+            tried.append(shown)
         if self.root.is_file():
             return [self.root.name]
-        return sorted(str(p.relative_to(self.root)) for p in base.glob(pattern) if p.is_file())
+        return self.input_tree().glob(pattern, base=base)
+
+    def input_report(self) -> tuple[dict[str, dict], dict[str, dict]]:
+        """(skipped, ignored) by reason, from enumerating the inputs: skips count against ``--strict``."""
+        tree = self.__dict__.get("_input_tree")
+        if tree is None:
+            return {}, {}
+        return tree.skipped.as_counts(), tree.ignored.as_counts()
+
+    def expected_inputs(self) -> str:
+        """What this converter looks for, for the message when nothing matched: the patterns it globbed for, else
+        the first line of its layout."""
+        tried = self.__dict__.get("_patterns_tried") or []
+        if tried:
+            return "files matching " + " or ".join(f"`{p}`" for p in tried)
+        first = inspect.cleandoc(self.layout).splitlines()[0] if self.layout else "its layout"
+        return f"`{first}`"
+
+    def describe_found(self) -> str:
+        """What the root holds (file counts by suffix), for the same message."""
+        if self.root is None:
+            return ""
+        if self.root.is_file():
+            return f"the input is the single file {self.root.name}"
+        return self.input_tree().census()
 
 
 _REGISTRY: dict[str, type[Converter]] = {}

@@ -9,8 +9,8 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import os
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,10 +20,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..format import manifest as mf
+from ..format import outdir
+from ..format.outdir import OutputLock
 from .converter import ConversionError, Converter
 from .executors import get_executor
-from .plan import PLAN_DIR, ConvertSpec, Plan, converter_for, curation_for, iter_plan_items, make_plan, parse_part, \
-    save_or_check_plan
+from .limits import pixel_limit
+from .plan import PLAN_DIR, ConvertSpec, Plan, converter_for, curation_for, iter_plan_items, load_input_report, \
+    make_plan, parse_part, save_or_check_plan, saved_plan_matches
 from .units import UNITS_DIR, curated_samples, load_unit_record, reset_converter_cache, unit_name
 
 __all__ = ["ConvertSpec", "ConvertSummary", "convert", "iter_plan_items", "PLAN_DIR", "UNITS_DIR"]
@@ -35,6 +38,7 @@ class ConvertSummary:
     num_samples: int = 0
     total_bytes: int = 0
     skipped: dict[str, dict] = field(default_factory=dict)
+    ignored: dict[str, dict] = field(default_factory=dict)
     curation: dict[str, Any] = field(default_factory=dict)
     units_total: int = 0
     units_done_before: int = 0
@@ -52,53 +56,91 @@ class ConvertSummary:
         if self.dry_run:
             out = [f"dry run for {self.out} (nothing written): {self.num_samples} samples would be kept, "
                    f"{self.num_skipped} inputs skipped; {self.seconds:.1f} s"]
-            out += [f"skipped {r}: {v['count']}  e.g. {v['examples'][0] if v['examples'] else ''}"
-                    for r, v in sorted(self.skipped.items())]
+            out += self._skip_lines()
             return out + [f"curation would drop {r}: {n}" for r, n in sorted(self.curation.get("dropped", {}).items())]
         out = [f"set: {self.out}" + ("" if self.finished else "  (unfinished: run the remaining parts)"),
                f"converted: {self.num_samples} samples, {self.total_bytes / 1e6:.1f} MB in {self.seconds:.1f} s"
                f" ({rate:.1f} samples/s); units {self.units_run} run, {self.units_done_before} already done,"
                f" {self.units_total} total"]
-        for reason, v in sorted(self.skipped.items()):
-            out.append(f"skipped {reason}: {v['count']}  e.g. {v['examples'][0] if v['examples'] else ''}")
+        out += self._skip_lines()
         for reason, n in sorted(self.curation.get("dropped", {}).items()):
             out.append(f"curation dropped {reason}: {n}")
         return out
 
-
-def clear_set(out: Path) -> None:
-    """Remove what a conversion writes (only our files; anything else in the folder is left alone)."""
-    for name in (mf.MANIFEST_NAME, mf.INDEX_NAME):
-        (out / name).unlink(missing_ok=True)
-    for d in (PLAN_DIR, UNITS_DIR):
-        shutil.rmtree(out / d, ignore_errors=True)
-    for p in list(out.glob("*.tar")) + list(out.glob(".*.tmp")):
-        p.unlink()
+    def _skip_lines(self) -> list[str]:
+        lines = []
+        for word, table in (("skipped", self.skipped), ("ignored", self.ignored)):
+            for reason, v in sorted(table.items()):
+                lines.append(f"{word} {reason}: {v['count']}" + (f"  e.g. {v['examples'][0]}" if v["examples"] else ""))
+        return lines
 
 
 def convert(spec: ConvertSpec, *, workers: int = 1, part: str | None = None, overwrite: bool = False,
             executor: str = "local", ray_address: str | None = None, progress: bool = True,
             dry_run: bool = False) -> ConvertSummary:
+    """Convert ``spec`` into the set at ``spec.out`` (see the module docstring); returns what was done.
+
+    Nothing in ``--out`` is touched before the inputs are planned and the output is known to be safe to write: not
+    an input, not inside one, not someone else's folder. ``overwrite`` builds the new set beside the old one and
+    swaps it in once complete, so a failed overwrite leaves the old set as it was.
+    """
     t0 = time.perf_counter()
     out = Path(spec.out)
     reset_converter_cache()
-    if (out / mf.MANIFEST_NAME).exists():
-        if not overwrite:
-            raise ConversionError(f"{out} already holds a finished set (manifest.json); pass --overwrite to replace it")
-        clear_set(out)
-    elif overwrite and out.exists():
-        clear_set(out)
+    part_slice = parse_part(part)
     conv = converter_for(spec)
-    plan = make_plan(spec, conv)
-    if dry_run:
-        return _dry_run(plan, conv, t0)
-    out.mkdir(parents=True, exist_ok=True)
-    save_or_check_plan(out, plan)
+    outdir.check_separate(out, conv.input_paths())
+    state = outdir.inspect_output(out)
+    outdir.refuse_foreign(out, state)
+    if state.kind == "finished" and not overwrite and not dry_run:
+        raise ConversionError(f"{out}: already holds a finished set (manifest.json); pass --overwrite to replace it")
+    replacing = overwrite and state.kind in ("finished", "unfinished")
+    if replacing and part_slice is not None and not dry_run:
+        raise ConversionError(f"{out}: --overwrite replaces the whole set and cannot be combined with --part; "
+                              "convert the parts into a new --out (or remove the old set first)")
+    with pixel_limit(spec.max_pixels):
+        plan = make_plan(spec, conv)
+        if dry_run:
+            return _dry_run(plan, conv, t0)
+    if not replacing:
+        outdir.make_dir(out)
+        units = _part_units(plan, part_slice)
+        lock = OutputLock(out, units[0], units[-1] + 1 if part_slice else None, what="a second conversion") \
+            if units else None
+        with lock or _nothing():
+            return _run(spec, plan, conv, units, workers, executor, ray_address, progress, t0)
+    staging = outdir.staging_dir(out)
+    outdir.check_separate(staging, conv.input_paths())
+    with OutputLock(out, what="--overwrite"), OutputLock(staging, what="--overwrite"):
+        outdir.prepare_staging(staging, keep_unfinished=saved_plan_matches(staging, plan))
+        staged = dataclasses.replace(spec, out=str(staging))
+        summary = _run(staged, plan, conv, list(range(plan.num_units)), workers, executor, ray_address, progress, t0)
+        if summary.finished:
+            with outdir.writing(out):
+                outdir.swap_in(staging, out)
+            summary.out = out
+    return summary
+
+
+class _nothing:
+    def __enter__(self) -> None: ...
+    def __exit__(self, *exc: object) -> None: ...
+
+
+def _part_units(plan: Plan, part: tuple[int, int] | None) -> list[int]:
     units = list(range(plan.num_units))
-    p = parse_part(part)
-    if p is not None:
-        i, n = p
-        units = units[i * len(units) // n:(i + 1) * len(units) // n]
+    if part is None:
+        return units
+    i, n = part
+    return units[i * len(units) // n:(i + 1) * len(units) // n]
+
+
+def _run(spec: ConvertSpec, plan: Plan, conv: Converter, units: list[int], workers: int, executor: str,
+         ray_address: str | None, progress: bool, t0: float) -> ConvertSummary:
+    """Run the unfinished units of ``units`` into ``spec.out``, finalize the set if every unit is done."""
+    out = Path(spec.out)
+    with outdir.writing(out):
+        save_or_check_plan(out, plan)
     done = {u: r for u in units if (r := load_unit_record(out, u)) is not None}
     todo = [u for u in units if u not in done]
     summary = ConvertSummary(out=out, units_total=plan.num_units, units_done_before=len(done))
@@ -119,7 +161,9 @@ def convert(spec: ConvertSpec, *, workers: int = 1, part: str | None = None, ove
         run_units(spec, plan, todo, on_done)
     finally:
         bar.close()
-    summary.finished = _finalize_if_complete(out, plan, spec, conv)
+    with outdir.writing(out):
+        summary.finished = _finalize_if_complete(out, plan, spec, conv)
+    summary.skipped, summary.ignored = load_input_report(out)
     for u in units:
         rec = load_unit_record(out, u)
         if rec is None:
@@ -140,7 +184,7 @@ def _finalize_if_complete(out: Path, plan: Plan, spec: ConvertSpec, conv: Conver
             return False
         records.append(rec)
     shards: list[dict] = []
-    skipped: dict = {}
+    skipped, ignored = load_input_report(out)
     curation: dict = {"kept": 0, "dropped": {"target_count": plan.dropped_by_target} if plan.dropped_by_target else {}}
     tables = []
     for u, rec in enumerate(records):
@@ -156,6 +200,7 @@ def _finalize_if_complete(out: Path, plan: Plan, spec: ConvertSpec, conv: Conver
                           curation_options=curation_for(type(conv), spec.curation).to_json(),
                           shards=shards, skipped=skipped, curation=curation,
                           extra={"input": spec.root, "converter_kind": conv.kind, "num_inputs": len(plan.items),
+                                 "ignored": ignored,
                                  "storage": {"float": spec.float_storage, "zstd_level": spec.zstd_level}})
     mf.atomic_write_json(out / mf.MANIFEST_NAME, man)
     return True
@@ -163,7 +208,8 @@ def _finalize_if_complete(out: Path, plan: Plan, spec: ConvertSpec, conv: Conver
 
 def _dry_run(plan: Plan, conv: Converter, t0: float) -> ConvertSummary:
     """Decode and curate every input without writing anything; report what would be kept."""
-    summary = ConvertSummary(out=Path(plan.spec.out), units_total=plan.num_units)
+    summary = ConvertSummary(out=Path(plan.spec.out), units_total=plan.num_units,
+                             skipped=mf.merge_skips({}, plan.skipped), ignored=dict(plan.ignored))
     dropped: dict[str, int] = {}
     for u in range(plan.num_units):
         # zstd level 1: the bytes are thrown away, and curation judges the decoded depth, which the level does not change

@@ -13,11 +13,13 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from ..format import manifest as mf
+from ..format.outdir import PLAN_DIR
 from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT
-from .converter import ConversionError, Converter, get_converter
+from .converter import ConversionError, Converter, NothingToConvert, get_converter
 from .curation import CurationOptions, sequence_offsets
+from .inputs import InputPolicy, Tally, bad_name_reason, printable
 
-PLAN_DIR = ".plan"
+INPUTS_FILE = "inputs.json"
 
 
 @dataclass
@@ -37,6 +39,10 @@ class ConvertSpec:
     #: keep exactly this many inputs, chosen by a seeded hash of their names (before anything is decoded)
     target_count: int | None = None
     target_seed: int = 0
+    #: images above this many pixels are refused before decoding (None: limits.DEFAULT_MAX_PIXELS)
+    max_pixels: int | None = None
+    #: read links that leave the input folder (by default they are skipped and counted)
+    follow_external_links: bool = False
 
     def fingerprint(self) -> dict[str, Any]:
         """What must match for a rerun to continue an unfinished conversion."""
@@ -49,7 +55,9 @@ class ConvertSpec:
 def converter_for(spec: ConvertSpec) -> Converter:
     cls = get_converter(spec.source)
     opts = cls.Options.from_json(spec.options)
-    return cls(Path(spec.root) if spec.root else None, opts)
+    conv = cls(Path(spec.root) if spec.root else None, opts)
+    conv.input_policy = InputPolicy(follow_external_links=spec.follow_external_links)
+    return conv
 
 
 def curation_for(cls: type[Converter], overrides: dict[str, Any]) -> CurationOptions:
@@ -64,6 +72,9 @@ class Plan:
     dropped_by_target: int = 0
     #: per unit, frames of each sequence in earlier units (so --stride ignores unit boundaries)
     seq_offsets: list[dict[str, int]] = field(default_factory=list)
+    #: what enumerating the inputs skipped (counts against --strict) and ignored (macOS metadata, duplicate links)
+    skipped: dict[str, dict] = field(default_factory=dict)
+    ignored: dict[str, dict] = field(default_factory=dict)
 
     def unit_offsets(self, u: int) -> dict[str, int]:
         return self.seq_offsets[u] if self.seq_offsets else {}
@@ -78,11 +89,19 @@ class Plan:
 
 def make_plan(spec: ConvertSpec, conv: Converter) -> Plan:
     items = list(conv.items())
+    skipped, ignored = conv.input_report()
+    bad = Tally()
+    for it in items:  # names a converter found by its own means (bags, archives) pass the same check
+        why = bad_name_reason(it)
+        if why is not None:
+            bad.add(printable(it), "bad_name", f"the name {why}")
+    if len(bad):
+        items = [it for it in items if bad_name_reason(it) is None]
+        mf.merge_skips(skipped, bad.as_counts())
+    if not items:
+        raise NothingToConvert(nothing_found_message(spec, conv, skipped, ignored))
     if items != sorted(items) and not getattr(conv, "ordered_items", False):
         items = sorted(items)
-    for it in items:
-        if "\n" in it:
-            raise ConversionError(f"{spec.source}: input name with a newline: {it!r}")
     if len(set(items)) != len(items):
         raise ConversionError(f"{spec.source}: duplicate inputs in enumeration")
     dropped = 0
@@ -94,9 +113,23 @@ def make_plan(spec: ConvertSpec, conv: Converter) -> Plan:
         dropped = len(items) - len(keep)
         items = [it for it in items if it in keep]
     k = max(1, int(spec.items_per_unit or conv.items_per_unit or spec.samples_per_shard))
-    plan = Plan(spec, items, k, dropped_by_target=dropped)
+    plan = Plan(spec, items, k, dropped_by_target=dropped, skipped=skipped, ignored=ignored)
     plan.seq_offsets = sequence_offsets([plan.unit_items(u) for u in range(plan.num_units)], conv.sequence_of)
     return plan
+
+
+def nothing_found_message(spec: ConvertSpec, conv: Converter, skipped: dict, ignored: dict) -> str:
+    """What was expected and what is there, for a conversion whose enumeration found no input."""
+    where = spec.root or "(no input)"
+    text = f"{where}: nothing to convert: {spec.source} expects {conv.expected_inputs()}"
+    found = conv.describe_found()
+    if found:
+        text += f"; {found}"
+    passed = {**skipped, **ignored}
+    if passed:
+        text += "; passed over: " + ", ".join(f"{v['count']} {r} (e.g. {v['examples'][0]})" if v["examples"] else
+                                              f"{v['count']} {r}" for r, v in sorted(passed.items()))
+    return text
 
 
 def _hash_item(item: str, seed: int) -> int:
@@ -107,14 +140,32 @@ def _plan_paths(out: Path) -> tuple[Path, Path]:
     return out / PLAN_DIR / "plan.json", out / PLAN_DIR / "items.txt"
 
 
-def save_or_check_plan(out: Path, plan: Plan) -> None:
-    pj, pi = _plan_paths(out)
+def _plan_record(plan: Plan) -> tuple[bytes, dict[str, Any]]:
     body = "\n".join(plan.items).encode()
     digest = hashlib.sha256(body).hexdigest()
-    record = {"spec": plan.spec.fingerprint(), "num_items": len(plan.items), "items_sha256": digest,
-              "items_per_unit": plan.items_per_unit, "num_units": plan.num_units}
+    return body, {"spec": plan.spec.fingerprint(), "num_items": len(plan.items), "items_sha256": digest,
+                  "items_per_unit": plan.items_per_unit, "num_units": plan.num_units}
+
+
+def saved_plan_matches(out: Path, plan: Plan) -> bool:
+    """True when ``out`` holds no plan yet or the same plan (a rerun continues it)."""
+    pj, _ = _plan_paths(out)
+    if not pj.exists():
+        return True
+    try:
+        return json.loads(pj.read_text()) == _plan_record(plan)[1]
+    except (OSError, ValueError):
+        return False
+
+
+def save_or_check_plan(out: Path, plan: Plan) -> None:
+    pj, pi = _plan_paths(out)
+    body, record = _plan_record(plan)
     if pj.exists():
-        old = json.loads(pj.read_text())
+        try:
+            old = json.loads(pj.read_text())
+        except ValueError:
+            old = {}
         if old != record:
             diff = sorted(k for k in set(old) | set(record) if old.get(k) != record.get(k))
             raise ConversionError(
@@ -123,7 +174,17 @@ def save_or_check_plan(out: Path, plan: Plan) -> None:
         return
     pj.parent.mkdir(parents=True, exist_ok=True)
     mf.atomic_write_bytes(pi, body)
-    mf.atomic_write_json(pj, record)
+    mf.atomic_write_json(out / PLAN_DIR / INPUTS_FILE, {"skipped": plan.skipped, "ignored": plan.ignored})
+    mf.atomic_write_json(pj, record)  # last: the plan exists once all of it is on disk
+
+
+def load_input_report(out: Path) -> tuple[dict[str, dict], dict[str, dict]]:
+    """(skipped, ignored) recorded when the plan was made (the frozen enumeration's, for every part alike)."""
+    try:
+        data = json.loads((out / PLAN_DIR / INPUTS_FILE).read_text())
+        return dict(data.get("skipped") or {}), dict(data.get("ignored") or {})
+    except (OSError, ValueError, AttributeError):
+        return {}, {}
 
 
 def parse_part(part: str | None) -> tuple[int, int] | None:

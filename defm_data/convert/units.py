@@ -10,15 +10,15 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 from ..format import manifest as mf
+from ..format.outdir import UNITS_DIR, writing
 from ..format.keys import make_key
 from ..format.record import encode_sample_with_depth
 from ..format.sample import DepthSample
 from ..format.shards import ShardSink
-from .converter import Converter, SkipInput, Skipped
+from .converter import Converter, Skipped, as_skip
 from .curation import Curator
+from .limits import pixel_limit
 from .plan import ConvertSpec, converter_for, curation_for
-
-UNITS_DIR = "units"
 
 _CONVERTER_CACHE: dict[str, Converter] = {}
 
@@ -54,7 +54,7 @@ def curated_samples(spec: ConvertSpec, conv: Converter, items: list[str], seq_of
     curator = Curator(curation_for(type(conv), spec.curation), seq_offsets)
     seen_keys: set[str] = set()
     for item, samples in conv.read_unit(items):
-        for sample in guard(item, samples, skipped):
+        for sample in guard(item, samples, skipped, _full_path(conv, item)):
             key = make_key(spec.source, sample.origin)
             if key in seen_keys:
                 add_skip(skipped, "duplicate_origin", f"{item}: origin {sample.origin} appears twice")
@@ -64,8 +64,10 @@ def curated_samples(spec: ConvertSpec, conv: Converter, items: list[str], seq_of
                 # depth_m is what readers will decode (float16 rounding and all): curation judges that
                 members, rec, depth_m = encode_sample_with_depth(
                     sample, source=spec.source, key=key, float_storage=spec.float_storage, level=level)
-            except ValueError as e:
-                add_skip(skipped, "invalid_sample", f"{item}: {e}")
+            except Exception as e:  # a sample the input made impossible to encode; as_skip keeps what must stop
+                if as_skip(e) is None:
+                    raise
+                add_skip(skipped, "invalid_sample", skip_example(item, str(e)))
                 continue
             reason = curator.decide(key, conv.sequence_of_sample(item, sample), depth_m, rec)
             if reason is not None:
@@ -74,43 +76,52 @@ def curated_samples(spec: ConvertSpec, conv: Converter, items: list[str], seq_of
             yield key, members, rec
 
 
-def run_unit(spec: ConvertSpec, u: int, items: list[str], seq_offsets: dict[str, int] | None = None) -> dict[str, Any]:
-    """Convert one unit and commit it; returns its record. Safe to call again after a crash."""
-    out = Path(spec.out)
-    conv = _cached_converter(spec)
-    prefix = f"{spec.source}-{u:06d}"
-    _remove_unit_leftovers(out, prefix)
-    sink = ShardSink(out, prefix, max_count=spec.samples_per_shard, max_bytes=spec.max_shard_bytes)
-    skipped: dict[str, dict] = {}
-    dropped: dict[str, int] = {}
-    kept = 0
+def _full_path(conv: Converter, item: str) -> str | None:
     try:
-        for key, members, rec in curated_samples(spec, conv, items, seq_offsets, skipped, dropped,
-                                                 level=spec.zstd_level):
-            kept += 1
-            sink.add(key, members, index_row(rec))
-        shards, rows = sink.close()
-    except BaseException:
-        sink.abort()
-        raise
-    units = out / UNITS_DIR
-    units.mkdir(exist_ok=True)
-    mf.write_index(units / f"{unit_name(u)}.parquet", rows)
-    record = {"unit": u, "num_items": len(items), "shards": [s.to_json() for s in shards], "skipped": skipped,
-              "curation": {"kept": kept, "dropped": dropped}}
-    mf.atomic_write_json(units / f"{unit_name(u)}.json", record)
+        return str(conv.path(item)) if conv.root is not None else None
+    except Exception:  # a converter whose items are not paths (archive members, bag topics)
+        return None
+
+
+def run_unit(spec: ConvertSpec, u: int, items: list[str], seq_offsets: dict[str, int] | None = None) -> dict[str, Any]:
+    """Convert one unit and commit it; returns its record. Safe to call again after a crash.
+
+    A failure to read an input is that input's skip; a failure to write the output stops the unit with an
+    :class:`~defm_data.format.outdir.OutputError` (the unit is redone by the next run)."""
+    out = Path(spec.out)
+    with pixel_limit(spec.max_pixels), writing(out):
+        conv = _cached_converter(spec)
+        prefix = f"{spec.source}-{u:06d}"
+        _remove_unit_leftovers(out, prefix)
+        sink = ShardSink(out, prefix, max_count=spec.samples_per_shard, max_bytes=spec.max_shard_bytes)
+        skipped: dict[str, dict] = {}
+        dropped: dict[str, int] = {}
+        kept = 0
+        try:
+            for key, members, rec in curated_samples(spec, conv, items, seq_offsets, skipped, dropped,
+                                                     level=spec.zstd_level):
+                kept += 1
+                sink.add(key, members, index_row(rec))
+            shards, rows = sink.close()
+        except BaseException:
+            sink.abort()
+            raise
+        units = out / UNITS_DIR
+        units.mkdir(exist_ok=True)
+        mf.write_index(units / f"{unit_name(u)}.parquet", rows)
+        record = {"unit": u, "num_items": len(items), "shards": [s.to_json() for s in shards], "skipped": skipped,
+                  "curation": {"kept": kept, "dropped": dropped}}
+        mf.atomic_write_json(units / f"{unit_name(u)}.json", record)
     return record
 
 
-#: errors a converter's read may raise for one bad input; anything else (a bug, a full disk) stops the run
-INPUT_ERRORS = (OSError, ValueError, KeyError, IndexError, TypeError, RuntimeError, EOFError, SkipInput)
-
-
-def guard(item: str, samples: Iterable[DepthSample | Skipped], skipped: dict) -> Iterator[DepthSample]:
+def guard(item: str, samples: Iterable[DepthSample | Skipped], skipped: dict,
+          full_path: str | None = None) -> Iterator[DepthSample]:
     """The samples of one input; a failure skips the rest of that input and is recorded with its reason.
 
-    Samples already yielded by a multi-frame input (a bag, a .sens stream) before the failure are kept, and
-    ``Skipped`` markers it yields are counted without stopping it.
+    Which failures are the input's and which stop the run is :func:`~defm_data.convert.converter.as_skip`'s
+    policy. Samples already yielded by a multi-frame input (a bag, a .sens stream) before the failure are kept,
+    and ``Skipped`` markers it yields are counted without stopping it.
     """
     it = iter(samples)
     while True:
@@ -118,16 +129,24 @@ def guard(item: str, samples: Iterable[DepthSample | Skipped], skipped: dict) ->
             sample = next(it)
         except StopIteration:
             return
-        except SkipInput as e:
-            add_skip(skipped, e.reason, f"{item}: {e.detail or e.reason}")
-            return
-        except INPUT_ERRORS as e:
-            add_skip(skipped, f"error_{type(e).__name__}", f"{item}: {e}")
+        except BaseException as e:  # noqa: B036 - as_skip decides; anything it does not claim is re-raised
+            skip = as_skip(e)
+            if skip is None:
+                raise
+            add_skip(skipped, skip.reason, skip_example(item, skip.detail or skip.reason, full_path))
             return
         if isinstance(sample, Skipped):
-            add_skip(skipped, sample.reason, f"{item}: {sample.detail or sample.reason}")
+            add_skip(skipped, sample.reason, skip_example(item, sample.detail or sample.reason, full_path))
             continue
         yield sample
+
+
+def skip_example(item: str, detail: str, full_path: str | None = None) -> str:
+    """``item: why``, naming the input once: a detail that already names it (by its full path or as given) is
+    not prefixed again."""
+    if full_path and full_path != item:
+        detail = detail.replace(full_path, item)
+    return detail if item in detail else f"{item}: {detail}"
 
 
 def index_row(rec: dict[str, Any]) -> dict[str, Any]:

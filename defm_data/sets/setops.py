@@ -14,7 +14,8 @@ from pathlib import Path
 from typing import Iterable
 
 from ..format import manifest as mf
-from ..convert.engine import clear_set
+from ..format import outdir
+from ..format.outdir import OutputLock
 from ..convert.units import UNITS_DIR, index_row
 from .reader import KNOWN_MEMBERS
 from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardReadError, ShardSink, iter_tar_groups
@@ -92,6 +93,9 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
     outs = {"out": (Path(out), keep)}
     if n_val:
         outs["val"] = (Path(val_out), val_keys)
+        outdir.check_separate(val_out, [out], flag="--val-out")
+    for role, (od, _) in outs.items():
+        _check_target(od, ins, overwrite, flag="--out" if role == "out" else "--val-out")
     written = {}
     for role, (od, wanted) in outs.items():
         written[role] = _write(ins, od, wanted, src, samples_per_shard, max_shard_bytes, overwrite,
@@ -100,14 +104,54 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
     return written
 
 
+def _check_target(od: Path, ins: list[SetInput], overwrite: bool, *, flag: str) -> None:
+    """Refuse, before anything is read or written, an output that overlaps an input, holds someone else's files,
+    or holds a set that may not be replaced."""
+    outdir.check_separate(od, [i.directory for i in ins], flag=flag)
+    state = outdir.inspect_output(od)
+    outdir.refuse_foreign(od, state)
+    if state.kind == "finished" and not overwrite:
+        raise SetOpError(f"{od}: already holds a finished set; pass --overwrite to replace it")
+    if state.kind == "unfinished" and not overwrite:
+        raise SetOpError(f"{od}: holds an unfinished conversion; finish it with the same convert command, or pass "
+                         "--overwrite to replace it")
+
+
 def _write(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, msb: int, overwrite: bool,
            options: dict) -> dict:
-    if (od / mf.MANIFEST_NAME).exists():
-        if not overwrite:
-            raise SetOpError(f"{od} already holds a finished set; pass --overwrite to replace it")
-    if od.exists():
-        clear_set(od)
-    od.mkdir(parents=True, exist_ok=True)
+    """Build the set in a staging folder beside ``od`` and move it in once complete: a failure leaves ``od`` as
+    it was (an old set stays intact), and only the old set's own files are ever removed."""
+    staging = outdir.staging_dir(od)
+    outdir.check_separate(staging, [i.directory for i in ins])
+    created = not od.exists()
+    try:
+        with OutputLock(od, what="shard"), OutputLock(staging, what="shard"):
+            outdir.prepare_staging(staging, keep_unfinished=False)
+            try:
+                with outdir.writing(staging):
+                    man = _build(ins, staging, wanted, src, sps, msb, options)
+            except BaseException:
+                outdir.remove_owned(staging, keep_lock=False)
+                _rmdir_quietly(staging)
+                raise
+            with outdir.writing(od):
+                outdir.swap_in(staging, od)
+    except BaseException:
+        if created:  # leave no empty folder behind where there was none
+            outdir.remove_owned(od, keep_lock=False)
+            _rmdir_quietly(od)
+        raise
+    return man
+
+
+def _rmdir_quietly(d: Path) -> None:
+    try:
+        d.rmdir()
+    except OSError:
+        pass
+
+
+def _build(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, msb: int, options: dict) -> dict:
     sink = ShardSink(od, f"{src.replace('+', '_')}", max_count=sps, max_bytes=msb)
     try:
         for inp in ins:

@@ -4,34 +4,54 @@ Every reader returns the raw array in its on-disk dtype, or raises :class:`Depth
 """
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from ..converter import SkipInput
+from ..limits import check_file_size, check_pixels
+from .imageheader import image_size, pnm_header
 
 DEPTH_SUFFIXES = (".png", ".npy", ".pfm", ".tif", ".tiff", ".pgm")
 
 
 class DepthReadError(SkipInput, ValueError):
-    """A depth file that cannot be read. It is a ``SkipInput("unreadable", ...)``, so a converter lets it
-    propagate and the engine records the input as skipped with this message."""
+    """A depth file that cannot be read. It is a ``SkipInput`` (reason ``unreadable`` unless given), so a converter
+    lets it propagate and the engine records the input as skipped with this message."""
 
-    def __init__(self, detail: str):
-        super().__init__("unreadable", detail)
+    def __init__(self, detail: str, reason: str = "unreadable"):
+        super().__init__(reason, detail)
 
     def __str__(self) -> str:
         return self.detail
 
 
+def decode_image(data: bytes | memoryview, where: str | Path, *, flags: int = cv2.IMREAD_UNCHANGED,
+                 what: str = "image") -> np.ndarray:
+    """Decode image bytes with OpenCV after checking the size their header declares against the pixel limit.
+
+    Every failure is a :class:`DepthReadError` naming ``where``: no bytes, a header this tool cannot read (so the
+    size is unknown and nothing is decoded), too many pixels, or OpenCV refusing the data (``cv2.error`` included).
+    """
+    if len(data) == 0:
+        raise DepthReadError(f"{where}: empty file (0 bytes)", reason="empty_file")
+    size = image_size(data)
+    if size is None:
+        raise DepthReadError(f"{where}: not a {what} this tool can read (unrecognised header)")
+    check_pixels(size[0], size[1], str(where))
+    try:
+        arr = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error as e:
+        raise DepthReadError(f"{where}: OpenCV cannot decode this {what} ({_first_line(e)})") from None
+    if arr is None:
+        raise DepthReadError(f"{where}: not a decodable {what}")
+    return arr
+
+
 def read_png(path: str | Path, *, channels: str = "single") -> np.ndarray:
     """A PNG as stored: uint16 or uint8, H×W; ``channels="keep"`` keeps all channels (TartanAir v2, SHIFT)."""
-    data = _read_bytes(path)
-    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if arr is None:
-        raise DepthReadError(f"{path}: not a decodable PNG")
+    arr = decode_image(_read_bytes(path), path, what="PNG")
     if channels == "keep" or arr.ndim == 2:
         return arr
     return single_channel(arr, path)
@@ -48,66 +68,90 @@ def single_channel(arr: np.ndarray, path: str | Path) -> np.ndarray:
 
 
 def read_npy(path: str | Path) -> np.ndarray:
+    """A plain numeric ``.npy`` array. The header is read first and checked against the file's size and the pixel
+    limit, so a small file declaring a huge array allocates nothing; nothing is ever unpickled."""
+    fmt = np.lib.format
     try:
-        arr = np.load(path, allow_pickle=False)  # never unpickle
-    except ValueError as e:
-        raise DepthReadError(f"{path}: not a plain .npy array ({e})") from e
+        size = check_file_size(path)
+        with open(path, "rb") as f:
+            if size == 0:
+                raise DepthReadError(f"{path}: empty file (0 bytes)", reason="empty_file")
+            head = f.read(6)
+            f.seek(0)
+            try:
+                version = fmt.read_magic(f)
+                if version == (1, 0):
+                    shape, fortran, dtype = fmt.read_array_header_1_0(f)
+                elif version == (2, 0):
+                    shape, fortran, dtype = fmt.read_array_header_2_0(f)
+                else:
+                    raise ValueError(f"format version {version} holds no plain numeric array")
+            except ValueError as e:
+                hint = " (a zip archive: an .npz saved under a .npy name?)" if head.startswith(b"PK") else ""
+                raise DepthReadError(f"{path}: not a plain .npy array ({e}){hint}") from None
+            if dtype.hasobject or dtype.kind not in "uif":
+                raise DepthReadError(f"{path}: dtype {dtype} is not numeric")
+            count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+            need = count * dtype.itemsize
+            have = size - f.tell()
+            if have < need:
+                raise DepthReadError(f"{path}: .npy truncated: header declares {shape} {dtype} ({need} bytes), the "
+                                     f"file holds {have}", reason="truncated")
+            check_pixels(0, 0, str(path), count=count)
+            flat = np.fromfile(f, dtype=dtype, count=count)
     except OSError as e:
-        raise DepthReadError(f"{path}: {e}") from e
-    if arr.dtype.kind not in "uif":
-        raise DepthReadError(f"{path}: dtype {arr.dtype} is not numeric")
+        raise DepthReadError(f"{path}: {e.strerror or e}") from None
+    arr = flat.reshape(shape[::-1]).transpose() if fortran else flat.reshape(shape)
     return np.squeeze(arr)
-
-
-_PFM_HEADER = re.compile(rb"^(P[fF])\s+(\d+)\s+(\d+)\s+(-?[0-9.eE+-]+)\s")
 
 
 def read_pfm(path: str | Path) -> np.ndarray:
     """Portable float map: rows stored bottom-to-top; a negative scale means little-endian."""
     data = _read_bytes(path)
-    m = _PFM_HEADER.match(data[:256])
-    if not m:
+    head = pnm_header(data)
+    if head is None or head.magic not in (b"PF", b"Pf"):
         raise DepthReadError(f"{path}: not a PFM file (bad header)")
-    kind, w, h, scale = m.group(1), int(m.group(2)), int(m.group(3)), float(m.group(4))
-    ch = 3 if kind == b"PF" else 1
+    try:
+        scale = float(head.third)
+    except ValueError:
+        raise DepthReadError(f"{path}: PFM scale {head.third!r} is not a number") from None
+    w, h = head.width, head.height
+    check_pixels(w, h, str(path))
+    ch = 3 if head.magic == b"PF" else 1
     dtype = np.dtype("<f4" if scale < 0 else ">f4")
-    body = data[m.end():]
+    body = memoryview(data)[head.data_offset:]
     need = w * h * ch * 4
     if len(body) < need:
-        raise DepthReadError(f"{path}: PFM truncated ({len(body)} of {need} bytes)")
+        raise DepthReadError(f"{path}: PFM truncated ({len(body)} of {need} bytes)", reason="truncated")
     arr = np.frombuffer(body[:need], dtype).reshape(h, w, ch)[::-1]
     arr = arr[..., 0] if ch == 1 else single_channel(np.ascontiguousarray(arr), path)
     return np.ascontiguousarray(arr.astype(np.float32))
 
 
 def read_tiff(path: str | Path) -> np.ndarray:
-    arr = cv2.imdecode(np.frombuffer(_read_bytes(path), np.uint8), cv2.IMREAD_UNCHANGED)
-    if arr is None:
-        raise DepthReadError(f"{path}: not a decodable TIFF")
-    return single_channel(arr, path)
+    return single_channel(decode_image(_read_bytes(path), path, what="TIFF"), path)
 
 
 def read_pgm_raw(path: str | Path, *, byteorder: str = ">") -> np.ndarray:
     """A binary PGM (P5) with its samples in the given byte order (the standard says big-endian; NYU's raw
     Kinect dumps are little-endian despite the header, so their converter passes ``"<"``)."""
     data = _read_bytes(path)
-    tokens: list[bytes] = []
-    pos = 0
-    while len(tokens) < 4:
-        m = re.compile(rb"\s*(#[^\n]*\n\s*)*([^\s#]+)").match(data, pos)
-        if not m:
-            raise DepthReadError(f"{path}: bad PGM header")
-        tokens.append(m.group(2))
-        pos = m.end()
-    if tokens[0] != b"P5":
-        raise DepthReadError(f"{path}: not a binary PGM (magic {tokens[0]!r})")
-    w, h, maxval = (int(t) for t in tokens[1:])
-    pos += 1  # the single whitespace byte after maxval
+    head = pnm_header(data)
+    if head is None:
+        raise DepthReadError(f"{path}: bad PGM header")
+    if head.magic != b"P5":
+        raise DepthReadError(f"{path}: not a binary PGM (magic {head.magic!r})")
+    try:
+        maxval = int(head.third)
+    except ValueError:
+        raise DepthReadError(f"{path}: PGM maxval {head.third!r} is not a number") from None
+    w, h = head.width, head.height
+    check_pixels(w, h, str(path))
     itemsize = 2 if maxval > 255 else 1
     need = w * h * itemsize
-    body = data[pos:pos + need]
+    body = data[head.data_offset:head.data_offset + need]
     if len(body) < need:
-        raise DepthReadError(f"{path}: PGM truncated ({len(body)} of {need} bytes)")
+        raise DepthReadError(f"{path}: PGM truncated ({len(body)} of {need} bytes)", reason="truncated")
     dt = np.dtype(f"{byteorder}u2") if itemsize == 2 else np.dtype("u1")
     return np.frombuffer(body, dt).reshape(h, w).astype(dt.newbyteorder("="))
 
@@ -128,7 +172,16 @@ def read_depth_file(path: str | Path) -> np.ndarray:
 
 
 def _read_bytes(path: str | Path) -> bytes:
+    """The whole file, after checking its size (an image file larger than the pixel limit allows is refused)."""
     try:
+        size = check_file_size(path)
+        if size == 0:
+            raise DepthReadError(f"{path}: empty file (0 bytes)", reason="empty_file")
         return Path(path).read_bytes()
     except OSError as e:
         raise DepthReadError(f"{path}: {e.strerror or e}") from e
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return text[-1].strip() if text else type(e).__name__
