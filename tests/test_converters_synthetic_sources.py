@@ -10,6 +10,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import zipfile
 from pathlib import Path
 
@@ -214,7 +215,7 @@ def independent_planar(dist: float, m: list[list[float]], x: int, y: int, w: int
 def test_hypersim_real_frame_tilt_shift_rays(tmp_path):
     root = tmp_path / "hypersim"
     (root / HYPERSIM_REL).parent.mkdir(parents=True)
-    os.symlink(HYPERSIM_REAL / "frame.0000.depth_meters.hdf5", root / HYPERSIM_REL)
+    shutil.copy(HYPERSIM_REAL / "frame.0000.depth_meters.hdf5", root / HYPERSIM_REL)  # a link would leave the root
     with h5py.File(HYPERSIM_REAL / "frame.0000.depth_meters.hdf5", "r") as f:
         dist = f["dataset"][()]
     assert dist.dtype == np.float16 and dist.shape == (768, 1024)

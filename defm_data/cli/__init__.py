@@ -1,26 +1,68 @@
-"""The ``defm-data`` command line (Typer). Each command's work lives in the library; this only parses and prints."""
+"""The ``defm-data`` command line (Typer). Each command's work lives in the library; this only parses and prints.
+
+Errors are handled once, here (:class:`DefmGroup`): a failure the user caused and can fix is a
+:class:`~defm_data.errors.DefmError` and prints one line, ``error: <file>: <reason>``, exit status 2 (or the
+error's own ``exit_code``); ``--debug`` or ``DEFM_DEBUG=1`` adds the traceback. Ctrl-C prints how to resume and
+exits 130. Anything else is a bug and keeps its traceback.
+"""
 from __future__ import annotations
 
+import os
+import traceback
 from pathlib import Path
-from typing import List, Optional
+from typing import Any, List, Optional
 
+import click
 import typer
+from typer.core import TyperGroup
 
+from ..errors import DefmError
 from . import model_cmds, train_cmd
 from .convert_cmd import convert_app, register_converters
 
-app = typer.Typer(help="defm-data: curate metric-depth datasets into self-describing shards, stream them, and "
+INTERRUPTED_EXIT = 130
+
+
+def debug_enabled(ctx: click.Context | None = None) -> bool:
+    if ctx is not None and ctx.find_root().params.get("debug"):
+        return True
+    return os.environ.get("DEFM_DEBUG", "").strip().lower() in ("1", "true", "yes", "on")
+
+
+class DefmGroup(TyperGroup):
+    """The root command group: turns user-caused failures and Ctrl-C into one line and an exit status."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except DefmError as e:
+            if debug_enabled(ctx):
+                traceback.print_exc()
+            click.echo(f"error: {e}", err=True)
+            raise typer.Exit(int(getattr(e, "exit_code", 2))) from None
+        except KeyboardInterrupt:
+            if debug_enabled(ctx):
+                traceback.print_exc()
+            click.echo("\ninterrupted; rerun the same command to resume", err=True)
+            raise typer.Exit(INTERRUPTED_EXIT) from None
+
+
+app = typer.Typer(cls=DefmGroup,
+                  help="defm-data: curate metric-depth datasets into self-describing shards, stream them, and "
                        "train DeFM-style depth foundation models.", no_args_is_help=True,
                   context_settings={"help_option_names": ["-h", "--help"]}, pretty_exceptions_enable=False, add_completion=False)
+
+
+@app.callback()
+def _root(debug: bool = typer.Option(False, "--debug", envvar="DEFM_DEBUG",
+                                     help="on an error, also print the traceback")) -> None:
+    pass
+
+
 register_converters()
 app.add_typer(convert_app, name="convert")
 model_cmds.register(app)
 app.command()(train_cmd.train)
-
-
-def _fail(msg: str, code: int = 2) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(code)
 
 
 @app.command()
@@ -35,15 +77,11 @@ def shard(inputs: List[Path] = typer.Argument(..., help="set directories (or con
           name: Optional[str] = typer.Option(None, help="source name of the new set (default: the inputs')"),
           overwrite: bool = typer.Option(False, help="replace finished sets at --out / --val-out")) -> None:
     """Build a new set from existing sets or parts: merge, split off validation, subsample, re-pack."""
-    from ..sets.setops import SetOpError, build_set
-    from ..format.manifest import ManifestError
+    from ..sets.setops import build_set
 
-    try:
-        written = build_set(inputs, out, samples_per_shard=samples_per_shard, max_shard_bytes=max_shard_bytes,
-                            target_count=target_count, val_fraction=val_fraction, val_out=val_out, seed=seed,
-                            overwrite=overwrite, name=name)
-    except (SetOpError, ManifestError) as e:
-        _fail(str(e))
+    written = build_set(inputs, out, samples_per_shard=samples_per_shard, max_shard_bytes=max_shard_bytes,
+                        target_count=target_count, val_fraction=val_fraction, val_out=val_out, seed=seed,
+                        overwrite=overwrite, name=name)
     for role, m in written.items():
         typer.echo(f"{role}: {m['num_samples']} samples in {len(m['shards'])} shards")
 
@@ -68,13 +106,9 @@ def verify(set_dir: Path = typer.Argument(..., help="set directory or its manife
 def inspect_cmd(set_dir: Path = typer.Argument(..., help="set directory or its manifest.json")) -> None:
     """A summary table: counts, bytes, depth ranges, labels, skips and curation decisions."""
     from ..sets.inspect_set import summary_lines
-    from ..format.manifest import ManifestError
 
-    try:
-        for line in summary_lines(set_dir):
-            typer.echo(line)
-    except ManifestError as e:
-        _fail(str(e))
+    for line in summary_lines(set_dir):
+        typer.echo(line)
 
 
 @app.command()
@@ -83,22 +117,26 @@ def preview(set_dir: Path = typer.Argument(..., help="set directory or its manif
             n: int = typer.Option(16, help="number of samples"),
             cols: int = typer.Option(4, help="grid columns")) -> None:
     """A colour-mapped depth grid (turbo, log-scaled, holes black) of the first samples."""
-    from ..format.manifest import ManifestError
     from ..sets.preview import preview_grid
     from ..sets.reader import iter_samples
 
-    try:
-        path = preview_grid(iter_samples(set_dir), out, n=n, cols=cols)
-    except (ManifestError, ValueError) as e:
-        _fail(str(e))
+    path = preview_grid(iter_samples(set_dir), out, n=n, cols=cols)
     typer.echo(f"wrote {path}")
+
+
+def _one_of(*choices: str):
+    def check(value: str) -> str:
+        if value not in choices:
+            raise typer.BadParameter(f"{value!r} is not one of {', '.join(choices)}")
+        return value
+    return check
 
 
 @app.command()
 def stats(mixture_or_set: Path = typer.Argument(..., help="a mixture YAML, a set directory or its manifest.json"),
           out: Path = typer.Option(Path("stats.json"), "--out", help="stats JSON (a plot PNG is written beside it)"),
-          preset: str = typer.Option("paper", help="transform preset: paper or defm"),
-          mode: str = typer.Option("pixels", help="which mean/std goes to the top-level mean/std: pixels (over "
+          preset: str = typer.Option("paper", help="transform preset: paper or defm", callback=_one_of("paper", "defm")),
+          mode: str = typer.Option("pixels", callback=_one_of("pixels", "weighted"), help="which mean/std goes to the top-level mean/std: pixels (over "
                                                   "every pixel of every sample) or weighted (mixture-weighted); "
                                                   "both are always in the file"),
           workers: int = typer.Option(1, help="parallel processes (per-shard partials)"),
@@ -107,14 +145,9 @@ def stats(mixture_or_set: Path = typer.Argument(..., help="a mixture YAML, a set
           progress: bool = typer.Option(True, help="show a progress bar")) -> None:
     """Dataset-wide per-channel mean/std of the transformed input, depth histograms and valid fractions."""
     from ..sets.stats import compute_stats
-    from ..stream.mixture import MixtureError
-    from ..format.manifest import ManifestError
 
-    try:
-        st = compute_stats(mixture_or_set, out, preset=preset, mode=mode, workers=workers, resume=resume,
-                           plot=plot, progress=progress)
-    except (MixtureError, ManifestError, ValueError) as e:
-        _fail(str(e))
+    st = compute_stats(mixture_or_set, out, preset=preset, mode=mode, workers=workers, resume=resume,
+                       plot=plot, progress=progress)
     fmt = lambda v: "[" + ", ".join(f"{x:.6f}" for x in v) + "]"  # noqa: E731
     typer.echo(f"preset {preset}, mode {mode}: mean {fmt(st['mean'])} std {fmt(st['std'])} "
                f"over {st.get('num_pixels', 0):,} pixels")
@@ -128,12 +161,8 @@ def stream(mixture: Path = typer.Argument(..., help="a mixture YAML, a set direc
            show: int = typer.Option(0, help="also print the first N (source, key) of rank 0")) -> None:
     """Show how a mixture streams: sizes, per-epoch quotas, passes, what each rank reads."""
     from ..stream import MixtureStream
-    from ..stream.mixture import MixtureError
 
-    try:
-        ds = MixtureStream(str(mixture), seed=seed, rank=0, world_size=world_size)
-    except MixtureError as e:
-        _fail(str(e))
+    ds = MixtureStream(str(mixture), seed=seed, rank=0, world_size=world_size)
     for line in ds.summary_lines():
         typer.echo(line)
     for i, s in enumerate(ds):

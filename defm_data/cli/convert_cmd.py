@@ -10,8 +10,9 @@ from typing import Any, Callable, List, Optional
 
 import typer
 
-from ..convert.converter import ConversionError, Converter, all_converters
+from ..convert.converter import Converter, all_converters
 from ..convert.curation import CurationOptions
+from ..convert.limits import DEFAULT_MAX_PIXELS
 
 convert_app = typer.Typer(help="Convert a dataset into a curated set of depth shards (one subcommand per source; "
                                "`defm-data convert --list` shows them with their expected layouts).",
@@ -35,14 +36,18 @@ _COMMON_HELP = {
     "part": "convert only slice i of N (e.g. 0/4) of the work units, for cluster job arrays",
     "samples_per_shard": "maximum samples per shard",
     "max_shard_bytes": "maximum bytes per shard",
-    "strict": "exit non-zero if any input was skipped",
-    "overwrite": "replace a finished set in --out",
+    "strict": "exit 1 if any input was skipped",
+    "overwrite": "replace the set in --out: the new one is built beside it and swapped in once complete, so a "
+                 "failed run leaves the old set as it was; only the old set's own files are removed",
     "float_storage": "how float depth is stored: f16 (≤0.05 % error) or f32 (exact)",
     "zstd_level": "zstd level of the stored depth",
     "executor": "local (processes) or ray",
     "ray_address": "Ray cluster address (default: RAY_ADDRESS, else a local Ray)",
     "dry_run": "decode and curate everything, write nothing, report what would be kept",
     "progress": "show a progress bar",
+    "max_pixels": f"refuse images above this many pixels before decoding them (default {DEFAULT_MAX_PIXELS:,})",
+    "follow_external_links": "read links that point outside the input folder (by default they are skipped and "
+                             "counted)",
 }
 
 
@@ -92,6 +97,8 @@ def _make_command(cls: type[Converter]) -> Callable[..., None]:
         _param("ray_address", Optional[str], None, _COMMON_HELP["ray_address"]),
         _param("dry_run", bool, False, _COMMON_HELP["dry_run"]),
         _param("target_count", Optional[int], None, "keep exactly this many inputs (seeded hash of their names)"),
+        _param("max_pixels", Optional[int], None, _COMMON_HELP["max_pixels"]),
+        _param("follow_external_links", bool, False, _COMMON_HELP["follow_external_links"]),
         _param("progress", bool, True, _COMMON_HELP["progress"]),
     ]
     taken = {p.name for p in params}
@@ -121,11 +128,8 @@ def _make_command(cls: type[Converter]) -> Callable[..., None]:
             if isinstance(v, tuple):
                 v = list(v)
             conv_opts[f.name] = v
-        try:  # a converter may answer with information instead of converting (rosbag --list-topics)
-            info = cls(Path(kw["input"]) if cls.needs_input else None, cls.Options.from_json(conv_opts)).info()
-        except ConversionError as e:
-            typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(2)
+        # a converter may answer with information instead of converting (rosbag --list-topics)
+        info = cls(Path(kw["input"]) if cls.needs_input else None, cls.Options.from_json(conv_opts)).info()
         if info is not None:
             for line in info:
                 typer.echo(line)
@@ -139,18 +143,19 @@ def _make_command(cls: type[Converter]) -> Callable[..., None]:
                            options=conv_opts, curation=curation, samples_per_shard=kw["samples_per_shard"],
                            max_shard_bytes=kw["max_shard_bytes"], float_storage=kw["float_storage"],
                            zstd_level=kw["zstd_level"], target_count=kw["target_count"],
-                           target_seed=curation.get("seed", 0))
-        try:
-            summary = convert(spec, workers=kw["workers"], part=kw["part"], overwrite=kw["overwrite"],
-                              executor=kw["executor"], ray_address=kw["ray_address"] or os.environ.get("RAY_ADDRESS"),
-                              progress=kw["progress"], dry_run=kw["dry_run"])
-        except ConversionError as e:
-            typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(2)
+                           target_seed=curation.get("seed", 0), max_pixels=kw["max_pixels"],
+                           follow_external_links=kw["follow_external_links"])
+        summary = convert(spec, workers=kw["workers"], part=kw["part"], overwrite=kw["overwrite"],
+                          executor=kw["executor"], ray_address=kw["ray_address"] or os.environ.get("RAY_ADDRESS"),
+                          progress=kw["progress"], dry_run=kw["dry_run"])
         for line in summary.lines():
             typer.echo(line)
+        if summary.num_samples == 0 and (summary.finished or summary.dry_run):
+            typer.echo(f"error: {summary.out}: no samples {'would be ' if summary.dry_run else ''}converted "
+                       f"({summary.num_skipped} input(s) skipped, see above)", err=True)
+            raise typer.Exit(1)
         if kw["strict"] and summary.num_skipped:
-            typer.echo(f"error: --strict and {summary.num_skipped} input(s) were skipped", err=True)
+            typer.echo(f"error: {summary.out}: --strict and {summary.num_skipped} input(s) were skipped", err=True)
             raise typer.Exit(1)
 
     command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]

@@ -142,11 +142,11 @@ def guard(item: str, samples: Iterable[DepthSample | Skipped], skipped: dict,
 
 
 def skip_example(item: str, detail: str, full_path: str | None = None) -> str:
-    """``item: why``, naming the input once: a detail that already names it (by its full path or as given) is
-    not prefixed again."""
+    """``item: why``, naming the input once: a detail that already starts with it (by its full path or as given)
+    is not prefixed again."""
     if full_path and full_path != item:
         detail = detail.replace(full_path, item)
-    return detail if item in detail else f"{item}: {detail}"
+    return detail if detail == item or detail.startswith((f"{item}:", f"{item} ")) else f"{item}: {detail}"
 
 
 def index_row(rec: dict[str, Any]) -> dict[str, Any]:

@@ -7,6 +7,12 @@ from typing import Any, Iterable
 import cv2
 import numpy as np
 
+from ..errors import DefmError
+
+
+class PreviewError(DefmError, ValueError):
+    """Nothing to draw, or the picture cannot be written."""
+
 
 def colorize(depth: np.ndarray, *, lo: float | None = None, hi: float | None = None, log: bool = True) -> np.ndarray:
     """uint8 BGR image: turbo colour map over valid depth (log-spaced by default), holes black."""
@@ -46,7 +52,7 @@ def preview_grid(samples: Iterable[dict[str, Any]], out: str | Path, *, n: int =
         cv2.putText(canvas, line2, (4, tile + 29), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (180, 180, 180), 1, cv2.LINE_AA)
         tiles.append(canvas)
     if not tiles:
-        raise ValueError("no samples to preview")
+        raise PreviewError(f"{out}: no samples to preview (the set is empty)")
     rows = -(-len(tiles) // cols)
     th, tw = tiles[0].shape[:2]
     grid = np.full((rows * th, min(cols, len(tiles)) * tw, 3), 0, np.uint8)
@@ -54,7 +60,11 @@ def preview_grid(samples: Iterable[dict[str, Any]], out: str | Path, *, n: int =
         r, c = divmod(i, cols)
         grid[r * th:(r + 1) * th, c * tw:(c + 1) * tw] = t
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), grid):
-        raise OSError(f"{out}: could not write image")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        written = cv2.imwrite(str(out), grid)
+    except (OSError, cv2.error) as e:
+        raise PreviewError(f"{out}: could not write the image ({e})") from None
+    if not written:
+        raise PreviewError(f"{out}: could not write the image")
     return out

@@ -37,6 +37,7 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
+from ..errors import DefmError
 from ..format.manifest import atomic_write_json, load_manifest
 
 log = logging.getLogger("defm_data.sets.stats")
@@ -259,6 +260,10 @@ def _load_cached(path: Path, key: dict[str, Any]) -> Partial | None:
         return None
 
 
+class StatsError(DefmError, ValueError):
+    """Stats that cannot be computed as asked (no samples at all, an unknown mode)."""
+
+
 def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = "paper", mode: str = "pixels",
                   workers: int = 1, resume: bool = True, plot: bool | str | os.PathLike = True,
                   progress: bool = True, base_dir: Any = None) -> dict[str, Any]:
@@ -270,7 +275,7 @@ def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = 
     from ..stream.mixture import MixtureError, compute_quotas, load_mixture
 
     if mode not in MODES:
-        raise ValueError(f"stats: mode must be one of {MODES}, got {mode!r}")
+        raise StatsError(f"stats: mode must be one of {MODES}, got {mode!r}")
     out = Path(out)
     mixture = load_mixture(mixture_or_set, base_dir=base_dir)
     fp = transform_fingerprint(preset)
@@ -289,6 +294,9 @@ def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = 
                                      int(sh["num_samples"])))
                 n += int(sh["num_samples"])
         sizes.append(n)
+    if not sum(sizes):  # mean and std of nothing are NaN: an error, not a result
+        paths = ", ".join(str(p) for src in mixture.sources for p in src.paths)
+        raise StatsError(f"{mixture.origin}: no samples in {paths}; nothing to compute")
     try:
         quotas = compute_quotas(mixture, sizes)
     except MixtureError as e:

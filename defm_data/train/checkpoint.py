@@ -22,6 +22,8 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import torch
 
+from ..errors import DefmError
+
 CKPT_DIR = "checkpoints"
 LATEST = "latest"
 TRAIN_FILE = "train.pt"
@@ -125,14 +127,21 @@ def find_latest(run_dir: str | Path) -> Path | None:
     return done[-1] if done else None
 
 
+class CheckpointError(DefmError, ValueError):
+    """A checkpoint file that is missing, damaged or refused by ``weights_only`` loading."""
+
+
 def load_file(path: str | Path) -> dict[str, Any]:
     p = Path(path)
     try:
         return torch.load(p, map_location="cpu", weights_only=True)
     except FileNotFoundError:
-        raise
+        raise CheckpointError(f"{p}: checkpoint file not found") from None
     except Exception as e:  # weights_only refuses anything but tensors and plain containers
-        raise ValueError(f"{p}: cannot load checkpoint with weights_only=True ({type(e).__name__}: {e})") from e
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        why = next((ln for ln in lines if ln.startswith("WeightsUnpickler error")), lines[0] if lines else "")
+        why = why.split(". Please use", 1)[0]  # torch goes on to suggest allow-listing; we never do
+        raise CheckpointError(f"{p}: refused: not a plain weights-only checkpoint ({type(e).__name__}: {why})") from e
 
 
 # -- teacher backbone export -------------------------------------------------------------------------------
