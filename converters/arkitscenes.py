@@ -75,8 +75,8 @@ class ArkitScenes(Uint16PngConverter):
     def _kind(self, item: str) -> str:
         return Path(item).parent.name
 
-    def sensor_for(self, item: str) -> str:
-        return SENSORS.get(self._kind(item), "")
+    def sensor_for(self, item: str) -> str | None:
+        return SENSORS.get(self._kind(item))
 
     def split_for(self, item: str) -> str:
         for part in Path(item).parts:

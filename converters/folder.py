@@ -1,4 +1,9 @@
-"""``folder``: any directory tree of depth files, with the unit given on the command line."""
+"""``folder``: any directory tree of depth files, with the unit given on the command line.
+
+Reads 16/8-bit PNG, ``.npy`` (plain numeric arrays only, never pickles), ``.pfm``, ``.tif``/``.tiff`` and binary
+``.pgm`` (P5, big-endian samples as the standard says). Integer files need ``--scale`` (metres per unit); float files
+are metres. ``sensor`` is recorded as given, or null when ``--sensor`` is not.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -21,7 +26,7 @@ class FolderOptions(ConverterOptions):
     fy: float | None = option(None, "focal length y in pixels (default fx)")
     cx: float | None = option(None, "principal point x (default (W-1)/2)")
     cy: float | None = option(None, "principal point y (default (H-1)/2)")
-    sensor: str = option("", "sensor or camera name recorded in each sample")
+    sensor: str | None = option(None, "sensor or camera name recorded in each sample (default: null, unknown)")
     split: str = option("train", "split recorded in each sample")
     max_depth: float = option(1000.0, "depth beyond this many metres becomes invalid")
 
@@ -30,9 +35,10 @@ class FolderOptions(ConverterOptions):
 class Folder(Converter):
     name = "folder"
     kind = "generic"
-    summary = "any tree of depth files (16/8-bit PNG, .npy, .pfm, .tiff) with --scale metres per unit"
-    layout = """ROOT/**/*.{png,npy,pfm,tif,tiff}   (any nesting; files sorted by relative path)
-    8-bit RGB files whose three channels are equal are read as one channel."""
+    summary = "any tree of depth files (16/8-bit PNG, .npy, .pfm, .tiff, binary .pgm) with --scale metres per unit"
+    layout = """ROOT/**/*.{png,npy,pfm,tif,tiff,pgm}   (any nesting; files sorted by relative path)
+    8-bit RGB files whose three channels are equal are read as one channel; .pgm is a binary (P5) PGM,
+    big-endian as the standard says."""
     Options = FolderOptions
     options: FolderOptions
 

@@ -8,7 +8,7 @@ Layout (the GraspNet-1Billion ``scenes`` download)::
 
 Metres = value / ``factor_depth`` from the frame's ``meta/%04d.mat`` (graspnetAPI divides by it), 1000 when no
 meta file exists. Intrinsics: the meta file's ``intrinsic_matrix``, else ``camK.npy``; a frame with neither is
-skipped (``missing_calibration``). Both cameras are 1280×720. Splits follow the scene number: 0–99 train,
+skipped (``missing_calibration``), or kept with null intrinsics under ``--keep-uncalibrated``. Both cameras are 1280×720. Splits follow the scene number: 0–99 train,
 100–129 test_seen, 130–159 test_similar, 160–189 test_novel.
 """
 from __future__ import annotations
@@ -33,6 +33,8 @@ DEFAULT_FACTOR = 1000.0
 @dataclass
 class GraspNetOptions(ConverterOptions):
     camera: str = option("both", "realsense, kinect or both", choices=("realsense", "kinect", "both"))
+    keep_uncalibrated: bool = option(False, "keep frames with neither meta/*.mat intrinsics nor camK.npy, with "
+                                            "null intrinsics (default: skip them as missing_calibration)")
     max_depth: float = option(1000.0, "depth beyond this many metres becomes invalid")
 
 
@@ -99,12 +101,13 @@ class GraspNet(Uint16PngConverter):
             return meta[1]
         f = self._camera_dir(item) / "camK.npy"
         intr = self.optional_side(f, read_camk)
-        if intr is None:
-            raise SkipInput("missing_calibration", f"{item}: neither meta/{Path(item).stem}.mat nor camK.npy")
+        if intr is None and not self.options.keep_uncalibrated:
+            raise SkipInput("missing_calibration", f"{item}: neither meta/{Path(item).stem}.mat nor camK.npy "
+                                                   "(--keep-uncalibrated keeps such frames without intrinsics)")
         return intr
 
-    def sensor_for(self, item: str) -> str:
-        return CAMERAS.get(Path(item).parent.parent.name, "")
+    def sensor_for(self, item: str) -> str | None:
+        return CAMERAS.get(Path(item).parent.parent.name)
 
     def split_for(self, item: str) -> str:
         m = _SCENE.search(item)

@@ -52,7 +52,10 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
-from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.convert.converter import (ConversionError, Converter, ConverterOptions, SkipInput, as_skip, option,
+                                        register)
+from defm_data.convert.limits import check_file_size, max_file_bytes
+from defm_data.convert.sources.depthio import DepthReadError, decode_image
 from defm_data.format.sample import DepthSample
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff")
@@ -60,7 +63,6 @@ _IMAGE_EXTS = {s[1:] for s in IMAGE_SUFFIXES}
 TAR_SEP = "::"
 _LRU = 4  # archive indexes kept per process
 #: failures on one image that skip it (as the engine treats them for whole inputs)
-_IMAGE_ERRORS = (OSError, ValueError, KeyError, IndexError, TypeError, RuntimeError, EOFError, cv2.error)
 
 
 @dataclass
@@ -146,6 +148,9 @@ class TarIndex:
 
     def read(self, name: str) -> bytes:
         offset, size = self.entries[name]
+        if size > max_file_bytes():
+            raise SkipInput("file_too_large", f"{self.path.name}::{name}: {size / 1e6:.0f} MB is more than an image "
+                                              "within the pixel limit can take (--max-pixels)")
         with self._lock:
             if self._fd is None:
                 self._fd = os.open(self.path, os.O_RDONLY)
@@ -168,11 +173,17 @@ def _compressed(path: Path) -> bool:
     return head[:2] == b"\x1f\x8b" or head[:3] == b"BZh" or head[:6] == b"\xfd7zXZ\x00" or head[:4] == b"\x28\xb5\x2f\xfd"
 
 
-def decode_rgb(data: bytes) -> np.ndarray | None:
-    """H×W×3 uint8 RGB, or None when OpenCV cannot decode the bytes."""
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3:
-        return None
+def decode_rgb(data: bytes, where: str = "image") -> np.ndarray:
+    """H×W×3 uint8 RGB; a :class:`SkipInput` when the bytes are empty, too large by their header, or not an
+    image OpenCV decodes."""
+    try:
+        bgr = decode_image(data, where, flags=cv2.IMREAD_COLOR)
+    except DepthReadError as e:
+        if e.reason != "unreadable":  # empty_file: say so
+            raise
+        raise SkipInput("undecodable", e.detail) from None
+    if bgr.ndim != 3 or bgr.shape[2] != 3:
+        raise SkipInput("undecodable", f"{where}: decodes to shape {bgr.shape}, not a colour image")
     return np.ascontiguousarray(bgr[..., ::-1])
 
 
@@ -285,19 +296,23 @@ class Mde(Converter):
         assert self.root is not None
         if self.root.is_file():
             return [f"{self.root.name}{TAR_SEP}{m}" for m in self._tar(self.root.name).images]
+        files = [p for p in self.rel_items("**/*") if not any(part.startswith(".") for part in p.split("/"))]
+        clash = next((p for p in files if TAR_SEP in p), None)
+        if clash is not None:
+            raise ConversionError(f"mde: {self.root / clash}: '{TAR_SEP}' in a file or folder name is reserved for "
+                                  "archive members; rename it")
+
+        def walk_order(p: str) -> tuple:  # a folder's images, then its archives, then its subfolders (pre-order)
+            folder, _, name = p.rpartition("/")
+            return (tuple(folder.split("/")) if folder else (), name.lower().endswith(".tar"), name)
+
         out: list[str] = []
-        for dirpath, dirnames, filenames in os.walk(self.root):
-            dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
-            rel = Path(dirpath).relative_to(self.root).as_posix()
-            rel = "" if rel == "." else rel
-            names = sorted(n for n in filenames if _is_image_name(n))
-            if TAR_SEP in rel or any(TAR_SEP in n for n in names):
-                raise ConversionError(f"mde: {self.root / rel}: '{TAR_SEP}' in a file or folder name is reserved "
-                                      "for archive members; rename it")
-            out.extend(f"{rel}/{n}" if rel else n for n in names)
-            for t in sorted(f for f in filenames if f.lower().endswith(".tar") and not f.startswith(".")):
-                trel = f"{rel}/{t}" if rel else t
-                out.extend(f"{trel}{TAR_SEP}{m}" for m in self._tar(trel).images)
+        for p in sorted((p for p in files if _is_image_name(p.rpartition("/")[2]) or p.lower().endswith(".tar")),
+                        key=walk_order):
+            if p.lower().endswith(".tar"):
+                out.extend(f"{p}{TAR_SEP}{m}" for m in self._tar(p).images)
+            else:
+                out.append(p)
         return out
 
     def sequence_of(self, item: str) -> str:
@@ -374,6 +389,7 @@ class Mde(Converter):
     def _read_bytes(self, item: str) -> bytes:
         container, member = self._container(item)
         if container.endswith("/"):
+            check_file_size(self.path(item), item)
             return self.path(item).read_bytes()
         return self._tar(container).read(member)
 
@@ -386,9 +402,7 @@ class Mde(Converter):
                 data = self._read_bytes(item)
             except OSError as e:
                 return SkipInput("unreadable", str(e))
-            rgb = decode_rgb(data)
-            if rgb is None:
-                return SkipInput("undecodable", f"not a decodable image ({len(data)} bytes)")
+            rgb = decode_rgb(data, item)
             problem = image_problem(rgb, min_side=o.min_image_side, min_std=o.min_image_std,
                                     skip_grayscale=o.skip_grayscale)
             if problem:
@@ -397,8 +411,11 @@ class Mde(Converter):
             return _Prepared(item, self.estimator.preprocess(rgb), rgb.shape[:2], labels)
         except SkipInput as e:
             return e
-        except _IMAGE_ERRORS as e:  # one bad image must not sink its batch (a bug elsewhere still stops the run)
-            return SkipInput(f"error_{type(e).__name__}", str(e))
+        except Exception as e:  # one bad image must not sink its batch; as_skip keeps what must stop the run
+            failure = as_skip(e)
+            if failure is None:
+                raise
+            return failure
         finally:
             with self._lock:
                 self.timing["decode_s"] += time.perf_counter() - t0

@@ -151,12 +151,23 @@ class Nyu(Converter):
         if raw.dtype != np.uint16:
             raise SkipInput("not_16bit", f"{item}: 8-bit PGM; NYU raw depth is 16-bit disparity")
         if raw.max(initial=0) > NO_RETURN:
+            hint = _byteorder_hint(raw, self.options.pgm_byteorder)
             raise SkipInput("not_kinect_disparity", f"{item}: values up to {raw.max()} read "
-                            f"{self.options.pgm_byteorder}-endian; Kinect disparity is 11-bit (try --pgm-byteorder)")
+                            f"{self.options.pgm_byteorder}-endian; Kinect disparity is 11-bit{hint}")
         return DepthSample(origin={"path": item}, depth=disparity_to_metres(raw),
                            source_encoding="16-bit PGM (little-endian) Kinect disparity, m = 351.3/(1092.5 - raw)",
                            sensor="kinect-v1", split=self.options.split, intrinsics=DEPTH_K,
                            max_depth=self.options.max_depth)
+
+
+def _byteorder_hint(raw: np.ndarray, given: str) -> str:
+    """What the other byte order would give, phrased for the order the user chose (never "try the option you
+    already passed")."""
+    if raw.byteswap().max(initial=0) > NO_RETURN:
+        return " in either byte order (not a Kinect disparity dump)"
+    if given == "little":
+        return "; read big-endian they fit (a re-saved, standard PGM: pass --pgm-byteorder big)"
+    return "; read little-endian, NYU's own byte order, they fit (leave out --pgm-byteorder big)"
 
 
 def _read_splits(path: Path) -> dict[int, str] | None:

@@ -7,8 +7,10 @@ Layout (the Redwood indoor and object scans, and Open3D's ``RGBD`` test data)::
     ROOT/<sequence>/camera_intrinsic.json      optional, Open3D format (column-major intrinsic_matrix)
 
 Depth: uint16 PNG, millimetres, 0 = invalid. Intrinsics: ``camera_intrinsic.json`` in the sequence folder or the
-root when present, else (``--default-intrinsics``, on by default) the PrimeSense defaults fx = fy = 525,
-cx = 319.5, cy = 239.5 that Open3D uses for these frames (640×480 only; other sizes get none).
+root when present; else, for 640×480 frames in the documented layout (``<sequence>/depth/`` or a
+``*-depth-clean``/``*-depth`` folder), the PrimeSense defaults fx = fy = 525, cx = 319.5, cy = 239.5 that Open3D
+uses for these frames (``--default-intrinsics``, on by default). Any other frame gets null intrinsics unless
+``camera_intrinsic.json`` gives them: a 640×480 PNG elsewhere is not known to be a PrimeSense frame.
 """
 from __future__ import annotations
 
@@ -20,12 +22,15 @@ from defm_data.convert.sources.common import Uint16PngConverter, fit_intrinsics,
 from defm_data.format.sample import Intrinsics
 
 PRIMESENSE_DEFAULT = Intrinsics(525.0, 525.0, 319.5, 239.5)
+#: the Redwood indoor releases' depth folders (``livingroom1-depth-clean``, ``...-depth-simulated``)
+REDWOOD_DEPTH_FOLDERS = ("-depth", "-depth-clean", "-depth-simulated")
 
 
 @dataclass
 class RedwoodOptions(ConverterOptions):
     default_intrinsics: bool = option(True, "without camera_intrinsic.json, record the PrimeSense defaults "
-                                            "(525, 525, 319.5, 239.5) for 640x480 frames")
+                                            "(525, 525, 319.5, 239.5) for 640x480 frames in the Redwood layout "
+                                            "(<sequence>/depth/ or *-depth[-clean]/); others get none")
     split: str = option("train", "split recorded in each sample")
     max_depth: float = option(1000.0, "depth beyond this many metres becomes invalid")
 
@@ -54,6 +59,13 @@ class Redwood(Uint16PngConverter):
             if got is not None:
                 cw, ch, intr = got
                 return fit_intrinsics(intr, (cw, ch), (w, h))
-        if self.options.default_intrinsics and (w, h) == (640, 480):
+        if self.options.default_intrinsics and (w, h) == (640, 480) and in_documented_layout(item):
             return PRIMESENSE_DEFAULT
         return None
+
+
+def in_documented_layout(item: str) -> bool:
+    """``<sequence>/depth/<frame>.png`` or ``.../<name>-depth[-clean]/<frame>.png`` (the Redwood and Open3D
+    releases), the layouts whose frames are known to come from the PrimeSense camera."""
+    folder = Path(item).parent.name
+    return len(Path(item).parts) >= 2 and (folder == "depth" or folder.endswith(REDWOOD_DEPTH_FOLDERS))

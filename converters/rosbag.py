@@ -35,9 +35,10 @@ from decimal import Decimal
 from pathlib import Path
 from typing import Any, Collection, Iterator
 
-from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, Skipped, option, register
+from defm_data.convert.converter import (ConversionError, Converter, ConverterOptions, NothingToConvert, SkipInput,
+                                        Skipped, as_skip, option, register)
 from defm_data.convert.sources.ros.bagreader import (CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, Bag, BagError, BagMessage, ReadProblem,
-                                     TopicSummary, bag_kind, find_bags, open_bag)
+                                     ROS1_SUFFIXES, TopicSummary, bag_kind, find_bags, open_bag)
 from defm_data.convert.sources.ros.camera_info import (CameraInfoTrack, calibration_from_msg, camera_info_topic_for,
                                        image_topic_base, uses_rectified_matrix)
 from defm_data.convert.sources.ros.compressed_depth import compressed_size, decode_compressed, parse_format, png_info
@@ -264,7 +265,14 @@ class Rosbag(Converter):
     # -- inputs -------------------------------------------------------------------------------------------------
     def _bags(self) -> list[Path]:
         assert self.root is not None
-        return find_bags(self.root)
+        if self.root.is_file() or bag_kind(self.root):
+            return find_bags(self.root)
+        # the shared enumeration (links, metadata files, odd names); a rosbag2 folder is one bag, never entered
+        ros2 = sorted({Path(p).parent for p in self.rel_items("**/metadata.yaml")
+                       if bag_kind(self.root / Path(p).parent) == "ros2"})
+        files = {p for pattern in (*(f"**/*{s}" for s in ROS1_SUFFIXES), "**/*.mcap") for p in self.rel_items(pattern)}
+        inside = {p for p in files if set(Path(p).parents) & set(ros2)}
+        return sorted([self.root / d for d in ros2] + [self.root / p for p in files - inside])
 
     def items(self) -> list[str]:
         if self.options.list_topics:
@@ -272,8 +280,8 @@ class Rosbag(Converter):
             raise ConversionError("--list-topics converts nothing:\n" + "\n".join(self.list_topics()))
         bags = self._bags()
         if not bags:
-            raise ConversionError(f"rosbag: no bags under {self.root} (expected .bag or .mcap files, or rosbag2 "
-                                  "directories with metadata.yaml)")
+            raise NothingToConvert(f"{self.root}: nothing to convert: no bags (expected .bag or .mcap files, or "
+                                   f"rosbag2 directories with metadata.yaml); {self.describe_found()}")
         return [self._item_of(b) for b in bags]
 
     def _item_of(self, bag: Path) -> str:
@@ -385,8 +393,13 @@ class Rosbag(Converter):
                 continue
             try:
                 dec = self._decode(m, msg)
-            except DepthDecodeError as e:
-                skip(e.reason, f"{where}: {e.detail}")
+            except Exception as e:  # one message's failure is that message's skip (as_skip says what must stop)
+                failure = as_skip(e)
+                if failure is None:
+                    raise
+                reason, detail = (e.reason, e.detail) if isinstance(e, DepthDecodeError) else \
+                    (failure.reason, failure.detail)
+                skip(reason, f"{where}: {detail}")
                 continue
             st.last_kept = stamp
             period = statistics.median(st.deltas) if st.deltas else guess[m.topic]

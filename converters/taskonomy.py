@@ -13,8 +13,10 @@ fx = fy = (W/2) / tan(fov/2), cx = (W−1)/2, cy = (H−1)/2.
 
 ``--domain zbuffer`` (default) converts the planar z-buffer bit-exactly. ``euclidean`` converts the ray-distance
 maps to planar z, ``z = dist / sqrt(((x−cx)/fx)² + ((y−cy)/fy)² + 1)`` (float metres), which needs the image's
-FoV: a frame without its point_info JSON is skipped (``missing_fov``); a z-buffer frame without it is converted
-with no intrinsics. ``both`` converts both (they are two views of the same geometry).
+FoV: a frame without its point_info JSON takes ``--fov`` (degrees) when given, else it is skipped
+(``missing_fov``); a z-buffer frame without either is converted with no intrinsics. ``both`` converts both (they
+are two views of the same geometry). A point_info JSON always wins over ``--fov``; each sample records which was
+used (``extra.fov_from``).
 """
 from __future__ import annotations
 
@@ -27,7 +29,7 @@ from typing import Iterator
 import numpy as np
 
 from defm_data.convert.sources import raygeom
-from defm_data.convert.converter import ConverterOptions, SkipInput, option, register
+from defm_data.convert.converter import ConversionError, ConverterOptions, SkipInput, option, register
 from defm_data.convert.sources.common import SideFileError, Uint16PngConverter, find_part, read_text
 from defm_data.format.sample import DepthSample, Intrinsics
 
@@ -41,6 +43,8 @@ INFO_DIRS = (("point_info", "point_info.json"), ("points", "fixatedpose.json"))
 class TaskonomyOptions(ConverterOptions):
     domain: str = option("zbuffer", "zbuffer (planar, exact), euclidean (ray distance -> planar) or both",
                          choices=("zbuffer", "euclidean", "both"))
+    fov: float | None = option(None, "horizontal field of view in degrees for frames without a point_info JSON "
+                                     "(needed to turn depth_euclidean into planar depth)")
     split: str = option("train", "split recorded in each sample")
     max_depth: float = option(1000.0, "depth beyond this many metres becomes invalid")
 
@@ -77,6 +81,11 @@ class Taskonomy(Uint16PngConverter):
     source_encoding = "uint16 png, 1/512 m, 65535 invalid (z-buffer, planar)"
     sensor = "taskonomy-render"
 
+    def validate(self) -> None:
+        fov = self.options.fov
+        if fov is not None and not 0 < fov < 180:
+            raise ConversionError(f"taskonomy: --fov must be in (0, 180) degrees, got {fov}")
+
     def item_patterns(self) -> tuple[str, ...]:
         d = self.options.domain
         domains = list(DOMAINS.values()) if d == "both" else [DOMAINS[d]]
@@ -89,24 +98,31 @@ class Taskonomy(Uint16PngConverter):
     def sequence_of(self, item: str) -> str:
         return str(Path(item).parent)
 
-    def _fov(self, item: str) -> float | None:
+    def _fov(self, item: str) -> tuple[float, str] | None:
+        """(field of view in radians, where it came from): the image's point_info JSON, else ``--fov``."""
         parts = list(Path(item).parts)
         i = find_part(item, set(DOMAINS.values()))
-        if i is None:
-            return None
-        dom = parts[i]
-        prefix = parts[-1][: -len(f"{dom}.png")]  # "point_<p>_view_<v>_domain_"
-        for folder, suffix in INFO_DIRS:
-            f = self.base / Path(*parts[:i], folder, *parts[i + 1:-1], prefix + suffix)
-            fov = self.optional_side(f, read_fov)
-            if fov is not None:
-                return fov
+        if i is not None:
+            dom = parts[i]
+            prefix = parts[-1][: -len(f"{dom}.png")]  # "point_<p>_view_<v>_domain_"
+            for folder, suffix in INFO_DIRS:
+                f = self.base / Path(*parts[:i], folder, *parts[i + 1:-1], prefix + suffix)
+                fov = self.optional_side(f, read_fov)
+                if fov is not None:
+                    return fov, folder
+        if self.options.fov is not None:
+            return math.radians(self.options.fov), "--fov"
         return None
 
+    def extra_for(self, item: str) -> dict:
+        got = self._fov(item)
+        return {"fov_from": got[1]} if got else {}
+
     def intrinsics_for(self, item: str, shape: tuple[int, int]) -> Intrinsics | None:
-        fov = self._fov(item)
-        if fov is None:
+        got = self._fov(item)
+        if got is None:
             return None
+        fov = got[0]
         h, w = shape
         f = raygeom.fx_from_fov(w, fov)
         return Intrinsics(f, f, (w - 1) / 2, (h - 1) / 2)
@@ -119,13 +135,14 @@ class Taskonomy(Uint16PngConverter):
         h, w = codes.shape
         intr = self.intrinsics_for(item, (h, w))
         if intr is None:
-            raise SkipInput("missing_fov", f"{item}: no point_info JSON with field_of_view_rads; ray distance "
-                                           "cannot become planar depth without the focal length")
+            raise SkipInput("missing_fov", f"{item}: no point_info JSON with field_of_view_rads and no --fov; ray "
+                                           "distance cannot become planar depth without the focal length")
         dist = codes.astype(np.float64) / DIVISOR
         dist[codes == INVALID] = np.nan  # NaN stays NaN through the conversion → invalid
         with np.errstate(invalid="ignore"):
             planar = raygeom.ray_to_planar(dist, intr.fx, intr.fy, intr.cx, intr.cy)
         yield DepthSample(origin={"path": item}, depth=planar, source_encoding="uint16 png, 1/512 m, 65535 invalid "
                           "(euclidean ray distance, converted to planar)", sensor=self.sensor, split=self.options.split,
-                          intrinsics=intr, extra={"stored_as": "ray distance (converted to planar)"},
+                          intrinsics=intr, extra={"stored_as": "ray distance (converted to planar)",
+                                                  **self.extra_for(item)},
                           max_depth=self.options.max_depth)

@@ -107,16 +107,17 @@ class Tum(Uint16PngConverter):
         if not self.options.max_time_difference > 0:
             raise ConversionError("tum: --max-time-difference must be positive")
 
-    def _sequences(self) -> list[Path]:
-        base = self.base
-        return sorted({p.parent.relative_to(base) for p in base.glob("**/depth.txt")}
-                      | {p.parent.parent.relative_to(base) for p in base.glob("**/depth/*.png")})
-
     def items(self) -> list[str]:
         if self.root.is_file():
             return [self.root.name] if self.root.suffix == ".png" else []
+        listings = self.rel_items("**/depth.txt")
+        pngs = self.rel_items("**/depth/*.png")
+        sequences = sorted({Path(p).parent for p in listings} | {Path(p).parent.parent for p in pngs})
+        by_seq: dict[Path, list[str]] = {}
+        for p in pngs:
+            by_seq.setdefault(Path(p).parent.parent, []).append(p)
         out: list[str] = []
-        for seq in self._sequences():
+        for seq in sequences:
             listing = self.base / seq / "depth.txt"
             if listing.exists():
                 try:
@@ -125,7 +126,7 @@ class Tum(Uint16PngConverter):
                     raise ConversionError(f"tum: {e}") from None
                 out.extend(str(seq / name) for _, name in frames)
             else:
-                out.extend(str(p.relative_to(self.base)) for p in (self.base / seq / "depth").glob("*.png"))
+                out.extend(by_seq.get(seq, []))
         return sorted(set(out))
 
     def sequence_of(self, item: str) -> str:

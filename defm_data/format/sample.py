@@ -47,7 +47,7 @@ class DepthSample:
     codes: np.ndarray | None = None  # integer codes in the native unit
     divisor: float | None = None  # metres = codes / divisor (1000 for mm, 5000 for TUM, 256 for KITTI ...)
     source_encoding: str = ""  # human description of the on-disk encoding, e.g. "uint16 png, mm"
-    sensor: str = ""
+    sensor: str | None = ""  # None: unknown (null in the record)
     split: str = "train"
     intrinsics: Intrinsics | None = None
     depth_type: str = "planar"  # always planar z once a converter is done; "ray" only if explicitly kept

@@ -231,7 +231,7 @@ class Uint16PngConverter(Converter):
     divisor: ClassVar[float] = 1000.0
     invalid_codes: ClassVar[tuple[int, ...]] = ()
     source_encoding: ClassVar[str] = "uint16 png"
-    sensor: ClassVar[str] = ""
+    sensor: ClassVar[str | None] = None  # null in the record when the source does not say
 
     def __init__(self, root: Path | None, options: Any = None):
         self._cache: dict[Any, Any] = {}
@@ -266,7 +266,7 @@ class Uint16PngConverter(Converter):
         """Boolean map of pixels to invalidate beyond ``invalid_codes`` (confidence maps), or None."""
         return None
 
-    def sensor_for(self, item: str) -> str:
+    def sensor_for(self, item: str) -> str | None:
         return self.sensor
 
     def encoding_for(self, item: str) -> str:

@@ -24,6 +24,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from defm_data.convert.limits import check_pixels
 from defm_data.format.sample import divisor_from_scale
 
 from .image_decode import DecodedDepth, DepthDecodeError, canonical_encoding
@@ -87,7 +88,12 @@ def _decode_png16(data: bytes | memoryview, what: str) -> np.ndarray:
     if info[2] != 16 or info[3] != 0:
         raise DepthDecodeError("png_not_16bit", f"{what}: PNG is {info[2]}-bit, colour type {info[3]} "
                                                 f"(depth needs 16-bit greyscale)")
-    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    check_pixels(info[0], info[1], what)  # the IHDR's size, before libpng allocates it
+    try:
+        arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as e:
+        raise DepthDecodeError("bad_png", f"{what}: OpenCV cannot decode the PNG ({str(e).strip().splitlines()[-1]})") \
+            from None
     if arr is None or arr.dtype != np.uint16 or arr.ndim != 2:
         raise DepthDecodeError("bad_png", f"{what}: PNG does not decode to a 16-bit single-channel image")
     return arr

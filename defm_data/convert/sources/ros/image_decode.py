@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from defm_data.convert.limits import check_pixels
 from defm_data.format.sample import divisor_from_scale
 
 #: Image encodings that carry depth; mono16 only with an explicit unit
@@ -66,6 +67,7 @@ def image_array(encoding: str, height: int, width: int, step: int, is_bigendian:
     dtype = np.dtype((">" if is_bigendian else "<") + _DTYPES[enc])
     if height <= 0 or width <= 0:
         raise DepthDecodeError("bad_image_size", f"Image of {width}x{height} pixels")
+    check_pixels(width, height, "Image")  # before the copy below doubles the message's memory
     row = width * dtype.itemsize
     if step < row:
         raise DepthDecodeError("bad_image_step", f"step {step} < width {width} x {dtype.itemsize} bytes")

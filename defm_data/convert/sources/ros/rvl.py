@@ -19,6 +19,8 @@ import struct
 
 import numpy as np
 
+from defm_data.convert.limits import check_pixels
+
 #: nibble shifts inside one word, most significant nibble first
 _SHIFTS = np.arange(28, -1, -4, dtype=np.uint32)
 #: nibbles of the longest legitimate value (< 2**30); a longer one can only come from a corrupt stream
@@ -139,6 +141,7 @@ def decode_rvl(data: bytes | memoryview) -> np.ndarray:
     total = rows * cols
     if total == 0 or total > MAX_PIXELS:
         raise RVLError(f"RVL header gives an implausible size {cols}x{rows}")
+    check_pixels(cols, rows, "RVL payload")
     body = memoryview(data)[8:]
     if len(body) % 4:
         raise RVLError(f"RVL stream of {len(body)} bytes is not a whole number of 32-bit words")
