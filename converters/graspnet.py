@@ -22,6 +22,7 @@ import numpy as np
 
 from defm_data.convert.converter import ConverterOptions, SkipInput, option, register
 from defm_data.convert.sources.common import SideFileError, Uint16PngConverter, intrinsics_from_matrix
+from defm_data.convert.sources.depthio import read_npy
 from defm_data.format.sample import Intrinsics
 
 CAMERAS = {"realsense": "realsense-d435", "kinect": "azure-kinect"}
@@ -62,9 +63,9 @@ def read_camk(path: Path) -> Intrinsics:
     if not path.exists():
         raise SideFileError(f"{path}: missing", missing=True)
     try:
-        k = np.load(path, allow_pickle=False)  # never unpickle
-    except (OSError, ValueError) as e:
-        raise SideFileError(f"{path}: not a plain .npy array ({e})") from None
+        k = read_npy(path)  # header checked before allocating; never unpickles
+    except SkipInput as e:
+        raise SideFileError(f"{path}: not a plain .npy array ({e.detail})") from None
     return intrinsics_from_matrix(np.asarray(k, np.float64), where=str(path))
 
 

@@ -26,6 +26,7 @@ from typing import Iterator
 
 import numpy as np
 
+from defm_data.convert.limits import check_pixels
 from defm_data.convert.sources import raygeom
 from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
 from defm_data.format.sample import DepthSample, Intrinsics
@@ -127,7 +128,9 @@ class Hypersim(Converter):
             with h5py.File(p, "r") as f:
                 if "dataset" not in f:
                     raise SkipInput("no_dataset", f"{item}: HDF5 has no 'dataset' (keys {sorted(f.keys())})")
-                raw = f["dataset"][()]
+                ds = f["dataset"]
+                check_pixels(0, 0, item, count=int(np.prod(ds.shape, dtype=np.int64)))  # before reading it
+                raw = ds[()]
         except OSError as e:
             raise SkipInput("unreadable", f"{item}: not a readable HDF5 file ({e})") from None
         if raw.ndim != 2 or raw.dtype.kind != "f":

@@ -20,6 +20,7 @@ from typing import Iterator
 import numpy as np
 
 from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.convert.sources.depthio import DepthReadError, read_npz_member
 from defm_data.format.sample import DepthSample, Intrinsics
 
 
@@ -68,13 +69,12 @@ class MetaGraspNet(Converter):
         return Intrinsics(fx, fy, w / 2, h / 2)
 
     def read(self, item: str) -> Iterator[DepthSample]:
-        try:
-            with np.load(self.path(item), allow_pickle=False) as z:  # never unpickle
-                if "depth" not in z.files:
-                    raise SkipInput("no_depth_key", f"{item}: npz keys {z.files}, no 'depth'")
-                raw = z["depth"]
-        except (ValueError, OSError) as e:
-            raise SkipInput("unreadable", f"{item}: not a plain .npz ({e})") from None
+        try:  # header checked before allocating; never unpickles
+            raw = read_npz_member(self.path(item), "depth")
+        except DepthReadError as e:
+            if e.reason == "missing_member":
+                raise SkipInput("no_depth_key", e.detail) from None
+            raise
         raw = np.squeeze(raw)
         if raw.ndim != 2 or raw.dtype.kind != "f":
             raise SkipInput("bad_array", f"{item}: expected a 2-D float array in cm, got {raw.dtype} {raw.shape}")

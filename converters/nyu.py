@@ -31,6 +31,7 @@ from typing import Iterator
 import numpy as np
 
 from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.convert.limits import check_pixels
 from defm_data.convert.sources.depthio import read_pgm_raw
 from defm_data.format.sample import DepthSample, Intrinsics
 
@@ -126,6 +127,7 @@ class Nyu(Converter):
                 ds = f[key]
                 if ds.ndim != 3:
                     raise SkipInput("bad_array", f"{item}: {key} has shape {ds.shape}, expected (N, 640, 480)")
+                check_pixels(0, 0, item, count=int(np.prod(ds.shape[1:], dtype=np.int64)))  # before reading it
                 img = np.asarray(ds[int(idx)], np.float32).T  # MATLAB column-major: (W, H) → (H, W)
                 scene = _scene_name(f, int(idx))
         except OSError as e:

@@ -30,6 +30,7 @@ from typing import BinaryIO, Iterator
 import numpy as np
 
 from defm_data.convert.converter import ConversionError, ConverterOptions, SkipInput, option, register
+from defm_data.convert.limits import check_pixels
 from defm_data.convert.sources.common import (SideFileError, Uint16PngConverter, intrinsics_from_matrix, natural_key,
                                        read_matrix_intrinsics)
 from defm_data.format.sample import DepthSample, Intrinsics, from_raw
@@ -204,6 +205,7 @@ class ScanNet(Uint16PngConverter):
                     intr = intrinsics_from_matrix(header.intrinsic_depth, where=f"{item} intrinsic_depth")
                 except (SensFormatError, SideFileError) as e:
                     raise SkipInput("bad_sens_header", f"{item}: {e}") from None
+                check_pixels(header.depth_width, header.depth_height, item)
                 if header.depth_compression not in ("zlib_ushort", "raw_ushort"):
                     raise SkipInput("unsupported_compression", f"{item}: depth compression "
                                                                f"{header.depth_compression!r}")

@@ -19,11 +19,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-import cv2
 import numpy as np
 
 from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
 from defm_data.convert.curation import RENDERED_VIDEO_DEDUP
+from defm_data.convert.sources.depthio import decode_image
 from defm_data.format.sample import DepthSample, Intrinsics
 
 SEP = "::"
@@ -109,9 +109,7 @@ class Shift(Converter):
     def read(self, item: str) -> Iterator[DepthSample]:
         o = self.options
         data = self._member_bytes(item)
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise SkipInput("unreadable", f"{item}: not a decodable PNG")
+        img = decode_image(data, item, what="PNG")  # size checked against the pixel limit first
         if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] not in (3, 4):
             raise SkipInput("not_rgb24", f"{item}: expected 8-bit RGB, got {img.dtype} {img.shape}")
         metres, codes = decode_rgb24_depth(img)

@@ -70,39 +70,79 @@ def single_channel(arr: np.ndarray, path: str | Path) -> np.ndarray:
 def read_npy(path: str | Path) -> np.ndarray:
     """A plain numeric ``.npy`` array. The header is read first and checked against the file's size and the pixel
     limit, so a small file declaring a huge array allocates nothing; nothing is ever unpickled."""
-    fmt = np.lib.format
     try:
         size = check_file_size(path)
         with open(path, "rb") as f:
-            if size == 0:
-                raise DepthReadError(f"{path}: empty file (0 bytes)", reason="empty_file")
-            head = f.read(6)
-            f.seek(0)
-            try:
-                version = fmt.read_magic(f)
-                if version == (1, 0):
-                    shape, fortran, dtype = fmt.read_array_header_1_0(f)
-                elif version == (2, 0):
-                    shape, fortran, dtype = fmt.read_array_header_2_0(f)
-                else:
-                    raise ValueError(f"format version {version} holds no plain numeric array")
-            except ValueError as e:
-                hint = " (a zip archive: an .npz saved under a .npy name?)" if head.startswith(b"PK") else ""
-                raise DepthReadError(f"{path}: not a plain .npy array ({e}){hint}") from None
-            if dtype.hasobject or dtype.kind not in "uif":
-                raise DepthReadError(f"{path}: dtype {dtype} is not numeric")
-            count = int(np.prod(shape, dtype=np.int64)) if shape else 1
-            need = count * dtype.itemsize
-            have = size - f.tell()
-            if have < need:
-                raise DepthReadError(f"{path}: .npy truncated: header declares {shape} {dtype} ({need} bytes), the "
-                                     f"file holds {have}", reason="truncated")
-            check_pixels(0, 0, str(path), count=count)
-            flat = np.fromfile(f, dtype=dtype, count=count)
+            shape, fortran, dtype = _checked_npy_header(f, size, str(path))
+            flat = np.fromfile(f, dtype=dtype, count=_count(shape))
     except OSError as e:
         raise DepthReadError(f"{path}: {e.strerror or e}") from None
-    arr = flat.reshape(shape[::-1]).transpose() if fortran else flat.reshape(shape)
-    return np.squeeze(arr)
+    return np.squeeze(_shaped(flat, shape, fortran))
+
+
+def read_npz_member(path: str | Path, name: str) -> np.ndarray:
+    """Array ``name`` of a ``.npz`` archive, its header checked like :func:`read_npy`'s against the member's
+    declared size and the pixel limit before anything is allocated."""
+    import zipfile
+
+    member = name if name.endswith(".npy") else f"{name}.npy"
+    try:
+        check_file_size(path)
+        with zipfile.ZipFile(path) as z:
+            try:
+                info = z.getinfo(member)
+            except KeyError:
+                raise DepthReadError(f"{path}: no {name!r} in the archive (holds {', '.join(z.namelist()[:8])})",
+                                     reason="missing_member") from None
+            with z.open(info) as f:
+                shape, fortran, dtype = _checked_npy_header(f, info.file_size, f"{path}::{member}")
+                need = _count(shape) * dtype.itemsize
+                data = f.read(need)
+    except (OSError, zipfile.BadZipFile, EOFError) as e:
+        raise DepthReadError(f"{path}: not a readable .npz ({e})") from None
+    if len(data) != need:
+        raise DepthReadError(f"{path}::{member}: truncated ({len(data)} of {need} bytes)", reason="truncated")
+    return _shaped(np.frombuffer(data, dtype).copy(), shape, fortran)
+
+
+def _count(shape: tuple[int, ...]) -> int:
+    return int(np.prod(shape, dtype=np.int64)) if shape else 1
+
+
+def _shaped(flat: np.ndarray, shape: tuple[int, ...], fortran: bool) -> np.ndarray:
+    return flat.reshape(shape[::-1]).transpose() if fortran else flat.reshape(shape)
+
+
+def _checked_npy_header(f, size: int, where: str) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """Read an ``.npy`` header from ``f`` (at its start) and refuse what would allocate more than the data holds:
+    a dtype that is not plain numbers, a shape whose bytes exceed ``size``, more elements than the pixel limit."""
+    fmt = np.lib.format
+    if size == 0:
+        raise DepthReadError(f"{where}: empty file (0 bytes)", reason="empty_file")
+    start = f.tell()
+    head = f.read(6)
+    f.seek(start)
+    try:
+        version = fmt.read_magic(f)
+        if version == (1, 0):
+            shape, fortran, dtype = fmt.read_array_header_1_0(f)
+        elif version == (2, 0):
+            shape, fortran, dtype = fmt.read_array_header_2_0(f)
+        else:
+            raise ValueError(f"format version {version} holds no plain numeric array")
+    except ValueError as e:
+        hint = " (a zip archive: an .npz saved under a .npy name?)" if head.startswith(b"PK") else ""
+        raise DepthReadError(f"{where}: not a plain .npy array ({e}){hint}") from None
+    if dtype.hasobject or dtype.kind not in "uif":
+        raise DepthReadError(f"{where}: dtype {dtype} is not numeric")
+    count = _count(shape)
+    need = count * dtype.itemsize
+    have = size - (f.tell() - start)
+    if have < need:
+        raise DepthReadError(f"{where}: .npy truncated: header declares {shape} {dtype} ({need} bytes), the file "
+                             f"holds {have}", reason="truncated")
+    check_pixels(0, 0, where, count=count)
+    return shape, fortran, dtype
 
 
 def read_pfm(path: str | Path) -> np.ndarray:
