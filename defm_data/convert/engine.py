@@ -88,6 +88,8 @@ def convert(spec: ConvertSpec, *, workers: int = 1, part: str | None = None, ove
     out = Path(spec.out)
     reset_converter_cache()
     part_slice = parse_part(part)
+    if spec.max_pixels is not None and spec.max_pixels < 1:
+        raise ConversionError(f"--max-pixels must be a positive number of pixels, got {spec.max_pixels}")
     conv = converter_for(spec)
     outdir.check_separate(out, conv.input_paths())
     state = outdir.inspect_output(out)

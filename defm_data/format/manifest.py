@@ -89,17 +89,45 @@ def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
         raise ManifestError(f"{d}: no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
     try:
         m = json.loads(mp.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ManifestError(f"{mp}: not valid JSON ({e})") from e
+    except OSError as e:
+        raise ManifestError(f"{mp}: unreadable ({e.strerror or e})") from e
+    if not isinstance(m, dict):
+        raise ManifestError(f"{mp}: not a manifest (a JSON {type(m).__name__}, expected an object)")
     if m.get("format") != FORMAT_NAME:
         raise ManifestError(f"{mp}: format is {m.get('format')!r}, expected {FORMAT_NAME!r}")
-    if int(m.get("format_version", 0)) > FORMAT_VERSION:
+    version = m.get("format_version", 0)
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise ManifestError(f"{mp}: format_version {version!r} is not an integer")
+    if version > FORMAT_VERSION:
         raise ManifestError(f"{mp}: format_version {m['format_version']} is newer than this tool's {FORMAT_VERSION}")
-    for s in m.get("shards", []):
+    shards = m.get("shards", [])
+    if not isinstance(shards, list):
+        raise ManifestError(f"{mp}: 'shards' is a {type(shards).__name__}, expected a list")
+    for i, s in enumerate(shards):
+        bad = _shard_entry_problem(s)
+        if bad:
+            raise ManifestError(f"{mp}: shards[{i}] {bad}")
         sp = Path(s["path"])
         if sp.is_absolute() or ".." in sp.parts:
             raise ManifestError(f"{mp}: unsafe shard path {s['path']!r}")
     return m
+
+
+def _shard_entry_problem(s: Any) -> str | None:
+    """Why a manifest's shard entry cannot be used, or None."""
+    if not isinstance(s, dict):
+        return f"is a {type(s).__name__}, expected an object"
+    if not isinstance(s.get("path"), str) or not s["path"]:
+        return f"has no usable 'path' ({s.get('path')!r})"
+    for k in ("num_samples", "bytes"):
+        v = s.get(k)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            return f"({s['path']}) has {k} {v!r}, expected a count"
+    if not isinstance(s.get("sha256"), str):
+        return f"({s['path']}) has no sha256"
+    return None
 
 
 def new_manifest(*, source: str, options: dict, curation_options: dict | None, shards: list[dict],
