@@ -310,7 +310,12 @@ class Mde(Converter):
         for p in sorted((p for p in files if _is_image_name(p.rpartition("/")[2]) or p.lower().endswith(".tar")),
                         key=walk_order):
             if p.lower().endswith(".tar"):
-                out.extend(f"{p}{TAR_SEP}{m}" for m in self._tar(p).images)
+                try:
+                    members = self._tar(p).images
+                except (ConversionError, OSError) as e:  # one archive that does not open is that archive's skip
+                    self.skip_at_enumeration(p, "unreadable_archive", str(e).removeprefix("mde: "))
+                    continue
+                out.extend(f"{p}{TAR_SEP}{m}" for m in members)
             else:
                 out.append(p)
         return out

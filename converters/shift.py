@@ -82,7 +82,8 @@ class Shift(Converter):
                 with zipfile.ZipFile(self.path(z)) as zf:
                     names = zf.namelist()
             except (OSError, zipfile.BadZipFile) as e:
-                raise ConversionError(f"shift: {z} is not a readable zip file ({e})") from None
+                self.skip_at_enumeration(z, "bad_zip", f"not a readable zip file ({e})")
+                continue
             for m in names:
                 if m.endswith(".png") and "_depth_" in m.rsplit("/", 1)[-1] and SEP not in m:
                     out.append(f"{z}{SEP}{m}")

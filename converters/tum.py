@@ -122,8 +122,9 @@ class Tum(Uint16PngConverter):
             if listing.exists():
                 try:
                     frames = read_frame_list(listing)
-                except SideFileError as e:
-                    raise ConversionError(f"tum: {e}") from None
+                except SideFileError as e:  # this sequence's list is broken: count it, convert the others
+                    self.skip_at_enumeration(str(seq / "depth.txt"), "bad_frame_list", str(e))
+                    continue
                 out.extend(str(seq / name) for _, name in frames)
             else:
                 out.extend(by_seq.get(seq, []))

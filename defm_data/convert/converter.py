@@ -202,6 +202,11 @@ class Converter:
             return [self.root.name]
         return self.input_tree().glob(pattern, base=base)
 
+    def skip_at_enumeration(self, path: str, reason: str, detail: str) -> None:
+        """Count an input found while enumerating that cannot even be listed (an archive that does not open, a
+        broken frame list): one bad input never refuses the conversion."""
+        self.input_tree().skipped.add(path, reason, detail)
+
     def input_report(self) -> tuple[dict[str, dict], dict[str, dict]]:
         """(skipped, ignored) by reason, from enumerating the inputs: skips count against ``--strict``."""
         tree = self.__dict__.get("_input_tree")
