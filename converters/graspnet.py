@@ -8,8 +8,9 @@ Layout (the GraspNet-1Billion ``scenes`` download)::
 
 Metres = value / ``factor_depth`` from the frame's ``meta/%04d.mat`` (graspnetAPI divides by it), 1000 when no
 meta file exists. Intrinsics: the meta file's ``intrinsic_matrix``, else ``camK.npy``; a frame with neither is
-skipped (``missing_calibration``), or kept with null intrinsics under ``--keep-uncalibrated``. Both cameras are 1280×720. Splits follow the scene number: 0–99 train,
-100–129 test_seen, 130–159 test_similar, 160–189 test_novel.
+skipped (``missing_calibration``), or kept with null intrinsics under ``--keep-uncalibrated``. Both cameras are
+1280×720. Splits follow the scene number: 0–99 train, 100–129 test_seen, 130–159 test_similar,
+160–189 test_novel.
 """
 from __future__ import annotations
 

@@ -38,7 +38,8 @@ M_COLUMNS = [f"M_cam_from_uv_{i}{j}" for i in range(3) for j in range(3)]
 @dataclass
 class HypersimOptions(ConverterOptions):
     camera_params: str | None = option(None, "ml-hypersim metadata_camera_parameters.csv (exact per-scene rays; "
-                                             "without it the single-focal formula is used, off by up to ~6 %)", path=True)
+                                             "without it the single-focal formula is used, off by up to ~6 %)",
+                                       path=True)
     fallback_hfov_deg: float = option(60.0, "horizontal field of view used without --camera-params "
                                             "(60° gives f = 886.81 px at 1024 px)")
     split: str = option("train", "split recorded in each sample")

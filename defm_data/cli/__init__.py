@@ -135,10 +135,12 @@ def _one_of(*choices: str):
 @app.command()
 def stats(mixture_or_set: Path = typer.Argument(..., help="a mixture YAML, a set directory or its manifest.json"),
           out: Path = typer.Option(Path("stats.json"), "--out", help="stats JSON (a plot PNG is written beside it)"),
-          preset: str = typer.Option("paper", help="transform preset: paper or defm", callback=_one_of("paper", "defm")),
-          mode: str = typer.Option("pixels", callback=_one_of("pixels", "weighted"), help="which mean/std goes to the top-level mean/std: pixels (over "
-                                                  "every pixel of every sample) or weighted (mixture-weighted); "
-                                                  "both are always in the file"),
+          preset: str = typer.Option("paper", help="transform preset: paper or defm",
+                                     callback=_one_of("paper", "defm")),
+          mode: str = typer.Option("pixels", callback=_one_of("pixels", "weighted"),
+                                   help="which mean/std goes to the top-level mean/std: pixels (over "
+                                        "every pixel of every sample) or weighted (mixture-weighted); "
+                                        "both are always in the file"),
           workers: int = typer.Option(1, help="parallel processes (per-shard partials)"),
           resume: bool = typer.Option(True, help="reuse cached per-shard partials"),
           plot: bool = typer.Option(True, help="write the histogram / valid-fraction plot"),

@@ -64,8 +64,11 @@ def as_skip(exc: BaseException) -> SkipInput | None:
         return None
     if isinstance(exc, OSError) and exc.errno in ENVIRONMENT_ERRNOS:
         return None
-    text = str(exc).strip() or type(exc).__name__
-    return SkipInput(f"error_{type(exc).__name__}", text.splitlines()[-1] if "\n" in text else text)
+    name = type(exc).__name__
+    if name == "error":  # cv2.error, zlib.error, struct.error: say whose
+        name = f"{type(exc).__module__.split('.')[0]}_error"
+    text = str(exc).strip() or name
+    return SkipInput(f"error_{name}", text.splitlines()[-1] if "\n" in text else text)
 
 
 @dataclass(frozen=True)

@@ -121,7 +121,8 @@ class InputTree:
         """(real path, "file" | "dir") of a link to follow, or None when it is skipped (and counted)."""
         target = os.path.realpath(entry.path)
         if not os.path.exists(target):
-            self.skipped.add(rel, "dangling_link", f"link to {printable(os.readlink(entry.path))}, which does not exist")
+            where = printable(os.readlink(entry.path))
+            self.skipped.add(rel, "dangling_link", f"link to {where}, which does not exist")
             return None
         if not self._inside_root(target) and not self.policy.follow_external_links:
             self.skipped.add(rel, "link_outside_root", f"link to {printable(target)}, outside the input folder "

@@ -120,7 +120,8 @@ def inspect_output(d: str | os.PathLike) -> OutputState:
         return OutputState("empty")
     if _our_manifest(d) is not None:
         return OutputState("finished")
-    if (d / PLAN_DIR / "plan.json").is_file() or (d / UNITS_DIR).is_dir() or (d / STAGING_MARKER).is_file():
+    # a plan being written by a concurrent --part run may not have its plan.json yet: the folder is enough
+    if (d / PLAN_DIR).is_dir() or (d / UNITS_DIR).is_dir() or (d / STAGING_MARKER).is_file():
         return OutputState("unfinished")
     return OutputState("foreign", describe_entries(d))
 
@@ -158,9 +159,9 @@ def owned_files(d: str | os.PathLike) -> list[str]:
             p = _plain_name(s.get("path") if isinstance(s, dict) else None)
             if p:
                 out.add(p)
+    out.update(f"{PLAN_DIR}/{n}" for n in PLAN_FILES if (d / PLAN_DIR / n).exists())
     plan = _load_json(d / PLAN_DIR / "plan.json")
     if plan is not None:
-        out.update(f"{PLAN_DIR}/{n}" for n in PLAN_FILES if (d / PLAN_DIR / n).exists())
         source = str((plan.get("spec") or {}).get("source", ""))
         num_units = int(plan.get("num_units") or 0)
         if source and re.fullmatch(r"[A-Za-z0-9_-]+", source):

@@ -94,9 +94,14 @@ class TarShard:
                          self.entries[0].key if self.entries else "", self.entries[-1].key if self.entries else "")
 
     def abort(self) -> None:
+        """Discard the shard. Closing may fail the way writing did (a full disk): the file is closed and removed
+        regardless, so no descriptor outlives the shard."""
         try:
-            self._tar.close()
-            self._f.close()
+            for close in (self._tar.close, self._f.close):
+                try:
+                    close()
+                except OSError:
+                    pass
         finally:
             self.tmp.unlink(missing_ok=True)
 

@@ -44,12 +44,25 @@ def open_input(path: str | Path) -> SetInput:
         raise SetOpError(f"{d}: neither a set (manifest.json) nor a conversion part (units/*.json)")
     shards, source = [], ""
     for u in units:
-        rec = json.loads(u.read_text())
-        shards += [d / s["path"] for s in rec["shards"]]
+        rec = _part_json(u)
+        try:
+            shards += [d / s["path"] for s in rec["shards"]]
+        except (KeyError, TypeError):
+            raise SetOpError(f"{u}: not a unit record (no list of shards with paths)") from None
     plan = d / ".plan" / "plan.json"
     if plan.exists():
-        source = json.loads(plan.read_text())["spec"]["source"]
+        try:
+            source = _part_json(plan)["spec"]["source"]
+        except (KeyError, TypeError):
+            raise SetOpError(f"{plan}: not a conversion plan (no spec.source)") from None
     return SetInput(d, shards, source, None)
+
+
+def _part_json(p: Path) -> dict:
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError) as e:
+        raise SetOpError(f"{p}: unreadable ({e}); the part is damaged: rerun its conversion") from None
 
 
 def _h(key: str, seed: int) -> int:
