@@ -14,7 +14,6 @@ import torch
 from typer.testing import CliRunner
 
 from defm_data.cli import app
-from defm_data.format.manifest import load_manifest
 from defm_data.sets.verify import verify_set
 
 runner = CliRunner()

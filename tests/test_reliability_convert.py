@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import struct
 import subprocess
@@ -23,12 +22,12 @@ from typer.testing import CliRunner
 
 from defm_data import iter_samples
 from defm_data.cli import app
-from defm_data.convert.converter import ConversionError, NothingToConvert, SkipInput, all_converters
+from defm_data.convert.converter import ConversionError, NothingToConvert, all_converters
 from defm_data.convert.engine import ConvertSpec, convert
 from defm_data.convert.units import guard
 from defm_data.format.manifest import load_manifest
 from defm_data.format.outdir import OutputError, owned_files
-from defm_data.sets.setops import SetOpError, build_set
+from defm_data.sets.setops import build_set
 from defm_data.sets.verify import verify_set
 
 runner = CliRunner()
