@@ -11,7 +11,7 @@ import numpy as np
 
 from ..converter import SkipInput
 from ..limits import check_file_size, check_pixels
-from .imageheader import image_size, pnm_header
+from .imageheader import PnmHeader, image_size, pnm_header
 
 DEPTH_SUFFIXES = (".png", ".npy", ".pfm", ".tif", ".tiff", ".pgm")
 
@@ -147,23 +147,11 @@ def _checked_npy_header(f, size: int, where: str) -> tuple[tuple[int, ...], bool
 
 def read_pfm(path: str | Path) -> np.ndarray:
     """Portable float map: rows stored bottom-to-top; a negative scale means little-endian."""
-    data = _read_bytes(path)
-    head = pnm_header(data)
-    if head is None or head.magic not in (b"PF", b"Pf"):
-        raise DepthReadError(f"{path}: not a PFM file (bad header)")
-    try:
-        scale = float(head.third)
-    except ValueError:
-        raise DepthReadError(f"{path}: PFM scale {head.third!r} is not a number") from None
-    w, h = head.width, head.height
-    check_pixels(w, h, str(path))
+    head, scale, body = _netpbm_samples(path, (b"PF", b"Pf"), "PFM")
     ch = 3 if head.magic == b"PF" else 1
     dtype = np.dtype("<f4" if scale < 0 else ">f4")
-    body = memoryview(data)[head.data_offset:]
-    need = w * h * ch * 4
-    if len(body) < need:
-        raise DepthReadError(f"{path}: PFM truncated ({len(body)} of {need} bytes)", reason="truncated")
-    arr = np.frombuffer(body[:need], dtype).reshape(h, w, ch)[::-1]
+    samples = _exactly(body, head.width * head.height * ch * 4, path, "PFM")
+    arr = np.frombuffer(samples, dtype).reshape(head.height, head.width, ch)[::-1]
     arr = arr[..., 0] if ch == 1 else single_channel(np.ascontiguousarray(arr), path)
     return np.ascontiguousarray(arr.astype(np.float32))
 
@@ -175,25 +163,34 @@ def read_tiff(path: str | Path) -> np.ndarray:
 def read_pgm_raw(path: str | Path, *, byteorder: str = ">") -> np.ndarray:
     """A binary PGM (P5) with its samples in the given byte order (the standard says big-endian; NYU's raw
     Kinect dumps are little-endian despite the header, so their converter passes ``"<"``)."""
+    head, maxval, body = _netpbm_samples(path, (b"P5",), "binary PGM")
+    itemsize = 2 if maxval > 255 else 1
+    samples = _exactly(body, head.width * head.height * itemsize, path, "PGM")
+    dt = np.dtype(f"{byteorder}u2") if itemsize == 2 else np.dtype("u1")
+    return np.frombuffer(samples, dt).reshape(head.height, head.width).astype(dt.newbyteorder("="))
+
+
+def _netpbm_samples(path: str | Path, magics: tuple[bytes, ...], what: str) -> tuple[PnmHeader, float, memoryview]:
+    """(header, its third value: maxval or scale, the bytes after it) of a PGM/PFM file, its size checked against
+    the pixel limit before any sample is touched."""
     data = _read_bytes(path)
     head = pnm_header(data)
     if head is None:
-        raise DepthReadError(f"{path}: bad PGM header")
-    if head.magic != b"P5":
-        raise DepthReadError(f"{path}: not a binary PGM (magic {head.magic!r})")
+        raise DepthReadError(f"{path}: not a {what} file (bad header)")
+    if head.magic not in magics:
+        raise DepthReadError(f"{path}: not a {what} (magic {head.magic!r})")
     try:
-        maxval = int(head.third)
+        third = float(head.third)
     except ValueError:
-        raise DepthReadError(f"{path}: PGM maxval {head.third!r} is not a number") from None
-    w, h = head.width, head.height
-    check_pixels(w, h, str(path))
-    itemsize = 2 if maxval > 255 else 1
-    need = w * h * itemsize
-    body = data[head.data_offset:head.data_offset + need]
+        raise DepthReadError(f"{path}: {what} header value {head.third!r} is not a number") from None
+    check_pixels(head.width, head.height, str(path))
+    return head, third, memoryview(data)[head.data_offset:]
+
+
+def _exactly(body: memoryview, need: int, path: str | Path, what: str) -> memoryview:
     if len(body) < need:
-        raise DepthReadError(f"{path}: PGM truncated ({len(body)} of {need} bytes)", reason="truncated")
-    dt = np.dtype(f"{byteorder}u2") if itemsize == 2 else np.dtype("u1")
-    return np.frombuffer(body, dt).reshape(h, w).astype(dt.newbyteorder("="))
+        raise DepthReadError(f"{path}: {what} truncated ({len(body)} of {need} bytes)", reason="truncated")
+    return body[:need]
 
 
 def read_depth_file(path: str | Path) -> np.ndarray:
