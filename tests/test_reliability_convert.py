@@ -517,11 +517,13 @@ def test_one_policy_for_links_metadata_and_odd_names(tmp_path):
     (scenes / "line\nbreak.png").write_bytes(good)
     with open(os.fsencode(scenes) + b"/bad\xffname.png", "wb") as f:  # not UTF-8 (OpenCV cannot even take the name)
         f.write(good)
+    os.mkfifo(scenes / "pipe.png")  # opening it would block the conversion forever
     glob = {"glob": "scenes/**/*.png"}
     s = convert(folder(root, tmp_path / "o1", options=glob), progress=False)
     origins = sorted(x["meta"]["origin"]["path"] for x in iter_samples(tmp_path / "o1"))
     assert origins == ["scenes/a/0.png", "scenes/b/0.png", "scenes/linked/0.png"]
-    assert counts(s.skipped) == {"link_outside_root": 1, "dangling_link": 1, "link_loop": 1, "bad_name": 2}
+    assert counts(s.skipped) == {"link_outside_root": 1, "dangling_link": 1, "link_loop": 1, "bad_name": 2,
+                                 "not_a_file": 1}
     assert counts(s.ignored) == {"macos_metadata": 1, "same_file": 1}
     m = load_manifest(tmp_path / "o1")
     assert counts(m["ignored"]) == counts(s.ignored) and counts(m["skipped"]) == counts(s.skipped)

@@ -10,7 +10,8 @@ walks the tree with :class:`InputTree`:
 * **macOS metadata** (``._*`` AppleDouble files, ``.DS_Store``) is ignored and counted as ``macos_metadata``;
 * **names** with a newline or bytes that are not UTF-8 are skipped (``bad_name``): they cannot be written to the
   plan or the manifest, and one such file must not refuse the conversion;
-* a folder that cannot be listed is skipped (``unreadable_folder``).
+* a folder that cannot be listed is skipped (``unreadable_folder``), and so is a FIFO, socket or device named like
+  an input (``not_a_file``): opening one would block.
 
 Only entries the glob would have matched are counted, so a `._x.png` beside a ``*.npy`` pattern stays silent.
 Skips count against ``--strict``; ignored entries do not. Both go into the manifest.
@@ -201,7 +202,9 @@ class InputTree:
             except OSError as e:
                 self.skipped.add(rel, "unreadable", e.strerror or str(e))
                 continue
-            if kind == "file" and as_file:
+            if kind == "other" and as_file:  # a FIFO or device would block or stream forever when opened
+                self.skipped.add(rel, "not_a_file", "a FIFO, socket or device, not a regular file")
+            elif kind == "file" and as_file:
                 if through_link:
                     linked.append((rel, real))
                 else:
