@@ -173,6 +173,18 @@ def test_overwrite_removes_only_what_the_old_set_names(tmp_path):
     assert sorted(p.name for p in out.glob("synthetic-*.tar")) == sorted(s["path"] for s in m["shards"])
     assert not (tmp_path / ".set.defm-staging").exists()
     assert "README.txt" not in owned_files(out) and "extra-0000.tar" not in owned_files(out)
+    # a manifest that names files through a link, or outside the folder, never gets them deleted
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "photo.tar").write_bytes(b"precious")
+    (out / "via").symlink_to(mine)
+    m = load_manifest(out)
+    m["shards"] += [{"path": "via/photo.tar", "num_samples": 0, "bytes": 8, "sha256": "0"},
+                    {"path": "../mine/photo.tar", "num_samples": 0, "bytes": 8, "sha256": "0"}]
+    (out / "manifest.json").write_text(json.dumps(m))
+    assert not {"via/photo.tar", "../mine/photo.tar"} & set(owned_files(out))
+    convert(synth(out, count=6, seed=2), overwrite=True, progress=False)
+    assert (mine / "photo.tar").read_bytes() == b"precious"
     # shard --overwrite the same way
     build_set([out], tmp_path / "merged")
     (tmp_path / "merged" / "mine.txt").write_text("x")

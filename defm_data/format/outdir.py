@@ -190,7 +190,10 @@ def owned_files(d: str | os.PathLike) -> list[str]:
         out.update(n for n in os.listdir(d) if _SINK_SHARD.fullmatch(n) or n == INDEX_NAME)
     if (d / LOCK_NAME).exists():
         out.add(LOCK_NAME)
-    return sorted(p for p in out if (d / p).is_file() and not (d / p).is_symlink())
+    real = os.path.realpath(d)
+    # only regular files really inside the folder: a listed name reached through a linked sub-folder, or that is
+    # itself a link, is left alone (deleting through it would touch what the link points at)
+    return sorted(p for p in out if (d / p).is_file() and os.path.realpath(d / p) == os.path.join(real, p))
 
 
 def remove_owned(d: str | os.PathLike, *, keep_lock: bool = True) -> list[str]:
