@@ -195,7 +195,8 @@ def _finalize_if_complete(out: Path, plan: Plan, spec: ConvertSpec, conv: Conver
         mf.merge_curation(curation, rec["curation"])
         tables.append(pq.read_table(out / UNITS_DIR / f"{unit_name(u)}.parquet"))
     index = pa.concat_tables(tables) if tables else mf.INDEX_SCHEMA.empty_table()
-    tmp = out / f".{mf.INDEX_NAME}.tmp"
+    # the last two --part processes may finish together: each writes through a temporary name of its own
+    tmp = out / f".{mf.INDEX_NAME}.{os.getpid()}.tmp"
     pq.write_table(index, tmp)
     os.replace(tmp, out / mf.INDEX_NAME)
     man = mf.new_manifest(source=spec.source, options=spec.options,
@@ -204,7 +205,7 @@ def _finalize_if_complete(out: Path, plan: Plan, spec: ConvertSpec, conv: Conver
                           extra={"input": spec.root, "converter_kind": conv.kind, "num_inputs": len(plan.items),
                                  "ignored": ignored,
                                  "storage": {"float": spec.float_storage, "zstd_level": spec.zstd_level}})
-    mf.atomic_write_json(out / mf.MANIFEST_NAME, man)
+    outdir.shared_write_json(out / mf.MANIFEST_NAME, man)
     return True
 
 

@@ -169,7 +169,7 @@ class InputTree:
               ancestors: frozenset[str], via_link: bool, plain: list[str], linked: list[tuple[str, str]]) -> None:
         try:
             with os.scandir(folder) as it:
-                entries = sorted(it, key=lambda e: e.name)
+                entries = list(it)  # the result is sorted once at the end
         except OSError as e:
             self.skipped.add(printable(rel_folder or "."), "unreadable_folder", e.strerror or str(e))
             return

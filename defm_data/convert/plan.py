@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from ..format import manifest as mf
-from ..format.outdir import PLAN_DIR
+from ..format.outdir import PLAN_DIR, shared_write, shared_write_json
 from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT
 from .converter import ConversionError, Converter, NothingToConvert, get_converter
 from .curation import CurationOptions, sequence_offsets
@@ -173,9 +173,10 @@ def save_or_check_plan(out: Path, plan: Plan) -> None:
                 "rerun with the same arguments to finish it, or pass --overwrite to start again")
         return
     pj.parent.mkdir(parents=True, exist_ok=True)
-    mf.atomic_write_bytes(pi, body)
-    mf.atomic_write_json(out / PLAN_DIR / INPUTS_FILE, {"skipped": plan.skipped, "ignored": plan.ignored})
-    mf.atomic_write_json(pj, record)  # last: the plan exists once all of it is on disk
+    # --part processes may all make the plan at once: identical content, each through its own temporary file
+    shared_write(pi, body)
+    shared_write_json(out / PLAN_DIR / INPUTS_FILE, {"skipped": plan.skipped, "ignored": plan.ignored})
+    shared_write_json(pj, record)  # last: the plan exists once all of it is on disk
 
 
 def load_input_report(out: Path) -> tuple[dict[str, dict], dict[str, dict]]:

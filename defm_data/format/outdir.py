@@ -24,6 +24,7 @@ import os
 import re
 import struct
 import sys
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -264,6 +265,23 @@ def swap_in(staging: Path, out: Path) -> None:
         pass  # something not ours was put there; leave it
 
 
+def shared_write(path: str | os.PathLike, data: bytes) -> None:
+    """Write a file that several ``--part`` processes may write at once (the plan, the final manifest and index):
+    each through a temporary name of its own, then an atomic rename, so the last complete copy wins and no
+    writer finds its temporary file taken by another."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def shared_write_json(path: str | os.PathLike, obj: object) -> None:
+    shared_write(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
+
+
 @contextmanager
 def writing(where: str | os.PathLike) -> Iterator[None]:
     """Turn a failure to write our own output (a full disk, a lost permission, a read-only mount) into one clear
@@ -290,6 +308,9 @@ def make_dir(d: Path) -> None:
 # ---------------------------------------------------------------------------------------------------------
 # one writer per unit
 
+_NO_LOCKS = frozenset({errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS})
+
+
 class OutputLock:
     """An exclusive ``fcntl`` lock on bytes ``[first, last)`` of ``<folder>/.defm-lock`` (``last=None``: all of
     it). Work unit ``u`` is byte ``u``, so runs over overlapping units conflict and ``--part`` slices do not."""
@@ -310,6 +331,11 @@ class OutputLock:
         try:
             fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB, length, self.first)
         except OSError as e:
+            if e.errno in _NO_LOCKS:  # e.g. NFS without a lock daemon: convert, but say what is not guarded
+                warnings.warn(f"{path}: the file system does not support locks ({e.strerror}); a second run into "
+                              "this folder at the same time would not be detected", stacklevel=2)
+                self._fd = fd
+                return self
             holder = _holder(fd, self.first, length)
             os.close(fd)
             if e.errno not in (errno.EACCES, errno.EAGAIN):
