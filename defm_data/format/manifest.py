@@ -46,8 +46,8 @@ def utc_now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
+def atomic_write_bytes(path: Path, data: bytes, *, tmp_name: str | None = None) -> None:
+    tmp = path.with_name(tmp_name or f".{path.name}.tmp")
     with open(tmp, "wb") as f:
         f.write(data)
         f.flush()

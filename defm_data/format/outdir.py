@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 from ..errors import DefmError
-from .manifest import FORMAT_NAME, INDEX_NAME, MANIFEST_NAME
+from .manifest import FORMAT_NAME, INDEX_NAME, MANIFEST_NAME, atomic_write_bytes
 
 PLAN_DIR = ".plan"
 UNITS_DIR = "units"
@@ -270,12 +270,7 @@ def shared_write(path: str | os.PathLike, data: bytes) -> None:
     each through a temporary name of its own, then an atomic rename, so the last complete copy wins and no
     writer finds its temporary file taken by another."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_bytes(path, data, tmp_name=f".{path.name}.{os.getpid()}.tmp")
 
 
 def shared_write_json(path: str | os.PathLike, obj: object) -> None:
