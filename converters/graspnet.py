@@ -8,8 +8,9 @@ Layout (the GraspNet-1Billion ``scenes`` download)::
 
 Metres = value / ``factor_depth`` from the frame's ``meta/%04d.mat`` (graspnetAPI divides by it), 1000 when no
 meta file exists. Intrinsics: the meta file's ``intrinsic_matrix``, else ``camK.npy``; a frame with neither is
-skipped (``missing_calibration``). Both cameras are 1280×720. Splits follow the scene number: 0–99 train,
-100–129 test_seen, 130–159 test_similar, 160–189 test_novel.
+skipped (``missing_calibration``), or kept with null intrinsics under ``--keep-uncalibrated``. Both cameras are
+1280×720. Splits follow the scene number: 0–99 train, 100–129 test_seen, 130–159 test_similar,
+160–189 test_novel.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ import numpy as np
 
 from defm_data.convert.converter import ConverterOptions, SkipInput, option, register
 from defm_data.convert.sources.common import SideFileError, Uint16PngConverter, intrinsics_from_matrix
+from defm_data.convert.sources.depthio import read_npy
 from defm_data.format.sample import Intrinsics
 
 CAMERAS = {"realsense": "realsense-d435", "kinect": "azure-kinect"}
@@ -33,6 +35,8 @@ DEFAULT_FACTOR = 1000.0
 @dataclass
 class GraspNetOptions(ConverterOptions):
     camera: str = option("both", "realsense, kinect or both", choices=("realsense", "kinect", "both"))
+    keep_uncalibrated: bool = option(False, "keep frames with neither meta/*.mat intrinsics nor camK.npy, with "
+                                            "null intrinsics (default: skip them as missing_calibration)")
     max_depth: float = option(1000.0, "depth beyond this many metres becomes invalid")
 
 
@@ -60,9 +64,9 @@ def read_camk(path: Path) -> Intrinsics:
     if not path.exists():
         raise SideFileError(f"{path}: missing", missing=True)
     try:
-        k = np.load(path, allow_pickle=False)  # never unpickle
-    except (OSError, ValueError) as e:
-        raise SideFileError(f"{path}: not a plain .npy array ({e})") from None
+        k = read_npy(path)  # header checked before allocating; never unpickles
+    except SkipInput as e:
+        raise SideFileError(f"{path}: not a plain .npy array ({e.detail})") from None
     return intrinsics_from_matrix(np.asarray(k, np.float64), where=str(path))
 
 
@@ -99,12 +103,13 @@ class GraspNet(Uint16PngConverter):
             return meta[1]
         f = self._camera_dir(item) / "camK.npy"
         intr = self.optional_side(f, read_camk)
-        if intr is None:
-            raise SkipInput("missing_calibration", f"{item}: neither meta/{Path(item).stem}.mat nor camK.npy")
+        if intr is None and not self.options.keep_uncalibrated:
+            raise SkipInput("missing_calibration", f"{item}: neither meta/{Path(item).stem}.mat nor camK.npy "
+                                                   "(--keep-uncalibrated keeps such frames without intrinsics)")
         return intr
 
-    def sensor_for(self, item: str) -> str:
-        return CAMERAS.get(Path(item).parent.parent.name, "")
+    def sensor_for(self, item: str) -> str | None:
+        return CAMERAS.get(Path(item).parent.parent.name)
 
     def split_for(self, item: str) -> str:
         m = _SCENE.search(item)

@@ -26,6 +26,7 @@ from typing import Iterator
 
 import numpy as np
 
+from defm_data.convert.limits import check_pixels
 from defm_data.convert.sources import raygeom
 from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
 from defm_data.format.sample import DepthSample, Intrinsics
@@ -37,7 +38,8 @@ M_COLUMNS = [f"M_cam_from_uv_{i}{j}" for i in range(3) for j in range(3)]
 @dataclass
 class HypersimOptions(ConverterOptions):
     camera_params: str | None = option(None, "ml-hypersim metadata_camera_parameters.csv (exact per-scene rays; "
-                                             "without it the single-focal formula is used, off by up to ~6 %)")
+                                             "without it the single-focal formula is used, off by up to ~6 %)",
+                                       path=True)
     fallback_hfov_deg: float = option(60.0, "horizontal field of view used without --camera-params "
                                             "(60° gives f = 886.81 px at 1024 px)")
     split: str = option("train", "split recorded in each sample")
@@ -127,7 +129,9 @@ class Hypersim(Converter):
             with h5py.File(p, "r") as f:
                 if "dataset" not in f:
                     raise SkipInput("no_dataset", f"{item}: HDF5 has no 'dataset' (keys {sorted(f.keys())})")
-                raw = f["dataset"][()]
+                ds = f["dataset"]
+                check_pixels(0, 0, item, count=int(np.prod(ds.shape, dtype=np.int64)))  # before reading it
+                raw = ds[()]
         except OSError as e:
             raise SkipInput("unreadable", f"{item}: not a readable HDF5 file ({e})") from None
         if raw.ndim != 2 or raw.dtype.kind != "f":

@@ -31,6 +31,7 @@ from typing import Iterator
 import numpy as np
 
 from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.convert.limits import check_pixels
 from defm_data.convert.sources.depthio import read_pgm_raw
 from defm_data.format.sample import DepthSample, Intrinsics
 
@@ -126,6 +127,7 @@ class Nyu(Converter):
                 ds = f[key]
                 if ds.ndim != 3:
                     raise SkipInput("bad_array", f"{item}: {key} has shape {ds.shape}, expected (N, 640, 480)")
+                check_pixels(0, 0, item, count=int(np.prod(ds.shape[1:], dtype=np.int64)))  # before reading it
                 img = np.asarray(ds[int(idx)], np.float32).T  # MATLAB column-major: (W, H) → (H, W)
                 scene = _scene_name(f, int(idx))
         except OSError as e:
@@ -151,12 +153,23 @@ class Nyu(Converter):
         if raw.dtype != np.uint16:
             raise SkipInput("not_16bit", f"{item}: 8-bit PGM; NYU raw depth is 16-bit disparity")
         if raw.max(initial=0) > NO_RETURN:
+            hint = _byteorder_hint(raw, self.options.pgm_byteorder)
             raise SkipInput("not_kinect_disparity", f"{item}: values up to {raw.max()} read "
-                            f"{self.options.pgm_byteorder}-endian; Kinect disparity is 11-bit (try --pgm-byteorder)")
+                            f"{self.options.pgm_byteorder}-endian; Kinect disparity is 11-bit{hint}")
         return DepthSample(origin={"path": item}, depth=disparity_to_metres(raw),
                            source_encoding="16-bit PGM (little-endian) Kinect disparity, m = 351.3/(1092.5 - raw)",
                            sensor="kinect-v1", split=self.options.split, intrinsics=DEPTH_K,
                            max_depth=self.options.max_depth)
+
+
+def _byteorder_hint(raw: np.ndarray, given: str) -> str:
+    """What the other byte order would give, phrased for the order the user chose (never "try the option you
+    already passed")."""
+    if raw.byteswap().max(initial=0) > NO_RETURN:
+        return " in either byte order (not a Kinect disparity dump)"
+    if given == "little":
+        return "; read big-endian they fit (a re-saved, standard PGM: pass --pgm-byteorder big)"
+    return "; read little-endian, NYU's own byte order, they fit (leave out --pgm-byteorder big)"
 
 
 def _read_splits(path: Path) -> dict[int, str] | None:
