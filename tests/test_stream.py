@@ -417,9 +417,9 @@ def test_tar_member_parsing_long_names_and_formats(fmt):
     assert got_key == key and members == {"json": b"{}", "depth.zst": b"\x01\x02"}
     bad = bytearray(raw)
     bad[100] ^= 0x01  # inside the first header's mode field: checksum mismatch
-    from defm_data.stream.tario import SampleReadError
+    from defm_data.format.record import SampleError
 
-    with pytest.raises(SampleReadError) as e:
+    with pytest.raises(SampleError) as e:
         parse_sample(bytes(bad[:1024]), frozenset({"json"}), "mem")
     assert e.value.reason == "corrupt_tar"
 

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import zstandard
 
+from .limits import max_decoded_bytes
 from .sample import codes_to_metres
 
 DEPTH_MEMBER = "depth.zst"
@@ -71,31 +72,101 @@ def encode_array(arr: np.ndarray, *, filter: str = DEFAULT_FILTER, level: int = 
     return payload, {"codec": "zstd", "dtype": le.dtype.str, "shape": [int(s) for s in arr.shape], "filter": filter}
 
 
-def decode_array(payload: bytes, storage: dict[str, Any]) -> np.ndarray:
-    """Inverse of :func:`encode_array`; raises :class:`CodecError` on any mismatch."""
+#: the dtypes a stored array may have (little-endian, as FORMAT.md lists them)
+ARRAY_DTYPES = ("|u1", "<u2", "<f2", "<f4")
+#: integer depth divisors (codes per metre) a reader accepts: from km-coded to µm-coded sources
+MIN_DIVISOR, MAX_DIVISOR = 1e-3, 1e7
+# window of a frame without content size: enough for any level at our frame sizes, never more than 128 MiB
+_MIN_STREAM_WINDOW, _MAX_STREAM_WINDOW = 1 << 23, 1 << 27
+
+
+def array_layout(storage: Any, *, dtypes: tuple[str, ...] = ARRAY_DTYPES) -> tuple[np.dtype, tuple[int, int], str, int]:
+    """``(dtype, shape, filter, decoded bytes)`` of a storage record; CodecError unless every field is sound.
+
+    The decoded size is checked against :func:`~defm_data.format.limits.max_decoded_bytes` here, before any
+    allocation, so a record claiming a huge shape costs nothing.
+    """
+    if not isinstance(storage, dict):
+        raise CodecError(f"storage record is {type(storage).__name__}, not an object")
     if storage.get("codec") != "zstd":
         raise CodecError(f"unsupported codec {storage.get('codec')!r}")
+    dt = storage.get("dtype")
+    if not isinstance(dt, str) or dt not in dtypes:
+        raise CodecError(f"dtype {dt!r} is not one of {list(dtypes)}")
+    shape = storage.get("shape")
+    if (not isinstance(shape, (list, tuple)) or len(shape) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in shape)):
+        raise CodecError(f"shape {shape!r} is not [height, width] of positive integers")
+    filt = storage.get("filter", "none")
+    if not isinstance(filt, str) or filt not in FILTERS:
+        raise CodecError(f"unknown filter {filt!r}")
+    dtype = np.dtype(dt)
+    expected = shape[0] * shape[1] * dtype.itemsize  # Python ints: no overflow
+    limit = max_decoded_bytes()
+    if expected > limit:
+        raise CodecError(f"shape {shape} × {dt} = {expected} bytes exceeds the {limit}-byte limit "
+                         f"(DEFM_MAX_DECODED_BYTES)")
+    return dtype, (shape[0], shape[1]), filt, expected
+
+
+def _decompress_bounded(payload: bytes, expected: int, what: str) -> bytes | np.ndarray:
+    """The frame's content, which must be exactly ``expected`` bytes; never allocates more than that.
+
+    python-zstandard sizes its output from the frame header, so the header is read first: a frame declaring
+    another size is refused unread, and one declaring none is stream-decoded into a buffer of ``expected``
+    bytes that stops at the first byte too many.
+    """
     try:
-        dtype = np.dtype(storage["dtype"])
-        shape = tuple(int(s) for s in storage["shape"])
-        filt = storage.get("filter", "none")
-    except (KeyError, TypeError) as e:
-        raise CodecError(f"storage record incomplete: {e}") from e
-    if dtype.kind not in "uif" or dtype.hasobject:
-        raise CodecError(f"refusing dtype {dtype}")
-    expected = int(np.prod(shape)) * dtype.itemsize
+        params = zstandard.get_frame_parameters(payload)
+    except zstandard.ZstdError as e:
+        raise CodecError(f"not a zstd frame ({e})") from e
+    declared = params.content_size
+    if declared != zstandard.CONTENTSIZE_UNKNOWN:
+        if declared != expected:
+            raise CodecError(f"zstd frame declares {declared} bytes, {what} = {expected}")
+        try:
+            return _decompressor().decompress(payload, max_output_size=expected)
+        except zstandard.ZstdError as e:
+            raise CodecError(f"zstd: {e}") from e
+    window = min(max(_MIN_STREAM_WINDOW, 1 << max(expected - 1, 1).bit_length()), _MAX_STREAM_WINDOW)
+    out = np.empty(expected, np.uint8)  # pages are committed only as they are written
+    view = memoryview(out)
+    got = 0
     try:
-        raw = _decompressor().decompress(payload, max_output_size=expected)
+        reader = zstandard.ZstdDecompressor(max_window_size=window).stream_reader(payload, read_across_frames=False)
+        while got < expected:
+            n = reader.readinto(view[got:])
+            if not n:
+                break
+            got += n
+        if got == expected and reader.read(1):  # also finishes the frame, which checks its checksum
+            raise CodecError(f"zstd frame decodes to more than {what} = {expected} bytes")
     except zstandard.ZstdError as e:
         raise CodecError(f"zstd: {e}") from e
+    if got != expected:
+        raise CodecError(f"decoded {got} bytes, {what} = {expected}")
+    return out
+
+
+def decode_array(payload: bytes, storage: dict[str, Any], *, dtypes: tuple[str, ...] = ARRAY_DTYPES) -> np.ndarray:
+    """Inverse of :func:`encode_array`; raises :class:`CodecError` on any mismatch, in bounded memory."""
+    dtype, shape, filt, expected = array_layout(storage, dtypes=dtypes)
+    raw = _decompress_bounded(payload, expected, f"record says {list(shape)}×{dtype.str}")
     if len(raw) != expected:
-        raise CodecError(f"decoded {len(raw)} bytes, record says {shape}×{dtype} = {expected}")
-    a = np.frombuffer(raw, np.uint8)
+        raise CodecError(f"decoded {len(raw)} bytes, record says {list(shape)}×{dtype.str} = {expected}")
+    a = raw if isinstance(raw, np.ndarray) else np.frombuffer(raw, np.uint8)
     if filt == "shuffle" and dtype.itemsize > 1:
         a = a.reshape(dtype.itemsize, -1).T.reshape(-1)
-    elif filt not in FILTERS:
-        raise CodecError(f"unknown filter {filt!r}")
     return np.ascontiguousarray(a).view(dtype).reshape(shape)
+
+
+def check_divisor(divisor: Any) -> float:
+    """A usable integer-depth divisor (codes per metre) or CodecError: a finite number in the accepted range."""
+    if isinstance(divisor, bool) or not isinstance(divisor, (int, float)):
+        raise CodecError(f"integer depth needs a numeric divisor, got {divisor!r}")
+    if not (MIN_DIVISOR <= divisor <= MAX_DIVISOR):  # also refuses NaN and ±inf
+        raise CodecError(f"divisor {divisor!r} outside [{MIN_DIVISOR:g}, {MAX_DIVISOR:g}]")
+    return float(divisor)
 
 
 def float_dtype_for(name: str) -> np.dtype:
@@ -108,11 +179,9 @@ def float_dtype_for(name: str) -> np.dtype:
 def depth_from_storage(payload: bytes, storage: dict[str, Any]) -> np.ndarray:
     """Decode a depth member to float32 metres, invalid = 0."""
     arr = decode_array(payload, storage)
-    if arr.dtype.kind in "ui":
-        divisor = storage.get("divisor")
-        if not divisor or divisor <= 0:
-            raise CodecError("integer depth without a positive divisor")
-        return codes_to_metres(arr, divisor)
+    if arr.dtype.kind == "u":
+        return codes_to_metres(arr, check_divisor(storage.get("divisor")))
     out = arr.astype(np.float32)
-    out[~np.isfinite(out)] = 0.0
+    with np.errstate(invalid="ignore"):
+        out[~((out > 0) & (out < np.inf))] = 0.0  # NaN, ±inf and negative values mean "no depth"
     return out

@@ -15,13 +15,20 @@ import numpy as np
 
 from . import codec
 from .keys import check_key
+from .limits import MAX_JSON_BYTES
 from .sample import DepthSample, codes_to_metres, depth_summary, sanitize_metres
+from .validate import RECORD_VERSION, RecordError, check_record
 
-RECORD_VERSION = 1
+__all__ = ["RECORD_VERSION", "SampleError", "encode_sample", "encode_sample_with_depth", "decode_members"]
 
 
 class SampleError(ValueError):
-    """A sample that cannot be decoded; the message says which member and why."""
+    """A sample that cannot be decoded; the message says which member and why. ``reason`` is the counter a
+    reader adds it to (``corrupt_sample`` unless a subclass says otherwise)."""
+
+    def __init__(self, message: str, *, reason: str = "corrupt_sample"):
+        super().__init__(message)
+        self.reason = reason
 
 
 def encode_sample(sample: DepthSample, *, source: str, key: str, **kw: Any) -> tuple[dict[str, bytes], dict[str, Any]]:
@@ -87,31 +94,42 @@ def encode_sample_with_depth(
 
 
 def decode_members(key: str, members: dict[str, bytes], *, with_seg: bool = True) -> dict[str, Any]:
-    """Decode one sample's members; only ``json``, ``depth.zst`` and ``seg.zst`` are ever read."""
-    check_key(key)
-    if "json" not in members:
-        raise SampleError(f"{key}: no json member")
+    """Decode one sample's members into ``{"key", "depth", "meta"}`` (+ ``"seg"``), or raise SampleError.
+
+    The one place where shard bytes become a sample: the key is checked, the record must pass
+    :func:`~defm_data.format.validate.check_record`, and the arrays are decoded within the size limits. Only
+    ``json``, ``depth.zst`` and ``seg.zst`` are ever read.
+    """
     try:
-        meta = json.loads(members["json"])
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise SampleError(f"{key}.json: not valid JSON ({e})") from e
-    if not isinstance(meta, dict) or "storage" not in meta:
-        raise SampleError(f"{key}.json: no storage record")
+        check_key(key)
+    except ValueError as e:
+        raise SampleError(str(e)) from None
+    raw = members.get("json")
+    if raw is None:
+        raise SampleError(f"{key}: the json member is missing")
+    if len(raw) > MAX_JSON_BYTES:
+        raise SampleError(f"{key}.json: {len(raw)} bytes, over the {MAX_JSON_BYTES}-byte limit")
+    try:
+        meta = json.loads(raw)
+    except (ValueError, RecursionError) as e:  # bad UTF-8 or JSON, an over-long integer, absurd nesting
+        raise SampleError(f"{key}.json: not valid JSON ({type(e).__name__}: {str(e)[:120]})") from None
+    try:
+        check_record(meta, key)
+    except RecordError as e:
+        raise SampleError(f"{key}.json: {e}") from None
     storage = meta["storage"]
-    member = storage.get("member", codec.DEPTH_MEMBER)
-    if member not in members:
-        raise SampleError(f"{key}: record names member {member!r}, which is missing")
+    if codec.DEPTH_MEMBER not in members:
+        raise SampleError(f"{key}: the {codec.DEPTH_MEMBER} member is missing")
     try:
-        depth = codec.depth_from_storage(members[member], storage)
+        depth = codec.depth_from_storage(members[codec.DEPTH_MEMBER], storage)
     except codec.CodecError as e:
-        raise SampleError(f"{key}.{member}: {e}") from e
+        raise SampleError(f"{key}.{codec.DEPTH_MEMBER}: {e}") from None
     out: dict[str, Any] = {"key": key, "depth": depth, "meta": meta}
     if with_seg and "seg" in meta:
-        seg_member = meta["seg"].get("member", codec.SEG_MEMBER)
-        if seg_member not in members:
-            raise SampleError(f"{key}: record names seg member {seg_member!r}, which is missing")
+        if codec.SEG_MEMBER not in members:
+            raise SampleError(f"{key}: the record has seg, but the {codec.SEG_MEMBER} member is missing")
         try:
-            out["seg"] = codec.decode_array(members[seg_member], meta["seg"])
+            out["seg"] = codec.decode_array(members[codec.SEG_MEMBER], meta["seg"])
         except codec.CodecError as e:
-            raise SampleError(f"{key}.{seg_member}: {e}") from e
+            raise SampleError(f"{key}.{codec.SEG_MEMBER}: {e}") from None
     return out

@@ -27,10 +27,10 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from ..format.codec import DEPTH_MEMBER, SEG_MEMBER
 from ..format.record import SampleError, decode_members
-from .index import SourceIndex
+from .index import SourceIndex, key_digest
 from .mixture import MixtureConfig, compute_quotas, fingerprint, load_mixture
 from .plan import PassOrder, Schedule, derive, draws_to_samples
-from .tario import SampleReadError, ShardFiles, parse_sample
+from .tario import ShardFiles, parse_sample
 
 log = logging.getLogger("defm_data.stream")
 
@@ -39,11 +39,29 @@ STATE_VERSION = 1
 KEEP = frozenset(("json", DEPTH_MEMBER, SEG_MEMBER))
 #: counters visible in ``stream.errors`` and in ``state_dict()["errors"]``
 ERROR_REASONS = ("missing_shard", "unreadable_shard", "truncated_shard", "corrupt_tar", "corrupt_sample",
-                 "substituted")
+                 "index_mismatch", "substituted")
 _MAX_ROWS = 128  # error-counter rows: row 0 = main process, row 1 + w = DataLoader worker w
 _CHUNK = 512  # positions planned per vectorised step
 _SUBSTITUTE_TRIES = 8
 _LOG_EXAMPLES = 5
+_Ref = tuple[int, int, int, int]  # an index row: (file, offset, size, key digest)
+
+
+def _worker_local_indices(n_local: int, batch: int, worker: int, num_workers: int) -> Iterator[np.ndarray]:
+    """The rank-local sample indices of one DataLoader worker, in order, ``_CHUNK`` at a time.
+
+    Worker ``w`` of ``K`` takes whole batches ``β ≡ w (mod K)``. Computed chunk by chunk, so start-up time and
+    memory do not grow with the epoch.
+    """
+    j = 0
+    while True:
+        jj = j + np.arange(_CHUNK, dtype=np.int64)  # this worker's j-th sample is element j % b of its batch j // b
+        local = (worker + num_workers * (jj // batch)) * batch + jj % batch
+        local = local[local < n_local]
+        if not len(local):
+            return
+        yield local
+        j += _CHUNK
 
 
 class StreamError(RuntimeError):
@@ -244,26 +262,20 @@ class MixtureStream(IterableDataset):
             warnings.warn("MixtureStream with num_workers > 1 and batch_size=1: the DataLoader interleaves workers "
                           "per batch, so pass batch_size= (or use stream.loader(...)) for in-order delivery and "
                           "exact resume", stacklevel=2)
-        # local sample indices of this worker: whole batches β ≡ wid (mod nw), in order
-        nb = -(-n_local // b)
-        mine = np.arange(wid, nb, nw, dtype=np.int64)
-        local = (mine[:, None] * b + np.arange(b, dtype=np.int64)[None, :]).reshape(-1)
-        local = local[local < n_local]
         schedule = Schedule(self.quotas, self.seed, epoch)
         orders = self._pass_orders()
         row = 0 if info is None else 1 + wid % (_MAX_ROWS - 1)
         ctl = self._ctl_view()
-        for c0 in range(0, len(local), _CHUNK):
-            li = local[c0:c0 + _CHUNK]
+        for li in _worker_local_indices(n_local, b, wid, nw):
             pos = start + self.rank + self.world_size * li
             src, k = schedule.locate(pos)
             ids = draws_to_samples(orders, self.quotas, epoch, src, k)
-            refs: list[tuple[int, int, int] | None] = [None] * len(li)
+            refs: list[_Ref | None] = [None] * len(li)
             for s in np.unique(src):  # shard/offset/size of the whole chunk, one vectorised lookup per source
                 sel = np.flatnonzero(src == s)
-                f, off, size = self.indexes[int(s)].locate(ids[sel])
-                for j, fi, oi, zi in zip(sel.tolist(), f.tolist(), off.tolist(), size.tolist()):
-                    refs[j] = (fi, oi, zi)
+                f, off, size, kh = self.indexes[int(s)].locate(ids[sel])
+                for j, fi, oi, zi, hi in zip(sel.tolist(), f.tolist(), off.tolist(), size.tolist(), kh.tolist()):
+                    refs[j] = (fi, oi, zi, hi)
             for j in range(len(li)):
                 s = int(src[j])
                 sample = self._read(s, int(ids[j]), int(pos[j]), epoch, row, refs[j])
@@ -289,8 +301,7 @@ class MixtureStream(IterableDataset):
         if self.max_errors is not None and int(self._err[row, :-1].sum()) > self.max_errors:
             raise StreamError(f"more than max_errors={self.max_errors} unreadable samples; last: {message}")
 
-    def _read(self, s: int, sid: int, pos: int, epoch: int, row: int,
-              ref: tuple[int, int, int] | None = None) -> dict[str, Any]:
+    def _read(self, s: int, sid: int, pos: int, epoch: int, row: int, ref: _Ref | None = None) -> dict[str, Any]:
         """Read and decode sample ``sid`` of source ``s``; on failure, deterministic substitutes from ``s``."""
         ix = self.indexes[s]
         last = ""
@@ -298,20 +309,12 @@ class MixtureStream(IterableDataset):
             if attempt or ref is None:
                 if attempt:
                     sid = derive(self.seed, "substitute", s, epoch, pos, attempt) % ix.n
-                f, o, z = ix.locate(np.asarray([sid]))
-                ref = (int(f[0]), int(o[0]), int(z[0]))
-            path = ix.shard_paths[ref[0]]
-            where = f"{path}@{ref[1]}"
+                f, o, z, h = ix.locate(np.asarray([sid]))
+                ref = (int(f[0]), int(o[0]), int(z[0]), int(h[0]))
             try:
-                blob = self._files.read(path, ref[1], ref[2])
-                key, members = parse_sample(blob, KEEP, where)
-                out = decode_members(key, members, with_seg=self.with_seg)
-            except SampleReadError as e:
+                out = self._fetch(ix, ref)
+            except SampleError as e:
                 self._count(row, e.reason, str(e))
-                last = str(e)
-                continue
-            except (SampleError, ValueError) as e:
-                self._count(row, "corrupt_sample", f"{where}: {e}")
                 last = str(e)
                 continue
             if attempt:
@@ -320,6 +323,23 @@ class MixtureStream(IterableDataset):
             return out
         raise StreamError(f"source {self.names[s]!r}: {_SUBSTITUTE_TRIES + 1} samples in a row unreadable at global "
                           f"position {pos} of epoch {epoch} (last: {last}); run `defm-data verify` on its sets")
+
+    def _fetch(self, ix: SourceIndex, ref: _Ref) -> dict[str, Any]:
+        """One sample from its index row: read the byte range, check it holds the row's key, decode it."""
+        fi, offset, size, keyhash = ref
+        if fi < 0:
+            raise SampleError(f"{ix.set_dirs[0]}: an index row names no listed shard or an impossible range",
+                              reason="index_mismatch")
+        path = ix.shard_paths[fi]
+        where = f"{path}@{offset}"
+        key, members = parse_sample(self._files.read(path, offset, size), KEEP, where)
+        if key_digest(key) != keyhash:
+            raise SampleError(f"{where}: holds sample {key!r}, not the one its index row names",
+                              reason="index_mismatch")
+        try:
+            return decode_members(key, members, with_seg=self.with_seg)
+        except SampleError as e:
+            raise SampleError(f"{where}: {e}") from None
 
     # ------------------------------------------------------------------------------------------ loader
     def loader(self, batch_size: int, **kwargs: Any) -> "StreamLoader":

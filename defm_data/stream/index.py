@@ -1,11 +1,15 @@
-"""Per-source random-access index: for every sample, its shard file, byte offset and byte size.
+"""Per-source random-access index: for every sample, its shard file, byte offset, byte size and key digest.
 
-Built from each set's manifest.json and index.parquet (columns ``shard``, ``offset``, ``size``) and put in the
-canonical order (shards in manifest order, samples by offset), which defines a source's sample ids ``0..N-1``.
+Built from each set's manifest.json and index.parquet (columns ``key``, ``shard``, ``offset``, ``size``) and put
+in the canonical order (shards in manifest order, samples by offset), which defines a source's sample ids
+``0..N-1``. The index is not trusted: a row naming an unknown shard, a null or an impossible offset or size gets
+file ``-1``, and the reader compares the key it finds at a row's offset with the row's key digest, so a row
+pointing elsewhere is counted (``index_mismatch``) instead of silently streaming another sample.
 
-16 bytes per sample (int32 file, int64 offset, int32 size). So that many DataLoader workers and ranks on one
-node share one copy, the arrays are cached as ``.npy`` files (keyed by a digest of the sets' shard hashes) and
-memory-mapped; pickling a cached index (spawn workers) sends only the cache path.
+24 bytes per sample (int32 file, int64 offset, int32 size, uint64 key digest). So that many DataLoader workers
+and ranks on one node share one copy, the arrays are cached as ``.npy`` files and memory-mapped; the cache is
+keyed by a digest of the sets' shard hashes and by each index file's size and mtime, so an edited index is
+rebuilt. Pickling a cached index (spawn workers) sends only the cache path.
 """
 from __future__ import annotations
 
@@ -16,14 +20,45 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from ..format.limits import max_sample_bytes
 from ..format.manifest import INDEX_NAME, ManifestError, load_manifest
 
 log = logging.getLogger("defm_data.stream")
 
-CACHE_VERSION = 1
-_FIELDS = ("file", "offset", "size")
+CACHE_VERSION = 2
+_FIELDS = ("file", "offset", "size", "keyhash")
+_BATCH = 1 << 16  # index rows hashed per step (bounded memory for any set size)
+
+
+def key_digest(key: str) -> int:
+    """64-bit digest of a sample key, stored per index row and compared with the key found in the shard."""
+    return int.from_bytes(hashlib.blake2b(key.encode("utf-8", "surrogateescape"), digest_size=8).digest(), "little")
+
+
+def _key_digests(keys: pa.ChunkedArray) -> np.ndarray:
+    out = np.zeros(len(keys), np.uint64)
+    pos = 0
+    for chunk in keys.chunks:
+        for i in range(0, len(chunk), _BATCH):
+            part = chunk.slice(i, _BATCH).to_pylist()
+            out[pos:pos + len(part)] = [key_digest(k) if isinstance(k, str) else 0 for k in part]
+            pos += len(part)
+    return out
+
+
+def _int_column(t: pa.Table, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(values as int64, valid mask); nulls and non-integer columns give invalid rows instead of an error."""
+    col = t.column(name)
+    try:
+        col = col.cast(pa.int64())
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+        return np.zeros(len(col), np.int64), np.zeros(len(col), bool)
+    valid = np.asarray(pc.is_valid(col).to_numpy(zero_copy_only=False), bool)
+    return np.asarray(pc.fill_null(col, 0).to_numpy(zero_copy_only=False), np.int64), valid
 
 
 def default_cache_root() -> Path:
@@ -53,43 +88,60 @@ class SourceIndex:
                 h.update(f"{s['path']}:{s['sha256']}:{s['num_samples']};".encode())
             h.update(b"|")
         self.digest = h.hexdigest()[:32]
+        for d, m in zip(self.set_dirs, self._manifests):  # the cache also follows edits of the index files
+            try:
+                st = os.stat(d / m.get("index", INDEX_NAME))
+                h.update(f"{st.st_size}:{st.st_mtime_ns}|".encode())
+            except OSError:
+                h.update(b"-|")
+        self._cache_key = h.hexdigest()[:32]
         self.shard_counts = np.asarray(counts, dtype=np.int64)
         self.n = int(self.shard_counts.sum())
         self._arrays: dict[str, np.ndarray] | None = None
         self._cache_dir: Path | None = None
         if cache_root is not False:
             root = default_cache_root() if cache_root in (None, True) else Path(cache_root)  # type: ignore[arg-type]
-            self._cache_dir = root / self.digest
+            self._cache_dir = root / self._cache_key
 
     # ------------------------------------------------------------------------------------------ loading
     def _build(self) -> dict[str, np.ndarray]:
-        files, offsets, sizes = [], [], []
+        files, offsets, sizes, digests = [], [], [], []
         base = 0
+        max_size = min(max_sample_bytes(), np.iinfo(np.int32).max)
         for d, m in zip(self.set_dirs, self._manifests):
-            names = {s["path"]: base + i for i, s in enumerate(m["shards"])}
+            names = [s["path"] for s in m["shards"]]
             ip = d / m.get("index", INDEX_NAME)
             try:
-                t = pq.read_table(ip, columns=["shard", "offset", "size"])
-            except (OSError, ValueError) as e:  # pyarrow raises ArrowInvalid (a ValueError) on bad files
+                t = pq.read_table(ip, columns=["key", "shard", "offset", "size"])
+                shard = pc.index_in(t.column("shard").cast(pa.string()), value_set=pa.array(names, pa.string()))
+            except (OSError, ValueError, KeyError, pa.ArrowException) as e:
                 raise StreamIndexError(f"{ip}: cannot read the per-sample index ({e})") from e
-            shard_col = t.column("shard").to_pylist()
-            try:
-                fidx = np.fromiter((names[s] for s in shard_col), dtype=np.int32, count=len(shard_col))
-            except KeyError as e:
-                raise StreamIndexError(f"{ip}: row names shard {e.args[0]!r}, which the manifest does not list") from e
-            files.append(fidx)
-            offsets.append(t.column("offset").to_numpy().astype(np.int64))
-            sizes.append(t.column("size").to_numpy().astype(np.int32))
-            got = np.bincount(fidx - base, minlength=len(m["shards"]))
+            fidx = np.asarray(pc.fill_null(shard, -1).to_numpy(zero_copy_only=False), np.int64)
+            off, off_ok = _int_column(t, "offset")
+            size, size_ok = _int_column(t, "size")
+            ok = (fidx >= 0) & off_ok & size_ok & (off >= 0) & (off % 512 == 0) & (size >= 1024) & (size <= max_size)
+            if not ok.all():
+                log.warning("%s: %d index rows are unusable (unknown shard, null or impossible offset/size); "
+                            "they will be counted as index_mismatch when drawn", ip, int((~ok).sum()))
+            got = np.bincount(fidx[fidx >= 0], minlength=len(names))
             for i, s in enumerate(m["shards"]):
                 if got[i] != int(s["num_samples"]):
-                    raise StreamIndexError(f"{ip}: {got[i]} index rows for shard {s['path']}, manifest says {s['num_samples']}")
-            base += len(m["shards"])
+                    log.warning("%s: %d index rows for shard %s, manifest says %s", ip, got[i], s["path"],
+                                s["num_samples"])
+            files.append(np.where(ok, fidx + base, -1).astype(np.int32))
+            offsets.append(np.where(ok, off, 0))
+            sizes.append(np.where(ok, size, 0).astype(np.int32))
+            digests.append(_key_digests(t.column("key")))
+            base += len(names)
         f = np.concatenate(files) if files else np.zeros(0, np.int32)
+        if len(f) != self.n:
+            raise StreamIndexError(f"{', '.join(str(d) for d in self.set_dirs)}: the index has {len(f)} rows, "
+                                   f"the manifest{'s' if len(self.set_dirs) > 1 else ''} {self.n} samples")
         o = np.concatenate(offsets) if offsets else np.zeros(0, np.int64)
         z = np.concatenate(sizes) if sizes else np.zeros(0, np.int32)
+        k = np.concatenate(digests) if digests else np.zeros(0, np.uint64)
         order = np.lexsort((o, f))
-        return {"file": f[order], "offset": o[order], "size": z[order]}
+        return {"file": f[order], "offset": o[order], "size": z[order], "keyhash": k[order]}
 
     def _load_cached(self) -> dict[str, np.ndarray] | None:
         d = self._cache_dir
@@ -126,9 +178,10 @@ class SourceIndex:
             self._arrays = arrs
         return self._arrays
 
-    def locate(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def locate(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(file, offset, size, key digest)`` of sample ids; file ``-1`` marks an unusable index row."""
         a = self.arrays()
-        return a["file"][ids], a["offset"][ids], a["size"][ids]
+        return a["file"][ids], a["offset"][ids], a["size"][ids], a["keyhash"][ids]
 
     # ------------------------------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict[str, Any]:

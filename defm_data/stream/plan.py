@@ -154,9 +154,8 @@ class Schedule:
         self.total = int(self.q.sum())
         self.seed = derive(seed, "schedule", epoch)
         self.num_slices = max(1, -(-self.total // slice_size))
-        g = np.arange(self.num_slices + 1, dtype=np.int64)
-        # P[g] = Σ_s ⌊g·Q_s/G⌋ (exact in int64 for any realistic epoch: g·Q_s < 2^63)
-        self.slice_start = (g[:, None] * self.q[None, :] // self.num_slices).sum(axis=1)
+        if self.total * self.num_slices >= 1 << 62:  # g·Q_s and t·G below must stay exact in int64
+            raise ValueError(f"Schedule: an epoch of {self.total} positions is too large (at most ~1.5e11)")
         self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._cache_size = cache
 
@@ -180,18 +179,38 @@ class Schedule:
             self._cache.popitem(last=False)
         return out
 
+    def slice_start(self, g: np.ndarray) -> np.ndarray:
+        """First position of slices ``g``: ``P(g) = Σ_s ⌊g·Q_s/G⌋`` (exact integers; ``P(G)`` = the epoch)."""
+        g = np.asarray(g, dtype=np.int64)
+        return (g[..., None] * self.q // self.num_slices).sum(axis=-1)
+
+    def slice_of(self, t: np.ndarray) -> np.ndarray:
+        """The slice holding each position: the largest ``g < G`` with ``P(g) <= t``.
+
+        ``g·E/G − S < P(g) <= g·E/G`` (S sources), so ``⌊t·G/E⌋`` is at most ``1 + S·G/E`` slices short of it:
+        a step or two, whatever the epoch's length, and nothing is materialised per slice.
+        """
+        G = self.num_slices
+        g = np.asarray(t, dtype=np.int64) * G // max(self.total, 1)
+        while True:
+            nxt = np.minimum(g + 1, G - 1)
+            step = (nxt > g) & (self.slice_start(nxt) <= t)
+            if not step.any():
+                return g
+            g = np.where(step, nxt, g)
+
     def locate(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(source, k)`` arrays for global positions in ``[0, total)``; k = the source's k-th draw this epoch."""
         t = np.asarray(positions, dtype=np.int64)
         if t.size and (t.min() < 0 or t.max() >= self.total):
             raise IndexError(f"Schedule: position outside [0, {self.total})")
-        g = np.searchsorted(self.slice_start, t, side="right") - 1
+        g = self.slice_of(t)
         src = np.empty_like(t)
         k = np.empty_like(t)
         for gi in np.unique(g):
             sel = g == gi
             s_src, s_k = self._slice(int(gi))
-            off = t[sel] - self.slice_start[gi]
+            off = t[sel] - int(self.slice_start(gi))
             src[sel] = s_src[off]
             k[sel] = s_k[off]
         return src, k

@@ -1,25 +1,27 @@
-"""Random access to one sample of a tar shard: ``pread`` its byte range, parse its member headers.
+"""Random access to one sample of a tar shard: ``pread`` its byte range, then parse it.
 
-The index gives each sample's offset and size in its shard: the span of its tar headers and member data. Headers
-are parsed with :meth:`tarfile.TarInfo.frombuf`, which checks each header's checksum; GNU long names (``L``) and
-pax ``path`` records are honoured. Only the member extensions the caller keeps are returned; everything else
-(e.g. a ``.pyd``/``.pth``/``.pkl`` member) is skipped without being looked at, so nothing is ever unpickled.
+The index gives each sample's offset and size in its shard: the span of its tar headers and member data. The
+range is parsed by :func:`defm_data.format.tarscan.parse_sample` (every header checksum checked; GNU long names
+and pax records honoured). Only the member extensions the caller keeps are returned; everything else (e.g. a
+``.pyd``/``.pth``/``.pkl`` member) is skipped without being looked at, so nothing is ever unpickled.
 """
 from __future__ import annotations
 
 import os
-import tarfile
 from collections import OrderedDict
 
-BLOCK = 512
+from ..format.limits import max_sample_bytes
+from ..format.record import SampleError
+from ..format.tarscan import parse_sample
+
+__all__ = ["SampleReadError", "ShardFiles", "parse_sample"]
 
 
-class SampleReadError(Exception):
-    """A sample whose bytes cannot be read or parsed; ``reason`` is a short counter name."""
+class SampleReadError(SampleError):
+    """A sample whose bytes cannot be read; ``reason`` is a short counter name."""
 
     def __init__(self, reason: str, message: str):
-        super().__init__(message)
-        self.reason = reason
+        super().__init__(message, reason=reason)
 
 
 class ShardFiles:
@@ -51,6 +53,9 @@ class ShardFiles:
         return fd
 
     def read(self, path: str, offset: int, size: int) -> bytes:
+        """``size`` bytes at ``offset``; the range is checked against the limits before anything is allocated."""
+        if offset < 0 or not 0 < size <= max_sample_bytes():
+            raise SampleReadError("index_mismatch", f"{path}: impossible sample range {size} bytes at {offset}")
         fd = self._fd(path)
         try:
             data = os.pread(fd, size, offset)
@@ -78,92 +83,3 @@ class ShardFiles:
             self.close()
         except Exception:  # interpreter shutdown
             pass
-
-
-def _pax_path(data: bytes) -> str | None:
-    """The ``path`` record of a pax extended header, if any (records are ``"<len> <key>=<value>\\n"``)."""
-    pos = 0
-    while pos < len(data):
-        sp = data.find(b" ", pos)
-        if sp < 0:
-            break
-        try:
-            n = int(data[pos:sp])
-        except ValueError:
-            raise SampleReadError("corrupt_tar", "malformed pax header") from None
-        rec = data[sp + 1:pos + n - 1]
-        if n <= 0:
-            raise SampleReadError("corrupt_tar", "malformed pax header")
-        k, _, v = rec.partition(b"=")
-        if k == b"path":
-            return v.decode("utf-8", "surrogateescape")
-        pos += n
-    return None
-
-
-_USTAR = b"ustar\x00"  # POSIX magic (GNU tars write "ustar  \0", which has no name prefix field)
-
-
-def _header(hdr: bytes, where: str, pos: int) -> tuple[str, int, bytes]:
-    """(name, size, type) of one header; a fast path for plain octal headers, else ``TarInfo.frombuf``.
-
-    The fast path checks the (unsigned) header checksum exactly as ``tarfile`` does; anything unusual (base-256
-    sizes, a signed checksum, bad fields) goes through ``frombuf``, which raises on a truly bad header.
-    """
-    try:
-        chk = int(hdr[148:156].split(b"\0", 1)[0].strip() or b"-1", 8)
-        size_field = hdr[124:136]
-        if chk == sum(hdr[:148]) + 256 + sum(hdr[156:]) and not size_field[0] & 0x80:
-            size = int(size_field.split(b"\0", 1)[0].strip() or b"0", 8)
-            name = hdr[:100].split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
-            if hdr[257:263] == _USTAR and hdr[345] != 0:
-                name = hdr[345:500].split(b"\0", 1)[0].decode("utf-8", "surrogateescape") + "/" + name
-            return name, size, hdr[156:157]
-    except ValueError:
-        pass
-    try:
-        ti = tarfile.TarInfo.frombuf(hdr, "utf-8", "surrogateescape")
-    except tarfile.HeaderError as e:
-        raise SampleReadError("corrupt_tar", f"{where}: bad tar header at +{pos} ({e})") from e
-    return ti.name, ti.size, ti.type
-
-
-def parse_sample(blob: bytes, keep: frozenset[str], where: str) -> tuple[str, dict[str, bytes]]:
-    """``(key, {ext: bytes})`` from one sample's byte range; raises SampleReadError on any inconsistency."""
-    pos, n = 0, len(blob)
-    key: str | None = None
-    members: dict[str, bytes] = {}
-    long_name: str | None = None
-    while pos + BLOCK <= n:
-        hdr = blob[pos:pos + BLOCK]
-        if hdr.count(0) == BLOCK:
-            break  # end-of-archive padding (never inside a sample's range in our shards, but harmless)
-        hname, size, typ = _header(hdr, where, pos)
-        start = pos + BLOCK
-        end = start + size
-        if size < 0 or end > n:
-            raise SampleReadError("corrupt_tar", f"{where}: member {hname!r} runs past the sample's byte range")
-        pos = start + -(-size // BLOCK) * BLOCK
-        if typ == tarfile.GNUTYPE_LONGNAME:
-            long_name = blob[start:end].rstrip(b"\0").decode("utf-8", "surrogateescape")
-            continue
-        if typ in (tarfile.XHDTYPE, tarfile.SOLARIS_XHDTYPE):
-            long_name = _pax_path(blob[start:end]) or long_name
-            continue
-        name = long_name or hname
-        long_name = None
-        if typ not in tarfile.REGULAR_TYPES:
-            continue
-        base = name.rsplit("/", 1)[-1]
-        if base.startswith("__") or "." not in base:
-            continue
-        k, ext = base.split(".", 1)
-        if key is None:
-            key = k
-        elif k != key:
-            raise SampleReadError("corrupt_tar", f"{where}: members of two keys ({key!r}, {k!r}) in one sample range")
-        if ext in keep:
-            members[ext] = blob[start:end]
-    if key is None:
-        raise SampleReadError("corrupt_tar", f"{where}: no member in the sample's byte range")
-    return key, members
