@@ -115,7 +115,7 @@ def test_plot_and_corrupt_shard_counted(tmp_path):
     res = compute_stats(d, tmp_path / "out" / "stats.json", progress=False)
     png = Path(res["plot"])
     assert png == tmp_path / "out" / "stats.png" and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert res["errors"].get("truncated_or_corrupt_shard") == 1 and 5 <= res["num_samples"] < 10
+    assert res["errors"].get("truncated_shard") == 1 and 5 <= res["num_samples"] < 10
 
 
 def test_moments_merge_is_exact_and_stable():

@@ -33,7 +33,9 @@ def shard(inputs: List[Path] = typer.Argument(..., help="set directories (or con
           val_out: Optional[Path] = typer.Option(None, help="validation set directory"),
           seed: int = typer.Option(0, help="seed of the split / subsample hash"),
           name: Optional[str] = typer.Option(None, help="source name of the new set (default: the inputs')"),
-          overwrite: bool = typer.Option(False, help="replace finished sets at --out / --val-out")) -> None:
+          overwrite: bool = typer.Option(False, help="replace finished sets at --out / --val-out"),
+          skip_corrupt: bool = typer.Option(False, help="build from inputs whose shards fail their sha256, keeping "
+                                                        "the samples that still read (the rest are counted)")) -> None:
     """Build a new set from existing sets or parts: merge, split off validation, subsample, re-pack."""
     from ..sets.setops import SetOpError, build_set
     from ..format.manifest import ManifestError
@@ -41,11 +43,14 @@ def shard(inputs: List[Path] = typer.Argument(..., help="set directories (or con
     try:
         written = build_set(inputs, out, samples_per_shard=samples_per_shard, max_shard_bytes=max_shard_bytes,
                             target_count=target_count, val_fraction=val_fraction, val_out=val_out, seed=seed,
-                            overwrite=overwrite, name=name)
+                            overwrite=overwrite, name=name, skip_corrupt=skip_corrupt)
     except (SetOpError, ManifestError) as e:
         _fail(str(e))
     for role, m in written.items():
         typer.echo(f"{role}: {m['num_samples']} samples in {len(m['shards'])} shards")
+    corrupt = next(iter(written.values()))["skipped"].get("corrupt_input")
+    if corrupt:
+        typer.echo(f"skipped {corrupt['count']} corrupt input samples, e.g. {corrupt['examples'][0]}")
 
 
 @app.command()

@@ -83,23 +83,60 @@ def resolve_set_dir(path: str | os.PathLike) -> Path:
 
 
 def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
+    """A set's manifest, checked: the format, field types, and shard and index paths that stay in the set."""
     d = resolve_set_dir(path)
     mp = d / MANIFEST_NAME
     if not mp.exists():
         raise ManifestError(f"{d}: no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
     try:
-        m = json.loads(mp.read_text())
-    except json.JSONDecodeError as e:
+        m = json.loads(mp.read_bytes())
+    except (OSError, ValueError, RecursionError) as e:
         raise ManifestError(f"{mp}: not valid JSON ({e})") from e
-    if m.get("format") != FORMAT_NAME:
-        raise ManifestError(f"{mp}: format is {m.get('format')!r}, expected {FORMAT_NAME!r}")
-    if int(m.get("format_version", 0)) > FORMAT_VERSION:
+    if not isinstance(m, dict) or m.get("format") != FORMAT_NAME:
+        got = m.get("format") if isinstance(m, dict) else type(m).__name__
+        raise ManifestError(f"{mp}: format is {got!r}, expected {FORMAT_NAME!r}")
+    version = m.get("format_version", 0)
+    if not _is_count(version):
+        raise ManifestError(f"{mp}: format_version {version!r} is not an integer")
+    if version > FORMAT_VERSION:
         raise ManifestError(f"{mp}: format_version {m['format_version']} is newer than this tool's {FORMAT_VERSION}")
-    for s in m.get("shards", []):
-        sp = Path(s["path"])
-        if sp.is_absolute() or ".." in sp.parts:
-            raise ManifestError(f"{mp}: unsafe shard path {s['path']!r}")
+    _check_fields(m, mp)
     return m
+
+
+def _is_count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _safe_relative(p: Any) -> bool:
+    if not isinstance(p, str) or not p or "\0" in p:
+        return False
+    pp = Path(p)
+    return not pp.is_absolute() and ".." not in pp.parts
+
+
+def _check_fields(m: dict[str, Any], mp: Path) -> None:
+    shards = m.get("shards", [])
+    if not isinstance(shards, list):
+        raise ManifestError(f"{mp}: shards is {type(shards).__name__}, not a list")
+    for i, s in enumerate(shards):
+        if not isinstance(s, dict):
+            raise ManifestError(f"{mp}: shards[{i}] is not an object")
+        if not _safe_relative(s.get("path")):
+            raise ManifestError(f"{mp}: unsafe shard path {s.get('path')!r}")
+        for f in ("num_samples", "bytes"):
+            if not _is_count(s.get(f)):
+                raise ManifestError(f"{mp}: shards[{i}].{f} = {s.get(f)!r} is not a count")
+        sha = s.get("sha256")
+        if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
+            raise ManifestError(f"{mp}: shards[{i}].sha256 = {sha!r} is not a sha256 hex digest")
+    if not _is_count(m.get("num_samples")):
+        raise ManifestError(f"{mp}: num_samples = {m.get('num_samples')!r} is not a count")
+    index = m.get("index", INDEX_NAME)
+    if not _safe_relative(index):
+        raise ManifestError(f"{mp}: unsafe index path {index!r}")
+    if not isinstance(m.get("source", ""), str):
+        raise ManifestError(f"{mp}: source = {m.get('source')!r} is not a string")
 
 
 def new_manifest(*, source: str, options: dict, curation_options: dict | None, shards: list[dict],

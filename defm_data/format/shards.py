@@ -4,8 +4,7 @@ Writing: members are added in a fixed order with fixed metadata (mtime 0, uid/gi
 names, USTAR/GNU headers from :mod:`tarfile`), so the same samples give byte-identical shards. A shard is written
 under ``.<name>.tmp`` and renamed only once closed, so a crash never leaves a shard that looks complete.
 
-Reading: the tar is streamed (never extracted); members are grouped by key at the first dot of the basename,
-exactly as webdataset does; only the extensions the caller asks for are kept.
+Reading is :mod:`defm_data.format.tarscan` (strict parsing, never extraction).
 """
 from __future__ import annotations
 
@@ -15,7 +14,6 @@ import os
 import tarfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator
 
 MEMBER_ORDER = ("json", "depth.zst", "seg.zst")
 DEFAULT_MAX_COUNT = 1000
@@ -159,45 +157,3 @@ class ShardSink:
         if self._cur is not None:
             self._cur.abort()
             self._cur = None
-
-
-class ShardReadError(Exception):
-    """A shard that cannot be read to its end (truncated, corrupt header)."""
-
-
-def iter_tar_groups(fileobj_or_path, *, keep: Iterable[str] | None = None) -> Iterator[tuple[str, dict[str, bytes]]]:
-    """Yield ``(key, {ext: bytes})`` per sample in stream order; raises ShardReadError on a broken tar.
-
-    Members whose extension is not in ``keep`` are skipped without being read into memory.
-    """
-    keep_set = set(keep) if keep is not None else None
-    try:
-        tf = (tarfile.open(fileobj_or_path, mode="r|*") if isinstance(fileobj_or_path, (str, os.PathLike))
-              else tarfile.open(fileobj=fileobj_or_path, mode="r|*"))
-    except (tarfile.TarError, OSError, EOFError) as e:
-        raise ShardReadError(f"{fileobj_or_path}: not a readable tar ({e})") from e
-    cur_key: str | None = None
-    cur: dict[str, bytes] = {}
-    try:
-        with tf:
-            for ti in tf:
-                if not ti.isfile():
-                    continue
-                base = ti.name.rsplit("/", 1)[-1]
-                if base.startswith("__") or "." not in base:
-                    continue
-                key, ext = base.split(".", 1)
-                if key != cur_key:
-                    if cur_key is not None:
-                        yield cur_key, cur
-                    cur_key, cur = key, {}
-                if keep_set is None or ext in keep_set:
-                    f = tf.extractfile(ti)
-                    data = f.read() if f is not None else b""
-                    if len(data) != ti.size:
-                        raise ShardReadError(f"{fileobj_or_path}: member {ti.name} truncated")
-                    cur[ext] = data
-    except (tarfile.TarError, OSError, EOFError) as e:
-        raise ShardReadError(f"{fileobj_or_path}: {e}") from e
-    if cur_key is not None:
-        yield cur_key, cur

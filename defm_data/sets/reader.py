@@ -1,4 +1,11 @@
-"""Reading converted sets: ``iter_samples(path)`` yields ``{"key", "depth", "meta"}`` (+ ``"seg"``)."""
+"""Reading converted sets: ``iter_samples(path)`` yields ``{"key", "depth", "meta"}`` (+ ``"seg"``).
+
+Shards are read in order by :func:`defm_data.format.tarscan.scan_tar`, and every sample goes through
+:func:`defm_data.format.record.decode_members` (the record validator, bounded decoding). Nothing a shard holds
+escapes as an exception: a sample that fails is skipped and counted in :class:`ReadErrors` by reason, and a
+broken tar (a bad header, a member cut short, a missing end-of-archive marker) is counted and the rest of the
+shard is recovered from ``index.parquet``: reading resumes at the first index row after the damage.
+"""
 from __future__ import annotations
 
 import os
@@ -7,13 +14,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
 from ..format.codec import DEPTH_MEMBER, SEG_MEMBER
-from ..format.manifest import load_manifest, resolve_set_dir
+from ..format.manifest import INDEX_NAME, MANIFEST_NAME, ManifestError, load_manifest, resolve_set_dir
 from ..format.record import SampleError, decode_members
-from ..format.shards import ShardReadError, iter_tar_groups
+from ..format.tarscan import TarFormatError, TarSample, scan_tar
 
 #: the only member extensions a reader ever looks at; anything else in a shard is ignored unread
 KNOWN_MEMBERS = ("json", DEPTH_MEMBER, SEG_MEMBER)
+_KEEP = frozenset(KNOWN_MEMBERS)
+_UNITS_DIR = "units"  # conversion parts keep their index rows in units/unit-*.parquet
 
 
 @dataclass
@@ -37,25 +50,110 @@ class ReadErrors:
         return {"counts": dict(self.counts), "examples": self.examples}
 
 
-def iter_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True,
-               skip: int = 0) -> Iterator[dict[str, Any]]:
-    """Decoded samples of one shard. Corrupt samples and a truncated tail are skipped and counted.
+@dataclass(frozen=True)
+class IndexRow:
+    key: str
+    offset: int
+    size: int
 
-    ``skip`` samples at the start are passed over without decoding (used by exact resume).
+
+@dataclass
+class ShardSample:
+    """A sample group as found in a shard, and its decoded sample (None when it failed and was counted)."""
+
+    tar: TarSample
+    sample: dict[str, Any] | None
+
+
+def _rows_from(table: pa.Table, shard: str) -> list[IndexRow]:
+    t = table.filter(pc.equal(table.column("shard").cast(pa.string()), shard))
+    rows = []
+    for k, o, z in zip(t.column("key").to_pylist(), t.column("offset").to_pylist(), t.column("size").to_pylist()):
+        if isinstance(k, str) and isinstance(o, int) and isinstance(z, int):
+            rows.append(IndexRow(k, o, z))
+    return sorted(rows, key=lambda r: r.offset)
+
+
+def index_rows_for(shard_path: str | os.PathLike) -> list[IndexRow] | None:
+    """The index rows of one shard, sorted by offset, from its set's ``index.parquet`` (or a conversion part's
+    ``units/*.parquet``); None when there is no readable index beside it."""
+    p = Path(shard_path)
+    d = p.parent
+    cols = ["key", "shard", "offset", "size"]
+    try:
+        if (d / MANIFEST_NAME).exists():
+            m = load_manifest(d)
+            return _rows_from(pq.read_table(d / m.get("index", INDEX_NAME), columns=cols), p.name)
+        units = sorted((d / _UNITS_DIR).glob("unit-*.parquet"))
+        if units:
+            return [r for u in units for r in _rows_from(pq.read_table(u, columns=cols), p.name)] or None
+    except (OSError, ValueError, KeyError, TypeError, pa.ArrowException, ManifestError):
+        return None
+    return None
+
+
+def _decode(ts: TarSample, where: str, errors: ReadErrors, with_seg: bool) -> dict[str, Any] | None:
+    if ts.problem is not None:
+        errors.add("corrupt_sample", f"{where}: {ts.key}: {ts.problem}")
+        return None
+    try:
+        return decode_members(ts.key, ts.members, with_seg=with_seg)
+    except SampleError as e:
+        errors.add(e.reason, f"{where}@{ts.offset}: {e}")
+        return None
+
+
+def scan_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True,
+               rows: list[IndexRow] | None = None, decode: bool = True) -> Iterator[ShardSample]:
+    """Every sample group of one shard with its byte range, decoded; problems are counted in ``errors``.
+
+    After a broken tar structure the scan resumes at the first index row (``rows``, else the set's index)
+    beyond the damage; the sample being read when it broke is kept only if the index says it was complete.
+    ``decode=False`` only walks the tar (``sample`` is then always None).
     """
     errors = errors if errors is not None else ReadErrors()
-    n = 0
+    where = str(path)
     try:
-        for key, members in iter_tar_groups(path, keep=KNOWN_MEMBERS):
-            n += 1
-            if n <= skip:
-                continue
+        f = open(path, "rb", buffering=1 << 20)
+    except FileNotFoundError:
+        errors.add("missing_shard", f"{where}: shard file missing")
+        return
+    except OSError as e:
+        errors.add("unreadable_shard", f"{where}: cannot open ({e})")
+        return
+    with f:
+        size = os.fstat(f.fileno()).st_size
+        start = 0
+        while True:
             try:
-                yield decode_members(key, members, with_seg=with_seg)
-            except (SampleError, ValueError) as e:
-                errors.add("corrupt_sample", f"{path}: {e}")
-    except ShardReadError as e:
-        errors.add("truncated_or_corrupt_shard", str(e))
+                for ts in scan_tar(f, _KEEP, where, start=start, file_size=size):
+                    yield ShardSample(ts, _decode(ts, where, errors, with_seg) if decode else None)
+                return
+            except TarFormatError as e:
+                if rows is None:
+                    rows = index_rows_for(path) or []
+                pending = e.pending
+                if pending is not None and IndexRow(pending.key, pending.offset, pending.size) in rows:
+                    yield ShardSample(pending, _decode(pending, where, errors, with_seg) if decode else None)
+                nxt = next((r.offset for r in rows if r.offset > e.offset), None)
+                lost = sum(1 for r in rows if r.offset > e.offset and r.offset + r.size > size)
+                note = (f"; resuming at byte {nxt} from the index" if nxt is not None and nxt < size else
+                        "; no index row after it" if rows else "; no index to recover the rest from")
+                errors.add(e.reason, f"{e}{note}" + (f" ({lost} indexed samples lie past the end)" if lost else ""))
+                if nxt is None or nxt >= size:
+                    return
+                start = nxt
+
+
+def iter_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True,
+               skip: int = 0) -> Iterator[dict[str, Any]]:
+    """Decoded samples of one shard; corrupt samples and damaged tar structure are skipped and counted.
+
+    ``skip`` sample groups at the start are passed over (they are still parsed and counted if corrupt).
+    """
+    for i, s in enumerate(scan_shard(path, errors=errors, with_seg=with_seg)):
+        if i >= skip and s.sample is not None:
+            yield s.sample
 
 
 def shard_paths(path: str | os.PathLike) -> list[Path]:

@@ -4,21 +4,28 @@ Merge several sets (or the part folders of a ``--part i/N`` conversion), split o
 a target count, or re-pack to another shard size. Samples are copied member for member (no re-encoding), so
 the result decodes bit-identically; the new set gets a fresh manifest and index. Selection is by a seeded hash of
 the key, so it does not depend on input order or shard layout.
+
+Inputs are checked before anything is built: every input shard's size and sha256 against its manifest (or unit
+record), then every sample through the readers' validator and decoder. A damaged shard refuses the operation
+unless ``skip_corrupt``; then its readable samples are kept. A sample that fails to read or validate is never
+copied: it is counted in the new manifest's ``skipped`` (reason ``corrupt_input``, with examples).
 """
 from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Iterator
 
 from ..format import manifest as mf
 from ..convert.engine import clear_set
 from ..convert.units import UNITS_DIR, index_row
-from .reader import KNOWN_MEMBERS
-from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardReadError, ShardSink, iter_tar_groups
+from .reader import ReadErrors, scan_shard
+from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardSink, sha256_file
 from ..errors import DefmError
+
+CORRUPT_INPUT = "corrupt_input"
 
 
 class SetOpError(DefmError):
@@ -31,42 +38,80 @@ class SetInput:
     shards: list[Path]
     source: str
     manifest: dict | None
+    recorded: list[dict] = field(default_factory=list)  # each shard's path, bytes, sha256 as its writer recorded
 
 
 def open_input(path: str | Path) -> SetInput:
     d = mf.resolve_set_dir(path)
     if (d / mf.MANIFEST_NAME).exists():
         m = mf.load_manifest(d)
-        return SetInput(d, [d / s["path"] for s in m["shards"]], m["source"], m)
+        return SetInput(d, [d / s["path"] for s in m["shards"]], m["source"], m, m["shards"])
     units = sorted((d / UNITS_DIR).glob("unit-*.json"))
     if not units:
         raise SetOpError(f"{d}: neither a set (manifest.json) nor a conversion part (units/*.json)")
-    shards, source = [], ""
+    shards, source, recorded = [], "", []
     for u in units:
-        rec = json.loads(u.read_text())
-        shards += [d / s["path"] for s in rec["shards"]]
+        try:
+            rec = json.loads(u.read_text())
+            part = [s for s in rec["shards"] if isinstance(s, dict)]
+            paths = [d / s["path"] for s in part]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise SetOpError(f"{u}: unreadable unit record ({e})") from e
+        shards += paths
+        recorded += part
     plan = d / ".plan" / "plan.json"
     if plan.exists():
-        source = json.loads(plan.read_text())["spec"]["source"]
-    return SetInput(d, shards, source, None)
+        try:
+            source = str(json.loads(plan.read_text())["spec"]["source"])
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise SetOpError(f"{plan}: unreadable plan ({e})") from e
+    return SetInput(d, shards, source, None, recorded)
+
+
+def damaged_shards(inp: SetInput) -> list[str]:
+    """Why each damaged input shard fails: missing, or its size or sha256 differs from what its writer recorded."""
+    out = []
+    for sp, rec in zip(inp.shards, inp.recorded):
+        if not sp.is_file():
+            out.append(f"{sp}: missing")
+        elif sp.stat().st_size != rec.get("bytes"):
+            out.append(f"{sp}: {sp.stat().st_size} bytes, its manifest says {rec.get('bytes')}")
+        elif sha256_file(sp) != rec.get("sha256"):
+            out.append(f"{sp}: sha256 differs from its manifest's")
+    return out
+
+
+def _checked_inputs(ins: list[SetInput], skip_corrupt: bool) -> list[str]:
+    problems = [p for inp in ins for p in damaged_shards(inp)]
+    if problems and not skip_corrupt:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise SetOpError(f"{problems[0]}{more}; run `defm-data verify` on the input, or pass --skip-corrupt to "
+                         f"keep the samples that still read")
+    return problems
 
 
 def _h(key: str, seed: int) -> int:
     return int.from_bytes(hashlib.blake2b(f"{seed}:{key}".encode(), digest_size=8).digest(), "little")
 
 
-def _keys_of(inp: SetInput) -> list[str]:
-    keys = []
-    for sp in inp.shards:
-        for key, _ in iter_tar_groups(sp, keep=()):
-            keys.append(key)
-    return keys
+def _corrupt_skips(damaged: list[str], errors: ReadErrors) -> dict:
+    """The new manifest's ``skipped`` entry for what was left out: samples counted, damaged shards as examples."""
+    if not damaged and not errors.total:
+        return {}
+    examples = [f"damaged shard {p}" for p in damaged]
+    examples += [f"{reason}: {ex}" for reason, exs in errors.examples.items() for ex in exs]
+    return {CORRUPT_INPUT: {"count": errors.total, "examples": examples[:mf.MAX_EXAMPLES]}}
+
+
+def _valid_keys(inp: SetInput, errors: ReadErrors) -> list[str]:
+    """Keys of the input's samples that pass the validator and decode; every other one is counted in ``errors``."""
+    return [ss.tar.key for sp in inp.shards for ss in scan_shard(sp, errors=errors) if ss.sample is not None]
 
 
 def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shard: int = DEFAULT_MAX_COUNT,
               max_shard_bytes: int = DEFAULT_MAX_BYTES, target_count: int | None = None,
               val_fraction: float = 0.0, val_out: str | Path | None = None, seed: int = 0,
-              overwrite: bool = False, name: str | None = None) -> dict[str, dict]:
+              overwrite: bool = False, name: str | None = None, skip_corrupt: bool = False) -> dict[str, dict]:
     """Returns the manifests written ({"out": ..., "val": ...})."""
     ins = [open_input(p) for p in inputs]
     if not ins:
@@ -75,9 +120,12 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
         raise SetOpError("--val-fraction needs --val-out")
     if not 0 <= val_fraction < 1:
         raise SetOpError("--val-fraction must be in [0, 1)")
+    damaged = _checked_inputs(ins, skip_corrupt)
+    errors = ReadErrors()
     all_keys: list[str] = []
     for inp in ins:
-        all_keys += _keys_of(inp)
+        all_keys += _valid_keys(inp, errors)
+    corrupt = _corrupt_skips(damaged, errors)
     if len(set(all_keys)) != len(all_keys):
         raise SetOpError("the inputs share sample keys; merging them would duplicate samples")
     ranked = sorted(all_keys, key=lambda k: (_h(k, seed), k))
@@ -96,12 +144,12 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
     for role, (od, wanted) in outs.items():
         written[role] = _write(ins, od, wanted, src, samples_per_shard, max_shard_bytes, overwrite,
                                {"inputs": [str(i.directory) for i in ins], "seed": seed, "role": role,
-                                "target_count": target_count, "val_fraction": val_fraction})
+                                "target_count": target_count, "val_fraction": val_fraction}, corrupt)
     return written
 
 
 def _write(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, msb: int, overwrite: bool,
-           options: dict) -> dict:
+           options: dict, corrupt: dict) -> dict:
     if (od / mf.MANIFEST_NAME).exists():
         if not overwrite:
             raise SetOpError(f"{od} already holds a finished set; pass --overwrite to replace it")
@@ -110,16 +158,8 @@ def _write(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, 
     od.mkdir(parents=True, exist_ok=True)
     sink = ShardSink(od, f"{src.replace('+', '_')}", max_count=sps, max_bytes=msb)
     try:
-        for inp in ins:
-            for sp in inp.shards:
-                try:
-                    for key, members in iter_tar_groups(sp, keep=KNOWN_MEMBERS):
-                        if key not in wanted:
-                            continue
-                        rec = json.loads(members["json"])
-                        sink.add(key, members, index_row(rec))
-                except ShardReadError as e:
-                    raise SetOpError(f"{sp}: unreadable shard ({e}); run `defm-data verify` on the input") from e
+        for key, members in _wanted_members(ins, wanted):
+            sink.add(key, members, index_row(json.loads(members["json"])))
         shards, rows = sink.close()
     except BaseException:
         sink.abort()
@@ -130,8 +170,18 @@ def _write(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, 
     for inp in ins:
         if inp.manifest:
             mf.merge_skips(skipped, inp.manifest.get("skipped", {}))
+    mf.merge_skips(skipped, corrupt)
     curation["kept"] = len(rows)
     man = mf.new_manifest(source=src, options=options, curation_options=None, shards=[s.to_json() for s in shards],
                           skipped=skipped, curation=curation, extra={"built_by": "defm-data shard"})
     mf.atomic_write_json(od / mf.MANIFEST_NAME, man)
     return man
+
+
+def _wanted_members(ins: list[SetInput], wanted: set[str]) -> Iterator[tuple[str, dict[str, bytes]]]:
+    """The members of the ``wanted`` samples, in input order (all validated by :func:`_valid_keys` first)."""
+    for inp in ins:
+        for sp in inp.shards:
+            for ss in scan_shard(sp, decode=False):
+                if ss.tar.key in wanted and ss.tar.problem is None:
+                    yield ss.tar.key, ss.tar.members
