@@ -136,7 +136,7 @@ def scan_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, wit
                 if pending is not None and IndexRow(pending.key, pending.offset, pending.size) in rows:
                     yield ShardSample(pending, _decode(pending, where, errors, with_seg) if decode else None)
                 nxt = next((r.offset for r in rows if r.offset > e.offset), None)
-                lost = sum(1 for r in rows if r.offset > e.offset and r.offset + r.size > size)
+                lost = sum(1 for r in rows if r.offset + r.size > size)
                 note = (f"; resuming at byte {nxt} from the index" if nxt is not None and nxt < size else
                         "; no index row after it" if rows else "; no index to recover the rest from")
                 errors.add(e.reason, f"{e}{note}" + (f" ({lost} indexed samples lie past the end)" if lost else ""))
