@@ -70,8 +70,9 @@ def write_index(path: Path, rows: Iterable[dict]) -> None:
     os.replace(tmp, path)
 
 
-def read_index(path: Path) -> pa.Table:
-    return pq.read_table(path)
+def read_index(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """A set's (or a unit's) Parquet index; one file, read without the dataset layer (several times faster)."""
+    return pq.ParquetFile(path).read(columns=columns)
 
 
 def resolve_set_dir(path: str | os.PathLike) -> Path:

@@ -16,10 +16,10 @@ from typing import Any, Iterator
 
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from ..format.codec import DEPTH_MEMBER, SEG_MEMBER
-from ..format.manifest import INDEX_NAME, MANIFEST_NAME, ManifestError, load_manifest, resolve_set_dir
+from ..format.manifest import (INDEX_NAME, MANIFEST_NAME, ManifestError, load_manifest, read_index,
+                               resolve_set_dir)
 from ..format.record import SampleError, decode_members
 from ..format.tarscan import TarFormatError, TarSample, scan_tar
 
@@ -83,10 +83,10 @@ def index_rows_for(shard_path: str | os.PathLike) -> list[IndexRow] | None:
     try:
         if (d / MANIFEST_NAME).exists():
             m = load_manifest(d)
-            return _rows_from(pq.read_table(d / m.get("index", INDEX_NAME), columns=cols), p.name)
+            return _rows_from(read_index(d / m.get("index", INDEX_NAME), cols), p.name)
         units = sorted((d / _UNITS_DIR).glob("unit-*.parquet"))
         if units:
-            return [r for u in units for r in _rows_from(pq.read_table(u, columns=cols), p.name)] or None
+            return [r for u in units for r in _rows_from(read_index(u, cols), p.name)] or None
     except (OSError, ValueError, KeyError, TypeError, pa.ArrowException, ManifestError):
         return None
     return None

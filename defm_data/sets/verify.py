@@ -15,10 +15,9 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from ..convert.units import index_row
-from ..format.manifest import INDEX_NAME, INDEX_SCHEMA, ManifestError, load_manifest, resolve_set_dir
+from ..format.manifest import INDEX_NAME, INDEX_SCHEMA, ManifestError, load_manifest, read_index, resolve_set_dir
 from ..format.sample import depth_summary
 from ..format.shards import sha256_file
 from .reader import IndexRow, ReadErrors, scan_shard
@@ -42,7 +41,7 @@ class VerifyReport:
 def _read_index(path: Path, rep: VerifyReport) -> dict[str, list[dict[str, Any]]] | None:
     """Index rows by shard, each shard's rows sorted by offset; None (and a problem) if unreadable."""
     try:
-        t = pq.read_table(path)
+        t = read_index(path)
     except (OSError, ValueError, pa.ArrowException) as e:
         rep.problems.append(f"{path}: unreadable ({e})")
         return None

@@ -22,10 +22,9 @@ from typing import Any, Sequence
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from ..format.limits import max_sample_bytes
-from ..format.manifest import INDEX_NAME, ManifestError, load_manifest
+from ..format.manifest import INDEX_NAME, ManifestError, load_manifest, read_index
 
 log = logging.getLogger("defm_data.stream")
 
@@ -112,7 +111,7 @@ class SourceIndex:
             names = [s["path"] for s in m["shards"]]
             ip = d / m.get("index", INDEX_NAME)
             try:
-                t = pq.read_table(ip, columns=["key", "shard", "offset", "size"])
+                t = read_index(ip, ["key", "shard", "offset", "size"])
                 shard = pc.index_in(t.column("shard").cast(pa.string()), value_set=pa.array(names, pa.string()))
             except (OSError, ValueError, KeyError, pa.ArrowException) as e:
                 raise StreamIndexError(f"{ip}: cannot read the per-sample index ({e})") from e
