@@ -98,18 +98,22 @@ def codes_to_metres(codes: np.ndarray, divisor: float) -> np.ndarray:
     return np.divide(codes, np.float32(divisor), dtype=np.float32)
 
 
-def depth_summary(depth_m: np.ndarray) -> dict[str, float]:
-    """valid fraction and min/median/max of valid depth (0 when nothing is valid)."""
+def depth_summary(depth_m: np.ndarray, *, median: bool = True) -> dict[str, float]:
+    """valid fraction and min/median/max of valid depth (0 when nothing is valid); ``median=False`` leaves out
+    the median, the one costly statistic (a check can then afford to recompute the rest)."""
     valid = depth_m[depth_m > 0]
     n = depth_m.size
-    if valid.size == 0:
-        return {"valid_fraction": 0.0, "depth_min": 0.0, "depth_median": 0.0, "depth_max": 0.0}
-    return {
-        "valid_fraction": round(valid.size / n, 6),
-        "depth_min": _f(valid.min()),
-        "depth_median": _f(np.median(valid)),
-        "depth_max": _f(valid.max()),
-    }
+    out = {"valid_fraction": 0.0, "depth_min": 0.0, "depth_median": 0.0, "depth_max": 0.0}
+    if valid.size:
+        out = {
+            "valid_fraction": round(valid.size / n, 6),
+            "depth_min": _f(valid.min()),
+            "depth_median": _f(np.median(valid)) if median else 0.0,
+            "depth_max": _f(valid.max()),
+        }
+    if not median:
+        del out["depth_median"]
+    return out
 
 
 def _f(x: Any) -> float:

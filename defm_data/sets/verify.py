@@ -1,8 +1,8 @@
 """``verify``: recount, rehash and decode every sample of a set, and check the index against the shards.
 
 Any mismatch is a failure: a shard's size or sha256 against the manifest, a sample that fails the record
-validator or does not decode, a record whose summary (valid fraction, min/median/max) is not what its depth
-decodes to, and every ``index.parquet`` row against the tar itself — the same samples in the same order, each
+validator or does not decode, a record whose valid fraction, minimum or maximum is not what its depth decodes
+to, and every ``index.parquet`` row against the tar itself — the same samples in the same order, each
 at the row's offset with the row's size and key, its other columns equal to what the record says.
 """
 from __future__ import annotations
@@ -77,8 +77,7 @@ def _sample_problems(sample: dict[str, Any], row: dict[str, Any] | None) -> list
     meta, depth = sample["meta"], sample["depth"]
     if not np.isfinite(depth).all() or (depth < 0).any():
         out.append("has non-finite or negative depth")
-    summary = depth_summary(depth)
-    for f, v in summary.items():
+    for f, v in depth_summary(depth, median=False).items():  # the median would cost more than the decode
         if not math.isclose(v, meta[f], rel_tol=1e-9, abs_tol=0.0):
             out.append(f"{f} decodes to {v:.9g}, record says {meta[f]!r}")
     if row is not None:
