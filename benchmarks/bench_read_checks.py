@@ -1,4 +1,5 @@
-"""What the readers' checks cost: samples/s of ``iter_samples``, ``MixtureStream`` and ``verify`` beside the floor.
+"""What the readers' checks cost: samples per CPU-second of ``iter_samples``, ``MixtureStream`` and ``verify``
+beside the floor.
 
 The floor is the minimal reader FORMAT.md describes — ``tarfile`` + ``zstandard`` + numpy, no checks at all —
 over the same shards in the same process. Frames are the bench_loader frames (real Redwood/TUM/SUN/GraspNet
@@ -52,9 +53,9 @@ def best(fn):
     fn()  # warm the page cache and the imports
     out = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()  # CPU seconds: what one core delivers, less sensitive to a shared machine's load
         n = fn()
-        out.append(n / (time.perf_counter() - t0))
+        out.append(n / (time.process_time() - t0))
     return max(out)
 
 res = {"floor": best(floor),
@@ -119,7 +120,7 @@ def main() -> None:
             for name, path in versions.items():
                 got = run(path, d, 1)
                 cols[name] = {k: max(v, cols.get(name, {}).get(k, 0.0)) for k, v in got.items()}
-        print(f"{args.samples} frames 640x480 in shards of {args.per_shard}; samples/s, best of {args.repeat} rounds "
+        print(f"{args.samples} frames 640x480 in shards of {args.per_shard}; samples per CPU-second, best of {args.repeat} rounds "
               f"(in brackets: ÷ the floor measured in the same process)")
         print(f"{'reader':16s}" + "".join(f"{c:>24s}" for c in cols))
         for k in ("floor", "iter_samples", "MixtureStream", "verify"):

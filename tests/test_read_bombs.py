@@ -139,3 +139,36 @@ def test_limit_is_documented_and_adjustable(monkeypatch):
     monkeypatch.setenv("DEFM_MAX_DECODED_BYTES", str(1 << 20))
     with pytest.raises(codec.CodecError, match="DEFM_MAX_DECODED_BYTES"):
         codec.array_layout(storage)
+
+
+def test_tar_member_sizes_are_checked_before_reading(tmp_path):
+    import io
+    import tarfile
+
+    from defm_data.format.limits import MAX_JSON_BYTES
+    from defm_data.sets.reader import ReadErrors, iter_samples
+
+    members, _ = sample_members("b_000000", 0)
+    d = write_set(tmp_path / "s", "b", [("b_000000", members), ("b_000001", sample_members("b_000001", 1)[0])])
+    shard = next(d.glob("*.tar"))
+    # a header that claims an 8 GiB member (checksum correct), appended where the second sample begins
+    ti = tarfile.TarInfo("b_000001.json")
+    ti.size = 8 * GiB
+    hdr = ti.tobuf(tarfile.GNU_FORMAT)
+    raw = shard.read_bytes()
+    first_end = raw.index(b"b_000001.json") // 512 * 512
+    shard.write_bytes(raw[:first_end] + hdr + raw[first_end + 512:])
+    errors = ReadErrors()
+    assert [s["key"] for s in iter_samples(d, errors=errors)] == ["b_000000"]
+    assert errors.counts == {"truncated_shard": 1} and "runs past" in errors.examples["truncated_shard"][0]
+    # a json member over the record limit is not read into memory: the sample is corrupt, the tar is fine
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w", format=tarfile.GNU_FORMAT) as tf:
+        for ext, data in (("json", b" " * (MAX_JSON_BYTES + 1)), ("depth.zst", members["depth.zst"])):
+            t = tarfile.TarInfo(f"b_000000.{ext}")
+            t.size = len(data)
+            tf.addfile(t, io.BytesIO(data))
+    shard.write_bytes(buf.getvalue())
+    errors = ReadErrors()
+    assert list(iter_samples(d, errors=errors)) == [] and errors.counts == {"corrupt_sample": 1}
+    assert "over the 16777216-byte limit" in errors.examples["corrupt_sample"][0]
