@@ -6,9 +6,6 @@ its output from the frame header or the record's shape would hit MemoryError the
 """
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,24 +13,17 @@ import pytest
 import zstandard
 
 from _hostile import rle_frame, sample_members, with_record, write_set
+from _memlimit import run_child
 from defm_data.format import codec
 from defm_data.format.limits import DEFAULT_MAX_DECODED_BYTES
 
 GiB = 1 << 30
 
 _CHILD = r"""
-import json, resource, sys
-import torch
-torch.set_num_threads(1)
 from defm_data.sets.reader import ReadErrors, iter_samples
 from defm_data.sets.stats import compute_stats
 from defm_data.sets.verify import verify_set
 from defm_data.stream import MixtureStream
-
-def status(field):
-    for line in open("/proc/self/status"):
-        if line.startswith(field):
-            return int(line.split()[1]) * 1024
 
 def run(d):
     errors = ReadErrors()
@@ -48,8 +38,7 @@ def run(d):
 
 clean = run(sys.argv[1])
 base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-limit = status("VmPeak:") + 384 * 2**20
-resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+limit_address_space(384 * 2**20)
 bombs = run(sys.argv[2])
 bombs["rss_growth"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base_rss
 print(json.dumps({"clean": clean, "bombs": bombs}))
@@ -89,10 +78,7 @@ def test_bombs_are_refused_and_counted_in_bounded_memory(tmp_path):
     clean = write_set(tmp_path / "clean", "b", [(f"b_{i:06d}", sample_members(f"b_{i:06d}", i)[0]) for i in range(8)],
                       per_shard=5)
     bombs, n_bombs = _bomb_set(tmp_path)
-    r = subprocess.run([sys.executable, "-c", _CHILD, str(clean), str(bombs)], capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
-    res = json.loads(r.stdout.strip().splitlines()[-1])
+    res = run_child(_CHILD, clean, bombs)
     c, b = res["clean"], res["bombs"]
     assert c["read"] == 8 and c["verify_ok"] and c["streamed"] == 8 and c["stats_samples"] == 8
     assert b["read"] == 4 and b["errors"] == {"corrupt_sample": n_bombs}

@@ -5,22 +5,11 @@ stream that materialised per-position arrays (8 bytes × 10⁹) would fail with 
 """
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-
+from _memlimit import run_child
 from _setmaker import key_index, make_set
 
 _CHILD = r"""
-import json, resource, sys
-import torch
-torch.set_num_threads(1)
 from defm_data.stream import MixtureStream
-
-def status(field):
-    for line in open("/proc/self/status"):
-        if line.startswith(field):
-            return int(line.split()[1]) * 1024
 
 a, b = sys.argv[1], sys.argv[2]
 def mixture(epoch):
@@ -28,8 +17,7 @@ def mixture(epoch):
                                                            {"name": "b", "path": b, "weight": 1}]}
 small = MixtureStream(mixture(1000), index_cache=False, world_size=8, rank=5)
 warm = [s["key"] for _, s in zip(range(40), small)]
-limit = status("VmPeak:") + 256 * 2**20
-resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+limit_address_space(256 * 2**20)
 big = MixtureStream(mixture(10**9), index_cache=False, world_size=8, rank=5)
 first = [s["key"] for _, s in zip(range(40), big)]
 state = dict(big.state_dict(), position=10**9 - 8 * 3)
@@ -45,9 +33,7 @@ print(json.dumps({"len": len(big), "first": first, "tail": tail, "errors": big.e
 def test_a_billion_sample_epoch_starts_and_resumes_in_bounded_memory(tmp_path):
     a = make_set(tmp_path / "a", "a", [30, 20])
     b = make_set(tmp_path / "b", "b", [17])
-    r = subprocess.run([sys.executable, "-c", _CHILD, str(a), str(b)], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
-    res = json.loads(r.stdout.strip().splitlines()[-1])
+    res = run_child(_CHILD, a, b)
     assert res["len"] == 10**9 // 8 and len(res["first"]) == 40 and len(res["tail"]) == 3
     assert not any(res["errors"].values())
     streamed = [[{"a": 0, "b": 1}[k.split("_")[0]], key_index(k)] for k in res["first"]]
