@@ -3,6 +3,7 @@ the index; ``shard`` refuses damaged inputs; ``verify`` checks every index row a
 pointing elsewhere never makes the stream deliver a sample in another's place."""
 from __future__ import annotations
 
+import tarfile
 from collections import Counter
 from pathlib import Path
 
@@ -13,7 +14,8 @@ from typer.testing import CliRunner
 
 from _setmaker import key_index, make_set
 from defm_data.cli import app
-from defm_data.sets.reader import ReadErrors, iter_samples
+from defm_data.convert.engine import ConvertSpec, convert
+from defm_data.sets.reader import ReadErrors, iter_samples, iter_shard
 from defm_data.sets.setops import SetOpError, build_set
 from defm_data.sets.stats import compute_stats
 from defm_data.sets.verify import verify_set
@@ -47,8 +49,6 @@ def _flip(data: bytearray, pos: int) -> None:
 
 def _member_header(d: Path, key: str, ext: str) -> int:
     """Byte offset of the tar header of member ``<key>.<ext>``."""
-    import tarfile
-
     with tarfile.open(_shard(d)) as tf:
         return tf.getmember(f"{key}.{ext}").offset
 
@@ -156,3 +156,18 @@ def test_the_index_cache_follows_an_edited_index(one_shard, tmp_path):
     after = [s["key"] for s in st]
     assert before != after and st.errors["index_mismatch"] >= 1
     assert st.fingerprint == first.fingerprint  # the shards did not change: resume states still fit
+
+
+def test_a_conversion_part_recovers_from_its_unit_index(tmp_path):
+    part = tmp_path / "part"
+    convert(ConvertSpec(source="synthetic", root=None, out=str(part), samples_per_shard=6,
+                        options={"count": 12, "seed": 1, "width": 48, "height": 36}), part="0/2", progress=False)
+    assert not (part / "manifest.json").exists() and list((part / "units").glob("unit-*.parquet"))
+    shard = sorted(part.glob("*.tar"))[0]
+    with tarfile.open(shard) as tf:
+        names = [ti for ti in tf.getmembers() if ti.name.endswith(".json")]
+    _edit(shard, names[2].offset + 100, _flip)
+    errors = ReadErrors()
+    got = [s["key"] for s in iter_shard(shard, errors=errors)]
+    assert len(got) == len(names) - 1 and errors.counts == {"corrupt_tar": 1}
+    assert "resuming at byte" in errors.examples["corrupt_tar"][0]
