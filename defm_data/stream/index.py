@@ -25,28 +25,92 @@ import pyarrow.compute as pc
 
 from ..format.limits import max_sample_bytes
 from ..format.manifest import INDEX_NAME, ManifestError, load_manifest, read_index
+from .plan import mix64
 
 log = logging.getLogger("defm_data.stream")
 
 CACHE_VERSION = 2
 _FIELDS = ("file", "offset", "size", "keyhash")
-_BATCH = 1 << 16  # index rows hashed per step (bounded memory for any set size)
+
+
+_P = 0x100000001B3  # the 64-bit FNV prime: odd, so the polynomial below is a bijection per length
+_MASK = (1 << 64) - 1
+_Q = pow(_P, -1, 1 << 64)  # P's inverse mod 2^64
+_DIGEST_CHUNK_BYTES = 1 << 22  # key bytes hashed per vectorised step (bounded memory for any index)
+#: longer keys are not indexed (their rows are unusable): sanitised keys are ~100 bytes
+MAX_KEY_BYTES = 4096
 
 
 def key_digest(key: str) -> int:
-    """64-bit digest of a sample key, stored per index row and compared with the key found in the shard."""
-    return int.from_bytes(hashlib.blake2b(key.encode("utf-8", "surrogateescape"), digest_size=8).digest(), "little")
+    """64-bit digest of a sample key, stored per index row and compared with the key found in the shard.
+
+    ``mix64(Σ b_i·P^(n−1−i) mod 2^64 ⊕ n)`` over the key's UTF-8 bytes: a polynomial, so :func:`_key_digests`
+    computes the same value for millions of index rows at once with numpy.
+    """
+    raw = key.encode("utf-8", "surrogateescape")
+    h = 0
+    for b in raw:
+        h = (h * _P + b) & _MASK
+    return int(mix64(np.uint64(h ^ len(raw))))
 
 
-def _key_digests(keys: pa.ChunkedArray) -> np.ndarray:
+def _key_digests(keys: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
+    """(:func:`key_digest` of every key, usable mask), vectorised; a null, a key over ``MAX_KEY_BYTES`` or a
+    non-string column is unusable (digest 0)."""
     out = np.zeros(len(keys), np.uint64)
+    usable = np.zeros(len(keys), bool)
+    try:
+        keys = keys.cast(pa.large_string())
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+        return out, usable
     pos = 0
+    need = min(max((c.buffers()[2].size if c.buffers()[2] is not None else 0) for c in keys.chunks) if keys.chunks
+               else 0, _DIGEST_CHUNK_BYTES) + MAX_KEY_BYTES + 1  # the longest span one step hashes
+    tables = _powers(_Q, need), _powers(_P, need)
     for chunk in keys.chunks:
-        for i in range(0, len(chunk), _BATCH):
-            part = chunk.slice(i, _BATCH).to_pylist()
-            out[pos:pos + len(part)] = [key_digest(k) if isinstance(k, str) else 0 for k in part]
-            pos += len(part)
-    return out
+        offsets = np.frombuffer(chunk.buffers()[1], np.int64)[chunk.offset:chunk.offset + len(chunk) + 1]
+        data = np.frombuffer(chunk.buffers()[2], np.uint8) if chunk.buffers()[2] is not None else np.zeros(0, np.uint8)
+        ok = np.asarray(chunk.is_valid().to_numpy(zero_copy_only=False), bool) & (np.diff(offsets) <= MAX_KEY_BYTES)
+        lo = 0
+        while lo < len(chunk):  # rows [lo, hi) hold at most _DIGEST_CHUNK_BYTES bytes
+            hi = min(max(lo + 1, int(np.searchsorted(offsets, offsets[lo] + _DIGEST_CHUNK_BYTES, "right")) - 1),
+                     len(chunk))
+            rows = np.flatnonzero(ok[lo:hi]) + lo
+            if len(rows):
+                out[pos + rows] = _digest_rows(data, offsets[rows], offsets[rows + 1], *tables)
+            lo = hi
+        usable[pos:pos + len(chunk)] = ok
+        pos += len(chunk)
+    return out, usable
+
+
+def _digest_rows(data: np.ndarray, starts: np.ndarray, ends: np.ndarray, q_pow: np.ndarray,
+                 p_pow: np.ndarray) -> np.ndarray:
+    """The digests of the keys ``data[starts[j]:ends[j]]`` (each at most ``MAX_KEY_BYTES``, all in one chunk);
+    ``q_pow``, ``p_pow``: the powers of ``Q`` and ``P`` up to the chunk's length.
+
+    With ``Q = P⁻¹ mod 2^64`` and prefix sums ``S[i] = Σ_{j<i} b_j·Q^j``, a key's polynomial is
+    ``P^(e−1)·(S[e] − S[s])``: three contiguous passes over the bytes instead of one gather per byte.
+    """
+    lengths = (ends - starts).astype(np.uint64)
+    lo = int(starts.min())
+    s_rel, e_rel = starts - lo, ends - lo
+    n = int(e_rel.max())
+    prefix = np.zeros(n + 1, np.uint64)
+    np.cumsum(data[lo:lo + n].astype(np.uint64) * q_pow[:n], out=prefix[1:])
+    h = p_pow[np.maximum(e_rel - 1, 0)] * (prefix[e_rel] - prefix[s_rel])  # empty keys: 0
+    return mix64(h ^ lengths)
+
+
+def _powers(base: int, n: int) -> np.ndarray:
+    """``base^0 .. base^(n−1)`` mod 2^64, by doubling: ``p[m:2m] = p[:m]·base^m``."""
+    p = np.empty(max(n, 1), np.uint64)
+    p[0], m = 1, 1
+    while m < n:
+        k = min(m, n - m)
+        np.multiply(p[:k], np.uint64(pow(base, m, 1 << 64)), out=p[m:m + k])
+        m += k
+    return p
 
 
 def _int_column(t: pa.Table, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -118,10 +182,13 @@ class SourceIndex:
             fidx = np.asarray(pc.fill_null(shard, -1).to_numpy(zero_copy_only=False), np.int64)
             off, off_ok = _int_column(t, "offset")
             size, size_ok = _int_column(t, "size")
-            ok = (fidx >= 0) & off_ok & size_ok & (off >= 0) & (off % 512 == 0) & (size >= 1024) & (size <= max_size)
+            digest, key_ok = _key_digests(t.column("key"))
+            shard_bytes = np.asarray([s["bytes"] for s in m["shards"]] + [0], np.int64)[fidx]  # fidx -1: 0 bytes
+            ok = (fidx >= 0) & off_ok & size_ok & key_ok & (off >= 0) & (off % 512 == 0) & (size >= 1024)
+            ok &= (size <= max_size) & (off <= shard_bytes - size)
             if not ok.all():
-                log.warning("%s: %d index rows are unusable (unknown shard, null or impossible offset/size); "
-                            "they will be counted as index_mismatch when drawn", ip, int((~ok).sum()))
+                log.warning("%s: %d index rows are unusable (unknown shard, null key, or an offset/size outside "
+                            "the shard); they will be counted as index_mismatch when drawn", ip, int((~ok).sum()))
             got = np.bincount(fidx[fidx >= 0], minlength=len(names))
             for i, s in enumerate(m["shards"]):
                 if got[i] != int(s["num_samples"]):
@@ -130,7 +197,7 @@ class SourceIndex:
             files.append(np.where(ok, fidx + base, -1).astype(np.int32))
             offsets.append(np.where(ok, off, 0))
             sizes.append(np.where(ok, size, 0).astype(np.int32))
-            digests.append(_key_digests(t.column("key")))
+            digests.append(digest)
             base += len(names)
         f = np.concatenate(files) if files else np.zeros(0, np.int32)
         if len(f) != self.n:
