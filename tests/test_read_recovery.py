@@ -3,6 +3,7 @@ the index; ``shard`` refuses damaged inputs; ``verify`` checks every index row a
 pointing elsewhere never makes the stream deliver a sample in another's place."""
 from __future__ import annotations
 
+import os
 import tarfile
 from collections import Counter
 from pathlib import Path
@@ -191,3 +192,19 @@ def test_index_key_digests_match_the_readers_digest():
             else:
                 assert (d, ok) == (key_digest(k), True)
     assert len({key_digest(k) for k in keys}) == len(set(keys))
+
+
+@pytest.mark.timeout(120)
+def test_a_shard_that_is_a_fifo_is_refused_not_waited_on(tmp_path):
+    d = make_set(tmp_path / "f", "f", [6, 6])
+    fifo = sorted(d.glob("*.tar"))[1]
+    fifo.unlink()
+    os.mkfifo(fifo)
+    got, errors = _read(d)
+    assert got == list(range(6)) and errors.counts == {"unreadable_shard": 1}
+    rep = verify_set(d)
+    assert not rep.ok and any("not a regular file" in p for p in rep.problems)
+    st = MixtureStream(d, index_cache=False, shuffle=False)
+    assert len(list(st)) == 12 and st.errors["unreadable_shard"] >= 6
+    with pytest.raises(SetOpError, match="not a regular file"):
+        build_set([d], tmp_path / "out")

@@ -9,6 +9,7 @@ shard is recovered from ``index.parquet``: reading resumes at the first index ro
 from __future__ import annotations
 
 import os
+import stat
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,6 +115,9 @@ def scan_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, wit
     errors = errors if errors is not None else ReadErrors()
     where = str(path)
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode):  # a FIFO or a device would block or never end
+            errors.add("unreadable_shard", f"{where}: not a regular file")
+            return
         f = open(path, "rb", buffering=1 << 20)
     except FileNotFoundError:
         errors.add("missing_shard", f"{where}: shard file missing")

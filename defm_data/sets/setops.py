@@ -73,7 +73,7 @@ def damaged_shards(inp: SetInput) -> list[str]:
     out = []
     for sp, rec in zip(inp.shards, inp.recorded):
         if not sp.is_file():
-            out.append(f"{sp}: missing")
+            out.append(f"{sp}: {'not a regular file' if sp.exists() else 'missing'}")
         elif sp.stat().st_size != rec.get("bytes"):
             out.append(f"{sp}: {sp.stat().st_size} bytes, its manifest says {rec.get('bytes')}")
         elif sha256_file(sp) != rec.get("sha256"):

@@ -154,8 +154,8 @@ def verify_set(path: str | Path, *, decode: bool = True, progress: bool = False)
     for s in it:
         sp = d / s["path"]
         rep.shards_checked += 1
-        if not sp.exists():
-            rep.problems.append(f"{sp}: missing")
+        if not sp.is_file():  # also keeps a FIFO or a device from being read
+            rep.problems.append(f"{sp}: {'not a regular file' if sp.exists() else 'missing'}")
             continue
         size = sp.stat().st_size
         if size != s["bytes"]:

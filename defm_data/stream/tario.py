@@ -8,6 +8,7 @@ and pax records honoured). Only the member extensions the caller keeps are retur
 from __future__ import annotations
 
 import os
+import stat
 from collections import OrderedDict
 
 from ..format.limits import max_sample_bytes
@@ -41,11 +42,14 @@ class ShardFiles:
             self._fds.move_to_end(path)
             return fd
         try:
-            fd = os.open(path, os.O_RDONLY)
+            fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)  # O_NONBLOCK: opening a FIFO must not wait
         except FileNotFoundError as e:
             raise SampleReadError("missing_shard", f"{path}: shard file missing ({e})") from e
         except OSError as e:
             raise SampleReadError("unreadable_shard", f"{path}: cannot open ({e})") from e
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise SampleReadError("unreadable_shard", f"{path}: not a regular file")
         self._fds[path] = fd
         if len(self._fds) > self.max_open:
             _, old = self._fds.popitem(last=False)
