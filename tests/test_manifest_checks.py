@@ -43,3 +43,36 @@ def test_a_manifest_that_is_not_json_or_not_an_object(tmp_path):
         (d / MANIFEST_NAME).write_bytes(raw)
         with pytest.raises(ManifestError, match=MANIFEST_NAME):
             load_manifest(d)
+
+
+@pytest.mark.timeout(120)
+def test_a_fifo_in_place_of_the_manifest_or_index_is_refused_not_waited_on(tmp_path):
+    import os
+
+    from defm_data.stream.index import StreamIndexError
+
+    d = make_set(tmp_path / "s", "s", [3])
+    (d / "index.parquet").unlink()
+    os.mkfifo(d / "index.parquet")
+    rep = verify_set(d)
+    assert not rep.ok and any("not a regular file" in p for p in rep.problems)
+    with pytest.raises(StreamIndexError, match="not a regular file"):
+        MixtureStream(d, index_cache=False)
+    (d / MANIFEST_NAME).unlink()
+    os.mkfifo(d / MANIFEST_NAME)
+    with pytest.raises(ManifestError, match="not a regular file"):
+        load_manifest(d)
+
+
+def test_an_index_claiming_more_rows_than_the_set_is_refused_before_reading(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from defm_data.stream.index import StreamIndexError
+
+    d = make_set(tmp_path / "s", "s", [3])
+    t = pq.read_table(d / "index.parquet")
+    pq.write_table(pa.concat_tables([t] * 4), d / "index.parquet")
+    with pytest.raises(StreamIndexError, match="12 rows, more than the 3 samples"):
+        MixtureStream(d, index_cache=False)
+    assert any("12 rows, more than the 3 samples" in p for p in verify_set(d).problems)

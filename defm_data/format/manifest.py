@@ -70,9 +70,18 @@ def write_index(path: Path, rows: Iterable[dict]) -> None:
     os.replace(tmp, path)
 
 
-def read_index(path: Path, columns: list[str] | None = None) -> pa.Table:
-    """A set's (or a unit's) Parquet index; one file, read without the dataset layer (several times faster)."""
-    return pq.ParquetFile(path).read(columns=columns)
+def read_index(path: Path, columns: list[str] | None = None, *, max_rows: int | None = None) -> pa.Table:
+    """A set's (or a unit's) Parquet index; one file, read without the dataset layer (several times faster).
+
+    Raises OSError for something that is not a regular file (a FIFO would block) and ValueError, before
+    reading any column, for an index of more than ``max_rows`` rows.
+    """
+    if not Path(path).is_file():
+        raise OSError(f"{path}: {'not a regular file' if Path(path).exists() else 'missing'}")
+    pf = pq.ParquetFile(path)
+    if max_rows is not None and pf.metadata.num_rows > max_rows:
+        raise ValueError(f"{path}: {pf.metadata.num_rows} rows, more than the {max_rows} samples of its set")
+    return pf.read(columns=columns)
 
 
 def resolve_set_dir(path: str | os.PathLike) -> Path:
@@ -89,6 +98,8 @@ def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
     mp = d / MANIFEST_NAME
     if not mp.exists():
         raise ManifestError(f"{d}: no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
+    if not mp.is_file():
+        raise ManifestError(f"{mp}: not a regular file")
     try:
         m = json.loads(mp.read_bytes())
     except (OSError, ValueError, RecursionError) as e:

@@ -84,7 +84,7 @@ def index_rows_for(shard_path: str | os.PathLike) -> list[IndexRow] | None:
     try:
         if (d / MANIFEST_NAME).exists():
             m = load_manifest(d)
-            return _rows_from(read_index(d / m.get("index", INDEX_NAME), cols), p.name)
+            return _rows_from(read_index(d / m.get("index", INDEX_NAME), cols, max_rows=m["num_samples"]), p.name)
         units = sorted((d / _UNITS_DIR).glob("unit-*.parquet"))
         if units:
             return [r for u in units for r in _rows_from(read_index(u, cols), p.name)] or None

@@ -38,10 +38,10 @@ class VerifyReport:
         return not self.problems
 
 
-def _read_index(path: Path, rep: VerifyReport) -> dict[str, list[dict[str, Any]]] | None:
+def _read_index(path: Path, rep: VerifyReport, max_rows: int) -> dict[str, list[dict[str, Any]]] | None:
     """Index rows by shard, each shard's rows sorted by offset; None (and a problem) if unreadable."""
     try:
-        t = read_index(path)
+        t = read_index(path, max_rows=max_rows)
     except (OSError, ValueError, pa.ArrowException) as e:
         rep.problems.append(f"{path}: unreadable ({e})")
         return None
@@ -134,7 +134,7 @@ def verify_set(path: str | Path, *, decode: bool = True, progress: bool = False)
     idx_path = d / m.get("index", INDEX_NAME)
     by_shard: dict[str, list[dict[str, Any]]] | None = None
     if idx_path.exists():
-        by_shard = _read_index(idx_path, rep)
+        by_shard = _read_index(idx_path, rep, m["num_samples"])
         if by_shard is not None:
             n_rows = sum(len(v) for v in by_shard.values())
             if n_rows != m["num_samples"]:

@@ -175,7 +175,8 @@ class SourceIndex:
             names = [s["path"] for s in m["shards"]]
             ip = d / m.get("index", INDEX_NAME)
             try:
-                t = read_index(ip, ["key", "shard", "offset", "size"])
+                t = read_index(ip, ["key", "shard", "offset", "size"],
+                               max_rows=sum(int(s["num_samples"]) for s in m["shards"]))
                 shard = pc.index_in(t.column("shard").cast(pa.string()), value_set=pa.array(names, pa.string()))
             except (OSError, ValueError, KeyError, pa.ArrowException) as e:
                 raise StreamIndexError(f"{ip}: cannot read the per-sample index ({e})") from e
