@@ -35,7 +35,8 @@ def shard(inputs: List[Path] = typer.Argument(..., help="set directories (or con
           name: Optional[str] = typer.Option(None, help="source name of the new set (default: the inputs')"),
           overwrite: bool = typer.Option(False, help="replace finished sets at --out / --val-out"),
           skip_corrupt: bool = typer.Option(False, help="build from inputs whose shards fail their sha256, keeping "
-                                                        "the samples that still read (the rest are counted)")) -> None:
+                                                        "the samples that still read (the rest are counted)"),
+          progress: bool = typer.Option(True, help="show a progress bar")) -> None:
     """Build a new set from existing sets or parts: merge, split off validation, subsample, re-pack."""
     from ..sets.setops import SetOpError, build_set
     from ..format.manifest import ManifestError
@@ -43,7 +44,7 @@ def shard(inputs: List[Path] = typer.Argument(..., help="set directories (or con
     try:
         written = build_set(inputs, out, samples_per_shard=samples_per_shard, max_shard_bytes=max_shard_bytes,
                             target_count=target_count, val_fraction=val_fraction, val_out=val_out, seed=seed,
-                            overwrite=overwrite, name=name, skip_corrupt=skip_corrupt)
+                            overwrite=overwrite, name=name, skip_corrupt=skip_corrupt, progress=progress)
     except (SetOpError, ManifestError) as e:
         _fail(str(e))
     for role, m in written.items():

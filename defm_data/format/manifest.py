@@ -120,7 +120,8 @@ def _is_count(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
-def _safe_relative(p: Any) -> bool:
+def safe_relative_path(p: Any) -> bool:
+    """A non-empty relative path string without ``..`` or NUL: it cannot leave the folder it is joined to."""
     if not isinstance(p, str) or not p or "\0" in p:
         return False
     pp = Path(p)
@@ -134,7 +135,7 @@ def _check_fields(m: dict[str, Any], mp: Path) -> None:
     for i, s in enumerate(shards):
         if not isinstance(s, dict):
             raise ManifestError(f"{mp}: shards[{i}] is not an object")
-        if not _safe_relative(s.get("path")):
+        if not safe_relative_path(s.get("path")):
             raise ManifestError(f"{mp}: unsafe shard path {s.get('path')!r}")
         for f in ("num_samples", "bytes"):
             if not _is_count(s.get(f)):
@@ -145,7 +146,7 @@ def _check_fields(m: dict[str, Any], mp: Path) -> None:
     if not _is_count(m.get("num_samples")):
         raise ManifestError(f"{mp}: num_samples = {m.get('num_samples')!r} is not a count")
     index = m.get("index", INDEX_NAME)
-    if not _safe_relative(index):
+    if not safe_relative_path(index):
         raise ManifestError(f"{mp}: unsafe index path {index!r}")
     if not isinstance(m.get("source", ""), str):
         raise ManifestError(f"{mp}: source = {m.get('source')!r} is not a string")

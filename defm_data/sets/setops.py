@@ -54,9 +54,12 @@ def open_input(path: str | Path) -> SetInput:
         try:
             rec = json.loads(u.read_text())
             part = [s for s in rec["shards"] if isinstance(s, dict)]
-            paths = [d / s["path"] for s in part]
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise SetOpError(f"{u}: unreadable unit record ({e})") from e
+        bad = [s.get("path") for s in part if not mf.safe_relative_path(s.get("path"))]
+        if bad:
+            raise SetOpError(f"{u}: unsafe shard path {bad[0]!r}")
+        paths = [d / s["path"] for s in part]
         shards += paths
         recorded += part
     plan = d / ".plan" / "plan.json"
@@ -103,15 +106,20 @@ def _corrupt_skips(damaged: list[str], errors: ReadErrors) -> dict:
     return {CORRUPT_INPUT: {"count": errors.total, "examples": examples[:mf.MAX_EXAMPLES]}}
 
 
-def _valid_keys(inp: SetInput, errors: ReadErrors) -> list[str]:
-    """Keys of the input's samples that pass the validator and decode; every other one is counted in ``errors``."""
-    return [ss.tar.key for sp in inp.shards for ss in scan_shard(sp, errors=errors) if ss.sample is not None]
+def _valid_keys(ins: list[SetInput], errors: ReadErrors, progress: bool) -> list[str]:
+    """Keys of the inputs' samples that pass the validator and decode; every other one is counted in ``errors``."""
+    from tqdm import tqdm
+
+    shards = [sp for inp in ins for sp in inp.shards]
+    return [ss.tar.key for sp in tqdm(shards, desc="check inputs", unit="shard", disable=not progress)
+            for ss in scan_shard(sp, errors=errors) if ss.sample is not None]
 
 
 def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shard: int = DEFAULT_MAX_COUNT,
               max_shard_bytes: int = DEFAULT_MAX_BYTES, target_count: int | None = None,
               val_fraction: float = 0.0, val_out: str | Path | None = None, seed: int = 0,
-              overwrite: bool = False, name: str | None = None, skip_corrupt: bool = False) -> dict[str, dict]:
+              overwrite: bool = False, name: str | None = None, skip_corrupt: bool = False,
+              progress: bool = False) -> dict[str, dict]:
     """Returns the manifests written ({"out": ..., "val": ...})."""
     ins = [open_input(p) for p in inputs]
     if not ins:
@@ -122,9 +130,7 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
         raise SetOpError("--val-fraction must be in [0, 1)")
     damaged = _checked_inputs(ins, skip_corrupt)
     errors = ReadErrors()
-    all_keys: list[str] = []
-    for inp in ins:
-        all_keys += _valid_keys(inp, errors)
+    all_keys = _valid_keys(ins, errors, progress)
     corrupt = _corrupt_skips(damaged, errors)
     if len(set(all_keys)) != len(all_keys):
         raise SetOpError("the inputs share sample keys; merging them would duplicate samples")
