@@ -208,3 +208,13 @@ def test_a_shard_that_is_a_fifo_is_refused_not_waited_on(tmp_path):
     assert len(list(st)) == 12 and st.errors["unreadable_shard"] >= 6
     with pytest.raises(SetOpError, match="not a regular file"):
         build_set([d], tmp_path / "out")
+
+
+def test_without_an_index_a_broken_tar_still_keeps_what_decodes(one_shard):
+    shard = _shard(one_shard)
+    end = max(r["offset"] + r["size"] for r in _rows(one_shard))
+    (one_shard / "index.parquet").unlink()
+    shard.write_bytes(shard.read_bytes()[:end])  # no end-of-archive marker, and no index to consult
+    got, errors = _read(one_shard)
+    assert got == list(range(N)) and errors.counts == {"truncated_shard": 1}
+    assert "no index to recover the rest from" in errors.examples["truncated_shard"][0]

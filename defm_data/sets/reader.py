@@ -109,7 +109,8 @@ def scan_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, wit
     """Every sample group of one shard with its byte range, decoded; problems are counted in ``errors``.
 
     After a broken tar structure the scan resumes at the first index row (``rows``, else the set's index)
-    beyond the damage; the sample being read when it broke is kept only if the index says it was complete.
+    beyond the damage; the sample being read when it broke is kept only if the index says it was complete (with
+    no index, if it decodes).
     ``decode=False`` only walks the tar (``sample`` is then always None).
     """
     errors = errors if errors is not None else ReadErrors()
@@ -136,8 +137,8 @@ def scan_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, wit
             except TarFormatError as e:
                 if rows is None:
                     rows = index_rows_for(path) or []
-                pending = e.pending
-                if pending is not None and IndexRow(pending.key, pending.offset, pending.size) in rows:
+                pending = e.pending  # complete if the index says so; with no index, decoding decides
+                if pending is not None and (not rows or IndexRow(pending.key, pending.offset, pending.size) in rows):
                     yield ShardSample(pending, _decode(pending, where, errors, with_seg) if decode else None)
                 nxt = next((r.offset for r in rows if r.offset > e.offset), None)
                 lost = sum(1 for r in rows if r.offset + r.size > size)
