@@ -68,8 +68,18 @@ def write_index(path: Path, rows: Iterable[dict]) -> None:
     os.replace(tmp, path)
 
 
-def read_index(path: Path) -> pa.Table:
-    return pq.read_table(path)
+def read_index(path: Path, columns: list[str] | None = None, *, max_rows: int | None = None) -> pa.Table:
+    """A set's (or a unit's) Parquet index; one file, read without the dataset layer (several times faster).
+
+    Raises OSError for something that is not a regular file (a FIFO would block) and ValueError, before
+    reading any column, for an index of more than ``max_rows`` rows.
+    """
+    if not Path(path).is_file():
+        raise OSError(f"{path}: {'not a regular file' if Path(path).exists() else 'missing'}")
+    pf = pq.ParquetFile(path)
+    if max_rows is not None and pf.metadata.num_rows > max_rows:
+        raise ValueError(f"{path}: {pf.metadata.num_rows} rows, more than the {max_rows} samples of its set")
+    return pf.read(columns=columns)
 
 
 def resolve_set_dir(path: str | os.PathLike) -> Path:
@@ -81,51 +91,63 @@ def resolve_set_dir(path: str | os.PathLike) -> Path:
 
 
 def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
+    """A set's manifest, checked: the format, field types, and shard and index paths that stay in the set."""
     d = resolve_set_dir(path)
     mp = d / MANIFEST_NAME
     if not mp.exists():
         raise ManifestError(f"{d}: no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
+    if not mp.is_file():
+        raise ManifestError(f"{mp}: not a regular file")
     try:
-        m = json.loads(mp.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        m = json.loads(mp.read_bytes())
+    except (OSError, ValueError, RecursionError) as e:
         raise ManifestError(f"{mp}: not valid JSON ({e})") from e
-    except OSError as e:
-        raise ManifestError(f"{mp}: unreadable ({e.strerror or e})") from e
-    if not isinstance(m, dict):
-        raise ManifestError(f"{mp}: not a manifest (a JSON {type(m).__name__}, expected an object)")
-    if m.get("format") != FORMAT_NAME:
-        raise ManifestError(f"{mp}: format is {m.get('format')!r}, expected {FORMAT_NAME!r}")
+    if not isinstance(m, dict) or m.get("format") != FORMAT_NAME:
+        got = m.get("format") if isinstance(m, dict) else type(m).__name__
+        raise ManifestError(f"{mp}: format is {got!r}, expected {FORMAT_NAME!r}")
     version = m.get("format_version", 0)
-    if not isinstance(version, int) or isinstance(version, bool):
+    if not _is_count(version):
         raise ManifestError(f"{mp}: format_version {version!r} is not an integer")
     if version > FORMAT_VERSION:
         raise ManifestError(f"{mp}: format_version {m['format_version']} is newer than this tool's {FORMAT_VERSION}")
-    shards = m.get("shards", [])
-    if not isinstance(shards, list):
-        raise ManifestError(f"{mp}: 'shards' is a {type(shards).__name__}, expected a list")
-    for i, s in enumerate(shards):
-        bad = _shard_entry_problem(s)
-        if bad:
-            raise ManifestError(f"{mp}: shards[{i}] {bad}")
-        sp = Path(s["path"])
-        if sp.is_absolute() or ".." in sp.parts:
-            raise ManifestError(f"{mp}: unsafe shard path {s['path']!r}")
+    _check_fields(m, mp)
     return m
 
 
-def _shard_entry_problem(s: Any) -> str | None:
-    """Why a manifest's shard entry cannot be used, or None."""
-    if not isinstance(s, dict):
-        return f"is a {type(s).__name__}, expected an object"
-    if not isinstance(s.get("path"), str) or not s["path"]:
-        return f"has no usable 'path' ({s.get('path')!r})"
-    for k in ("num_samples", "bytes"):
-        v = s.get(k)
-        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-            return f"({s['path']}) has {k} {v!r}, expected a count"
-    if not isinstance(s.get("sha256"), str):
-        return f"({s['path']}) has no sha256"
-    return None
+def _is_count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def safe_relative_path(p: Any) -> bool:
+    """A non-empty relative path string without ``..`` or NUL: it cannot leave the folder it is joined to."""
+    if not isinstance(p, str) or not p or "\0" in p:
+        return False
+    pp = Path(p)
+    return not pp.is_absolute() and ".." not in pp.parts
+
+
+def _check_fields(m: dict[str, Any], mp: Path) -> None:
+    shards = m.get("shards", [])
+    if not isinstance(shards, list):
+        raise ManifestError(f"{mp}: shards is {type(shards).__name__}, not a list")
+    for i, s in enumerate(shards):
+        if not isinstance(s, dict):
+            raise ManifestError(f"{mp}: shards[{i}] is not an object")
+        if not safe_relative_path(s.get("path")):
+            raise ManifestError(f"{mp}: unsafe shard path {s.get('path')!r}")
+        for f in ("num_samples", "bytes"):
+            if not _is_count(s.get(f)):
+                raise ManifestError(f"{mp}: shards[{i}].{f} = {s.get(f)!r} is not a count")
+        sha = s.get("sha256")
+        if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
+            raise ManifestError(f"{mp}: shards[{i}].sha256 = {sha!r} is not a sha256 hex digest")
+    if not _is_count(m.get("num_samples")):
+        raise ManifestError(f"{mp}: num_samples = {m.get('num_samples')!r} is not a count")
+    index = m.get("index", INDEX_NAME)
+    if not safe_relative_path(index):
+        raise ManifestError(f"{mp}: unsafe index path {index!r}")
+    if not isinstance(m.get("source", ""), str):
+        raise ManifestError(f"{mp}: source = {m.get('source')!r} is not a string")
 
 
 def new_manifest(*, source: str, options: dict, curation_options: dict | None, shards: list[dict],

@@ -4,22 +4,29 @@ Merge several sets (or the part folders of a ``--part i/N`` conversion), split o
 a target count, or re-pack to another shard size. Samples are copied member for member (no re-encoding), so
 the result decodes bit-identically; the new set gets a fresh manifest and index. Selection is by a seeded hash of
 the key, so it does not depend on input order or shard layout.
+
+Inputs are checked before anything is built: every input shard's size and sha256 against its manifest (or unit
+record), then every sample through the readers' validator and decoder. A damaged shard refuses the operation
+unless ``skip_corrupt``; then its readable samples are kept. A sample that fails to read or validate is never
+copied: it is counted in the new manifest's ``skipped`` (reason ``corrupt_input``, with examples).
 """
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Iterator
 
 from ..format import manifest as mf
 from ..format import outdir
 from ..format.outdir import OutputLock
 from ..convert.units import UNITS_DIR, index_row
-from .reader import KNOWN_MEMBERS
-from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardReadError, ShardSink, iter_tar_groups
+from .reader import ReadErrors, scan_shard
+from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardSink, sha256_file
 from ..errors import DefmError
 from ..util import seeded_hash64
+
+CORRUPT_INPUT = "corrupt_input"
 
 
 class SetOpError(DefmError):
@@ -32,55 +39,88 @@ class SetInput:
     shards: list[Path]
     source: str
     manifest: dict | None
+    recorded: list[dict] = field(default_factory=list)  # each shard's path, bytes, sha256 as its writer recorded
 
 
 def open_input(path: str | Path) -> SetInput:
     d = mf.resolve_set_dir(path)
     if (d / mf.MANIFEST_NAME).exists():
         m = mf.load_manifest(d)
-        return SetInput(d, [d / s["path"] for s in m["shards"]], m["source"], m)
+        return SetInput(d, [d / s["path"] for s in m["shards"]], m["source"], m, m["shards"])
     units = sorted((d / UNITS_DIR).glob("unit-*.json"))
     if not units:
         raise SetOpError(f"{d}: neither a set (manifest.json) nor a conversion part (units/*.json)")
-    shards, source = [], ""
+    shards, source, recorded = [], "", []
     for u in units:
-        rec = _part_json(u)
         try:
-            shards += [d / s["path"] for s in rec["shards"]]
-        except (KeyError, TypeError):
-            raise SetOpError(f"{u}: not a unit record (no list of shards with paths)") from None
+            rec = json.loads(u.read_text())
+            part = [s for s in rec["shards"] if isinstance(s, dict)]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise SetOpError(f"{u}: unreadable unit record ({e})") from e
+        bad = [s.get("path") for s in part if not mf.safe_relative_path(s.get("path"))]
+        if bad:
+            raise SetOpError(f"{u}: unsafe shard path {bad[0]!r}")
+        paths = [d / s["path"] for s in part]
+        shards += paths
+        recorded += part
     plan = d / ".plan" / "plan.json"
     if plan.exists():
         try:
-            source = _part_json(plan)["spec"]["source"]
-        except (KeyError, TypeError):
-            raise SetOpError(f"{plan}: not a conversion plan (no spec.source)") from None
-    return SetInput(d, shards, source, None)
+            source = str(json.loads(plan.read_text())["spec"]["source"])
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise SetOpError(f"{plan}: unreadable plan ({e})") from e
+    return SetInput(d, shards, source, None, recorded)
 
 
-def _part_json(p: Path) -> dict:
-    try:
-        return json.loads(p.read_text())
-    except (OSError, ValueError) as e:
-        raise SetOpError(f"{p}: unreadable ({e}); the part is damaged: rerun its conversion") from None
+def damaged_shards(inp: SetInput) -> list[str]:
+    """Why each damaged input shard fails: missing, or its size or sha256 differs from what its writer recorded."""
+    out = []
+    for sp, rec in zip(inp.shards, inp.recorded):
+        if not sp.is_file():
+            out.append(f"{sp}: {'not a regular file' if sp.exists() else 'missing'}")
+        elif sp.stat().st_size != rec.get("bytes"):
+            out.append(f"{sp}: {sp.stat().st_size} bytes, its manifest says {rec.get('bytes')}")
+        elif sha256_file(sp) != rec.get("sha256"):
+            out.append(f"{sp}: sha256 differs from its manifest's")
+    return out
+
+
+def _checked_inputs(ins: list[SetInput], skip_corrupt: bool) -> list[str]:
+    problems = [p for inp in ins for p in damaged_shards(inp)]
+    if problems and not skip_corrupt:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise SetOpError(f"{problems[0]}{more}; run `defm-data verify` on the input, or pass --skip-corrupt to "
+                         f"keep the samples that still read")
+    return problems
 
 
 def _h(key: str, seed: int) -> int:
     return seeded_hash64(seed, key)
 
 
-def _keys_of(inp: SetInput) -> list[str]:
-    keys = []
-    for sp in inp.shards:
-        for key, _ in iter_tar_groups(sp, keep=()):
-            keys.append(key)
-    return keys
+def _corrupt_skips(damaged: list[str], errors: ReadErrors) -> dict:
+    """The new manifest's ``skipped`` entry for what was left out: samples counted, damaged shards as examples."""
+    if not damaged and not errors.total:
+        return {}
+    examples = [f"damaged shard {p}" for p in damaged]
+    examples += [f"{reason}: {ex}" for reason, exs in errors.examples.items() for ex in exs]
+    return {CORRUPT_INPUT: {"count": errors.total, "examples": examples[:mf.MAX_EXAMPLES]}}
+
+
+def _valid_keys(ins: list[SetInput], errors: ReadErrors, progress: bool) -> list[str]:
+    """Keys of the inputs' samples that pass the validator and decode; every other one is counted in ``errors``."""
+    from tqdm import tqdm
+
+    shards = [sp for inp in ins for sp in inp.shards]
+    return [ss.tar.key for sp in tqdm(shards, desc="check inputs", unit="shard", disable=not progress)
+            for ss in scan_shard(sp, errors=errors) if ss.sample is not None]
 
 
 def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shard: int = DEFAULT_MAX_COUNT,
               max_shard_bytes: int = DEFAULT_MAX_BYTES, target_count: int | None = None,
               val_fraction: float = 0.0, val_out: str | Path | None = None, seed: int = 0,
-              overwrite: bool = False, name: str | None = None) -> dict[str, dict]:
+              overwrite: bool = False, name: str | None = None, skip_corrupt: bool = False,
+              progress: bool = False) -> dict[str, dict]:
     """Returns the manifests written ({"out": ..., "val": ...})."""
     ins = [open_input(p) for p in inputs]
     if not ins:
@@ -89,9 +129,10 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
         raise SetOpError("--val-fraction needs --val-out")
     if not 0 <= val_fraction < 1:
         raise SetOpError("--val-fraction must be in [0, 1)")
-    all_keys: list[str] = []
-    for inp in ins:
-        all_keys += _keys_of(inp)
+    damaged = _checked_inputs(ins, skip_corrupt)
+    errors = ReadErrors()
+    all_keys = _valid_keys(ins, errors, progress)
+    corrupt = _corrupt_skips(damaged, errors)
     if len(set(all_keys)) != len(all_keys):
         raise SetOpError("the inputs share sample keys; merging them would duplicate samples")
     ranked = sorted(all_keys, key=lambda k: (_h(k, seed), k))
@@ -113,7 +154,7 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
     for role, (od, wanted) in outs.items():
         written[role] = _write(ins, od, wanted, src, samples_per_shard, max_shard_bytes, overwrite,
                                {"inputs": [str(i.directory) for i in ins], "seed": seed, "role": role,
-                                "target_count": target_count, "val_fraction": val_fraction})
+                                "target_count": target_count, "val_fraction": val_fraction}, corrupt)
     return written
 
 
@@ -131,7 +172,7 @@ def _check_target(od: Path, ins: list[SetInput], overwrite: bool, *, flag: str) 
 
 
 def _write(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, msb: int, overwrite: bool,
-           options: dict) -> dict:
+           options: dict, corrupt: dict) -> dict:
     """Build the set in a staging folder beside ``od`` and move it in once complete: a failure leaves ``od`` as
     it was (an old set stays intact), and only the old set's own files are ever removed."""
     staging = outdir.staging_dir(od)
@@ -142,7 +183,7 @@ def _write(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, 
             outdir.prepare_staging(staging, keep_unfinished=False)
             try:
                 with outdir.writing(staging):
-                    man = _build(ins, staging, wanted, src, sps, msb, options)
+                    man = _build(ins, staging, wanted, src, sps, msb, options, corrupt)
             except BaseException:
                 outdir.remove_owned(staging, keep_lock=False)
                 _rmdir_quietly(staging)
@@ -164,19 +205,12 @@ def _rmdir_quietly(d: Path) -> None:
         pass
 
 
-def _build(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, msb: int, options: dict) -> dict:
+def _build(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, msb: int, options: dict,
+           corrupt: dict) -> dict:
     sink = ShardSink(od, f"{src.replace('+', '_')}", max_count=sps, max_bytes=msb)
     try:
-        for inp in ins:
-            for sp in inp.shards:
-                try:
-                    for key, members in iter_tar_groups(sp, keep=KNOWN_MEMBERS):
-                        if key not in wanted:
-                            continue
-                        rec = json.loads(members["json"])
-                        sink.add(key, members, index_row(rec))
-                except ShardReadError as e:
-                    raise SetOpError(f"{sp}: unreadable shard ({e}); run `defm-data verify` on the input") from e
+        for key, members in _wanted_members(ins, wanted):
+            sink.add(key, members, index_row(json.loads(members["json"])))
         shards, rows = sink.close()
     except BaseException:
         sink.abort()
@@ -187,8 +221,18 @@ def _build(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, 
     for inp in ins:
         if inp.manifest:
             mf.merge_skips(skipped, inp.manifest.get("skipped", {}))
+    mf.merge_skips(skipped, corrupt)
     curation["kept"] = len(rows)
     man = mf.new_manifest(source=src, options=options, curation_options=None, shards=[s.to_json() for s in shards],
                           skipped=skipped, curation=curation, extra={"built_by": "defm-data shard"})
     mf.atomic_write_json(od / mf.MANIFEST_NAME, man)
     return man
+
+
+def _wanted_members(ins: list[SetInput], wanted: set[str]) -> Iterator[tuple[str, dict[str, bytes]]]:
+    """The members of the ``wanted`` samples, in input order (all validated by :func:`_valid_keys` first)."""
+    for inp in ins:
+        for sp in inp.shards:
+            for ss in scan_shard(sp, decode=False):
+                if ss.tar.key in wanted and ss.tar.problem is None:
+                    yield ss.tar.key, ss.tar.members
