@@ -20,7 +20,7 @@ from defm_data.stream import MixtureStream
     (lambda m: m["shards"][0].update(sha256="ab" * 31 + "zz"), "sha256"),
     (lambda m: m["shards"][0].update(path="/etc/passwd"), "unsafe shard path"),
     (lambda m: m["shards"][0].update(path="../other/x.tar"), "unsafe shard path"),
-    (lambda m: m["shards"][0].update(path=7), "unsafe shard path"),
+    (lambda m: m["shards"][0].update(path=7), r"shards\[0\] has no usable 'path' \(7\)"),
     (lambda m: m.update(index="../../index.parquet"), "unsafe index path"),
     (lambda m: m.update(format_version="1"), "format_version"),
     (lambda m: m.update(source=["a"]), "source"),

@@ -133,8 +133,11 @@ def _check_fields(m: dict[str, Any], mp: Path) -> None:
     for i, s in enumerate(shards):
         if not isinstance(s, dict):
             raise ManifestError(f"{mp}: shards[{i}] is not an object")
-        if not safe_relative_path(s.get("path")):
-            raise ManifestError(f"{mp}: unsafe shard path {s.get('path')!r}")
+        path = s.get("path")
+        if not isinstance(path, str) or not path:
+            raise ManifestError(f"{mp}: shards[{i}] has no usable 'path' ({path!r})")
+        if not safe_relative_path(path):
+            raise ManifestError(f"{mp}: unsafe shard path {path!r}")
         for f in ("num_samples", "bytes"):
             if not _is_count(s.get(f)):
                 raise ManifestError(f"{mp}: shards[{i}].{f} = {s.get(f)!r} is not a count")

@@ -129,6 +129,11 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
         raise SetOpError("--val-fraction needs --val-out")
     if not 0 <= val_fraction < 1:
         raise SetOpError("--val-fraction must be in [0, 1)")
+    # the outputs are checked before any input is read: a refusal costs nothing and touches nothing
+    if val_fraction:
+        outdir.check_separate(val_out, [out], flag="--val-out")
+    for od, flag in [(Path(out), "--out")] + ([(Path(val_out), "--val-out")] if val_fraction else []):
+        _check_target(od, ins, overwrite, flag=flag)
     damaged = _checked_inputs(ins, skip_corrupt)
     errors = ReadErrors()
     all_keys = _valid_keys(ins, errors, progress)
@@ -147,9 +152,6 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
     outs = {"out": (Path(out), keep)}
     if n_val:
         outs["val"] = (Path(val_out), val_keys)
-        outdir.check_separate(val_out, [out], flag="--val-out")
-    for role, (od, _) in outs.items():
-        _check_target(od, ins, overwrite, flag="--out" if role == "out" else "--val-out")
     written = {}
     for role, (od, wanted) in outs.items():
         written[role] = _write(ins, od, wanted, src, samples_per_shard, max_shard_bytes, overwrite,

@@ -257,7 +257,7 @@ def _sensor_noise(depth: np.ndarray, rng: np.random.Generator, regime: str, f: f
     yy, xx = np.mgrid[0:h, 0:w]
     for _ in range(int(rng.poisson(0.8))):
         cy, cx = rng.uniform(0, h), rng.uniform(0, w)
-        ry, rx = rng.uniform(2, h / 14), rng.uniform(2, w / 14)
+        ry, rx = rng.uniform(2, max(2.0, h / 14)), rng.uniform(2, max(2.0, w / 14))  # tiny frames: 2 px holes
         d[((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 <= 1] = 0.0
     d[d < 0] = 0.0
     return d.astype(np.float32)
