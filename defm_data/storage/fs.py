@@ -1,0 +1,234 @@
+"""Remote objects through fsspec: whole and ranged reads, sizes and ETags, listings, uploads, deletes.
+
+Every call goes through :func:`defm_data.storage.retry.call` (the SDKs' own retries are switched off so each
+retry is seen and counted) and fails with a redacted :class:`StorageError` / :class:`ObjectNotFound` naming the
+URL. Filesystem instances are cached per (protocol, options) by fsspec itself and re-created after a fork.
+``https://`` locations are read-only: writes, deletes and listings are refused.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+from pathlib import Path
+from typing import Any, Callable, TypeVar
+
+from . import retry
+from .errors import ObjectNotFound, ReadOnlyLocation, StorageError
+from .options import CONNECT_TIMEOUT_S, READ_TIMEOUT_S, merge, options_for
+from .urls import READ_ONLY, display, protocol_of, scheme_of
+
+T = TypeVar("T")
+
+#: fetched bytes, per process (read amplification = fetched / needed in the benchmark)
+COUNTERS = {"requests": 0, "bytes": 0}
+
+
+def _protocol_defaults(protocol: str) -> dict[str, Any]:
+    """Timeouts on, SDK retries off (ours count and back off; see retry.py)."""
+    if protocol == "s3":
+        return {"config_kwargs": {"connect_timeout": CONNECT_TIMEOUT_S, "read_timeout": READ_TIMEOUT_S,
+                                                "retries": {"total_max_attempts": 1},
+                                                "max_pool_connections": 64}}
+    if protocol == "http":
+        import aiohttp
+
+        return {"client_kwargs": {"timeout": aiohttp.ClientTimeout(total=None, sock_connect=CONNECT_TIMEOUT_S,
+                                                                   sock_read=READ_TIMEOUT_S)}}
+    if protocol == "gcs":
+        return {"timeout": READ_TIMEOUT_S}
+    return {}
+
+
+def filesystem(url: str):
+    """The fsspec filesystem serving ``url`` with its merged options (see options.py)."""
+    import fsspec
+
+    proto = protocol_of(url)
+    opts = merge(_protocol_defaults(proto), options_for(url))
+    try:
+        f = fsspec.filesystem(proto, **opts)
+    except ImportError as e:
+        pkg = {"s3": "s3fs", "gcs": "gcsfs", "az": "adlfs"}.get(proto, proto)
+        raise StorageError(f"{display(url)}: reading {scheme_of(url)}:// needs {pkg} "
+                           f"(pip install 'defm-data[remote]')") from e
+    except TypeError as e:
+        raise StorageError(f"{display(url)}: storage options not accepted by the {proto} filesystem ({e})") from e
+    if hasattr(f, "retries"):  # s3fs and gcsfs retry some errors on their own (a class attribute, not an option)
+        f.retries = 1
+    return f
+
+
+def _path(fs, url: str) -> str:
+    return url if protocol_of(url) == "http" else type(fs)._strip_protocol(url)
+
+
+def _run(url: str, what: str, fn: Callable[[], T]) -> T:
+    try:
+        return retry.call(fn)
+    except StorageError:
+        raise
+    except FileNotFoundError as e:
+        raise ObjectNotFound(f"{display(url)}: no such object") from e
+    except PermissionError as e:
+        raise StorageError(f"{display(url)}: {what} refused (permission denied: {e})") from e
+    except Exception as e:  # noqa: BLE001 - every SDK error becomes one message that names the URL
+        kind = retry.transient_kind(e)
+        tail = f" after {retry.DEFAULT_POLICY.attempts} tries" if kind else ""
+        raise StorageError(f"{display(url)}: {what} failed{tail} ({type(e).__name__}: {e})") from e
+
+
+def _writable(url: str) -> None:
+    if scheme_of(url) in READ_ONLY:
+        raise ReadOnlyLocation(f"{display(url)}: {scheme_of(url)}:// locations are read-only")
+
+
+def read_bytes(url: str) -> bytes:
+    fs = filesystem(url)
+    data = _run(url, "read", lambda: fs.cat_file(_path(fs, url)))
+    COUNTERS["requests"] += 1
+    COUNTERS["bytes"] += len(data)
+    return data
+
+
+def read_range(url: str, offset: int, size: int) -> bytes:
+    """``size`` bytes at ``offset`` in one ranged GET; a short answer (the object is shorter) is returned short."""
+    if size <= 0:
+        return b""
+    fs = filesystem(url)
+    data = _run(url, f"read of {size} bytes at {offset}",
+                lambda: fs.cat_file(_path(fs, url), start=offset, end=offset + size))
+    COUNTERS["requests"] += 1
+    COUNTERS["bytes"] += len(data)
+    if len(data) > size:  # a server that ignored the Range header sent the whole object
+        data = data[offset:offset + size]
+    return data
+
+
+def info(url: str) -> dict[str, Any]:
+    """``{"size": int, "etag": str | None}`` of an object."""
+    fs = filesystem(url)
+    d = _run(url, "stat", lambda: fs.info(_path(fs, url)))
+    if d.get("type") == "directory":
+        raise ObjectNotFound(f"{display(url)}: a folder, not an object")
+    etag = d.get("ETag") or d.get("etag") or d.get("md5Hash") or d.get("Last-Modified")
+    size = d.get("size")
+    return {"size": int(size) if size is not None else None, "etag": str(etag).strip('"') if etag else None}
+
+
+def exists(url: str) -> bool:
+    try:
+        info(url)
+        return True
+    except ObjectNotFound:
+        return False
+
+
+def list_objects(url: str) -> dict[str, int]:
+    """Every object under the folder ``url`` (recursively): relative name → size."""
+    if scheme_of(url) in READ_ONLY:
+        raise ReadOnlyLocation(f"{display(url)}: {scheme_of(url)}:// locations cannot be listed")
+    fs = filesystem(url)
+    base = _path(fs, url).rstrip("/")
+    found = _run(url, "listing", lambda: fs.find(base, detail=True))
+    out = {}
+    for p, d in found.items():
+        rel = p[len(base):].lstrip("/") if p.startswith(base) else p
+        if rel and d.get("type", "file") != "directory":
+            out[rel] = int(d.get("size") or 0)
+    return out
+
+
+def put_file(local: str | os.PathLike, url: str) -> None:
+    """Upload a local file to ``url``; the object appears under its name only when complete (single PUT or a
+    completed multipart upload), so no reader ever sees it partial."""
+    _writable(url)
+    fs = filesystem(url)
+    _run(url, "upload", lambda: fs.put_file(os.fspath(local), _path(fs, url)))
+    size = Path(local).stat().st_size
+    got = info(url)["size"]
+    if got is not None and got != size:
+        raise StorageError(f"{display(url)}: uploaded {size} bytes, the store reports {got}")
+
+
+def put_bytes(url: str, data: bytes) -> None:
+    _writable(url)
+    fs = filesystem(url)
+    _run(url, "upload", lambda: fs.pipe_file(_path(fs, url), data))
+
+
+def remove(url: str) -> None:
+    _writable(url)
+    fs = filesystem(url)
+    try:
+        _run(url, "delete", lambda: fs.rm_file(_path(fs, url)))
+    except ObjectNotFound:
+        pass
+
+
+def sha256_of(url: str, size: int | None = None, *, block: int = 8 << 20) -> str:
+    """sha256 of an object, streamed in ranged blocks (bounded memory, each block retried on its own)."""
+    h = hashlib.sha256()
+    for chunk in RangeStream(url, size).chunks(block):
+        h.update(chunk)
+    return h.hexdigest()
+
+
+class RangeStream(io.RawIOBase):
+    """A read-only, sequential file over an object, fetched in ranged blocks (each retried on its own).
+
+    ``tarfile`` in stream mode (``r|``) and hashing read it front to back; memory stays at one block.
+    """
+
+    def __init__(self, url: str, size: int | None = None, *, block: int = 8 << 20):
+        super().__init__()
+        self.url = url
+        self.size = info(url)["size"] if size is None else int(size)
+        self.block = int(block)
+        self._pos = 0
+        self._buf = b""
+        self._buf_start = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self._pos
+
+    def _fill(self) -> None:
+        n = min(self.block, self.size - self._pos) if self.size is not None else self.block
+        self._buf = read_range(self.url, self._pos, n) if n > 0 else b""
+        self._buf_start = self._pos
+
+    def readinto(self, b) -> int:
+        if self.size is not None and self._pos >= self.size:
+            return 0
+        off = self._pos - self._buf_start
+        if off < 0 or off >= len(self._buf):
+            self._fill()
+            off = 0
+            if not self._buf:
+                return 0
+        n = min(len(b), len(self._buf) - off)
+        b[:n] = self._buf[off:off + n]
+        self._pos += n
+        return n
+
+    def chunks(self, block: int):
+        while True:
+            data = self.read(block)
+            if not data:
+                return
+            yield data
+
+
+def download(url: str, dest: Path, *, size: int | None = None, block: int = 8 << 20) -> int:
+    """Copy an object to ``dest`` (written in place; the caller renames it). Returns the bytes written."""
+    n = 0
+    with open(dest, "wb") as f:
+        for chunk in RangeStream(url, size, block=block).chunks(block):
+            f.write(chunk)
+            n += len(chunk)
+        f.flush()
+        os.fsync(f.fileno())
+    return n

@@ -1,0 +1,141 @@
+"""Retries of transient storage errors: exponential backoff with full jitter, bounded, counted.
+
+Transient: HTTP 5xx and 429, S3 ``SlowDown``/``Throttling``/``RequestTimeout``/``InternalError``, timeouts,
+connection resets and dropped connections. Anything else (a missing object, a refused credential, a bad request)
+fails at once. The policy: up to ``attempts`` tries; before try ``i + 1`` sleep ``uniform(0, min(cap, base·2^i))``
+(AWS's "full jitter", which spreads the retries of many workers hitting one throttled prefix). The default
+(6 tries, base 0.2 s, cap 10 s) gives up after at most ~6 s of sleeping; ``DEFM_STORAGE_RETRIES`` sets the tries.
+The SDKs' own retry loops are switched off (fs.py) so that every retry happens, and is counted, here.
+"""
+from __future__ import annotations
+
+import os
+import random
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Callable, TypeVar
+
+T = TypeVar("T")
+
+THROTTLE_CODES = {"SlowDown", "Throttling", "ThrottlingException", "RequestLimitExceeded", "TooManyRequests",
+                  "TooManyRequestsException", "ProvisionedThroughputExceededException", "RequestThrottled",
+                  "ServerBusy"}
+SERVER_CODES = {"InternalError", "ServiceUnavailable", "RequestTimeout", "RequestTimeoutException",
+                "OperationTimedOut", "InternalServerError", "BadGateway", "GatewayTimeout"}
+CONNECTION_ERRORS = {"ServerDisconnectedError", "ClientConnectorError", "ClientOSError", "ClientPayloadError",
+                     "EndpointConnectionError", "ConnectionClosedError", "IncompleteRead", "ResponseStreamingError",
+                     "ProtocolError", "RemoteDisconnected", "ContentLengthError", "TransferEncodingError"}
+TIMEOUT_ERRORS = {"ConnectTimeoutError", "ReadTimeoutError", "FSTimeoutError", "ServerTimeoutError",
+                  "ConnectionTimeoutError", "SocketTimeoutError", "ReadTimeout", "ConnectTimeout"}
+_MESSAGE_HINTS = (("SlowDown", "throttled"), ("reduce your request rate", "throttled"), ("Throttl", "throttled"),
+                  ("503", "server_error"), ("Service Unavailable", "server_error"), ("InternalError", "server_error"),
+                  ("500 Internal", "server_error"), ("502", "server_error"), ("504", "server_error"),
+                  ("RequestTimeout", "timeout"))
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    attempts: int = 6
+    base_s: float = 0.2
+    cap_s: float = 10.0
+
+    def delay(self, attempt: int, rng: random.Random | None = None) -> float:
+        """Seconds to sleep after failed try ``attempt`` (0-based): full jitter over the capped exponential."""
+        r = rng.random() if rng is not None else random.random()
+        return r * min(self.cap_s, self.base_s * (2 ** attempt))
+
+    @classmethod
+    def from_env(cls) -> "RetryPolicy":
+        n = os.environ.get("DEFM_STORAGE_RETRIES")
+        return cls(attempts=max(1, int(n))) if n else cls()
+
+
+class RetryStats:
+    """Process-wide counts of retried errors by kind (``throttled``, ``server_error``, ``timeout``,
+    ``connection``) and of operations that gave up; the stream adds them to ``stream.errors``."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._c: Counter[str] = Counter()
+
+    def add(self, kind: str, n: int = 1) -> None:
+        with self._lock:
+            self._c[kind] += n
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._c)
+
+    @property
+    def retries(self) -> int:
+        with self._lock:
+            return sum(v for k, v in self._c.items() if k != "gave_up")
+
+
+STATS = RetryStats()
+
+
+def _chain(exc: BaseException, depth: int = 6):
+    seen = 0
+    while exc is not None and seen < depth:
+        yield exc
+        exc = exc.__cause__ or exc.__context__  # type: ignore[assignment]
+        seen += 1
+
+
+def transient_kind(exc: BaseException) -> str | None:
+    """The kind of a transient error (a counter name), or None when retrying cannot help."""
+    for e in _chain(exc):
+        if isinstance(e, (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)):
+            return None
+        name = type(e).__name__
+        if name in TIMEOUT_ERRORS or isinstance(e, TimeoutError):
+            return "timeout"
+        if name in CONNECTION_ERRORS or isinstance(e, ConnectionError):
+            return "connection"
+        resp = getattr(e, "response", None)
+        if isinstance(resp, dict):
+            code = str(resp.get("Error", {}).get("Code", ""))
+            status = resp.get("ResponseMetadata", {}).get("HTTPStatusCode")
+            if code in THROTTLE_CODES or status == 429:
+                return "throttled"
+            if code in SERVER_CODES or (isinstance(status, int) and status >= 500):
+                return "server_error"
+            if code or status:
+                return None  # a definite answer from the service (403, 404, 400...)
+        status = getattr(e, "status", None)
+        if isinstance(status, int) and 100 <= status < 600:
+            if status == 429:
+                return "throttled"
+            if status >= 500:
+                return "server_error"
+            return None
+    text = " ".join(str(e) for e in _chain(exc))
+    for hint, kind in _MESSAGE_HINTS:
+        if hint in text:
+            return kind
+    return None
+
+
+def call(fn: Callable[[], T], *, policy: RetryPolicy | None = None, stats: RetryStats = STATS,
+         sleep: Callable[[float], None] = time.sleep) -> T:
+    """``fn()``, retried on transient errors; the last error propagates (the caller words the message)."""
+    policy = policy or DEFAULT_POLICY
+    for attempt in range(policy.attempts):
+        try:
+            return fn()
+        except Exception as e:  # noqa: BLE001 - classified just below
+            kind = transient_kind(e)
+            if kind is None:
+                raise
+            if attempt == policy.attempts - 1:
+                stats.add("gave_up")
+                raise
+            stats.add(kind)
+            sleep(policy.delay(attempt))
+    raise AssertionError("unreachable")
+
+
+DEFAULT_POLICY = RetryPolicy.from_env()
