@@ -13,6 +13,20 @@ app = typer.Typer(help="defm-data: curate metric-depth datasets into self-descri
                        "train DeFM-style depth foundation models.", no_args_is_help=True,
                   context_settings={"help_option_names": ["-h", "--help"]}, pretty_exceptions_enable=False, add_completion=False)
 register_converters()
+
+
+@app.callback()
+def _storage_options(storage_option: List[str] = typer.Option(
+        [], "--storage-option", metavar="KEY=VALUE",
+        help="fsspec option for every s3:// gs:// az:// https:// location (repeatable; dotted keys nest, e.g. "
+             "config_kwargs.read_timeout=30); the standard environment (AWS_ENDPOINT_URL, AWS_PROFILE, "
+             "AWS_ACCESS_KEY_ID/SECRET, GOOGLE_APPLICATION_CREDENTIALS, AZURE_STORAGE_*) needs no flag")) -> None:
+    if storage_option:
+        from .. import storage
+
+        storage.set_cli_options(storage.parse_option_args(storage_option))
+
+
 app.add_typer(convert_app, name="convert")
 model_cmds.register(app)
 app.command()(train_cmd.train)
@@ -24,13 +38,13 @@ def _fail(msg: str, code: int = 2) -> None:
 
 
 @app.command()
-def shard(inputs: List[Path] = typer.Argument(..., help="set directories (or conversion part folders)"),
-          out: Path = typer.Option(..., "--out", help="new set directory"),
+def shard(inputs: List[str] = typer.Argument(..., help="set directories (or conversion part folders), or URLs"),
+          out: str = typer.Option(..., "--out", help="new set directory or URL"),
           samples_per_shard: int = typer.Option(1000, help="maximum samples per shard"),
           max_shard_bytes: int = typer.Option(256 * 1024 * 1024, help="maximum bytes per shard"),
           target_count: Optional[int] = typer.Option(None, help="subsample to this many samples (seeded hash)"),
           val_fraction: float = typer.Option(0.0, help="fraction split off into --val-out"),
-          val_out: Optional[Path] = typer.Option(None, help="validation set directory"),
+          val_out: Optional[str] = typer.Option(None, help="validation set directory or URL"),
           seed: int = typer.Option(0, help="seed of the split / subsample hash"),
           name: Optional[str] = typer.Option(None, help="source name of the new set (default: the inputs')"),
           overwrite: bool = typer.Option(False, help="replace finished sets at --out / --val-out")) -> None:
@@ -49,7 +63,7 @@ def shard(inputs: List[Path] = typer.Argument(..., help="set directories (or con
 
 
 @app.command()
-def verify(set_dir: Path = typer.Argument(..., help="set directory or its manifest.json"),
+def verify(set_dir: str = typer.Argument(..., help="set directory or its manifest.json (or a URL)"),
            no_decode: bool = typer.Option(False, "--no-decode", help="only recount and rehash, do not decode"),
            progress: bool = typer.Option(True, help="show a progress bar")) -> None:
     """Recount, rehash and decode every sample; exit 1 on any mismatch."""
@@ -65,7 +79,7 @@ def verify(set_dir: Path = typer.Argument(..., help="set directory or its manife
 
 
 @app.command("inspect")
-def inspect_cmd(set_dir: Path = typer.Argument(..., help="set directory or its manifest.json")) -> None:
+def inspect_cmd(set_dir: str = typer.Argument(..., help="set directory or its manifest.json (or a URL)")) -> None:
     """A summary table: counts, bytes, depth ranges, labels, skips and curation decisions."""
     from ..sets.inspect_set import summary_lines
     from ..format.manifest import ManifestError
@@ -78,7 +92,7 @@ def inspect_cmd(set_dir: Path = typer.Argument(..., help="set directory or its m
 
 
 @app.command()
-def preview(set_dir: Path = typer.Argument(..., help="set directory or its manifest.json"),
+def preview(set_dir: str = typer.Argument(..., help="set directory or its manifest.json (or a URL)"),
             out: Path = typer.Option(Path("preview.png"), "--out", help="output PNG"),
             n: int = typer.Option(16, help="number of samples"),
             cols: int = typer.Option(4, help="grid columns")) -> None:
@@ -95,7 +109,8 @@ def preview(set_dir: Path = typer.Argument(..., help="set directory or its manif
 
 
 @app.command()
-def stats(mixture_or_set: Path = typer.Argument(..., help="a mixture YAML, a set directory or its manifest.json"),
+def stats(mixture_or_set: str = typer.Argument(..., help="a mixture YAML, a set directory or its manifest.json "
+                                                      "(or a URL)"),
           out: Path = typer.Option(Path("stats.json"), "--out", help="stats JSON (a plot PNG is written beside it)"),
           preset: str = typer.Option("paper", help="transform preset: paper or defm"),
           mode: str = typer.Option("pixels", help="which mean/std goes to the top-level mean/std: pixels (over "
@@ -122,7 +137,7 @@ def stats(mixture_or_set: Path = typer.Argument(..., help="a mixture YAML, a set
 
 
 @app.command()
-def stream(mixture: Path = typer.Argument(..., help="a mixture YAML, a set directory or its manifest.json"),
+def stream(mixture: str = typer.Argument(..., help="a mixture YAML, a set directory or its manifest.json (or a URL)"),
            world_size: int = typer.Option(1, help="ranks to plan for"),
            seed: Optional[int] = typer.Option(None, help="override the mixture's seed"),
            show: int = typer.Option(0, help="also print the first N (source, key) of rank 0")) -> None:
@@ -143,7 +158,13 @@ def stream(mixture: Path = typer.Argument(..., help="a mixture YAML, a set direc
 
 
 def main() -> None:
-    app()
+    from ..errors import DefmError
+
+    try:
+        app()
+    except DefmError as e:  # a user-caused failure: one line, no traceback
+        typer.echo(f"error: {e}", err=True)
+        raise SystemExit(2)
 
 
 if __name__ == "__main__":

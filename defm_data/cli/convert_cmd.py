@@ -30,7 +30,7 @@ def _convert_group(ctx: typer.Context,
 
 
 _COMMON_HELP = {
-    "out": "output set directory",
+    "out": "output set directory, or a URL (s3:// gs:// az://: built in a local staging folder, uploaded unit by unit)",
     "workers": "local worker processes",
     "part": "convert only slice i of N (e.g. 0/4) of the work units, for cluster job arrays",
     "samples_per_shard": "maximum samples per shard",
@@ -79,7 +79,7 @@ def _make_command(cls: type[Converter]) -> Callable[..., None]:
         params.append(inspect.Parameter("input", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=Path,
                                         default=typer.Argument(..., help="dataset root (see --list for the layout)")))
     params += [
-        _param("out", Optional[Path], None, _COMMON_HELP["out"] + " (required unless the source only prints info)"),
+        _param("out", Optional[str], None, _COMMON_HELP["out"] + " (required unless the source only prints info)"),
         _param("workers", int, 1, _COMMON_HELP["workers"]),
         _param("part", Optional[str], None, _COMMON_HELP["part"]),
         _param("samples_per_shard", int, 1000, _COMMON_HELP["samples_per_shard"]),

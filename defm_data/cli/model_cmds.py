@@ -52,7 +52,7 @@ def register(app: typer.Typer) -> None:
 
 def distill(teacher: str = typer.Option(..., help="teacher: our run dir / export / checkpoint, or a released .pth"),
             students: Optional[str] = typer.Option(None, help="comma-separated student names (default: the config's)"),
-            data: Optional[Path] = typer.Option(None, help="mixture YAML or set directory to distil on"),
+            data: Optional[str] = typer.Option(None, help="mixture YAML or set directory (or a URL) to distil on"),
             out: Path = typer.Option(..., "--out", help="run directory (resumes when it holds a checkpoint)"),
             config: str = typer.Option("distill_tiny", help="packaged config name (distill_tiny, distill_vitl14) "
                                                             "or a YAML path"),
@@ -83,7 +83,7 @@ def distill(teacher: str = typer.Option(..., help="teacher: our run dir / export
                f"{summary['iters_per_s']:.2f} it/s, teacher forwards {summary['teacher_forwards']}")
 
 
-def embed(set_dir: Path = typer.Argument(..., help="set directory"),
+def embed(set_dir: str = typer.Argument(..., help="set directory (or a URL)"),
           model: str = typer.Option(..., help=_MODEL_HELP),
           checkpoint: Optional[Path] = typer.Option(None, help="weights for a model name"),
           out: Path = typer.Option(..., "--out", help="features.parquet, or features.npy (+ .index.parquet)"),

@@ -18,7 +18,7 @@ def knn_images(sets: List[Path], size: int, preset: str, limit: Optional[int] = 
 
 
 def train(config: str = typer.Option("tiny", help="packaged config (tiny, vits14, vitl14) or a YAML path"),
-          data: Path = typer.Option(..., help="mixture YAML, or a set directory"),
+          data: str = typer.Option(..., help="mixture YAML, or a set directory (or a URL)"),
           out: Path = typer.Option(..., "--out", help="run directory (resumes when it holds a checkpoint)"),
           knn_train: Optional[List[Path]] = typer.Option(None, help="labelled set(s) for the kNN monitor (train)"),
           knn_val: Optional[List[Path]] = typer.Option(None, help="labelled set(s) for the kNN monitor (val)"),

@@ -20,6 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..format import manifest as mf
+from .. import storage
 from .converter import ConversionError, Converter
 from .executors import get_executor
 from .plan import PLAN_DIR, ConvertSpec, Plan, converter_for, curation_for, iter_plan_items, make_plan, parse_part, \
@@ -79,6 +80,11 @@ def clear_set(out: Path) -> None:
 def convert(spec: ConvertSpec, *, workers: int = 1, part: str | None = None, overwrite: bool = False,
             executor: str = "local", ray_address: str | None = None, progress: bool = True,
             dry_run: bool = False) -> ConvertSummary:
+    if storage.is_remote(spec.out):  # built in a local staging folder, uploaded unit by unit in commit order
+        from .remote_out import convert_to_url
+
+        return convert_to_url(spec, workers=workers, part=part, overwrite=overwrite, executor=executor,
+                              ray_address=ray_address, progress=progress, dry_run=dry_run)
     t0 = time.perf_counter()
     out = Path(spec.out)
     reset_converter_cache()
@@ -139,6 +145,12 @@ def _finalize_if_complete(out: Path, plan: Plan, spec: ConvertSpec, conv: Conver
         if rec is None:
             return False
         records.append(rec)
+    write_set_files(out, plan, spec, conv, records)
+    return True
+
+
+def write_set_files(out: Path, plan: Plan, spec: ConvertSpec, conv: Converter, records: list[dict]) -> None:
+    """The set's index (from the units' index rows in ``out/units``) and then its manifest, atomically."""
     shards: list[dict] = []
     skipped: dict = {}
     curation: dict = {"kept": 0, "dropped": {"target_count": plan.dropped_by_target} if plan.dropped_by_target else {}}
@@ -158,7 +170,6 @@ def _finalize_if_complete(out: Path, plan: Plan, spec: ConvertSpec, conv: Conver
                           extra={"input": spec.root, "converter_kind": conv.kind, "num_inputs": len(plan.items),
                                  "storage": {"float": spec.float_storage, "zstd_level": spec.zstd_level}})
     mf.atomic_write_json(out / mf.MANIFEST_NAME, man)
-    return True
 
 
 def _dry_run(plan: Plan, conv: Converter, t0: float) -> ConvertSummary:

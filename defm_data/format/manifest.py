@@ -23,6 +23,7 @@ import pyarrow.parquet as pq
 from .. import __version__
 from .record import RECORD_VERSION
 from ..errors import DefmError
+from .. import storage
 
 FORMAT_NAME = "defm-depth-shards"
 FORMAT_VERSION = 1
@@ -70,13 +71,16 @@ def write_index(path: Path, rows: Iterable[dict]) -> None:
     os.replace(tmp, path)
 
 
-def read_index(path: Path) -> pa.Table:
-    return pq.read_table(path)
+def read_index(path: Path | str) -> pa.Table:
+    return pq.read_table(storage.local_copy(path))
 
 
-def resolve_set_dir(path: str | os.PathLike) -> Path:
-    """A set directory, given the directory itself or its manifest.json."""
-    p = Path(path)
+def resolve_set_dir(path: str | os.PathLike) -> Path | str:
+    """A set directory, given the directory itself or its manifest.json (a URL stays a string)."""
+    if storage.is_remote(path):
+        url = storage.check_url(os.fspath(path))
+        return str(storage.parent(url)) if url.endswith(".json") else url
+    p = storage.local_path(path)
     if p.is_file() and p.name.endswith(".json"):
         return p.parent
     return p
@@ -84,14 +88,14 @@ def resolve_set_dir(path: str | os.PathLike) -> Path:
 
 def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
     d = resolve_set_dir(path)
-    mp = d / MANIFEST_NAME
-    if not mp.exists():
-        raise ManifestError(f"{d}: no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
+    mp = storage.join(d, MANIFEST_NAME)
+    if not storage.exists(mp):
+        raise ManifestError(f"{storage.display(d)}: no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
     try:
-        m = json.loads(mp.read_text())
+        m = json.loads(storage.read_text(mp))
     except json.JSONDecodeError as e:
-        raise ManifestError(f"{mp}: not valid JSON ({e})") from e
-    if m.get("format") != FORMAT_NAME:
+        raise ManifestError(f"{storage.display(mp)}: not valid JSON ({e})") from e
+    if not isinstance(m, dict) or m.get("format") != FORMAT_NAME:
         raise ManifestError(f"{mp}: format is {m.get('format')!r}, expected {FORMAT_NAME!r}")
     if int(m.get("format_version", 0)) > FORMAT_VERSION:
         raise ManifestError(f"{mp}: format_version {m['format_version']} is newer than this tool's {FORMAT_VERSION}")

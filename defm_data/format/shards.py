@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator
 
+from .. import storage
+
 MEMBER_ORDER = ("json", "depth.zst", "seg.zst")
 DEFAULT_MAX_COUNT = 1000
 DEFAULT_MAX_BYTES = 256 * 1024 * 1024
@@ -54,6 +56,8 @@ def _tarinfo(name: str, size: int) -> tarfile.TarInfo:
 
 
 def sha256_file(path: str | os.PathLike, bufsize: int = 1 << 20) -> str:
+    if storage.is_remote(path):
+        return storage.sha256(path)
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while chunk := f.read(bufsize):
@@ -172,8 +176,11 @@ def iter_tar_groups(fileobj_or_path, *, keep: Iterable[str] | None = None) -> It
     """
     keep_set = set(keep) if keep is not None else None
     try:
-        tf = (tarfile.open(fileobj_or_path, mode="r|*") if isinstance(fileobj_or_path, (str, os.PathLike))
-              else tarfile.open(fileobj=fileobj_or_path, mode="r|*"))
+        src = fileobj_or_path
+        if isinstance(src, (str, os.PathLike)) and storage.is_remote(src):
+            src = storage.open_binary(src)  # a remote shard, streamed in ranged blocks
+        tf = (tarfile.open(src, mode="r|*") if isinstance(src, (str, os.PathLike))
+              else tarfile.open(fileobj=src, mode="r|*"))
     except (tarfile.TarError, OSError, EOFError) as e:
         raise ShardReadError(f"{fileobj_or_path}: not a readable tar ({e})") from e
     cur_key: str | None = None

@@ -8,6 +8,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from ..format.manifest import load_manifest, resolve_set_dir
+from .. import storage
 
 
 def _q(a: np.ndarray, q: float) -> float:
@@ -17,7 +18,7 @@ def _q(a: np.ndarray, q: float) -> float:
 def summary_lines(path: str | Path) -> list[str]:
     d = resolve_set_dir(path)
     m = load_manifest(d)
-    t = pq.read_table(d / m["index"])
+    t = pq.read_table(storage.local_copy(storage.join(d, m["index"])))
     lines = [
         f"set        {d}",
         f"source     {m['source']}  (tool {m['tool_version']}, format v{m['format_version']}, created {m['created']})",

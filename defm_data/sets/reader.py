@@ -11,6 +11,7 @@ from ..format.codec import DEPTH_MEMBER, SEG_MEMBER
 from ..format.manifest import load_manifest, resolve_set_dir
 from ..format.record import SampleError, decode_members
 from ..format.shards import ShardReadError, iter_tar_groups
+from .. import storage
 
 #: the only member extensions a reader ever looks at; anything else in a shard is ignored unread
 KNOWN_MEMBERS = ("json", DEPTH_MEMBER, SEG_MEMBER)
@@ -58,13 +59,18 @@ def iter_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, wit
         errors.add("truncated_or_corrupt_shard", str(e))
 
 
-def shard_paths(path: str | os.PathLike) -> list[Path]:
+def shard_paths(path: str | os.PathLike) -> list[Path | str]:
     d = resolve_set_dir(path)
     m = load_manifest(d)
-    return [d / s["path"] for s in m["shards"]]
+    return [storage.join(d, s["path"]) for s in m["shards"]]
 
 
-def iter_samples(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True) -> Iterator[dict[str, Any]]:
-    """Every sample of a converted set (a set directory or its manifest.json), in shard order."""
+def iter_samples(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True,
+                 storage_options: dict[str, Any] | None = None) -> Iterator[dict[str, Any]]:
+    """Every sample of a converted set (a set directory, its manifest.json, or their URL), in shard order.
+
+    ``storage_options``: fsspec options for a URL (an endpoint, ``anon``...), on top of the environment's."""
+    if storage_options and storage.is_remote(path):
+        storage.register(str(resolve_set_dir(path)), storage_options)
     for sp in shard_paths(path):
         yield from iter_shard(sp, errors=errors, with_seg=with_seg)

@@ -19,6 +19,7 @@ from ..convert.units import UNITS_DIR, index_row
 from .reader import KNOWN_MEMBERS
 from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardReadError, ShardSink, iter_tar_groups
 from ..errors import DefmError
+from .. import storage
 
 
 class SetOpError(DefmError):
@@ -27,14 +28,16 @@ class SetOpError(DefmError):
 
 @dataclass
 class SetInput:
-    directory: Path
-    shards: list[Path]
+    directory: Path | str
+    shards: list[Path | str]
     source: str
     manifest: dict | None
 
 
 def open_input(path: str | Path) -> SetInput:
     d = mf.resolve_set_dir(path)
+    if storage.is_remote(d):
+        return _open_remote_input(str(d))
     if (d / mf.MANIFEST_NAME).exists():
         m = mf.load_manifest(d)
         return SetInput(d, [d / s["path"] for s in m["shards"]], m["source"], m)
@@ -89,9 +92,9 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
         raise SetOpError(f"--target-count {target_count} but only {len(train_ranked)} samples available")
     sources = sorted({i.source for i in ins})
     src = name or (sources[0] if len(sources) == 1 else "+".join(sources))
-    outs = {"out": (Path(out), keep)}
+    outs = {"out": (out if storage.is_remote(out) else Path(out), keep)}
     if n_val:
-        outs["val"] = (Path(val_out), val_keys)
+        outs["val"] = (val_out if storage.is_remote(val_out) else Path(val_out), val_keys)
     written = {}
     for role, (od, wanted) in outs.items():
         written[role] = _write(ins, od, wanted, src, samples_per_shard, max_shard_bytes, overwrite,
@@ -102,6 +105,8 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
 
 def _write(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, msb: int, overwrite: bool,
            options: dict) -> dict:
+    if storage.is_remote(od):
+        return _write_remote(ins, str(od), wanted, src, sps, msb, overwrite, options)
     if (od / mf.MANIFEST_NAME).exists():
         if not overwrite:
             raise SetOpError(f"{od} already holds a finished set; pass --overwrite to replace it")
@@ -134,4 +139,57 @@ def _write(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, 
     man = mf.new_manifest(source=src, options=options, curation_options=None, shards=[s.to_json() for s in shards],
                           skipped=skipped, curation=curation, extra={"built_by": "defm-data shard"})
     mf.atomic_write_json(od / mf.MANIFEST_NAME, man)
+    return man
+
+
+def _open_remote_input(d: str) -> SetInput:
+    """A set (or a conversion part: unit records, no manifest) at a URL."""
+    from ..storage import fs as rfs
+
+    if storage.exists(storage.join(d, mf.MANIFEST_NAME)):
+        m = mf.load_manifest(d)
+        return SetInput(d, [storage.join(d, s["path"]) for s in m["shards"]], m["source"], m)
+    try:
+        names = sorted(n for n in rfs.list_objects(d) if n.startswith(f"{UNITS_DIR}/unit-") and n.endswith(".json"))
+    except storage.StorageError as e:
+        raise SetOpError(str(e)) from e
+    if not names:
+        raise SetOpError(f"{storage.display(d)}: neither a set (manifest.json) nor a conversion part (units/*.json)")
+    shards, source = [], ""
+    for n in names:
+        rec = json.loads(rfs.read_bytes(str(storage.join(d, n))))
+        shards += [storage.join(d, s["path"]) for s in rec["shards"]]
+    plan = storage.join(d, ".plan/plan.json")
+    if storage.exists(plan):
+        source = json.loads(rfs.read_bytes(str(plan)))["spec"]["source"]
+    return SetInput(d, shards, source, None)
+
+
+def _write_remote(ins: list[SetInput], url: str, wanted: set[str], src: str, sps: int, msb: int, overwrite: bool,
+                  options: dict) -> dict:
+    """Build the set in a local staging folder, then upload shards, index and manifest, in that order."""
+    from ..convert.remote_out import remove_old_set
+    from ..storage import fs as rfs
+    from ..storage.upload import staging_dir, upload_in_order
+    from ..storage.urls import READ_ONLY, scheme_of
+
+    try:
+        url = storage.check_url(url)
+        if scheme_of(url) in READ_ONLY:
+            raise SetOpError(f"{storage.display(url)}: {scheme_of(url)}:// locations are read-only")
+        listing = rfs.list_objects(url)
+    except storage.StorageError as e:
+        raise SetOpError(str(e)) from e
+    if mf.MANIFEST_NAME in listing and not overwrite:
+        raise SetOpError(f"{storage.display(url)} already holds a finished set; pass --overwrite to replace it")
+    if listing and not overwrite:
+        raise SetOpError(f"{storage.display(url)} is not empty ({len(listing)} objects, e.g. {sorted(listing)[0]}); "
+                         "choose an empty prefix or pass --overwrite")
+    staged = staging_dir(url)
+    clear_set(staged)
+    man = _write(ins, staged, wanted, src, sps, msb, True, options)  # the inputs are read in full first
+    if listing:
+        remove_old_set(url, listing)
+    upload_in_order(staged, url, [[s["path"] for s in man["shards"]], [mf.INDEX_NAME], [mf.MANIFEST_NAME]])
+    clear_set(staged)
     return man

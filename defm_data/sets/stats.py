@@ -38,6 +38,7 @@ from typing import Any, Callable, Iterable, Mapping
 import numpy as np
 
 from ..format.manifest import atomic_write_json, load_manifest
+from .. import storage
 
 log = logging.getLogger("defm_data.sets.stats")
 
@@ -231,7 +232,11 @@ class _Shard:
     samples: int
 
 
-def _cache_dir_for(set_dir: Path, preset: str, out: Path) -> Path:
+def _cache_dir_for(set_dir: Path | str, preset: str, out: Path) -> Path:
+    if storage.is_remote(set_dir):  # partials of a remote set are cached beside the output
+        alt = out.parent / ".stats-cache" / hashlib.sha256(str(set_dir).encode()).hexdigest()[:16] / preset
+        alt.mkdir(parents=True, exist_ok=True)
+        return alt
     d = set_dir / ".stats" / preset
     try:
         d.mkdir(parents=True, exist_ok=True)
@@ -280,12 +285,12 @@ def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = 
         n = 0
         for set_dir in src.paths:
             m = load_manifest(set_dir)
-            cdir = _cache_dir_for(Path(set_dir), preset, out)
+            cdir = _cache_dir_for(set_dir if storage.is_remote(set_dir) else Path(set_dir), preset, out)
             for sh in m["shards"]:
                 key = {"version": STATS_VERSION, "sha256": sh["sha256"], "preset": preset, "transform": fp,
                        "hist": [HIST_BINS, *HIST_RANGE], "vf_bins": VF_BINS}
                 stem = sh["path"].rsplit("/", 1)[-1].removesuffix(".tar")
-                shards.append(_Shard(si, str(Path(set_dir) / sh["path"]), cdir / f"{stem}.json", key,
+                shards.append(_Shard(si, str(storage.join(set_dir, sh["path"])), cdir / f"{stem}.json", key,
                                      int(sh["num_samples"])))
                 n += int(sh["num_samples"])
         sizes.append(n)

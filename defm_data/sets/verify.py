@@ -10,11 +10,12 @@ import pyarrow.parquet as pq
 from ..format.manifest import INDEX_NAME, ManifestError, load_manifest, resolve_set_dir
 from .reader import ReadErrors, iter_shard
 from ..format.shards import sha256_file
+from .. import storage
 
 
 @dataclass
 class VerifyReport:
-    set_dir: Path
+    set_dir: Path | str
     shards_checked: int = 0
     samples_checked: int = 0
     problems: list[str] = field(default_factory=list)
@@ -33,9 +34,9 @@ def verify_set(path: str | Path, *, decode: bool = True, progress: bool = False)
         rep.problems.append(str(e))
         return rep
     index_keys: dict[str, list[str]] = {}
-    idx_path = d / m.get("index", INDEX_NAME)
-    if idx_path.exists():
-        t = pq.read_table(idx_path, columns=["key", "shard"])
+    idx_path = storage.join(d, m.get("index", INDEX_NAME))
+    if storage.exists(idx_path):
+        t = pq.read_table(storage.local_copy(idx_path), columns=["key", "shard"])
         for k, s in zip(t.column("key").to_pylist(), t.column("shard").to_pylist()):
             index_keys.setdefault(s, []).append(k)
         if t.num_rows != m["num_samples"]:
@@ -50,12 +51,12 @@ def verify_set(path: str | Path, *, decode: bool = True, progress: bool = False)
 
         it = tqdm(shards, desc="verify", unit="shard")
     for s in it:
-        sp = d / s["path"]
+        sp = storage.join(d, s["path"])
         rep.shards_checked += 1
-        if not sp.exists():
+        if not storage.exists(sp):
             rep.problems.append(f"{sp}: missing")
             continue
-        size = sp.stat().st_size
+        size = storage.size_of(sp)
         if size != s["bytes"]:
             rep.problems.append(f"{sp}: {size} bytes, manifest says {s['bytes']}")
         digest = sha256_file(sp)

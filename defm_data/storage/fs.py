@@ -25,9 +25,10 @@ COUNTERS = {"requests": 0, "bytes": 0}
 
 
 def _protocol_defaults(protocol: str) -> dict[str, Any]:
-    """Timeouts on, SDK retries off (ours count and back off; see retry.py)."""
+    """Timeouts on, SDK retries off (ours count and back off; see retry.py), no listings cache (other processes
+    and machines write the same prefix: a cached listing would hide their objects)."""
     if protocol == "s3":
-        return {"config_kwargs": {"connect_timeout": CONNECT_TIMEOUT_S, "read_timeout": READ_TIMEOUT_S,
+        return {"use_listings_cache": False, "config_kwargs": {"connect_timeout": CONNECT_TIMEOUT_S, "read_timeout": READ_TIMEOUT_S,
                                                 "retries": {"total_max_attempts": 1},
                                                 "max_pool_connections": 64}}
     if protocol == "http":
@@ -36,7 +37,9 @@ def _protocol_defaults(protocol: str) -> dict[str, Any]:
         return {"client_kwargs": {"timeout": aiohttp.ClientTimeout(total=None, sock_connect=CONNECT_TIMEOUT_S,
                                                                    sock_read=READ_TIMEOUT_S)}}
     if protocol == "gcs":
-        return {"timeout": READ_TIMEOUT_S}
+        return {"timeout": READ_TIMEOUT_S, "use_listings_cache": False}
+    if protocol == "az":
+        return {"use_listings_cache": False}
     return {}
 
 

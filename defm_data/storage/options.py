@@ -14,6 +14,7 @@ gcloud, metadata server) and ``STORAGE_EMULATOR_HOST`` is honoured by gcsfs. ``a
 """
 from __future__ import annotations
 
+import json
 import os
 import threading
 from typing import Any, Iterable, Mapping
@@ -26,9 +27,14 @@ from .urls import protocol_of
 CONNECT_TIMEOUT_S = 10.0
 READ_TIMEOUT_S = 60.0
 
+#: how the options reach child processes (spawned DataLoader workers, stats and conversion workers): the
+#: environment, exactly as the credentials variables themselves do; never a file
+ENV_VAR = "DEFM_STORAGE_OPTIONS"
+
 _lock = threading.Lock()
 _cli: dict[str, Any] = {}
 _prefixes: dict[str, dict[str, Any]] = {}
+_loaded_env: str | None = None
 
 
 def env_options(protocol: str) -> dict[str, Any]:
@@ -92,12 +98,40 @@ def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _publish() -> None:
+    """Mirror the registrations into the environment, for child processes (caller holds the lock)."""
+    global _loaded_env
+    text = json.dumps({"cli": _cli, "prefixes": _prefixes}, sort_keys=True)
+    os.environ[ENV_VAR] = _loaded_env = text
+
+
+def _load_env() -> None:
+    """Adopt what a parent process published (caller holds the lock)."""
+    global _loaded_env
+    text = os.environ.get(ENV_VAR)
+    if not text or text == _loaded_env:
+        return
+    _loaded_env = text
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError:
+        return
+    if isinstance(d, dict):
+        add_secrets_from(d)
+        _cli.clear()
+        _cli.update(d.get("cli") or {})
+        _prefixes.clear()
+        _prefixes.update(d.get("prefixes") or {})
+
+
 def set_cli_options(options: Mapping[str, Any]) -> None:
     """The process-wide options of the command line (they apply to every URL)."""
     add_secrets_from(options)
     with _lock:
+        _load_env()
         _cli.clear()
         _cli.update(options)
+        _publish()
 
 
 def register(prefix: str, options: Mapping[str, Any] | None) -> None:
@@ -108,23 +142,10 @@ def register(prefix: str, options: Mapping[str, Any] | None) -> None:
         raise StorageError(f"{prefix}: storage_options must be a mapping, got {type(options).__name__}")
     add_secrets_from(options)
     with _lock:
-        _prefixes[prefix.rstrip("/")] = merge(_prefixes.get(prefix.rstrip("/"), {}), options)
-
-
-def registered() -> dict[str, dict[str, Any]]:
-    """A snapshot of the prefix options (handed to spawned worker processes, never written to a file)."""
-    with _lock:
-        return {"cli": dict(_cli), **{f"prefix:{k}": dict(v) for k, v in _prefixes.items()}}
-
-
-def restore(snapshot: Mapping[str, Mapping[str, Any]]) -> None:
-    """Install a :func:`registered` snapshot in this process (a spawned DataLoader worker)."""
-    for k, v in snapshot.items():
-        if k == "cli":
-            if v:
-                set_cli_options(v)
-        elif k.startswith("prefix:"):
-            register(k[len("prefix:"):], v)
+        _load_env()
+        key = prefix.rstrip("/")
+        _prefixes[key] = merge(_prefixes.get(key, {}), options)
+        _publish()
 
 
 def options_for(url: str) -> dict[str, Any]:
@@ -132,6 +153,7 @@ def options_for(url: str) -> dict[str, Any]:
     proto = protocol_of(url)
     out = env_options(proto)
     with _lock:
+        _load_env()
         out = merge(out, _cli)
         hits = sorted((p for p in _prefixes if url == p or url.startswith(p + "/")), key=len)
         for p in hits:

@@ -44,11 +44,28 @@ def add_secrets_from(options: Mapping[str, Any]) -> None:
             add_secret(str(v))
 
 
+def _secret_values(options: Any) -> Iterable[str]:
+    if isinstance(options, Mapping):
+        for k, v in options.items():
+            if isinstance(v, Mapping):
+                yield from _secret_values(v)
+            elif is_secret_name(str(k)) and isinstance(v, str):
+                yield v
+
+
 def _env_secrets() -> Iterable[str]:
     for name in SECRET_ENV:
         v = os.environ.get(name)
         if v:
             yield v
+    published = os.environ.get("DEFM_STORAGE_OPTIONS")  # options a parent process handed down (options.py)
+    if published:
+        import json
+
+        try:
+            yield from _secret_values(json.loads(published))
+        except json.JSONDecodeError:
+            pass
 
 
 def redact(text: str) -> str:

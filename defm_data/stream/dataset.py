@@ -27,6 +27,8 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from ..format.codec import DEPTH_MEMBER, SEG_MEMBER
 from ..format.record import SampleError, decode_members
+from .. import storage
+from ..storage.retry import STATS as RETRY_STATS
 from .index import SourceIndex
 from .mixture import MixtureConfig, compute_quotas, fingerprint, load_mixture
 from .plan import PassOrder, Schedule, derive, draws_to_samples
@@ -40,6 +42,8 @@ KEEP = frozenset(("json", DEPTH_MEMBER, SEG_MEMBER))
 #: counters visible in ``stream.errors`` and in ``state_dict()["errors"]``
 ERROR_REASONS = ("missing_shard", "unreadable_shard", "truncated_shard", "corrupt_tar", "corrupt_sample",
                  "substituted")
+#: transient storage errors (5xx, throttling, timeouts, resets) that a retry overcame; also in ``stream.errors``
+RETRIED = "retried"
 _MAX_ROWS = 128  # error-counter rows: row 0 = main process, row 1 + w = DataLoader worker w
 _CHUNK = 512  # positions planned per vectorised step
 _SUBSTITUTE_TRIES = 8
@@ -82,6 +86,10 @@ class MixtureStream(IterableDataset):
         index_cache: where the memory-mapped per-source index lives (None: $DEFM_STREAM_CACHE or
             ~/.cache/defm-data/stream-index; False: in memory only).
         base_dir: for a dict mixture, the folder its relative paths resolve against (default: cwd).
+        remote: how sets at URLs are read: ``"ranged"`` (default: one ranged GET per sample, prefetched from the
+            plan) or ``"cached"`` (whole shards in a node-local cache), or a mapping of
+            :class:`defm_data.storage.reader.ReadOptions` fields (mode, concurrency, cache_dir, cache_bytes...).
+        storage_options: fsspec options for every URL of the mixture (a source's own ``storage_options:`` win).
     """
 
     def __init__(self, mixture: Any, *, seed: int | None = None, rank: int | None = None,
@@ -89,9 +97,10 @@ class MixtureStream(IterableDataset):
                  transform_factory: Callable[[Mapping[str, Any]], Callable[[dict], Any]] | None = None,
                  epoch: int = 0, shuffle: bool = True, shuffle_buffer: int | None = None, batch_size: int = 1,
                  with_seg: bool = True, max_errors: int | None = None, index_cache: Any = None,
-                 base_dir: Any = None) -> None:
+                 base_dir: Any = None, remote: Any = None, storage_options: Mapping[str, Any] | None = None) -> None:
         super().__init__()
-        self.mixture: MixtureConfig = load_mixture(mixture, base_dir=base_dir).with_seed(seed)
+        self.mixture: MixtureConfig = load_mixture(mixture, base_dir=base_dir,
+                                                   storage_options=storage_options).with_seed(seed)
         self.seed = self.mixture.seed
         r, w = dist_info()
         self.rank = r if rank is None else int(rank)
@@ -129,7 +138,10 @@ class MixtureStream(IterableDataset):
         self._publish()
         self._err = torch.zeros(_MAX_ROWS, len(ERROR_REASONS), dtype=torch.int64).share_memory_()
         self._err_base = dict.fromkeys(ERROR_REASONS, 0)
-        self._files = ShardFiles()
+        self._retried = torch.zeros(_MAX_ROWS, dtype=torch.int64).share_memory_()
+        self._remote = any(storage.is_remote(p) for s in self.mixture.sources for p in s.paths)
+        self._files = ShardFiles(remote=remote)
+        self._retries_seen = 0
         self._orders: list[PassOrder] | None = None
         self._logged = 0
         for ix in self.indexes:  # build (and cache) the index now, in the main process, not in every worker
@@ -178,7 +190,9 @@ class MixtureStream(IterableDataset):
     def errors(self) -> dict[str, int]:
         """Samples skipped (and substituted) so far, by reason, summed over this process and its workers."""
         tot = self._err.sum(dim=0).tolist()
-        return {r: int(tot[i]) + self._err_base.get(r, 0) for i, r in enumerate(ERROR_REASONS)}
+        out = {r: int(tot[i]) + self._err_base.get(r, 0) for i, r in enumerate(ERROR_REASONS)}
+        out[RETRIED] = int(self._retried.sum()) + self._err_base.get(RETRIED, 0)
+        return out
 
     def state_dict(self, consumed: int | None = None) -> dict[str, Any]:
         """The resume state. Identical on every rank in lockstep training, so saving rank 0's is enough.
@@ -210,7 +224,8 @@ class MixtureStream(IterableDataset):
         self._epoch, self._pos = int(state["epoch"]), pos
         self._publish()
         self._err.zero_()
-        self._err_base = {r: int(state.get("errors", {}).get(r, 0)) for r in ERROR_REASONS}
+        self._retried.zero_()
+        self._err_base = {r: int(state.get("errors", {}).get(r, 0)) for r in (*ERROR_REASONS, RETRIED)}
 
     # ------------------------------------------------------------------------------------------ planning
     def _pass_orders(self) -> list[PassOrder]:
@@ -253,6 +268,7 @@ class MixtureStream(IterableDataset):
         orders = self._pass_orders()
         row = 0 if info is None else 1 + wid % (_MAX_ROWS - 1)
         ctl = self._ctl_view()
+        self._retries_seen = RETRY_STATS.retries
         for c0 in range(0, len(local), _CHUNK):
             li = local[c0:c0 + _CHUNK]
             pos = start + self.rank + self.world_size * li
@@ -264,6 +280,9 @@ class MixtureStream(IterableDataset):
                 f, off, size = self.indexes[int(s)].locate(ids[sel])
                 for j, fi, oi, zi in zip(sel.tolist(), f.tolist(), off.tolist(), size.tolist()):
                     refs[j] = (fi, oi, zi)
+            if self._remote:  # the plan says what comes next: remote reads start before they are asked for
+                self._files.prefetch([(self.indexes[int(src[j])].shard_paths[r[0]], r[1], r[2])
+                                      for j, r in enumerate(refs) if r is not None], restart=c0 == 0)
             for j in range(len(li)):
                 s = int(src[j])
                 sample = self._read(s, int(ids[j]), int(pos[j]), epoch, row, refs[j])
@@ -280,6 +299,12 @@ class MixtureStream(IterableDataset):
         st["_orders"] = None
         st["_ctl_np"] = None  # the receiver makes its own view of the shared tensor
         return st
+
+    def _count_retries(self, row: int) -> None:
+        n = RETRY_STATS.retries
+        if n != self._retries_seen:
+            self._retried[row] += max(0, n - self._retries_seen)
+            self._retries_seen = n
 
     def _count(self, row: int, reason: str, message: str) -> None:
         self._err[row, ERROR_REASONS.index(reason)] += 1
@@ -304,9 +329,13 @@ class MixtureStream(IterableDataset):
             where = f"{path}@{ref[1]}"
             try:
                 blob = self._files.read(path, ref[1], ref[2])
+                if self._remote:
+                    self._count_retries(row)
                 key, members = parse_sample(blob, KEEP, where)
                 out = decode_members(key, members, with_seg=self.with_seg)
             except SampleReadError as e:
+                if self._remote:
+                    self._count_retries(row)
                 self._count(row, e.reason, str(e))
                 last = str(e)
                 continue

@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from ..format.manifest import INDEX_NAME, ManifestError, load_manifest
+from .. import storage
 
 log = logging.getLogger("defm_data.stream")
 
@@ -38,8 +39,8 @@ class StreamIndexError(ManifestError):
 class SourceIndex:
     """The samples of one mixture source (one or several sets), addressable by id."""
 
-    def __init__(self, set_dirs: Sequence[Path], *, cache_root: Path | None | bool = None):
-        self.set_dirs = [Path(d) for d in set_dirs]
+    def __init__(self, set_dirs: Sequence[Path | str], *, cache_root: Path | None | bool = None):
+        self.set_dirs = [d if storage.is_remote(d) else Path(d) for d in set_dirs]
         self.shard_paths: list[str] = []
         counts: list[int] = []
         h = hashlib.sha256(f"v{CACHE_VERSION}".encode())
@@ -48,7 +49,7 @@ class SourceIndex:
             m = load_manifest(d)
             self._manifests.append(m)
             for s in m["shards"]:
-                self.shard_paths.append(str(d / s["path"]))
+                self.shard_paths.append(str(storage.join(d, s["path"])))
                 counts.append(int(s["num_samples"]))
                 h.update(f"{s['path']}:{s['sha256']}:{s['num_samples']};".encode())
             h.update(b"|")
@@ -67,9 +68,9 @@ class SourceIndex:
         base = 0
         for d, m in zip(self.set_dirs, self._manifests):
             names = {s["path"]: base + i for i, s in enumerate(m["shards"])}
-            ip = d / m.get("index", INDEX_NAME)
+            ip = storage.join(d, m.get("index", INDEX_NAME))
             try:
-                t = pq.read_table(ip, columns=["shard", "offset", "size"])
+                t = pq.read_table(storage.local_copy(ip), columns=["shard", "offset", "size"])
             except (OSError, ValueError) as e:  # pyarrow raises ArrowInvalid (a ValueError) on bad files
                 raise StreamIndexError(f"{ip}: cannot read the per-sample index ({e})") from e
             shard_col = t.column("shard").to_pylist()

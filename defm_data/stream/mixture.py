@@ -14,6 +14,10 @@ A mixture is YAML (read with ``yaml.safe_load``) or a dict::
         repeat: 2                     # ... or a fixed quota of round(repeat × size) samples per epoch
         cap: 50000                    # optional upper bound on the source's samples per epoch
         transform: {preset: defm}     # optional per-source options handed to ``transform_factory``
+      - name: scannet
+        path: s3://bucket/sets/scannet   # a URL (s3:// gs:// az:// https://) works wherever a path does
+        weight: 2
+        storage_options: {endpoint_url: "https://minio.example:9000"}   # optional fsspec options for its URLs
 
 Relative paths: against ``root`` when given (a relative ``root`` is relative to the mixture file's folder), else
 against the mixture file's folder; for a dict, against ``base_dir`` (default: the current directory). ``~`` and
@@ -43,11 +47,12 @@ import yaml
 
 from ..format.manifest import MANIFEST_NAME, resolve_set_dir
 from ..errors import DefmError
+from .. import storage
 
 TOP_KEYS = {"seed", "epoch_samples", "sources", "root", "name", "description"}
 #: descriptive keys a mixture may carry per source (Table I's columns in manifests/defm-60m.yaml); not used
 INFO_KEYS = {"type", "domain", "size_m", "converter", "notes"}
-SOURCE_KEYS = {"name", "path", "weight", "repeat", "cap", "transform"} | INFO_KEYS
+SOURCE_KEYS = {"name", "path", "weight", "repeat", "cap", "transform", "storage_options"} | INFO_KEYS
 
 
 class MixtureError(DefmError, ValueError):
@@ -57,11 +62,12 @@ class MixtureError(DefmError, ValueError):
 @dataclass(frozen=True)
 class SourceConfig:
     name: str
-    paths: tuple[Path, ...]  # set directories
+    paths: tuple[Path | str, ...]  # set directories (a URL stays a string)
     weight: float | None = None
     repeat: float | None = None
     cap: int | None = None
     transform: dict[str, Any] | None = field(default=None, compare=False, hash=False)
+    storage_options: dict[str, Any] | None = field(default=None, compare=False, hash=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -87,10 +93,29 @@ def _is_set_path(p: Path) -> bool:
     return p.is_dir() or (p.is_file() and p.name.endswith(".json"))
 
 
-def _resolve_path(raw: Any, base: Path, where: str) -> Path:
+def _resolve_remote(url: str, where: str, storage_options: Mapping[str, Any] | None) -> str:
+    try:
+        d = str(resolve_set_dir(url))
+        storage.register(d, storage_options)
+        found = storage.exists(storage.join(d, MANIFEST_NAME))
+    except storage.StorageError as e:
+        raise MixtureError(f"{where}: {e}") from e
+    if not found:
+        raise MixtureError(f"{where}: {storage.display(d)} has no {MANIFEST_NAME} (not a converted set, or "
+                           "conversion unfinished)")
+    return d
+
+
+def _resolve_path(raw: Any, base: Path | str, where: str,
+                  storage_options: Mapping[str, Any] | None = None) -> Path | str:
     if not isinstance(raw, (str, os.PathLike)) or not str(raw):
         raise MixtureError(f"{where}: path must be a non-empty string, got {raw!r}")
-    p = Path(os.path.expandvars(os.path.expanduser(str(raw))))
+    text = os.path.expandvars(os.path.expanduser(str(raw)))
+    if storage.is_remote(text):
+        return _resolve_remote(text, where, storage_options)
+    if storage.is_remote(base) and not os.path.isabs(text):
+        return _resolve_remote(str(storage.join(base, text)), where, storage_options)
+    p = storage.local_path(text)
     if not p.is_absolute():
         p = base / p
     if not _is_set_path(p):
@@ -112,17 +137,24 @@ def _number(v: Any, where: str, what: str, *, integer: bool = False, positive: b
 
 
 def parse_mixture(data: Mapping[str, Any], *, base_dir: str | os.PathLike | None = None,
-                  origin: str = "<dict>") -> MixtureConfig:
-    """Validate a mixture dict; relative paths resolve against ``root`` or ``base_dir`` (default: cwd)."""
+                  origin: str = "<dict>", storage_options: Mapping[str, Any] | None = None) -> MixtureConfig:
+    """Validate a mixture dict; relative paths resolve against ``root`` or ``base_dir`` (default: cwd).
+
+    ``storage_options``: fsspec options for every URL of the mixture, under each source's own."""
     if not isinstance(data, Mapping):
         raise MixtureError(f"{origin}: a mixture must be a mapping with a 'sources' list, got {type(data).__name__}")
     unknown = set(data) - TOP_KEYS
     if unknown:
         raise MixtureError(f"{origin}: unknown keys {sorted(unknown)} (allowed: {sorted(TOP_KEYS)})")
-    base = Path(base_dir) if base_dir is not None else Path.cwd()
+    base: Path | str = (base_dir if storage.is_remote(base_dir) else Path(base_dir)) if base_dir is not None \
+        else Path.cwd()
     if data.get("root") is not None:
-        root = Path(os.path.expandvars(os.path.expanduser(str(data["root"]))))
-        base = root if root.is_absolute() else base / root
+        raw_root = os.path.expandvars(os.path.expanduser(str(data["root"])))
+        if storage.is_remote(raw_root) or storage.is_remote(base):
+            base = raw_root if storage.is_remote(raw_root) else str(storage.join(base, raw_root))
+        else:
+            root = storage.local_path(raw_root)
+            base = root if root.is_absolute() else base / root
     seed = _number(data.get("seed", 0), origin, "seed", integer=True)
     epoch = data.get("epoch_samples")
     epoch = None if epoch is None else _number(epoch, origin, "epoch_samples", integer=True)
@@ -149,7 +181,11 @@ def parse_mixture(data: Mapping[str, Any], *, base_dir: str | os.PathLike | None
         plist = raw_paths if isinstance(raw_paths, (list, tuple)) else [raw_paths]
         if not plist:
             raise MixtureError(f"{where}: 'path' list is empty")
-        paths = tuple(_resolve_path(p, base, where) for p in plist)
+        so = s.get("storage_options")
+        if so is not None and not isinstance(so, Mapping):
+            raise MixtureError(f"{where}: 'storage_options' must be a mapping, got {type(so).__name__}")
+        so = storage.options.merge(storage_options or {}, so or {}) or None
+        paths = tuple(_resolve_path(p, base, where, so) for p in plist)
         if len(set(paths)) != len(paths):
             raise MixtureError(f"{where}: the same set is listed twice")
         has_w, has_r = s.get("weight") is not None, s.get("repeat") is not None
@@ -162,12 +198,14 @@ def parse_mixture(data: Mapping[str, Any], *, base_dir: str | os.PathLike | None
         tr = s.get("transform")
         if tr is not None and not isinstance(tr, Mapping):
             raise MixtureError(f"{where}: 'transform' must be a mapping of options, got {type(tr).__name__}")
-        sources.append(SourceConfig(name, paths, weight, repeat, cap, dict(tr) if tr is not None else None))
+        sources.append(SourceConfig(name, paths, weight, repeat, cap, dict(tr) if tr is not None else None,
+                                    dict(so) if so else None))
     return MixtureConfig(tuple(sources), int(seed), epoch, origin)
 
 
 def load_mixture(mixture: "str | os.PathLike | Mapping[str, Any] | MixtureConfig", *,
-                 base_dir: str | os.PathLike | None = None) -> MixtureConfig:
+                 base_dir: str | os.PathLike | None = None,
+                 storage_options: Mapping[str, Any] | None = None) -> MixtureConfig:
     """A :class:`MixtureConfig` from a YAML/JSON file, a dict, or one already parsed.
 
     A path to a set directory (or its manifest.json) is accepted too: a one-source mixture named after the set's
@@ -176,8 +214,10 @@ def load_mixture(mixture: "str | os.PathLike | Mapping[str, Any] | MixtureConfig
     if isinstance(mixture, MixtureConfig):
         return mixture
     if isinstance(mixture, Mapping):
-        return parse_mixture(mixture, base_dir=base_dir)
-    p = Path(mixture)
+        return parse_mixture(mixture, base_dir=base_dir, storage_options=storage_options)
+    if storage.is_remote(mixture):
+        return _load_remote_mixture(str(mixture), storage_options)
+    p = storage.local_path(mixture)
     if p.is_dir() or p.name == MANIFEST_NAME:
         d = _resolve_path(p, Path.cwd(), str(p))
         try:
@@ -191,7 +231,29 @@ def load_mixture(mixture: "str | os.PathLike | Mapping[str, Any] | MixtureConfig
         data = yaml.safe_load(p.read_text())
     except yaml.YAMLError as e:
         raise MixtureError(f"{p}: not valid YAML ({e})") from e
-    return parse_mixture(data, base_dir=p.resolve().parent, origin=str(p))
+    return parse_mixture(data, base_dir=p.resolve().parent, origin=str(p), storage_options=storage_options)
+
+
+def _load_remote_mixture(url: str, storage_options: Mapping[str, Any] | None) -> MixtureConfig:
+    """A mixture YAML at a URL (relative paths resolve against its folder), or a set / manifest URL."""
+    if url.rstrip("/").endswith((".yaml", ".yml")):
+        try:
+            storage.register(str(storage.parent(url)), storage_options)
+            text = storage.read_text(url)
+        except storage.StorageError as e:
+            raise MixtureError(f"{e}") from e
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise MixtureError(f"{storage.display(url)}: not valid YAML ({e})") from e
+        return parse_mixture(data, base_dir=str(storage.parent(url)), origin=storage.display(url),
+                             storage_options=storage_options)
+    d = _resolve_remote(url, storage.display(url), storage_options)
+    try:
+        name = str(json.loads(storage.read_text(storage.join(d, MANIFEST_NAME))).get("source") or storage.basename(d))
+    except json.JSONDecodeError as e:
+        raise MixtureError(f"{storage.display(d)}/{MANIFEST_NAME}: not valid JSON ({e})") from e
+    return MixtureConfig((SourceConfig(name, (d,), weight=1.0),), 0, None, storage.display(url))
 
 
 # ---------------------------------------------------------------------------------------------------------

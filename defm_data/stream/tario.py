@@ -10,6 +10,9 @@ from __future__ import annotations
 import os
 import tarfile
 from collections import OrderedDict
+from typing import Any, Iterable
+
+from .. import storage
 
 BLOCK = 512
 
@@ -23,12 +26,40 @@ class SampleReadError(Exception):
 
 
 class ShardFiles:
-    """An LRU of open shard file descriptors (per process; re-created after fork/unpickle)."""
+    """An LRU of open shard file descriptors (per process; re-created after fork/unpickle). Shards at URLs are
+    read through :class:`defm_data.storage.reader.RemoteReader` (``remote``: its read mode and cache)."""
 
-    def __init__(self, max_open: int = 64):
+    def __init__(self, max_open: int = 64, remote: Any = None):
         self.max_open = max_open
         self._fds: OrderedDict[str, int] = OrderedDict()
         self._pid = os.getpid()
+        self._remote_options = remote
+        self._remote: Any = None
+
+    def _remote_reader(self) -> Any:
+        if self._remote is None:
+            from ..storage.reader import RemoteReader
+
+            self._remote = RemoteReader(self._remote_options)
+        return self._remote
+
+    def prefetch(self, refs: Iterable[tuple[str, int, int]], *, restart: bool = False) -> None:
+        """The next ``(path, offset, size)`` reads in order, so remote ones are fetched ahead (local: nothing)."""
+        remote = [r for r in refs if storage.is_remote(r[0])]
+        if remote or restart and self._remote is not None:
+            self._remote_reader().prefetch(remote, restart=restart)
+
+    def _read_remote(self, path: str, offset: int, size: int) -> bytes:
+        try:
+            data = self._remote_reader().read(path, offset, size)
+        except storage.ObjectNotFound as e:
+            raise SampleReadError("missing_shard", str(e)) from e
+        except OSError as e:  # StorageError after the retries, or a cache failure
+            raise SampleReadError("unreadable_shard", storage.redact(str(e))) from e
+        if len(data) != size:
+            raise SampleReadError("truncated_shard", f"{path}: sample at byte {offset} needs {size} bytes, "
+                                                     f"the object holds {len(data)} there (truncated shard)")
+        return data
 
     def _fd(self, path: str) -> int:
         if self._pid != os.getpid():  # forked: descriptors are shared with the parent's file offsets; reopen
@@ -51,6 +82,8 @@ class ShardFiles:
         return fd
 
     def read(self, path: str, offset: int, size: int) -> bytes:
+        if storage.is_remote(path):
+            return self._read_remote(path, offset, size)
         fd = self._fd(path)
         try:
             data = os.pread(fd, size, offset)
@@ -68,10 +101,10 @@ class ShardFiles:
         self._fds.clear()
 
     def __getstate__(self) -> dict:
-        return {"max_open": self.max_open}
+        return {"max_open": self.max_open, "remote": self._remote_options}
 
     def __setstate__(self, st: dict) -> None:
-        self.__init__(st["max_open"])  # type: ignore[misc]
+        self.__init__(st["max_open"], st.get("remote"))  # type: ignore[misc]
 
     def __del__(self) -> None:
         try:

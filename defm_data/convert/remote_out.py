@@ -1,0 +1,203 @@
+"""``convert --out s3://…`` (or gs://, az://): the engine's units built in a local staging folder, uploaded in
+commit order.
+
+The remote prefix is the authority on what is done; the staging folder (``$DEFM_STAGING``, see
+:func:`defm_data.storage.upload.staging_dir`) only holds work in progress:
+
+1. The plan (``.plan/``) is uploaded before any unit; a run with other inputs or options meets the remote plan
+   and is refused, exactly as on a shared disk.
+2. A unit is committed remotely once its record ``units/unit-<u>.json`` is there; it is uploaded only after the
+   unit's shards and index rows, so a record never names a missing shard. A unit finished locally but not
+   uploaded (``kill -9`` mid-upload) is uploaded from staging; every other unit without a remote record is run
+   again, giving the same bytes. Uploaded shards are removed from staging, so its disk use stays at a few units.
+3. When every unit of the plan has its remote record (``--part i/N`` from several machines: whichever finishes
+   last), the index is built from the units' index rows and uploaded, then the manifest, last.
+
+Objects only appear under their final names complete (single PUT or a completed multipart upload), so no
+object under a final name is ever partial.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from .. import storage
+from ..format import manifest as mf
+from ..storage import fs as rfs
+from ..storage.upload import remove_objects, staging_dir, upload_group, upload_in_order
+from ..storage.urls import READ_ONLY, scheme_of
+from .converter import ConversionError
+from .executors import get_executor
+from .plan import PLAN_DIR, ConvertSpec, converter_for, make_plan, parse_part, save_or_check_plan
+from .units import UNITS_DIR, load_unit_record, reset_converter_cache, unit_name
+
+PLAN_FILES = (f"{PLAN_DIR}/items.txt", f"{PLAN_DIR}/plan.json")  # plan.json last: it is the plan's marker
+
+
+def _record_name(u: int) -> str:
+    return f"{UNITS_DIR}/{unit_name(u)}.json"
+
+
+def _rows_name(u: int) -> str:
+    return f"{UNITS_DIR}/{unit_name(u)}.parquet"
+
+
+def _target(spec: ConvertSpec) -> str:
+    try:
+        url = storage.check_url(spec.out)
+    except storage.StorageError as e:
+        raise ConversionError(str(e)) from e
+    if scheme_of(url) in READ_ONLY:
+        raise ConversionError(f"{storage.display(url)}: {scheme_of(url)}:// locations are read-only; convert to a "
+                              "local folder or an object store (s3://, gs://, az://)")
+    return url
+
+
+def remove_old_set(url: str, listing: dict[str, int]) -> None:
+    """Remove a previous conversion: its manifest first (readers stop trusting it), then only the objects its
+    manifest, unit records and plan name."""
+    names: list[str] = []
+    if mf.MANIFEST_NAME in listing:
+        try:
+            old = json.loads(rfs.read_bytes(str(storage.join(url, mf.MANIFEST_NAME))))
+            names += [s["path"] for s in old.get("shards", []) if isinstance(s, dict) and "path" in s]
+            names.append(str(old.get("index", mf.INDEX_NAME)))
+        except (json.JSONDecodeError, storage.StorageError, AttributeError):
+            pass
+        rfs.remove(str(storage.join(url, mf.MANIFEST_NAME)))
+    for rel in sorted(listing):
+        if rel.startswith(f"{UNITS_DIR}/unit-") and rel.endswith(".json"):
+            try:
+                rec = json.loads(rfs.read_bytes(str(storage.join(url, rel))))
+                names += [s["path"] for s in rec.get("shards", [])]
+            except (json.JSONDecodeError, storage.StorageError, AttributeError, TypeError, KeyError):
+                pass
+            names += [rel, rel[:-len(".json")] + ".parquet"]
+    names += [n for n in PLAN_FILES if n in listing]
+    unsafe = [n for n in names if n.startswith("/") or ".." in n.split("/")]
+    if unsafe:
+        raise ConversionError(f"{storage.display(url)}: the old set names unsafe paths {unsafe[:3]}; not removing")
+    remove_objects(url, [n for n in dict.fromkeys(names) if n in listing])
+
+
+def _fetch_records(url: str, units: list[int], listing: dict[str, int]) -> dict[int, dict[str, Any]]:
+    """The remote records of ``units`` whose shards and index rows are all there with the recorded sizes."""
+    candidates = [u for u in units if _record_name(u) in listing and _rows_name(u) in listing]
+
+    def get(u: int) -> tuple[int, dict | None]:
+        try:
+            rec = json.loads(rfs.read_bytes(str(storage.join(url, _record_name(u)))))
+        except (json.JSONDecodeError, storage.ObjectNotFound):
+            return u, None
+        ok = all(listing.get(s["path"]) == s["bytes"] for s in rec.get("shards", []))
+        return u, rec if ok else None
+
+    with ThreadPoolExecutor(max_workers=16) as pool:
+        return {u: r for u, r in pool.map(get, candidates) if r is not None}
+
+
+def _upload_unit(staging: Path, url: str, rec: dict[str, Any]) -> None:
+    u = int(rec["unit"])
+    upload_in_order(staging, url, [[s["path"] for s in rec["shards"]] + [_rows_name(u)], [_record_name(u)]])
+    for s in rec["shards"]:  # committed remotely: the staged copy is no longer needed
+        (staging / s["path"]).unlink(missing_ok=True)
+
+
+def convert_to_url(spec: ConvertSpec, *, workers: int = 1, part: str | None = None, overwrite: bool = False,
+                   executor: str = "local", ray_address: str | None = None, progress: bool = True,
+                   dry_run: bool = False):
+    from .engine import ConvertSummary, _progress, clear_set, write_set_files
+
+    t0 = time.perf_counter()
+    url = _target(spec)
+    staging = staging_dir(url)
+    lspec = dataclasses.replace(spec, out=str(staging))
+    if dry_run:
+        from .engine import convert
+
+        summary = convert(dataclasses.replace(lspec, out=str(staging / ".dry-run")), dry_run=True, progress=progress)
+        summary.out = url  # type: ignore[assignment]
+        return summary
+    try:
+        listing = rfs.list_objects(url)
+    except storage.StorageError as e:
+        raise ConversionError(str(e)) from e
+    if mf.MANIFEST_NAME in listing and not overwrite:
+        raise ConversionError(f"{storage.display(url)} already holds a finished set (manifest.json); pass "
+                              "--overwrite to replace it")
+    if overwrite or PLAN_FILES[1] not in listing:  # nothing remote to continue: staging leftovers are stale
+        clear_set(staging)
+    if overwrite and listing:
+        remove_old_set(url, listing)
+        listing = rfs.list_objects(url)
+    reset_converter_cache()
+    conv = converter_for(lspec)
+    plan = make_plan(lspec, conv)
+    if PLAN_FILES[1] in listing:  # the remote plan decides: a different one is refused by save_or_check_plan
+        (staging / PLAN_DIR).mkdir(parents=True, exist_ok=True)
+        for name in PLAN_FILES:
+            (staging / name).write_bytes(rfs.read_bytes(str(storage.join(url, name))))
+        save_or_check_plan(staging, plan)
+    else:
+        save_or_check_plan(staging, plan)
+        upload_in_order(staging, url, [[PLAN_FILES[0]], [PLAN_FILES[1]]])
+    units = list(range(plan.num_units))
+    p = parse_part(part)
+    if p is not None:
+        i, n = p
+        units = units[i * len(units) // n:(i + 1) * len(units) // n]
+    done = _fetch_records(url, units, listing)
+    for u in units:  # finished in staging, never (or not fully) uploaded: upload, do not recompute
+        if u not in done and (rec := load_unit_record(staging, u)) is not None:
+            _upload_unit(staging, url, rec)
+            done[u] = rec
+    todo = [u for u in units if u not in done]
+    summary = ConvertSummary(out=url, units_total=plan.num_units, units_done_before=len(done))  # type: ignore[arg-type]
+    bar = _progress(total=sum(len(plan.unit_items(u)) for u in units),
+                    initial=sum(len(plan.unit_items(u)) for u in done), enabled=progress,
+                    desc=f"convert {spec.source} → {storage.display(url)}")
+    records: dict[int, dict] = dict(done)
+
+    def on_done(rec: dict) -> None:
+        _upload_unit(staging, url, rec)
+        records[int(rec["unit"])] = rec
+        summary.units_run += 1
+        bar.update(rec["num_items"])
+
+    try:
+        get_executor(executor, workers=workers, address=ray_address)(lspec, plan, todo, on_done)
+    finally:
+        bar.close()
+    summary.finished = _finalize_if_complete(url, staging, plan, lspec, conv, write_set_files)
+    for u in units:
+        rec = records.get(u)
+        if rec is None:
+            continue
+        summary.num_samples += sum(s["num_samples"] for s in rec["shards"])
+        summary.total_bytes += sum(s["bytes"] for s in rec["shards"])
+        mf.merge_skips(summary.skipped, rec["skipped"])
+        mf.merge_curation(summary.curation, rec["curation"])
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def _finalize_if_complete(url: str, staging: Path, plan, spec: ConvertSpec, conv, write_set_files) -> bool:
+    """Index, then manifest, once every unit of the plan (all parts) has its remote record."""
+    listing = rfs.list_objects(url)
+    all_units = list(range(plan.num_units))
+    records = _fetch_records(url, all_units, listing)
+    if len(records) != len(all_units):
+        return False
+    (staging / UNITS_DIR).mkdir(exist_ok=True)
+    for u in all_units:  # other parts' index rows
+        local = staging / _rows_name(u)
+        if not local.exists() or local.stat().st_size != listing[_rows_name(u)]:
+            local.write_bytes(rfs.read_bytes(str(storage.join(url, _rows_name(u)))))
+    write_set_files(staging, plan, spec, conv, [records[u] for u in all_units])
+    upload_group(staging, url, [mf.INDEX_NAME])
+    upload_group(staging, url, [mf.MANIFEST_NAME])
+    return True

@@ -1,0 +1,350 @@
+"""Sets on S3 (moto's server behind a fault-injecting proxy) and on a read-only HTTP server, end to end:
+convert → s3, verify/inspect/stats/preview/shard from s3, stream equality s3 vs local in both read modes, resume
+in a new process, kill -9 mid-upload, --part i/N into one prefix, injected 503s, the cache limit, and no
+credential in any file a run writes."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from _remote_servers import TEST_KEY_ID, TEST_SECRET, RangeHTTPServer, files_containing, s3_fixture
+
+from defm_data.cli import app
+from defm_data.convert.engine import ConvertSpec, convert
+from defm_data.sets.reader import iter_samples
+from defm_data.storage import fs as rfs
+from defm_data.storage import retry
+from defm_data.stream import MixtureStream
+
+pytestmark = pytest.mark.timeout(300)
+REPO = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+s3 = pytest.fixture(scope="module")(s3_fixture)
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    """Every cache and staging folder of the run lives here (so the credential scan sees all of them)."""
+    root = tmp_path_factory.mktemp("remote-work")
+    env = {"DEFM_STAGING": str(root / "staging"), "DEFM_REMOTE_CACHE": str(root / "remote-cache"),
+           "DEFM_SHARD_CACHE": str(root / "shard-cache"), "DEFM_STREAM_CACHE": str(root / "stream-index")}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    yield root
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
+@pytest.fixture(autouse=True)
+def _fast_retries(monkeypatch):
+    monkeypatch.setattr(retry, "DEFAULT_POLICY", retry.RetryPolicy(attempts=5, base_s=0.01, cap_s=0.05))
+
+
+def spec(out, count=40, per_shard=8) -> ConvertSpec:
+    return ConvertSpec(source="synthetic", root=None, out=str(out), samples_per_shard=per_shard,
+                       options={"count": count, "seed": 3, "width": 64, "height": 48})
+
+
+def object_hashes(url: str) -> dict[str, str]:
+    out = {}
+    for rel in rfs.list_objects(url):
+        out[rel] = hashlib.sha256(rfs.read_bytes(f"{url}/{rel}")).hexdigest()
+    return out
+
+
+def local_hashes(d: Path) -> dict[str, str]:
+    return {str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.rglob("*"))
+            if p.is_file() and not p.name.startswith(".") and ".stats" not in p.parts}
+
+
+def comparable(h: dict[str, str]) -> dict[str, str]:
+    """Every object but the manifest, whose ``created`` time differs between any two runs."""
+    return {k: v for k, v in h.items() if k != "manifest.json"}
+
+
+def manifest_without_time(raw: bytes) -> dict:
+    m = json.loads(raw)
+    m.pop("created")
+    return m
+
+
+@pytest.fixture(scope="module")
+def sets(s3, work):
+    """The same synthetic set converted locally and to s3://sets/synth."""
+    local = work / "local-synth"
+    convert(spec(local), progress=False)
+    url = s3.url("synth")
+    summary = convert(spec(url), progress=False)
+    assert summary.finished and summary.num_samples == 40
+    return local, url
+
+
+def test_convert_to_s3_gives_the_same_objects_as_a_local_run(sets):
+    local, url = sets
+    remote = object_hashes(url)
+    assert comparable(remote) == comparable(local_hashes(local))
+    assert manifest_without_time(rfs.read_bytes(f"{url}/manifest.json")) == \
+        manifest_without_time((local / "manifest.json").read_bytes())
+    with pytest.raises(Exception, match="already holds a finished set"):
+        convert(spec(url), progress=False)
+
+
+def test_verify_inspect_stats_preview_and_iter_samples_read_s3(sets, tmp_path):
+    local, url = sets
+    r = runner.invoke(app, ["verify", url])
+    assert r.exit_code == 0, r.output
+    assert "OK: 5 shards, 40 samples" in r.output
+    r = runner.invoke(app, ["inspect", url])
+    assert r.exit_code == 0 and "40 in 5 shards" in r.output, r.output
+    r = runner.invoke(app, ["preview", url, "--out", str(tmp_path / "p.png"), "--n", "4"])
+    assert r.exit_code == 0 and (tmp_path / "p.png").stat().st_size > 0, r.output
+    r = runner.invoke(app, ["stats", url, "--out", str(tmp_path / "s3" / "stats.json"), "--no-plot", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["stats", str(local), "--out", str(tmp_path / "loc" / "stats.json"), "--no-plot",
+                            "--no-progress"])
+    assert r.exit_code == 0, r.output
+    a, b = (json.loads((tmp_path / d / "stats.json").read_text()) for d in ("s3", "loc"))
+    assert a["mean"] == b["mean"] and a["std"] == b["std"] and a["num_pixels"] == b["num_pixels"]
+    got = [(s["key"], s["depth"].tobytes()) for s in iter_samples(url)]
+    want = [(s["key"], s["depth"].tobytes()) for s in iter_samples(local)]
+    assert got == want and len(got) == 40
+
+
+def test_verify_catches_a_changed_object_on_s3(s3, sets):
+    local, url = sets
+    bad = s3.url("synth-bad")
+    for rel in rfs.list_objects(url):
+        data = rfs.read_bytes(f"{url}/{rel}")
+        if rel == "synthetic-000001-0000.tar":
+            data = data[:1000] + bytes([data[1000] ^ 1]) + data[1001:]
+        rfs.put_bytes(f"{bad}/{rel}", data)
+    r = runner.invoke(app, ["verify", bad])
+    assert r.exit_code == 1 and "synthetic-000001-0000.tar: sha256" in r.output, r.output
+
+
+def _stream_pairs(src, **kw):
+    st = MixtureStream(src, seed=5, index_cache=False, **kw)
+    return [(s["key"], s["depth"].tobytes()) for s in st], st
+
+
+@pytest.mark.parametrize("mode", ["ranged", "cached"])
+def test_stream_over_s3_equals_the_local_stream(sets, mode, work):
+    local, url = sets
+    want, _ = _stream_pairs(str(local))
+    got, st = _stream_pairs(url, remote={"mode": mode, "cache_dir": str(work / f"cache-{mode}")})
+    assert got == want
+    assert all(v == 0 for k, v in st.errors.items())
+
+
+def test_stream_over_s3_with_dataloader_workers_equals_local(sets):
+    local, url = sets
+    want, _ = _stream_pairs(str(local))
+    st = MixtureStream(url, seed=5, index_cache=False)
+    keys = [k for b in st.loader(batch_size=4, num_workers=2, collate_fn=lambda b: [s["key"] for s in b]) for k in b]
+    assert keys == [k for k, _ in want]
+
+
+RESUME_SCRIPT = r"""
+import json, sys
+from defm_data.stream import MixtureStream
+url, n, state = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+st = MixtureStream(url, seed=5)
+if state != "-":
+    st.load_state_dict(json.loads(state))
+keys = []
+for s in st:
+    keys.append(s["key"])
+    if len(keys) == n:
+        break
+print(json.dumps({"keys": keys, "state": st.state_dict()}))
+"""
+
+
+def test_resume_from_s3_in_a_new_process(sets, s3):
+    local, url = sets
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+
+    def run(n, state):
+        out = subprocess.run([sys.executable, "-c", RESUME_SCRIPT, url, str(n), state], env=env, check=True,
+                             capture_output=True, text=True, timeout=120).stdout
+        return json.loads(out.strip().splitlines()[-1])
+
+    first = run(13, "-")
+    second = run(1000, json.dumps(first["state"]))
+    want = [k for k, _ in _stream_pairs(str(local))[0]]
+    assert first["keys"] + second["keys"] == want
+    assert TEST_SECRET not in json.dumps(first["state"])
+
+
+def test_injected_503s_are_retried_and_counted_in_stream_errors(sets, s3):
+    local, url = sets
+    want, _ = _stream_pairs(str(local))
+    st = MixtureStream(url, seed=5, index_cache=False)  # index fetched before the faults start
+    n = {"i": 0}
+
+    def every_third_ranged_get(method, path, headers):
+        if method == "GET" and path.endswith(".tar") and "Range" in headers:
+            n["i"] += 1
+            return n["i"] % 3 == 0
+        return False
+
+    s3.proxy.fail = every_third_ranged_get
+    before = s3.proxy.injected
+    try:
+        got = [(s["key"], s["depth"].tobytes()) for s in st]
+    finally:
+        s3.proxy.fail = None
+    injected = s3.proxy.injected - before
+    assert got == want
+    assert injected >= 10
+    assert st.errors["retried"] == injected
+    assert st.errors["substituted"] == 0 and st.state_dict()["errors"]["retried"] == injected
+
+
+def test_cache_limit_is_respected_while_streaming(sets, work):
+    local, url = sets
+    shard_bytes = max(rfs.list_objects(url)[f] for f in rfs.list_objects(url) if f.endswith(".tar"))
+    limit = 2 * shard_bytes + 1000
+    cache_dir = work / "cache-limit"
+    peak = {"v": 0}
+    stop = threading.Event()
+
+    def watch():
+        while not stop.is_set():
+            try:
+                used = sum(e.stat().st_size for e in os.scandir(cache_dir) if not e.name.endswith(".lock"))
+            except FileNotFoundError:
+                used = 0
+            peak["v"] = max(peak["v"], used)
+            time.sleep(0.001)
+
+    t = threading.Thread(target=watch)
+    t.start()
+    try:
+        got, st = _stream_pairs(url, shuffle_buffer=8, remote={"mode": "cached", "cache_dir": str(cache_dir),
+                                                                 "cache_bytes": limit})
+    finally:
+        stop.set()
+        t.join()
+    want, _ = _stream_pairs(str(local), shuffle_buffer=8)
+    assert got == want
+    assert 0 < peak["v"] <= limit + shard_bytes
+
+
+KILL_SCRIPT = r"""
+import sys
+from defm_data.convert.engine import ConvertSpec, convert
+convert(ConvertSpec(source="synthetic", root=None, out=sys.argv[1], samples_per_shard=8,
+                    options={"count": 40, "seed": 3, "width": 64, "height": 48}), progress=False)
+"""
+
+
+def test_kill_9_during_upload_then_rerun_gives_the_same_objects(sets, s3, work):
+    local, url = sets
+    target = s3.url("killed")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    s3.proxy.latency_s = 0.08  # slow uploads, so the kill lands between a unit's shards and its record
+    try:
+        proc = subprocess.Popen([sys.executable, "-c", KILL_SCRIPT, target], env=env)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 120:
+            names = rfs.list_objects(target) if proc.poll() is None else {}
+            if any(n.endswith(".tar") for n in names) and "units/unit-000002.json" not in names:
+                if "units/unit-000000.json" in names:
+                    break
+            if proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the conversion finished before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    finally:
+        s3.proxy.latency_s = 0.0
+    partial = rfs.list_objects(target)
+    assert "manifest.json" not in partial and "units/unit-000004.json" not in partial
+    summary = convert(spec(target), progress=False)
+    assert summary.finished and summary.units_done_before >= 1
+    assert comparable(object_hashes(target)) == comparable(object_hashes(url)) == comparable(local_hashes(local))
+
+
+def test_parts_from_two_machines_into_one_prefix(sets, s3, work, monkeypatch):
+    local, url = sets
+    target = s3.url("parts")
+    monkeypatch.setenv("DEFM_STAGING", str(work / "machine-a"))
+    a = convert(spec(target), part="0/2", progress=False)
+    assert not a.finished and "manifest.json" not in rfs.list_objects(target)
+    monkeypatch.setenv("DEFM_STAGING", str(work / "machine-b"))
+    b = convert(spec(target), part="1/2", progress=False)
+    assert b.finished
+    assert comparable(object_hashes(target)) == comparable(local_hashes(local))
+    r = runner.invoke(app, ["verify", target])
+    assert r.exit_code == 0, r.output
+
+
+def test_shard_from_s3_to_s3_and_overwrite(sets, s3):
+    local, url = sets
+    out, val = s3.url("resharded"), s3.url("resharded-val")
+    r = runner.invoke(app, ["shard", url, "--out", out, "--samples-per-shard", "16", "--val-fraction", "0.25",
+                            "--val-out", val])
+    assert r.exit_code == 0, r.output
+    assert {k for k, _ in _stream_pairs(out)[0]} | {k for k, _ in _stream_pairs(val)[0]} == \
+        {k for k, _ in _stream_pairs(str(local))[0]}
+    r = runner.invoke(app, ["shard", url, "--out", out])
+    assert r.exit_code == 2 and "already holds a finished set" in r.output
+    r = runner.invoke(app, ["shard", url, "--out", out, "--overwrite"])
+    assert r.exit_code == 0, r.output
+    assert runner.invoke(app, ["verify", out]).exit_code == 0
+
+
+def test_mixture_yaml_with_s3_paths_and_storage_options(sets, s3, tmp_path):
+    local, url = sets
+    mix = tmp_path / "mix.yaml"
+    mix.write_text(f"sources:\n  - {{name: a, path: {url}, weight: 1, storage_options: {{endpoint_url: "
+                   f"'{s3.endpoint}'}}}}\n")
+    got = [s["key"] for s in MixtureStream(str(mix), seed=5, index_cache=False)]
+    assert got == [k for k, _ in _stream_pairs(str(local))[0]]
+    r = runner.invoke(app, ["stream", str(mix), "--show", "2"])
+    assert r.exit_code == 0 and "40 samples/epoch" in r.output, r.output
+
+
+def test_http_sets_are_read_only_and_stream_like_local(sets, tmp_path):
+    local, _ = sets
+    srv = RangeHTTPServer(local.parent).start()
+    try:
+        url = f"{srv.url}/{local.name}"
+        assert [s["key"] for s in iter_samples(url)] == [s["key"] for s in iter_samples(local)]
+        got, _ = _stream_pairs(url)
+        assert got == _stream_pairs(str(local))[0]
+        r = runner.invoke(app, ["verify", url])
+        assert r.exit_code == 0, r.output
+        with pytest.raises(Exception, match="read-only"):
+            convert(spec(f"{srv.url}/new"), progress=False)
+    finally:
+        srv.stop()
+
+
+def test_no_credentials_in_any_file_the_runs_wrote(sets, s3, work, tmp_path):
+    local, url = sets
+    needles = [TEST_SECRET, TEST_KEY_ID]
+    assert files_containing(work, needles) == []
+    for bucket_url in (s3.url(""),):
+        for rel in rfs.list_objects(bucket_url.rstrip("/")):
+            data = rfs.read_bytes(f"{bucket_url.rstrip('/')}/{rel}")
+            assert not any(n.encode() in data for n in needles), rel
+    st = MixtureStream(url, seed=5, index_cache=False)
+    assert not any(n in json.dumps(st.state_dict()) or n in repr(st) for n in needles)
+    assert not any(n in " ".join(st.summary_lines()) for n in needles)
