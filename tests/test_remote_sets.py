@@ -197,7 +197,7 @@ def test_injected_503s_are_retried_and_counted_in_stream_errors(sets, s3):
     n = {"i": 0}
 
     def every_third_ranged_get(method, path, headers):
-        if method == "GET" and path.endswith(".tar") and "Range" in headers:
+        if method == "GET" and path.split("?")[0].endswith(".tar") and "Range" in headers:
             n["i"] += 1
             return n["i"] % 3 == 0
         return False

@@ -34,7 +34,14 @@ def put(s3, name: str, data: bytes) -> str:
     return url
 
 
-def test_ranged_read_fetches_exactly_the_range(s3):
+@pytest.fixture(params=["signed-url", "sdk"])
+def read_path(request, monkeypatch):
+    """Both ways a ranged read can go: a plain GET of a signed URL, or the SDK's own ranged read."""
+    monkeypatch.setenv("DEFM_SIGNED_READS", "1" if request.param == "signed-url" else "0")
+    return request.param
+
+
+def test_ranged_read_fetches_exactly_the_range(s3, read_path):
     data = os.urandom(200_000)
     url = put(s3, "t/ranged.bin", data)
     before = s3.proxy.body_bytes
@@ -45,7 +52,7 @@ def test_ranged_read_fetches_exactly_the_range(s3):
     assert storage.sha256(url) == __import__("hashlib").sha256(data).hexdigest()
 
 
-def test_missing_object_fails_at_once_without_retries(s3):
+def test_missing_object_fails_at_once_without_retries(s3, read_path):
     before = retry.STATS.retries
     with pytest.raises(storage.ObjectNotFound, match="s3://sets/t/nope.bin"):
         fs.read_range(s3.url("t/nope.bin"), 0, 10)
@@ -53,12 +60,12 @@ def test_missing_object_fails_at_once_without_retries(s3):
     assert not storage.exists(s3.url("t/nope.bin"))
 
 
-def test_503_slowdown_is_retried_with_backoff_and_counted(s3):
+def test_503_slowdown_is_retried_with_backoff_and_counted(s3, read_path):
     url = put(s3, "t/throttled.bin", b"x" * 1000)
     left = {"n": 3}
 
     def fail(method, path, headers):
-        if method == "GET" and path.endswith("/t/throttled.bin") and left["n"] > 0:
+        if method == "GET" and path.split("?")[0].endswith("/t/throttled.bin") and left["n"] > 0:
             left["n"] -= 1
             return True
         return False
@@ -72,7 +79,7 @@ def test_503_slowdown_is_retried_with_backoff_and_counted(s3):
         s3.proxy.fail = None
 
 
-def test_persistent_503_gives_up_with_a_clear_redacted_message(s3):
+def test_persistent_503_gives_up_with_a_clear_redacted_message(s3, read_path):
     url = put(s3, "t/down.bin", b"y" * 100)
     s3.proxy.fail = lambda m, p, h: m == "GET"
     try:

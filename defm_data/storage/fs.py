@@ -8,9 +8,15 @@ URL. Filesystem instances are cached per (protocol, options) by fsspec itself an
 from __future__ import annotations
 
 import hashlib
+import http.client
 import io
 import os
+import re
+import ssl
+import threading
+import time
 from pathlib import Path
+from urllib.parse import urlsplit
 from typing import Any, Callable, TypeVar
 
 from . import retry
@@ -95,12 +101,20 @@ def read_bytes(url: str) -> bytes:
 
 
 def read_range(url: str, offset: int, size: int) -> bytes:
-    """``size`` bytes at ``offset`` in one ranged GET; a short answer (the object is shorter) is returned short."""
+    """``size`` bytes at ``offset`` in one ranged GET; a short answer (the object is shorter) is returned short.
+
+    The GET goes out on a pooled plain HTTP connection, to the URL itself (``https://``) or to a signed URL of the
+    object (fsspec's ``sign``, re-signed well before it expires), which costs a fraction of the SDK's CPU per
+    request; stores or options that cannot sign (anonymous access) use the SDK's ranged read."""
     if size <= 0:
         return b""
-    fs = filesystem(url)
-    data = _run(url, f"read of {size} bytes at {offset}",
-                lambda: fs.cat_file(_path(fs, url), start=offset, end=offset + size))
+    what = f"read of {size} bytes at {offset}"
+    fast = _direct_url(url)
+    if fast is not None:
+        data = _run(url, what, lambda: _direct_get(url, offset, size))
+    else:
+        fs = filesystem(url)
+        data = _run(url, what, lambda: fs.cat_file(_path(fs, url), start=offset, end=offset + size))
     COUNTERS["requests"] += 1
     COUNTERS["bytes"] += len(data)
     if len(data) > size:  # a server that ignored the Range header sent the whole object
@@ -235,3 +249,106 @@ def download(url: str, dest: Path, *, size: int | None = None, block: int = 8 <<
         f.flush()
         os.fsync(f.fileno())
     return n
+
+
+# ------------------------------------------------------------------------------------------------- direct GETs
+
+SIGN_TTL_S = 3600  # signed URLs live an hour and are renewed after half of it
+_signed: dict[str, tuple[float, str]] = {}
+_signed_lock = threading.Lock()
+_local = threading.local()
+_no_sign: set[str] = set()
+
+
+class HTTPStatusError(OSError):
+    """A non-success HTTP answer; ``status`` tells :mod:`.retry` whether it is transient."""
+
+    def __init__(self, status: int, reason: str, code: str = ""):
+        super().__init__(f"HTTP {status} {reason}" + (f" ({code})" if code else ""))
+        self.status = status
+        self.code = code
+
+
+def _direct_url(url: str) -> str | None:
+    """The URL a plain GET can fetch ``url`` from: itself for http(s), a signed URL for object stores, or None."""
+    proto = protocol_of(url)
+    if proto == "http":
+        return url
+    if os.environ.get("DEFM_SIGNED_READS", "1") == "0" or proto in _no_sign:
+        return None
+    now = time.monotonic()
+    with _signed_lock:
+        hit = _signed.get(url)
+    if hit is not None and now - hit[0] < SIGN_TTL_S / 2:
+        return hit[1]
+    fs = filesystem(url)
+    if getattr(fs, "anon", False):
+        return None
+    try:
+        signed = str(fs.sign(_path(fs, url), expiration=SIGN_TTL_S))
+    except Exception:  # noqa: BLE001 - a store or option set that cannot sign: the SDK path serves it
+        with _signed_lock:
+            _no_sign.add(proto)
+        return None
+    with _signed_lock:
+        _signed[url] = (now, signed)
+    return signed
+
+
+def _connection(scheme: str, netloc: str) -> http.client.HTTPConnection:
+    conns = getattr(_local, "conns", None)
+    if conns is None or getattr(_local, "pid", None) != os.getpid():
+        conns = _local.conns = {}
+        _local.pid = os.getpid()
+    c = conns.get((scheme, netloc))
+    if c is None:
+        if scheme == "https":
+            c = http.client.HTTPSConnection(netloc, timeout=READ_TIMEOUT_S, context=ssl.create_default_context())
+        else:
+            c = http.client.HTTPConnection(netloc, timeout=READ_TIMEOUT_S)
+        conns[(scheme, netloc)] = c
+    return c
+
+
+def _direct_get(url: str, offset: int, size: int) -> bytes:
+    try:
+        return _direct_get_once(url, offset, size)
+    except _Resign:  # an expired signature: once more with a fresh one
+        return _direct_get_once(url, offset, size)
+
+
+class _Resign(Exception):
+    pass
+
+
+def _direct_get_once(url: str, offset: int, size: int) -> bytes:
+    target = _direct_url(url)
+    assert target is not None
+    parts = urlsplit(target)
+    path = parts.path + (f"?{parts.query}" if parts.query else "")
+    conn = _connection(parts.scheme, parts.netloc)
+    try:
+        conn.request("GET", path, headers={"Range": f"bytes={offset}-{offset + size - 1}"})
+        resp = conn.getresponse()
+        body = resp.read()
+    except (http.client.HTTPException, OSError):
+        conn.close()  # a dropped keep-alive connection: the retry opens a new one
+        raise
+    if resp.status in (200, 206):
+        if resp.status == 200 and len(body) > size:  # the server ignored the Range header
+            body = body[offset:offset + size]
+        return body
+    if resp.status == 416:  # the range starts at or past the end: the object is shorter
+        return b""
+    if resp.status == 404:
+        raise FileNotFoundError(display(url))
+    if resp.status == 403 and target != url:
+        with _signed_lock:
+            fresh = _signed.pop(url, None) is not None
+        if fresh:
+            raise _Resign()
+        raise PermissionError(f"HTTP 403 {resp.reason}")
+    if resp.status == 403:
+        raise PermissionError(f"HTTP 403 {resp.reason}")
+    m = re.search(rb"<Code>([^<]{1,64})</Code>", body[:2048])  # S3/GCS/Azure error documents name the cause
+    raise HTTPStatusError(resp.status, resp.reason, m.group(1).decode("ascii", "replace") if m else "")

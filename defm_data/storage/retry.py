@@ -26,7 +26,8 @@ SERVER_CODES = {"InternalError", "ServiceUnavailable", "RequestTimeout", "Reques
                 "OperationTimedOut", "InternalServerError", "BadGateway", "GatewayTimeout"}
 CONNECTION_ERRORS = {"ServerDisconnectedError", "ClientConnectorError", "ClientOSError", "ClientPayloadError",
                      "EndpointConnectionError", "ConnectionClosedError", "IncompleteRead", "ResponseStreamingError",
-                     "ProtocolError", "RemoteDisconnected", "ContentLengthError", "TransferEncodingError"}
+                     "ProtocolError", "RemoteDisconnected", "ContentLengthError", "TransferEncodingError",
+                     "BadStatusLine", "LineTooLong", "CannotSendRequest", "ResponseNotReady"}
 TIMEOUT_ERRORS = {"ConnectTimeoutError", "ReadTimeoutError", "FSTimeoutError", "ServerTimeoutError",
                   "ConnectionTimeoutError", "SocketTimeoutError", "ReadTimeout", "ConnectTimeout"}
 _MESSAGE_HINTS = (("SlowDown", "throttled"), ("reduce your request rate", "throttled"), ("Throttl", "throttled"),
@@ -106,6 +107,8 @@ def transient_kind(exc: BaseException) -> str | None:
             if code or status:
                 return None  # a definite answer from the service (403, 404, 400...)
         status = getattr(e, "status", None)
+        if getattr(e, "code", None) in THROTTLE_CODES:
+            return "throttled"
         if isinstance(status, int) and 100 <= status < 600:
             if status == 429:
                 return "throttled"
