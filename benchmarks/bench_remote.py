@@ -12,7 +12,8 @@ users store them and uploaded to the same server: our shards (zstd depth + JSON 
 PNGs, a Mosaic MDS set of the same PNG bytes. Every loader yields float32 metres, shuffled, through the same
 collate (keys + a stacked tensor), in one process and through a DataLoader with ``--workers`` workers.
 
-Reported per loader and latency: samples/s (best of ``--repeat`` passes), read amplification = bytes the proxy
+Reported per loader and latency: samples/s in the steady state (from the first batch to the last, best of
+``--repeat`` passes; the time to the first batch, worker start-up included, is printed beside it), read amplification = bytes the proxy
 sent back ÷ bytes of the samples yielded (for us the samples' byte ranges; for the peers their stored sample
 bytes), the peak size of the loader's local cache folder, and whether our keys equal the local-disk run's.
 """
@@ -38,7 +39,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 sys.path.insert(0, str(REPO / "tests"))
 
 from bench_loader import H, W, base_frames, key_id, make_frame, png_metres, write_mds, write_ours, write_wds  # noqa: E402
-from _remote_servers import TEST_KEY_ID, TEST_SECRET, make_bucket, proxy_stats, start_moto, _wait_port  # noqa: E402
+from _remote_servers import TEST_KEY_ID, TEST_SECRET, make_bucket, start_moto  # noqa: E402
 
 BUCKET = "bench"
 BATCH = 16
@@ -46,20 +47,64 @@ BATCH = 16
 
 # ------------------------------------------------------------------------------------------------- plumbing
 
-def upload_tree(local: Path, url: str) -> None:
-    from defm_data.storage import fs as rfs
+def _child(*args: str) -> tuple[subprocess.Popen, int]:
+    """One of _aio_s3.py's servers in a child process, and its port."""
+    proc = subprocess.Popen([sys.executable, str(REPO / "benchmarks" / "_aio_s3.py"), *args], stdout=subprocess.PIPE,
+                            text=True)
+    return proc, int(proc.stdout.readline())
 
-    for p in sorted(local.rglob("*")):
-        if p.is_file():
-            rfs.put_file(p, f"{url}/{p.relative_to(local).as_posix()}")
+
+def proxy_stats(url: str) -> dict[str, int]:
+    import urllib.request
+
+    with urllib.request.urlopen(f"{url}/__proxy_stats", timeout=10) as r:
+        return json.loads(r.read())
+
+
+class Server:
+    """The S3 endpoint: ``static`` (_aio_s3.py's read-only endpoint over a folder) or ``moto`` (moto's server), in a
+    child process. Objects go in by copying into the served folder (static) or through S3 PUTs (moto)."""
+
+    def __init__(self, kind: str, root: Path):
+        self.kind, self.root = kind, root
+        if kind == "moto":
+            self.moto = start_moto(subprocess_mode=True)
+            self.port, self.proc = self.moto.port, None
+        else:
+            (root / BUCKET).mkdir(parents=True)
+            self.proc, self.port = _child("static", str(root))
+        self.url = f"http://127.0.0.1:{self.port}"
+        if kind == "moto":
+            make_bucket(self.url, BUCKET)
+
+    def upload_tree(self, local: Path, prefix: str) -> None:
+        if self.kind == "static":
+            shutil.copytree(local, self.root / BUCKET / prefix)
+            return
+        from defm_data.storage import fs as rfs
+
+        for p in sorted(local.rglob("*")):
+            if p.is_file():
+                rfs.put_file(p, f"s3://{BUCKET}/{prefix}/{p.relative_to(local).as_posix()}")
+
+    def stop(self) -> None:
+        if self.proc is not None:
+            self.proc.terminate()
+            self.proc.wait()
+        else:
+            self.moto.stop()
 
 
 def start_proxy(upstream: int, latency_ms: float) -> tuple[subprocess.Popen, str]:
-    proc = subprocess.Popen([sys.executable, str(REPO / "tests" / "_remote_servers.py"), "--upstream", str(upstream),
-                             "--latency-ms", str(latency_ms)], stdout=subprocess.PIPE, text=True)
-    port = int(proc.stdout.readline())
-    _wait_port(port)
+    proc, port = _child("proxy", str(upstream), str(latency_ms))
     return proc, f"http://127.0.0.1:{port}"
+
+
+def signed(url: str) -> str:
+    from defm_data.storage import fs as rfs
+
+    f = rfs.filesystem(url)
+    return f.sign(f._strip_protocol(url), expiration=3600)
 
 
 def dir_size(d: Path) -> int:
@@ -104,6 +149,18 @@ def collate(batch: list[tuple[int, np.ndarray]]) -> tuple[list[int], Any]:
     return [k for k, _ in batch], torch.from_numpy(np.stack([d for _, d in batch]))
 
 
+def in_batches(samples: Iterable[tuple[int, np.ndarray]]) -> Iterable[tuple[list[int], Any]]:
+    """In-process batches through the same collate the DataLoader runs use."""
+    buf: list = []
+    for s in samples:
+        buf.append(s)
+        if len(buf) == BATCH:
+            yield collate(buf)
+            buf = []
+    if buf:
+        yield collate(buf)
+
+
 # ------------------------------------------------------------------------------------------------- loaders
 # each returns a dataset-like iterable of (id, float32 metres) and the bytes one sample "needs" (its stored size)
 
@@ -132,14 +189,7 @@ class OursDataset:
 
     def passes(self) -> Iterable[tuple[list[int], Any]]:
         if self.workers == 0:
-            buf: list = []
-            for s in self.stream:
-                buf.append(s)
-                if len(buf) == BATCH:
-                    yield collate(buf)
-                    buf = []
-            if buf:
-                yield collate(buf)
+            yield from in_batches(self.stream)
             return
         yield from self.stream.loader(batch_size=BATCH, num_workers=self.workers, collate_fn=collate,
                                       persistent_workers=False)
@@ -156,14 +206,7 @@ class WdsDataset:
         ds = (wds.WebDataset(self.urls, shardshuffle=100, seed=0, empty_check=False, workersplitter=wds.split_by_worker)
               .shuffle(1000).map(lambda s: (key_id(s["__key__"]), png_metres(s["png"]))))
         if self.workers == 0:
-            buf = []
-            for s in ds:
-                buf.append(s)
-                if len(buf) == BATCH:
-                    yield collate(buf)
-                    buf = []
-            if buf:
-                yield collate(buf)
+            yield from in_batches(ds)
             return
         yield from DataLoader(ds.batched(BATCH, collation_fn=collate), batch_size=None, num_workers=self.workers)
 
@@ -187,14 +230,7 @@ class MosaicDataset:
 
         ds = Wrapped(remote=self.remote, local=str(self.cache), shuffle=True, shuffle_seed=9176, batch_size=BATCH)
         if self.workers == 0:
-            buf = []
-            for s in ds:
-                buf.append(s)
-                if len(buf) == BATCH:
-                    yield collate(buf)
-                    buf = []
-            if buf:
-                yield collate(buf)
+            yield from in_batches(ds)
         else:
             yield from DataLoader(ds, batch_size=BATCH, num_workers=self.workers, collate_fn=collate)
         del ds
@@ -203,29 +239,35 @@ class MosaicDataset:
 def timed(ds, proxy: str | None, cache: Path | None, n: int) -> dict[str, Any]:
     before = proxy_stats(proxy)["body_bytes"] if proxy else 0
     ids: list[int] = []
+    first = 0
     with PeakWatcher(cache) as pw:
         t0 = time.perf_counter()
         for keys, depth in ds.passes():
             assert depth.shape[1:] == (H, W) and str(depth.dtype) == "torch.float32"
+            if not ids:  # steady state starts with the first batch (worker start-up is reported apart)
+                t1, first = time.perf_counter(), len(keys)
             ids += keys
-        dt = time.perf_counter() - t0
+        t2 = time.perf_counter()
     fetched = (proxy_stats(proxy)["body_bytes"] - before) if proxy else 0
     needed = sum(ds.sizes[i] for i in ids)
     assert len(ids) == n, f"yielded {len(ids)} of {n}"
-    return {"rate": len(ids) / dt, "amp": fetched / needed if proxy else None, "peak": pw.peak, "ids": ids}
+    return {"rate": (len(ids) - first) / (t2 - t1), "startup": t1 - t0, "amp": fetched / needed if proxy else None,
+            "peak": pw.peak, "ids": ids}
 
 
 # ------------------------------------------------------------------------------------------------- main
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--samples", type=int, default=800)
+    ap.add_argument("--samples", type=int, default=1600)
     ap.add_argument("--per-shard", type=int, default=100)
     ap.add_argument("--latencies", default="0,20,50", help="per-request latencies in ms")
     ap.add_argument("--workers", type=int, default=4)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--loaders", default="ours-local,ours-ranged,ours-cached,mosaic,webdataset")
     ap.add_argument("--realdata", type=Path, default=REPO.parent / "shared" / "realdata")
+    ap.add_argument("--server", choices=("static", "moto"), default="static",
+                    help="the S3 endpoint behind the latency proxy (moto's per-request CPU cost dominates on 2 cores)")
     a = ap.parse_args()
     latencies = [float(x) for x in a.latencies.split(",")]
     wanted = a.loaders.split(",")
@@ -239,12 +281,11 @@ def main() -> None:
     import cv2
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-remote-"))
-    moto = start_moto(subprocess_mode=True)
+    server = Server(a.server, tmp / "served")
     env = {"AWS_ACCESS_KEY_ID": TEST_KEY_ID, "AWS_SECRET_ACCESS_KEY": TEST_SECRET, "AWS_DEFAULT_REGION": "us-east-1",
            "AWS_EC2_METADATA_DISABLED": "true", "DEFM_REMOTE_CACHE": str(tmp / "meta-cache"),
-           "S3_ENDPOINT_URL": moto.url}
+           "S3_ENDPOINT_URL": server.url, "AWS_ENDPOINT_URL": server.url}
     os.environ.update(env)
-    os.environ["AWS_ENDPOINT_URL"] = moto.url
     procs: list[subprocess.Popen] = []
     try:
         bases = base_frames(a.realdata)
@@ -252,24 +293,24 @@ def main() -> None:
         pngs = [cv2.imencode(".png", f)[1].tobytes() for f in frames]
         png_size = {i: len(p) for i, p in enumerate(pngs)}
         ours_dir = write_ours(frames, tmp / "ours", a.per_shard)
-        make_bucket(moto.url, BUCKET)
-        upload_tree(ours_dir, f"s3://{BUCKET}/ours")
+        server.upload_tree(ours_dir, "ours")
         wds_urls: list[str] = []
         if "webdataset" in wanted:
             wds_files = write_wds(pngs, tmp / "wds", a.per_shard)
-            upload_tree(tmp / "wds", f"s3://{BUCKET}/wds")
+            server.upload_tree(tmp / "wds", "wds")
             wds_urls = [Path(f).name for f in wds_files]
         if "mosaic" in wanted:
             write_mds(pngs, tmp / "mds", a.per_shard)
-            upload_tree(tmp / "mds", f"s3://{BUCKET}/mds")
+            server.upload_tree(tmp / "mds", "mds")
         del frames, pngs
-        print(f"{a.samples} frames {W}x{H}, {a.per_shard} per shard; ours {dir_size(ours_dir) / 1e6:.0f} MB, "
+        print(f"{a.samples} frames {W}x{H}, {a.per_shard} per shard, {a.server} S3 endpoint; "
+              f"ours {dir_size(ours_dir) / 1e6:.0f} MB, "
               f"PNG {sum(png_size.values()) / 1e6:.0f} MB; load average {os.getloadavg()[0]:.2f} at start")
 
         results: dict[tuple[str, float, int], dict] = {}
         local_ids: dict[int, list[int]] = {}
         for lat in latencies:
-            proc, proxy = start_proxy(moto.port, lat)
+            proc, proxy = start_proxy(server.port, lat)
             procs.append(proc)
             os.environ["AWS_ENDPOINT_URL"] = proxy
             os.environ["S3_ENDPOINT_URL"] = proxy  # MosaicML Streaming's endpoint variable
@@ -294,8 +335,8 @@ def main() -> None:
                         mk = lambda: MosaicDataset(f"s3://{BUCKET}/mds", cache, workers, png_size)  # noqa: E731
                         px = proxy
                     else:
-                        mk = lambda: WdsDataset([f"pipe:curl -s {proxy}/{BUCKET}/wds/{u}" for u in wds_urls],  # noqa: E731
-                                                workers, png_size)
+                        mk = lambda: WdsDataset([f"pipe:curl -s '{signed(f's3://{BUCKET}/wds/{u}')}'"  # noqa: E731
+                                                 for u in wds_urls], workers, png_size)
                         px = proxy
                     best = None
                     for _ in range(a.repeat):
@@ -310,7 +351,8 @@ def main() -> None:
                         best["same_keys"] = best["ids"] == local_ids.get(workers)
                     results[(name, lat, workers)] = best
                     amp = "" if best["amp"] is None else f"  amplification {best['amp']:.3f}"
-                    print(f"  {lat:4.0f} ms  {name:12s} workers {workers}: {best['rate']:7.1f} samples/s{amp}"
+                    print(f"  {lat:4.0f} ms  {name:12s} workers {workers}: {best['rate']:7.1f} samples/s "
+                          f"(first batch after {best['startup']:.2f} s){amp}"
                           f"  peak cache {best['peak'] / 1e6:6.1f} MB"
                           + (f"  same keys as local: {best['same_keys']}" if "same_keys" in best else ""), flush=True)
             proc.terminate()
@@ -321,7 +363,7 @@ def main() -> None:
         for p in procs:
             if p.poll() is None:
                 p.terminate()
-        moto.stop()
+        server.stop()
         shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -11,10 +11,8 @@ Nothing here mocks defm-data: the code under test speaks real S3 and HTTP over s
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import http.client
-import json
 import os
 import re
 import socket
@@ -89,7 +87,29 @@ SLOWDOWN = (b'<?xml version="1.0" encoding="UTF-8"?>\n<Error><Code>SlowDown</Cod
 _HOP = {"connection", "keep-alive", "proxy-connection", "transfer-encoding", "te", "trailer", "upgrade"}
 
 
-class FaultProxy:
+class _LocalServer:
+    """A threaded HTTP server on 127.0.0.1 (a free port), started and stopped by the caller."""
+
+    def _serve(self, handler: type) -> None:
+        self._server = ThreadingHTTPServer(("127.0.0.1", 0), handler)
+        self._server.daemon_threads = True
+        self.port = self._server.server_address[1]
+        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self):
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._server.shutdown()
+        self._server.server_close()
+
+
+class FaultProxy(_LocalServer):
     """Forwards every request to ``upstream`` (host:port) after ``latency_s``; ``fail(req) -> bool`` answers a
     request with 503 SlowDown instead. Counts requests, failures injected, and body bytes sent back."""
 
@@ -118,14 +138,6 @@ class FaultProxy:
                 return c
 
             def _handle(self) -> None:
-                if self.path == "/__proxy_stats":  # counters, for a benchmark running the proxy in a child process
-                    body = json.dumps({"requests": proxy.requests, "body_bytes": proxy.body_bytes,
-                                       "injected": proxy.injected}).encode()
-                    self.send_response(200)
-                    self.send_header("Content-Length", str(len(body)))
-                    self.end_headers()
-                    self.wfile.write(body)
-                    return
                 n = int(self.headers.get("Content-Length") or 0)
                 body = self.rfile.read(n) if n else None
                 headers = {k: v for k, v in self.headers.items() if k.lower() not in _HOP}
@@ -168,28 +180,13 @@ class FaultProxy:
 
             do_GET = do_PUT = do_POST = do_DELETE = do_HEAD = _handle
 
-        self._server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self._server.daemon_threads = True
-        self.port = self._server.server_address[1]
-        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def start(self) -> "FaultProxy":
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._server.shutdown()
-        self._server.server_close()
+        self._serve(Handler)
 
 
 _RANGE = re.compile(r"bytes=(\d*)-(\d*)$")
 
 
-class RangeHTTPServer:
+class RangeHTTPServer(_LocalServer):
     """Serves ``root`` read-only over HTTP/1.1 with ``Range`` (206) and ``ETag``; counts GETs and body bytes."""
 
     def __init__(self, root: Path):
@@ -253,120 +250,7 @@ class RangeHTTPServer:
                 self._headers(p, status, len(data), extra)
                 self.wfile.write(data)
 
-        self._server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self._server.daemon_threads = True
-        self.port = self._server.server_address[1]
-        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def start(self) -> "RangeHTTPServer":
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._server.shutdown()
-        self._server.server_close()
-
-
-class StaticS3Server:
-    """A read-only S3 endpoint over a local folder (``root/<bucket>/<key>``): GET with ``Range``, HEAD with
-    ``ETag``, and ListObjectsV2. It does no signature checks and keeps no state, so its cost per request is a small
-    fraction of moto's (which re-parses every request through its whole dispatcher): a throughput benchmark then
-    measures the clients and the latency, not the emulator."""
-
-    def __init__(self, root: Path):
-        self.root = Path(root)
-        server = self
-
-        class Handler(BaseHTTPRequestHandler):
-            protocol_version = "HTTP/1.1"
-            disable_nagle_algorithm = True  # else the tail of each body waits for a delayed ACK (40 ms)
-
-            def log_message(self, *a):
-                pass
-
-            def _send(self, status: int, body: bytes, headers: dict[str, str]) -> None:
-                self.send_response(status)
-                for k, v in headers.items():
-                    self.send_header(k, v)
-                self.send_header("Content-Length", str(len(body)))
-                self.end_headers()
-                if self.command != "HEAD":
-                    self.wfile.write(body)
-
-            def _object(self) -> tuple[Path | None, str]:
-                path, _, query = self.path.partition("?")
-                p = (server.root / path.lstrip("/")).resolve()
-                if server.root.resolve() not in p.parents:
-                    return None, query
-                return p, query
-
-            def _list(self, p: Path, query: str) -> None:
-                from urllib.parse import parse_qs
-                from xml.sax.saxutils import escape
-
-                q = parse_qs(query)
-                prefix = q.get("prefix", [""])[0]
-                bucket = p.name
-                items = []
-                base = server.root / bucket
-                for f in sorted(base.rglob("*")):
-                    key = f.relative_to(base).as_posix()
-                    if f.is_file() and key.startswith(prefix):
-                        items.append(f"<Contents><Key>{escape(key)}</Key><Size>{f.stat().st_size}</Size>"
-                                     f"<ETag>&quot;{self._etag(f)}&quot;</ETag><StorageClass>STANDARD</StorageClass>"
-                                     "</Contents>")
-                body = (f'<?xml version="1.0" encoding="UTF-8"?><ListBucketResult><Name>{bucket}</Name>'
-                        f"<Prefix>{escape(prefix)}</Prefix><KeyCount>{len(items)}</KeyCount><IsTruncated>false"
-                        f"</IsTruncated>{''.join(items)}</ListBucketResult>").encode()
-                self._send(200, body, {"Content-Type": "application/xml"})
-
-            @staticmethod
-            def _etag(p: Path) -> str:
-                st = p.stat()
-                return hashlib.md5(f"{st.st_size}-{st.st_mtime_ns}".encode()).hexdigest()
-
-            def do_GET(self) -> None:
-                p, query = self._object()
-                if p is not None and p.is_dir() and "list-type" in query:
-                    return self._list(p, query)
-                if p is None or not p.is_file():
-                    return self._send(404, b"<Error><Code>NoSuchKey</Code></Error>", {"Content-Type": "application/xml"})
-                size = p.stat().st_size
-                m = _RANGE.match(self.headers.get("Range", "").strip())
-                start, end, status, extra = 0, size - 1, 200, {}
-                if m and m.group(1):
-                    start = int(m.group(1))
-                    end = min(int(m.group(2)), size - 1) if m.group(2) else size - 1
-                    status, extra = 206, {"Content-Range": f"bytes {start}-{end}/{size}"}
-                fd = os.open(p, os.O_RDONLY)
-                try:
-                    data = os.pread(fd, max(0, end - start + 1), start)
-                finally:
-                    os.close(fd)
-                self._send(status, data, {"ETag": f'"{self._etag(p)}"', "Accept-Ranges": "bytes", **extra})
-
-            def do_HEAD(self) -> None:
-                p, _ = self._object()
-                if p is None or not p.is_file():
-                    return self._send(404, b"", {})
-                self.send_response(200)
-                self.send_header("Content-Length", str(p.stat().st_size))
-                self.send_header("ETag", f'"{self._etag(p)}"')
-                self.send_header("Last-Modified", "Thu, 01 Jan 2026 00:00:00 GMT")
-                self.send_header("Accept-Ranges", "bytes")
-                self.end_headers()
-
-        self._server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self._server.daemon_threads = True
-        self.port = self._server.server_address[1]
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
+        self._serve(Handler)
 
 
 def s3_env(endpoint: str) -> dict[str, str]:
@@ -428,22 +312,3 @@ def s3_fixture():
                 os.environ[k] = v
         proxy.stop()
         moto.stop()
-
-
-def proxy_stats(url: str) -> dict[str, int]:
-    """The counters of a FaultProxy (also one running in another process)."""
-    import urllib.request
-
-    with urllib.request.urlopen(f"{url}/__proxy_stats", timeout=10) as r:
-        return json.loads(r.read())
-
-
-if __name__ == "__main__":  # a latency proxy in its own process: python tests/_remote_servers.py --upstream PORT
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--upstream", type=int, help="run a FaultProxy in front of this port")
-    ap.add_argument("--latency-ms", type=float, default=0.0)
-    ap.add_argument("--static-s3", type=Path, help="run a StaticS3Server over this folder instead")
-    a = ap.parse_args()
-    srv = StaticS3Server(a.static_s3) if a.static_s3 else FaultProxy(a.upstream, latency_s=a.latency_ms / 1000.0)
-    print(srv.port, flush=True)
-    srv._server.serve_forever()

@@ -348,3 +348,16 @@ def test_no_credentials_in_any_file_the_runs_wrote(sets, s3, work, tmp_path):
     st = MixtureStream(url, seed=5, index_cache=False)
     assert not any(n in json.dumps(st.state_dict()) or n in repr(st) for n in needles)
     assert not any(n in " ".join(st.summary_lines()) for n in needles)
+
+
+def test_storage_option_flag_replaces_the_environment(sets, s3, monkeypatch):
+    local, url = sets
+    from defm_data.storage import options
+
+    monkeypatch.delenv("AWS_ENDPOINT_URL")
+    monkeypatch.setattr(options, "_cli", {})
+    monkeypatch.setenv(options.ENV_VAR, "")  # restored (removed) after the test
+    r = runner.invoke(app, ["--storage-option", f"endpoint_url={s3.endpoint}", "inspect", url])
+    assert r.exit_code == 0 and "40 in 5 shards" in r.output, r.output
+    r = runner.invoke(app, ["--storage-option", "novalue", "inspect", url])
+    assert r.exit_code != 0

@@ -190,3 +190,11 @@ def test_http_sets_are_read_only_and_support_ranges(tmp_path):
             fs.put_bytes(url, b"no")
     finally:
         srv.stop()
+
+
+def test_read_options_are_checked_up_front():
+    assert ReadOptions.coerce({"mode": "cached", "cache_bytes": "2G"}).cache_bytes == 2 << 30
+    with pytest.raises(storage.StorageError, match="mode must be one of"):
+        ReadOptions.coerce("bogus")
+    with pytest.raises(storage.StorageError, match="unknown keys"):
+        ReadOptions.coerce({"mdoe": "cached"})

@@ -44,6 +44,13 @@ class ConvertSummary:
     finished: bool = False
     dry_run: bool = False
 
+    def add_unit(self, rec: dict) -> None:
+        """Count one committed unit's record into the totals."""
+        self.num_samples += sum(s["num_samples"] for s in rec["shards"])
+        self.total_bytes += sum(s["bytes"] for s in rec["shards"])
+        mf.merge_skips(self.skipped, rec["skipped"])
+        mf.merge_curation(self.curation, rec["curation"])
+
     @property
     def num_skipped(self) -> int:
         return sum(v["count"] for v in self.skipped.values())
@@ -128,12 +135,8 @@ def convert(spec: ConvertSpec, *, workers: int = 1, part: str | None = None, ove
     summary.finished = _finalize_if_complete(out, plan, spec, conv)
     for u in units:
         rec = load_unit_record(out, u)
-        if rec is None:
-            continue
-        summary.num_samples += sum(s["num_samples"] for s in rec["shards"])
-        summary.total_bytes += sum(s["bytes"] for s in rec["shards"])
-        mf.merge_skips(summary.skipped, rec["skipped"])
-        mf.merge_curation(summary.curation, rec["curation"])
+        if rec is not None:
+            summary.add_unit(rec)
     summary.seconds = time.perf_counter() - t0
     return summary
 

@@ -174,13 +174,8 @@ def convert_to_url(spec: ConvertSpec, *, workers: int = 1, part: str | None = No
         bar.close()
     summary.finished = _finalize_if_complete(url, staging, plan, lspec, conv, write_set_files)
     for u in units:
-        rec = records.get(u)
-        if rec is None:
-            continue
-        summary.num_samples += sum(s["num_samples"] for s in rec["shards"])
-        summary.total_bytes += sum(s["bytes"] for s in rec["shards"])
-        mf.merge_skips(summary.skipped, rec["skipped"])
-        mf.merge_curation(summary.curation, rec["curation"])
+        if u in records:
+            summary.add_unit(records[u])
     summary.seconds = time.perf_counter() - t0
     return summary
 

@@ -254,7 +254,7 @@ def download(url: str, dest: Path, *, size: int | None = None, block: int = 8 <<
 # ------------------------------------------------------------------------------------------------- direct GETs
 
 SIGN_TTL_S = 3600  # signed URLs live an hour and are renewed after half of it
-_signed: dict[str, tuple[float, str]] = {}
+_signed: dict[tuple[str, str], tuple[float, str]] = {}
 _signed_lock = threading.Lock()
 _local = threading.local()
 _no_sign: set[str] = set()
@@ -274,11 +274,14 @@ def _direct_url(url: str) -> str | None:
     proto = protocol_of(url)
     if proto == "http":
         return url
-    if os.environ.get("DEFM_SIGNED_READS", "1") == "0" or proto in _no_sign:
+    if os.environ.get("DEFM_SIGNED_READS", "1") == "0":
+        return None
+    key = (url, repr(sorted(options_for(url).items())))  # another endpoint or credential: another signature
+    if key[1] in _no_sign:
         return None
     now = time.monotonic()
     with _signed_lock:
-        hit = _signed.get(url)
+        hit = _signed.get(key)
     if hit is not None and now - hit[0] < SIGN_TTL_S / 2:
         return hit[1]
     fs = filesystem(url)
@@ -288,10 +291,10 @@ def _direct_url(url: str) -> str | None:
         signed = str(fs.sign(_path(fs, url), expiration=SIGN_TTL_S))
     except Exception:  # noqa: BLE001 - a store or option set that cannot sign: the SDK path serves it
         with _signed_lock:
-            _no_sign.add(proto)
+            _no_sign.add(key[1])
         return None
     with _signed_lock:
-        _signed[url] = (now, signed)
+        _signed[key] = (now, signed)
     return signed
 
 
@@ -344,7 +347,10 @@ def _direct_get_once(url: str, offset: int, size: int) -> bytes:
         raise FileNotFoundError(display(url))
     if resp.status == 403 and target != url:
         with _signed_lock:
-            fresh = _signed.pop(url, None) is not None
+            stale = [k for k in _signed if k[0] == url]
+            for k in stale:
+                del _signed[k]
+            fresh = bool(stale)
         if fresh:
             raise _Resign()
         raise PermissionError(f"HTTP 403 {resp.reason}")

@@ -4,7 +4,7 @@
   equal the bytes needed and no local disk is used. The stream knows each worker's next samples in advance (its
   plan is a pure function of the position), hands them to :meth:`RemoteReader.prefetch`, and up to
   ``concurrency`` GETs (at most ``window_bytes`` in flight) run ahead of the consumer, so throughput is not bound
-  by the per-request latency.
+  by the per-request latency (a process reaches about ``concurrency / latency`` samples/s).
 * ``cached``: whole shards are downloaded into a node-local :class:`~defm_data.storage.cache.ShardCache` (byte
   limit, LRU, one download per shard per node) and samples are read from there; the next shards of the plan are
   fetched in the background. It pairs with ``shuffle_buffer`` (windows of shards) to bound the working set.
@@ -32,8 +32,8 @@ Ref = tuple[str, int, int]  # (url, offset, size)
 @dataclass(frozen=True)
 class ReadOptions:
     mode: str = "ranged"
-    concurrency: int = 32
-    window_bytes: int = 64 << 20
+    concurrency: int = 16  # GETs in flight per process: ~16/latency samples/s each; more threads fight for the GIL
+    window_bytes: int = 32 << 20
     cache_dir: str | None = None
     cache_bytes: int | None = None
     cache_ahead: int = 2  # shards fetched ahead of the consumer in cached mode
@@ -87,7 +87,6 @@ class RemoteReader:
         self._inflight_n = 0
         self._cache: ShardCache | None = None
         self._cache_jobs: dict[str, Future] = {}
-        self._sizes: dict[str, int] = {}
 
     def _check_fork(self) -> None:
         if self._pid != os.getpid():  # a forked child must not touch the parent's threads
@@ -104,10 +103,6 @@ class RemoteReader:
         if self._cache is None:
             self._cache = ShardCache(self.options.cache_dir, self.options.cache_bytes)
         return self._cache
-
-    def set_shard_sizes(self, sizes: Mapping[str, int]) -> None:
-        """Known object sizes (from the manifest), so cached mode needs no HEAD per shard."""
-        self._sizes.update(sizes)
 
     # ------------------------------------------------------------------------------------------ planning
     def prefetch(self, refs: Iterable[Ref], *, restart: bool = False) -> None:
@@ -146,7 +141,7 @@ class RemoteReader:
                     break
             for url in ahead:
                 if url not in self._cache_jobs:
-                    self._cache_jobs[url] = self._executor().submit(self.cache.ensure, url, self._sizes.get(url))
+                    self._cache_jobs[url] = self._executor().submit(self.cache.ensure, url)
 
     # ------------------------------------------------------------------------------------------ reading
     def read(self, url: str, offset: int, size: int) -> bytes:
@@ -181,7 +176,7 @@ class RemoteReader:
             job = self._cache_jobs.get(url)
         self._top_up_cached()
         for _ in range(3):  # the shard may be evicted between ensure() and open() by another process
-            path = job.result() if job is not None else self.cache.ensure(url, self._sizes.get(url))
+            path = job.result() if job is not None else self.cache.ensure(url)
             job = None
             try:
                 fd = os.open(path, os.O_RDONLY)  # opened per read: an evicted shard's blocks are never held

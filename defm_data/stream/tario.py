@@ -33,6 +33,10 @@ class ShardFiles:
         self.max_open = max_open
         self._fds: OrderedDict[str, int] = OrderedDict()
         self._pid = os.getpid()
+        if remote is not None:  # checked now, not at the first remote read (where it would read as a bad shard)
+            from ..storage.reader import ReadOptions
+
+            remote = ReadOptions.coerce(remote)
         self._remote_options = remote
         self._remote: Any = None
 
