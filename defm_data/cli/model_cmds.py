@@ -29,7 +29,7 @@ def _encoder(model: str, checkpoint: Optional[Path], preset: Optional[str], devi
         _fail(str(e))
 
 
-def _sets(values: List[Path]) -> Any:
+def _sets(values: List[str]) -> Any:
     return [str(v) for v in values] if len(values) > 1 else str(values[0])
 
 
@@ -58,8 +58,8 @@ def distill(teacher: str = typer.Option(..., help="teacher: our run dir / export
                                                             "or a YAML path"),
             teacher_model: Optional[str] = typer.Option(None, help="release model name for a bare .pth "
                                                                    "(e.g. defm_vit_l14)"),
-            knn_train: Optional[Path] = typer.Option(None, help="labelled set for the kNN monitor (train side)"),
-            knn_val: Optional[Path] = typer.Option(None, help="labelled set for the kNN monitor (val side)"),
+            knn_train: Optional[str] = typer.Option(None, help="labelled set for the kNN monitor (train side)"),
+            knn_val: Optional[str] = typer.Option(None, help="labelled set for the kNN monitor (val side)"),
             max_steps: Optional[int] = typer.Option(None, help="stop after this many steps (the schedule is kept)"),
             resume: bool = typer.Option(True, help="resume from the latest checkpoint in --out"),
             overrides: Optional[List[str]] = typer.Argument(None, help="config overrides key=value")) -> None:
@@ -112,8 +112,8 @@ def _common_eval(model: str, checkpoint: Optional[Path], preset: Optional[str], 
 
 @eval_app.command("knn")
 def eval_knn(model: str = typer.Option(..., help=_MODEL_HELP), checkpoint: Optional[Path] = typer.Option(None),
-             train: List[Path] = typer.Option(..., help="labelled train set(s) (repeatable)"),
-             val: List[Path] = typer.Option(..., help="labelled val set(s) (repeatable)"),
+             train: List[str] = typer.Option(..., help="labelled train set(s) or URLs (repeatable)"),
+             val: List[str] = typer.Option(..., help="labelled val set(s) or URLs (repeatable)"),
              k: int = typer.Option(20), temperature: float = typer.Option(0.07, "--T", help="softmax temperature"),
              preset: Optional[str] = typer.Option(None, help="paper | defm | rgb_minmax (default: the encoder's)"),
              size: int = typer.Option(224), batch_size: int = typer.Option(32), device: str = typer.Option("cpu"),
@@ -131,7 +131,7 @@ def eval_knn(model: str = typer.Option(..., help=_MODEL_HELP), checkpoint: Optio
 
 @eval_app.command("linear")
 def eval_linear(model: str = typer.Option(..., help=_MODEL_HELP), checkpoint: Optional[Path] = typer.Option(None),
-                train: List[Path] = typer.Option(...), val: List[Path] = typer.Option(...),
+                train: List[str] = typer.Option(...), val: List[str] = typer.Option(...),
                 preset: Optional[str] = typer.Option(None), size: int = typer.Option(224),
                 epochs: int = typer.Option(100), seed: int = typer.Option(0), device: str = typer.Option("cpu"),
                 cache_dir: Optional[Path] = typer.Option(None), limit: Optional[int] = typer.Option(None),
@@ -147,7 +147,7 @@ def eval_linear(model: str = typer.Option(..., help=_MODEL_HELP), checkpoint: Op
 
 @eval_app.command("seg")
 def eval_seg(model: str = typer.Option(..., help=_MODEL_HELP), checkpoint: Optional[Path] = typer.Option(None),
-             train: List[Path] = typer.Option(...), val: List[Path] = typer.Option(...),
+             train: List[str] = typer.Option(...), val: List[str] = typer.Option(...),
              preset: Optional[str] = typer.Option(None), size: int = typer.Option(224),
              epochs: int = typer.Option(20), lr: float = typer.Option(1e-2), seed: int = typer.Option(0),
              device: str = typer.Option("cpu"), cache_dir: Optional[Path] = typer.Option(None),

@@ -7,7 +7,7 @@ from typing import Any, List, Optional
 import typer
 
 
-def knn_images(sets: List[Path], size: int, preset: str, limit: Optional[int] = None) -> tuple[Any, Any]:
+def knn_images(sets: List[str], size: int, preset: str, limit: Optional[int] = None) -> tuple[Any, Any]:
     """Labelled images of one or more sets, concatenated (for the trainer's kNN monitor)."""
     import torch
 
@@ -20,8 +20,8 @@ def knn_images(sets: List[Path], size: int, preset: str, limit: Optional[int] = 
 def train(config: str = typer.Option("tiny", help="packaged config (tiny, vits14, vitl14) or a YAML path"),
           data: str = typer.Option(..., help="mixture YAML, or a set directory (or a URL)"),
           out: Path = typer.Option(..., "--out", help="run directory (resumes when it holds a checkpoint)"),
-          knn_train: Optional[List[Path]] = typer.Option(None, help="labelled set(s) for the kNN monitor (train)"),
-          knn_val: Optional[List[Path]] = typer.Option(None, help="labelled set(s) for the kNN monitor (val)"),
+          knn_train: Optional[List[str]] = typer.Option(None, help="labelled set(s) for the kNN monitor (train)"),
+          knn_val: Optional[List[str]] = typer.Option(None, help="labelled set(s) for the kNN monitor (val)"),
           knn_limit: Optional[int] = typer.Option(None, help="at most N images per kNN set"),
           max_steps: Optional[int] = typer.Option(None, help="stop after this many steps (the schedule is kept)"),
           resume: bool = typer.Option(True, help="resume from the latest checkpoint in --out"),
