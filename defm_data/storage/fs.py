@@ -123,7 +123,10 @@ def read_range(url: str, offset: int, size: int) -> bytes:
 
 
 def info(url: str) -> dict[str, Any]:
-    """``{"size": int, "etag": str | None}`` of an object."""
+    """``{"size": int, "etag": str | None}`` of an object (a one-byte ranged GET where the URL can be fetched
+    directly: no SDK call, which keeps forked DataLoader workers off the SDK's event loop)."""
+    if _direct_url(url) is not None:
+        return _run(url, "stat", lambda: _direct_info(url))
     fs = filesystem(url)
     d = _run(url, "stat", lambda: fs.info(_path(fs, url)))
     if d.get("type") == "directory":
@@ -314,6 +317,22 @@ def _connection(scheme: str, netloc: str) -> http.client.HTTPConnection:
 
 
 def _direct_get(url: str, offset: int, size: int) -> bytes:
+    return _direct_request(url, offset, size)[0]
+
+
+def _direct_info(url: str) -> dict[str, Any]:
+    _, headers, status = _direct_request(url, 0, 1)
+    total = None
+    cr = headers.get("content-range", "")
+    if "/" in cr and cr.rsplit("/", 1)[1].isdigit():
+        total = int(cr.rsplit("/", 1)[1])
+    elif status == 200:
+        total = int(headers.get("content-length", 0))
+    etag = headers.get("etag")
+    return {"size": total, "etag": etag.strip('"') if etag else None}
+
+
+def _direct_request(url: str, offset: int, size: int) -> tuple[bytes, dict[str, str], int]:
     try:
         return _direct_get_once(url, offset, size)
     except _Resign:  # an expired signature: once more with a fresh one
@@ -324,7 +343,7 @@ class _Resign(Exception):
     pass
 
 
-def _direct_get_once(url: str, offset: int, size: int) -> bytes:
+def _direct_get_once(url: str, offset: int, size: int) -> tuple[bytes, dict[str, str], int]:
     target = _direct_url(url)
     assert target is not None
     parts = urlsplit(target)
@@ -337,12 +356,13 @@ def _direct_get_once(url: str, offset: int, size: int) -> bytes:
     except (http.client.HTTPException, OSError):
         conn.close()  # a dropped keep-alive connection: the retry opens a new one
         raise
+    headers = {k.lower(): v for k, v in resp.getheaders()}
     if resp.status in (200, 206):
         if resp.status == 200 and len(body) > size:  # the server ignored the Range header
             body = body[offset:offset + size]
-        return body
+        return body, headers, resp.status
     if resp.status == 416:  # the range starts at or past the end: the object is shorter
-        return b""
+        return b"", headers, resp.status
     if resp.status == 404:
         raise FileNotFoundError(display(url))
     if resp.status == 403 and target != url:
