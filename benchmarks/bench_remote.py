@@ -319,6 +319,7 @@ def main() -> None:
                     if name == "ours-local" and lat != latencies[0]:
                         continue
                     cache = None
+                    fresh = tmp / f"cache-{len(results)}-{name}"  # a new folder per row: no leftovers of another
                     if name == "ours-local":
                         mk = lambda: OursDataset(str(ours_dir), None, tmp / "ix", workers, None)  # noqa: E731
                         px = None
@@ -326,12 +327,12 @@ def main() -> None:
                         mk = lambda: OursDataset(f"s3://{BUCKET}/ours", "ranged", tmp / "ix", workers, None)  # noqa: E731
                         px = proxy
                     elif name == "ours-cached":
-                        cache = tmp / "shard-cache"
+                        cache = fresh
                         mk = lambda: OursDataset(f"s3://{BUCKET}/ours", {"mode": "cached", "cache_dir": str(cache)},  # noqa: E731
                                                  tmp / "ix", workers, None)
                         px = proxy
                     elif name == "mosaic":
-                        cache = tmp / "mds-cache"
+                        cache = fresh
                         mk = lambda: MosaicDataset(f"s3://{BUCKET}/mds", cache, workers, png_size)  # noqa: E731
                         px = proxy
                     else:
@@ -339,12 +340,19 @@ def main() -> None:
                                                  for u in wds_urls], workers, png_size)
                         px = proxy
                     best = None
-                    for _ in range(a.repeat):
+                    for rep in range(a.repeat):
                         if cache is not None:
-                            shutil.rmtree(cache, ignore_errors=True)
-                        r = timed(mk(), px, cache, a.samples)
+                            cache = fresh.with_name(f"{fresh.name}-{rep}")
+                        try:
+                            r = timed(mk(), px, cache, a.samples)
+                        except Exception as e:  # noqa: BLE001 - a peer failing is a result too; the run goes on
+                            print(f"  {lat:4.0f} ms  {name:12s} workers {workers}: FAILED ({type(e).__name__}: "
+                                  f"{str(e).splitlines()[0][:160]})", flush=True)
+                            continue
                         if best is None or r["rate"] > best["rate"]:
                             best = r
+                    if best is None:
+                        continue
                     if name == "ours-local":
                         local_ids[workers] = best["ids"]
                     elif name.startswith("ours"):

@@ -151,6 +151,9 @@ def convert_to_url(spec: ConvertSpec, *, workers: int = 1, part: str | None = No
         i, n = p
         units = units[i * len(units) // n:(i + 1) * len(units) // n]
     done = _fetch_records(url, units, listing)
+    for rec in done.values():  # committed remotely; a kill before the staged copies were removed leaves them
+        for sh in rec["shards"]:
+            (staging / sh["path"]).unlink(missing_ok=True)
     for u in units:  # finished in staging, never (or not fully) uploaded: upload, do not recompute
         if u not in done and (rec := load_unit_record(staging, u)) is not None:
             _upload_unit(staging, url, rec)
