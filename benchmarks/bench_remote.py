@@ -251,8 +251,10 @@ def timed(ds, proxy: str | None, cache: Path | None, n: int) -> dict[str, Any]:
     fetched = (proxy_stats(proxy)["body_bytes"] - before) if proxy else 0
     needed = sum(ds.sizes[i] for i in ids)
     assert len(ids) == n, f"yielded {len(ids)} of {n}"
+    stream = getattr(ds, "stream", None)  # ours: every checksum (tar headers, zstd xxh64) held, nothing substituted
+    clean = None if stream is None else not any(v for k, v in stream.errors.items() if k != "retried")
     return {"rate": (len(ids) - first) / (t2 - t1), "startup": t1 - t0, "amp": fetched / needed if proxy else None,
-            "peak": pw.peak, "ids": ids}
+            "peak": pw.peak, "ids": ids, "clean": clean}
 
 
 # ------------------------------------------------------------------------------------------------- main
@@ -362,7 +364,8 @@ def main() -> None:
                     print(f"  {lat:4.0f} ms  {name:12s} workers {workers}: {best['rate']:7.1f} samples/s "
                           f"(first batch after {best['startup']:.2f} s){amp}"
                           f"  peak cache {best['peak'] / 1e6:6.1f} MB"
-                          + (f"  same keys as local: {best['same_keys']}" if "same_keys" in best else ""), flush=True)
+                          + (f"  same keys as local: {best['same_keys']}" if "same_keys" in best else "")
+                          + ("" if best["clean"] is None else f"  no read errors: {best['clean']}"), flush=True)
             proc.terminate()
             proc.wait()
         print_table(results, latencies, a.workers, wanted)
