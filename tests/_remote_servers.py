@@ -121,6 +121,8 @@ class FaultProxy(_LocalServer):
         self.requests = 0
         self.injected = 0
         self.body_bytes = 0
+        self.inflight = 0
+        self.max_inflight = 0  # the most requests held at once (shows whether a client overlaps its requests)
         self._lock = threading.Lock()
         proxy = self
 
@@ -143,6 +145,15 @@ class FaultProxy(_LocalServer):
                 headers = {k: v for k, v in self.headers.items() if k.lower() not in _HOP}
                 with proxy._lock:
                     proxy.requests += 1
+                    proxy.inflight += 1
+                    proxy.max_inflight = max(proxy.max_inflight, proxy.inflight)
+                try:
+                    self._forward(body, headers)
+                finally:
+                    with proxy._lock:
+                        proxy.inflight -= 1
+
+            def _forward(self, body: bytes | None, headers: dict) -> None:
                 if proxy.latency_s:
                     time.sleep(proxy.latency_s)
                 if proxy.fail is not None and proxy.fail(self.command, self.path, headers):

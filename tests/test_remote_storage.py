@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import time
 from pathlib import Path
 
 import pytest
@@ -162,16 +161,15 @@ def test_prefetcher_overlaps_latency_and_returns_bytes_in_plan_order(s3):
     url = put(s3, "t/pf.bin", data)
     refs = [(url, (i * 7919) % 64 * 1000, 1000) for i in range(48)]
     s3.proxy.latency_s = 0.05
+    s3.proxy.max_inflight = 0
     try:
         r = RemoteReader(ReadOptions(concurrency=16))
-        t0 = time.perf_counter()
         r.prefetch(refs, restart=True)
         got = [r.read(*ref) for ref in refs]
-        dt = time.perf_counter() - t0
     finally:
         s3.proxy.latency_s = 0.0
     assert got == [data[o:o + n] for _, o, n in refs]
-    assert dt < 48 * 0.05 / 4  # sequential GETs would take 2.4 s
+    assert 4 <= s3.proxy.max_inflight <= 16  # the GETs overlapped, and no more than the configured number
 
 
 def test_http_sets_are_read_only_and_support_ranges(tmp_path):
