@@ -30,7 +30,7 @@ def _encoder(model: str, checkpoint: Optional[Path], preset: Optional[str], devi
         _fail(str(e))
 
 
-def _sets(values: List[Path]) -> Any:
+def _sets(values: List[str]) -> Any:
     return [str(v) for v in values] if len(values) > 1 else str(values[0])
 
 
@@ -54,14 +54,14 @@ def register(app: typer.Typer) -> None:
 
 def distill(teacher: str = typer.Option(..., help="teacher: our run dir / export / checkpoint, or a released .pth"),
             students: Optional[str] = typer.Option(None, help="comma-separated student names (default: the config's)"),
-            data: Optional[Path] = typer.Option(None, help="mixture YAML or set directory to distil on"),
+            data: Optional[str] = typer.Option(None, help="mixture YAML or set directory (or a URL) to distil on"),
             out: Path = typer.Option(..., "--out", help="run directory (resumes when it holds a checkpoint)"),
             config: str = typer.Option("distill_tiny", help="packaged config name (distill_tiny, distill_vitl14) "
                                                             "or a YAML path"),
             teacher_model: Optional[str] = typer.Option(None, help="release model name for a bare .pth "
                                                                    "(e.g. defm_vit_l14)"),
-            knn_train: Optional[Path] = typer.Option(None, help="labelled set for the kNN monitor (train side)"),
-            knn_val: Optional[Path] = typer.Option(None, help="labelled set for the kNN monitor (val side)"),
+            knn_train: Optional[str] = typer.Option(None, help="labelled set for the kNN monitor (train side)"),
+            knn_val: Optional[str] = typer.Option(None, help="labelled set for the kNN monitor (val side)"),
             max_steps: Optional[int] = typer.Option(None, help="stop after this many steps (the schedule is kept)"),
             resume: bool = typer.Option(True, help="resume from the latest checkpoint in --out"),
             overrides: Optional[List[str]] = typer.Argument(None, help="config overrides key=value")) -> None:
@@ -100,7 +100,7 @@ def distill_summary_lines(summary: Any) -> list[str]:
     return lines
 
 
-def embed(set_dir: Path = typer.Argument(..., help="set directory"),
+def embed(set_dir: str = typer.Argument(..., help="set directory (or a URL)"),
           model: str = typer.Option(..., help=_MODEL_HELP),
           checkpoint: Optional[Path] = typer.Option(None, help="weights for a model name"),
           out: Path = typer.Option(..., "--out", help="features.parquet, or features.npy (+ .index.parquet)"),
@@ -129,8 +129,8 @@ def _common_eval(model: str, checkpoint: Optional[Path], preset: Optional[str], 
 
 @eval_app.command("knn")
 def eval_knn(model: str = typer.Option(..., help=_MODEL_HELP), checkpoint: Optional[Path] = typer.Option(None),
-             train: List[Path] = typer.Option(..., help="labelled train set(s) (repeatable)"),
-             val: List[Path] = typer.Option(..., help="labelled val set(s) (repeatable)"),
+             train: List[str] = typer.Option(..., help="labelled train set(s) or URLs (repeatable)"),
+             val: List[str] = typer.Option(..., help="labelled val set(s) or URLs (repeatable)"),
              k: int = typer.Option(20), temperature: float = typer.Option(0.07, "--T", help="softmax temperature"),
              preset: Optional[str] = typer.Option(None, help="paper | defm | rgb_minmax (default: the encoder's)"),
              size: int = typer.Option(224), batch_size: int = typer.Option(32), device: str = typer.Option("cpu"),
@@ -148,7 +148,7 @@ def eval_knn(model: str = typer.Option(..., help=_MODEL_HELP), checkpoint: Optio
 
 @eval_app.command("linear")
 def eval_linear(model: str = typer.Option(..., help=_MODEL_HELP), checkpoint: Optional[Path] = typer.Option(None),
-                train: List[Path] = typer.Option(...), val: List[Path] = typer.Option(...),
+                train: List[str] = typer.Option(...), val: List[str] = typer.Option(...),
                 preset: Optional[str] = typer.Option(None), size: int = typer.Option(224),
                 epochs: int = typer.Option(100), seed: int = typer.Option(0), device: str = typer.Option("cpu"),
                 cache_dir: Optional[Path] = typer.Option(None), limit: Optional[int] = typer.Option(None),
@@ -164,7 +164,7 @@ def eval_linear(model: str = typer.Option(..., help=_MODEL_HELP), checkpoint: Op
 
 @eval_app.command("seg")
 def eval_seg(model: str = typer.Option(..., help=_MODEL_HELP), checkpoint: Optional[Path] = typer.Option(None),
-             train: List[Path] = typer.Option(...), val: List[Path] = typer.Option(...),
+             train: List[str] = typer.Option(...), val: List[str] = typer.Option(...),
              preset: Optional[str] = typer.Option(None), size: int = typer.Option(224),
              epochs: int = typer.Option(20), lr: float = typer.Option(1e-2), seed: int = typer.Option(0),
              device: str = typer.Option("cpu"), cache_dir: Optional[Path] = typer.Option(None),

@@ -8,10 +8,10 @@ import typer
 
 
 def train(config: str = typer.Option("tiny", help="packaged config (tiny, vits14, vitl14) or a YAML path"),
-          data: Path = typer.Option(..., help="mixture YAML, or a set directory"),
+          data: str = typer.Option(..., help="mixture YAML, or a set directory (or a URL)"),
           out: Path = typer.Option(..., "--out", help="run directory (resumes when it holds a checkpoint)"),
-          knn_train: Optional[List[Path]] = typer.Option(None, help="labelled set(s) for the kNN monitor (train)"),
-          knn_val: Optional[List[Path]] = typer.Option(None, help="labelled set(s) for the kNN monitor (val)"),
+          knn_train: Optional[List[str]] = typer.Option(None, help="labelled set(s) for the kNN monitor (train)"),
+          knn_val: Optional[List[str]] = typer.Option(None, help="labelled set(s) for the kNN monitor (val)"),
           knn_limit: Optional[int] = typer.Option(None, help="at most N images per kNN set"),
           max_steps: Optional[int] = typer.Option(None, help="stop after this many steps (the schedule is kept)"),
           resume: bool = typer.Option(True, help="resume from the latest checkpoint in --out"),

@@ -9,70 +9,25 @@
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-import os
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
-import pyarrow as pa
-import pyarrow.parquet as pq
 
-from ..format import manifest as mf
+from .. import storage
 from ..format import outdir
 from ..format.outdir import OutputLock
 from .converter import ConversionError, Converter
 from .executors import get_executor
 from .limits import pixel_limit
-from .plan import PLAN_DIR, ConvertSpec, Plan, converter_for, curation_for, iter_plan_items, load_input_report, \
+from .plan import PLAN_DIR, ConvertSpec, Plan, converter_for, iter_plan_items, load_input_report, \
     make_plan, parse_part, save_or_check_plan, saved_plan_matches
-from .units import UNITS_DIR, curated_samples, load_unit_record, reset_converter_cache, unit_name
+from .setfiles import write_set_files
+from .summary import ConvertSummary, progress_bar
+from .units import UNITS_DIR, load_unit_record, reset_converter_cache
 
 __all__ = ["ConvertSpec", "ConvertSummary", "convert", "iter_plan_items", "PLAN_DIR", "UNITS_DIR"]
-
-
-@dataclass
-class ConvertSummary:
-    out: Path
-    num_samples: int = 0
-    total_bytes: int = 0
-    skipped: dict[str, dict] = field(default_factory=dict)
-    ignored: dict[str, dict] = field(default_factory=dict)
-    curation: dict[str, Any] = field(default_factory=dict)
-    units_total: int = 0
-    units_done_before: int = 0
-    units_run: int = 0
-    seconds: float = 0.0
-    finished: bool = False
-    dry_run: bool = False
-
-    @property
-    def num_skipped(self) -> int:
-        return sum(v["count"] for v in self.skipped.values())
-
-    def lines(self) -> list[str]:
-        rate = self.num_samples / self.seconds if self.seconds > 0 else 0.0
-        if self.dry_run:
-            out = [f"dry run for {self.out} (nothing written): {self.num_samples} samples would be kept, "
-                   f"{self.num_skipped} inputs skipped; {self.seconds:.1f} s"]
-            out += self._skip_lines()
-            return out + [f"curation would drop {r}: {n}" for r, n in sorted(self.curation.get("dropped", {}).items())]
-        out = [f"set: {self.out}" + ("" if self.finished else "  (unfinished: run the remaining parts)"),
-               f"converted: {self.num_samples} samples, {self.total_bytes / 1e6:.1f} MB in {self.seconds:.1f} s"
-               f" ({rate:.1f} samples/s); units {self.units_run} run, {self.units_done_before} already done,"
-               f" {self.units_total} total"]
-        out += self._skip_lines()
-        for reason, n in sorted(self.curation.get("dropped", {}).items()):
-            out.append(f"curation dropped {reason}: {n}")
-        return out
-
-    def _skip_lines(self) -> list[str]:
-        lines = []
-        for word, table in (("skipped", self.skipped), ("ignored", self.ignored)):
-            for reason, v in sorted(table.items()):
-                lines.append(f"{word} {reason}: {v['count']}" + (f"  e.g. {v['examples'][0]}" if v["examples"] else ""))
-        return lines
 
 
 def convert(spec: ConvertSpec, *, workers: int = 1, part: str | None = None, overwrite: bool = False,
@@ -82,8 +37,14 @@ def convert(spec: ConvertSpec, *, workers: int = 1, part: str | None = None, ove
 
     Nothing in ``--out`` is touched before the inputs are planned and the output is known to be safe to write: not
     an input, not inside one, not someone else's folder. ``overwrite`` builds the new set beside the old one and
-    swaps it in once complete, so a failed overwrite leaves the old set as it was.
+    swaps it in once complete, so a failed overwrite leaves the old set as it was. An object-store ``--out`` is
+    built in a local staging folder and uploaded unit by unit in commit order (:mod:`.remote_out`).
     """
+    if storage.is_remote(spec.out):
+        from .remote_out import convert_to_url
+
+        return convert_to_url(spec, workers=workers, part=part, overwrite=overwrite, executor=executor,
+                              ray_address=ray_address, progress=progress, dry_run=dry_run)
     t0 = time.perf_counter()
     out = Path(spec.out)
     reset_converter_cache()
@@ -103,13 +64,13 @@ def convert(spec: ConvertSpec, *, workers: int = 1, part: str | None = None, ove
     with pixel_limit(spec.max_pixels):
         plan = make_plan(spec, conv)
         if dry_run:
-            return _dry_run(plan, conv, t0)
+            return dry_run(plan, conv, t0)
     if not replacing:
         outdir.make_dir(out)
         units = _part_units(plan, part_slice)
         lock = OutputLock(out, units[0], units[-1] + 1 if part_slice else None, what="a second conversion") \
             if units else None
-        with lock or _nothing():
+        with lock or contextlib.nullcontext():
             return _run(spec, plan, conv, units, workers, executor, ray_address, progress, t0)
     staging = outdir.staging_dir(out)
     outdir.check_separate(staging, conv.input_paths())
@@ -122,11 +83,6 @@ def convert(spec: ConvertSpec, *, workers: int = 1, part: str | None = None, ove
                 outdir.swap_in(staging, out)
             summary.out = out
     return summary
-
-
-class _nothing:
-    def __enter__(self) -> None: ...
-    def __exit__(self, *exc: object) -> None: ...
 
 
 def _part_units(plan: Plan, part: tuple[int, int] | None) -> list[int]:
@@ -146,7 +102,7 @@ def _run(spec: ConvertSpec, plan: Plan, conv: Converter, units: list[int], worke
     done = {u: r for u in units if (r := load_unit_record(out, u)) is not None}
     todo = [u for u in units if u not in done]
     summary = ConvertSummary(out=out, units_total=plan.num_units, units_done_before=len(done))
-    bar = _progress(total=sum(len(plan.unit_items(u)) for u in units), initial=sum(len(plan.unit_items(u)) for u in done),
+    bar = progress_bar(total=sum(len(plan.unit_items(u)) for u in units), initial=sum(len(plan.unit_items(u)) for u in done),
                     enabled=progress, desc=f"convert {spec.source}")
     counted = {"samples": 0}
 
@@ -167,13 +123,8 @@ def _run(spec: ConvertSpec, plan: Plan, conv: Converter, units: list[int], worke
         summary.finished = _finalize_if_complete(out, plan, spec, conv)
     summary.skipped, summary.ignored = load_input_report(out)
     for u in units:
-        rec = load_unit_record(out, u)
-        if rec is None:
-            continue
-        summary.num_samples += sum(s["num_samples"] for s in rec["shards"])
-        summary.total_bytes += sum(s["bytes"] for s in rec["shards"])
-        mf.merge_skips(summary.skipped, rec["skipped"])
-        mf.merge_curation(summary.curation, rec["curation"])
+        if (rec := load_unit_record(out, u)) is not None:
+            summary.add_unit(rec)
     summary.seconds = time.perf_counter() - t0
     return summary
 
@@ -185,59 +136,7 @@ def _finalize_if_complete(out: Path, plan: Plan, spec: ConvertSpec, conv: Conver
         if rec is None:
             return False
         records.append(rec)
-    shards: list[dict] = []
-    skipped, ignored = load_input_report(out)
-    curation: dict = {"kept": 0, "dropped": {"target_count": plan.dropped_by_target} if plan.dropped_by_target else {}}
-    tables = []
-    for u, rec in enumerate(records):
-        shards.extend(rec["shards"])
-        mf.merge_skips(skipped, rec["skipped"])
-        mf.merge_curation(curation, rec["curation"])
-        tables.append(pq.read_table(out / UNITS_DIR / f"{unit_name(u)}.parquet"))
-    index = pa.concat_tables(tables) if tables else mf.INDEX_SCHEMA.empty_table()
-    # the last two --part processes may finish together: each writes through a temporary name of its own
-    tmp = out / f".{mf.INDEX_NAME}.{os.getpid()}.tmp"
-    pq.write_table(index, tmp)
-    os.replace(tmp, out / mf.INDEX_NAME)
-    man = mf.new_manifest(source=spec.source, options=spec.options,
-                          curation_options=curation_for(type(conv), spec.curation).to_json(),
-                          shards=shards, skipped=skipped, curation=curation,
-                          extra={"input": spec.root, "converter_kind": conv.kind, "num_inputs": len(plan.items),
-                                 "ignored": ignored,
-                                 "storage": {"float": spec.float_storage, "zstd_level": spec.zstd_level}})
-    outdir.shared_write_json(out / mf.MANIFEST_NAME, man)
+    write_set_files(out, plan, spec, conv, records)
     return True
-
-
-def _dry_run(plan: Plan, conv: Converter, t0: float) -> ConvertSummary:
-    """Decode and curate every input without writing anything; report what would be kept."""
-    summary = ConvertSummary(out=Path(plan.spec.out), units_total=plan.num_units,
-                             skipped=mf.merge_skips({}, plan.skipped), ignored=dict(plan.ignored))
-    dropped: dict[str, int] = {}
-    for u in range(plan.num_units):
-        # zstd level 1: the bytes are thrown away, and curation judges the decoded depth, which the level does not change
-        for _ in curated_samples(plan.spec, conv, plan.unit_items(u), plan.unit_offsets(u), summary.skipped, dropped,
-                                 level=1):
-            summary.num_samples += 1
-    if plan.dropped_by_target:
-        dropped["target_count"] = plan.dropped_by_target
-    summary.curation = {"kept": summary.num_samples, "dropped": dropped}
-    summary.dry_run = True
-    summary.seconds = time.perf_counter() - t0
-    return summary
-
-
-class _NoBar:
-    def update(self, n: int = 1) -> None: ...
-    def set_postfix(self, **kw: Any) -> None: ...
-    def close(self) -> None: ...
-
-
-def _progress(*, total: int, initial: int, enabled: bool, desc: str):
-    if not enabled:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, initial=initial, desc=desc, unit="input", dynamic_ncols=True)
 
 

@@ -23,6 +23,7 @@ import pyarrow.parquet as pq
 from .. import __version__
 from .record import RECORD_VERSION
 from ..errors import DefmError
+from .. import storage
 from ..util import atomic_write_bytes as _atomic_write_bytes
 
 FORMAT_NAME = "defm-depth-shards"
@@ -68,23 +69,29 @@ def write_index(path: Path, rows: Iterable[dict]) -> None:
     os.replace(tmp, path)
 
 
-def read_index(path: Path, columns: list[str] | None = None, *, max_rows: int | None = None) -> pa.Table:
-    """A set's (or a unit's) Parquet index; one file, read without the dataset layer (several times faster).
+def read_index(path: Path | str, columns: list[str] | None = None, *, max_rows: int | None = None) -> pa.Table:
+    """A set's (or a unit's) Parquet index — a URL's from the node's cached copy — read as one file, without the
+    dataset layer (several times faster).
 
     Raises OSError for something that is not a regular file (a FIFO would block) and ValueError, before
     reading any column, for an index of more than ``max_rows`` rows.
     """
-    if not Path(path).is_file():
-        raise OSError(f"{path}: {'not a regular file' if Path(path).exists() else 'missing'}")
-    pf = pq.ParquetFile(path)
+    local = storage.local_copy(path)
+    if not local.is_file():
+        raise OSError(f"{storage.display(path)}: {'not a regular file' if local.exists() else 'missing'}")
+    pf = pq.ParquetFile(local)
     if max_rows is not None and pf.metadata.num_rows > max_rows:
-        raise ValueError(f"{path}: {pf.metadata.num_rows} rows, more than the {max_rows} samples of its set")
+        raise ValueError(f"{storage.display(path)}: {pf.metadata.num_rows} rows, more than the {max_rows} samples "
+                         "of its set")
     return pf.read(columns=columns)
 
 
-def resolve_set_dir(path: str | os.PathLike) -> Path:
-    """A set directory, given the directory itself or its manifest.json."""
-    p = Path(path)
+def resolve_set_dir(path: str | os.PathLike) -> Path | str:
+    """A set directory, given the directory itself or its manifest.json (a URL stays a string)."""
+    if storage.is_remote(path):
+        url = storage.check_url(os.fspath(path))
+        return str(storage.parent(url)) if url.endswith(".json") else url
+    p = storage.local_path(path)
     if p.is_file() and p.name.endswith(".json"):
         return p.parent
     return p
@@ -93,24 +100,29 @@ def resolve_set_dir(path: str | os.PathLike) -> Path:
 def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
     """A set's manifest, checked: the format, field types, and shard and index paths that stay in the set."""
     d = resolve_set_dir(path)
-    mp = d / MANIFEST_NAME
-    if not mp.exists():
-        raise ManifestError(f"{d}: no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
-    if not mp.is_file():
-        raise ManifestError(f"{mp}: not a regular file")
+    mp = storage.join(d, MANIFEST_NAME)
+    where = storage.display(mp)
+    if not storage.exists(mp):
+        raise ManifestError(f"{storage.display(d)}: no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
+    if not storage.is_remote(mp) and not Path(mp).is_file():
+        raise ManifestError(f"{where}: not a regular file")
     try:
-        m = json.loads(mp.read_bytes())
-    except (OSError, ValueError, RecursionError) as e:
-        raise ManifestError(f"{mp}: not valid JSON ({e})") from e
+        data = storage.local_copy(mp).read_bytes()
+    except (OSError, storage.StorageError) as e:
+        raise ManifestError(f"{where}: unreadable ({e})") from e
+    try:
+        m = json.loads(data)
+    except (ValueError, RecursionError) as e:
+        raise ManifestError(f"{where}: not valid JSON ({e})") from e
     if not isinstance(m, dict) or m.get("format") != FORMAT_NAME:
         got = m.get("format") if isinstance(m, dict) else type(m).__name__
-        raise ManifestError(f"{mp}: format is {got!r}, expected {FORMAT_NAME!r}")
+        raise ManifestError(f"{where}: format is {got!r}, expected {FORMAT_NAME!r}")
     version = m.get("format_version", 0)
     if not _is_count(version):
-        raise ManifestError(f"{mp}: format_version {version!r} is not an integer")
+        raise ManifestError(f"{where}: format_version {version!r} is not an integer")
     if version > FORMAT_VERSION:
-        raise ManifestError(f"{mp}: format_version {m['format_version']} is newer than this tool's {FORMAT_VERSION}")
-    _check_fields(m, mp)
+        raise ManifestError(f"{where}: format_version {m['format_version']} is newer than this tool's {FORMAT_VERSION}")
+    _check_fields(m, where)
     return m
 
 
@@ -126,7 +138,7 @@ def safe_relative_path(p: Any) -> bool:
     return not pp.is_absolute() and ".." not in pp.parts
 
 
-def _check_fields(m: dict[str, Any], mp: Path) -> None:
+def _check_fields(m: dict[str, Any], mp: str) -> None:
     shards = m.get("shards", [])
     if not isinstance(shards, list):
         raise ManifestError(f"{mp}: shards is {type(shards).__name__}, not a list")

@@ -15,6 +15,8 @@ import tarfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .. import storage
+
 MEMBER_ORDER = ("json", "depth.zst", "seg.zst")
 DEFAULT_MAX_COUNT = 1000
 DEFAULT_MAX_BYTES = 256 * 1024 * 1024
@@ -52,6 +54,8 @@ def _tarinfo(name: str, size: int) -> tarfile.TarInfo:
 
 
 def sha256_file(path: str | os.PathLike, bufsize: int = 1 << 20) -> str:
+    if storage.is_remote(path):
+        return storage.sha256(path)
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while chunk := f.read(bufsize):

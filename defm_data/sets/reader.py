@@ -13,7 +13,7 @@ import stat
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, BinaryIO, Iterator
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -23,6 +23,7 @@ from ..format.manifest import (INDEX_NAME, MANIFEST_NAME, ManifestError, load_ma
                                resolve_set_dir)
 from ..format.record import SampleError, decode_members
 from ..format.tarscan import TarFormatError, TarSample, scan_tar
+from .. import storage
 
 #: the only member extensions a reader ever looks at; anything else in a shard is ignored unread
 KNOWN_MEMBERS = ("json", DEPTH_MEMBER, SEG_MEMBER)
@@ -76,19 +77,21 @@ def _rows_from(table: pa.Table, shard: str) -> list[IndexRow]:
 
 
 def index_rows_for(shard_path: str | os.PathLike) -> list[IndexRow] | None:
-    """The index rows of one shard, sorted by offset, from its set's ``index.parquet`` (or a conversion part's
-    ``units/*.parquet``); None when there is no readable index beside it."""
-    p = Path(shard_path)
-    d = p.parent
+    """The index rows of one shard, sorted by offset, from its set's ``index.parquet`` (or a local conversion
+    part's ``units/*.parquet``); None when there is no readable index beside it."""
+    d, name = storage.parent(shard_path), storage.basename(shard_path)
     cols = ["key", "shard", "offset", "size"]
     try:
-        if (d / MANIFEST_NAME).exists():
+        if storage.exists(storage.join(d, MANIFEST_NAME)):
             m = load_manifest(d)
-            return _rows_from(read_index(d / m.get("index", INDEX_NAME), cols, max_rows=m["num_samples"]), p.name)
-        units = sorted((d / _UNITS_DIR).glob("unit-*.parquet"))
+            index = read_index(storage.join(d, m.get("index", INDEX_NAME)), cols, max_rows=m["num_samples"])
+            return _rows_from(index, name)
+        if storage.is_remote(d):
+            return None
+        units = sorted((Path(d) / _UNITS_DIR).glob("unit-*.parquet"))
         if units:
-            return [r for u in units for r in _rows_from(read_index(u, cols), p.name)] or None
-    except (OSError, ValueError, KeyError, TypeError, pa.ArrowException, ManifestError):
+            return [r for u in units for r in _rows_from(read_index(u, cols), name)] or None
+    except (OSError, ValueError, KeyError, TypeError, pa.ArrowException, ManifestError, storage.StorageError):
         return None
     return None
 
@@ -114,25 +117,27 @@ def scan_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, wit
     ``decode=False`` only walks the tar (``sample`` is then always None).
     """
     errors = errors if errors is not None else ReadErrors()
-    where = str(path)
+    where = storage.display(path)
     try:
-        if not stat.S_ISREG(os.stat(path).st_mode):  # a FIFO or a device would block or never end
-            errors.add("unreadable_shard", f"{where}: not a regular file")
-            return
-        f = open(path, "rb", buffering=1 << 20)
-    except FileNotFoundError:
+        f, size = _open_shard(path)
+    except (FileNotFoundError, storage.ObjectNotFound):
         errors.add("missing_shard", f"{where}: shard file missing")
         return
-    except OSError as e:
+    except _NotAFile:
+        errors.add("unreadable_shard", f"{where}: not a regular file")
+        return
+    except (OSError, storage.StorageError) as e:
         errors.add("unreadable_shard", f"{where}: cannot open ({e})")
         return
     with f:
-        size = os.fstat(f.fileno()).st_size
         start = 0
         while True:
             try:
                 for ts in scan_tar(f, _KEEP, where, start=start, file_size=size):
                     yield ShardSample(ts, _decode(ts, where, errors, with_seg) if decode else None)
+                return
+            except (OSError, storage.StorageError) as e:  # a read that failed past its retries
+                errors.add("unreadable_shard", f"{where}: read failed ({e})")
                 return
             except TarFormatError as e:
                 if rows is None:
@@ -150,6 +155,21 @@ def scan_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, wit
                 start = nxt
 
 
+class _NotAFile(OSError):
+    pass
+
+
+def _open_shard(path: str | os.PathLike) -> tuple[BinaryIO, int]:
+    """An open shard and its size: a local regular file, or a remote object read in ranged blocks."""
+    if storage.is_remote(path):
+        size = storage.size_of(path)
+        return storage.open_binary(path, size=size), size
+    if not stat.S_ISREG(os.stat(path).st_mode):  # a FIFO or a device would block or never end
+        raise _NotAFile(path)
+    f = open(path, "rb", buffering=1 << 20)
+    return f, os.fstat(f.fileno()).st_size
+
+
 def iter_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True,
                skip: int = 0) -> Iterator[dict[str, Any]]:
     """Decoded samples of one shard; corrupt samples and damaged tar structure are skipped and counted.
@@ -161,13 +181,18 @@ def iter_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, wit
             yield s.sample
 
 
-def shard_paths(path: str | os.PathLike) -> list[Path]:
+def shard_paths(path: str | os.PathLike) -> list[Path | str]:
     d = resolve_set_dir(path)
     m = load_manifest(d)
-    return [d / s["path"] for s in m["shards"]]
+    return [storage.join(d, s["path"]) for s in m["shards"]]
 
 
-def iter_samples(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True) -> Iterator[dict[str, Any]]:
-    """Every sample of a converted set (a set directory or its manifest.json), in shard order."""
+def iter_samples(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True,
+                 storage_options: dict[str, Any] | None = None) -> Iterator[dict[str, Any]]:
+    """Every sample of a converted set (a set directory, its manifest.json, or their URL), in shard order.
+
+    ``storage_options``: fsspec options for a URL (an endpoint, ``anon``...), on top of the environment's."""
+    if storage_options and storage.is_remote(path):
+        storage.register(str(resolve_set_dir(path)), storage_options)
     for sp in shard_paths(path):
         yield from iter_shard(sp, errors=errors, with_seg=with_seg)

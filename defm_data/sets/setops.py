@@ -25,6 +25,7 @@ from .reader import ReadErrors, scan_shard
 from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardSink, sha256_file
 from ..errors import DefmError
 from ..util import seeded_hash64
+from .. import storage
 
 CORRUPT_INPUT = "corrupt_input"
 
@@ -35,8 +36,8 @@ class SetOpError(DefmError):
 
 @dataclass
 class SetInput:
-    directory: Path
-    shards: list[Path]
+    directory: Path | str
+    shards: list[Path | str]
     source: str
     manifest: dict | None
     recorded: list[dict] = field(default_factory=list)  # each shard's path, bytes, sha256 as its writer recorded
@@ -44,6 +45,8 @@ class SetInput:
 
 def open_input(path: str | Path) -> SetInput:
     d = mf.resolve_set_dir(path)
+    if storage.is_remote(d):
+        return _open_remote_input(str(d))
     if (d / mf.MANIFEST_NAME).exists():
         m = mf.load_manifest(d)
         return SetInput(d, [d / s["path"] for s in m["shards"]], m["source"], m, m["shards"])
@@ -76,10 +79,12 @@ def damaged_shards(inp: SetInput) -> list[str]:
     """Why each damaged input shard fails: missing, or its size or sha256 differs from what its writer recorded."""
     out = []
     for sp, rec in zip(inp.shards, inp.recorded):
-        if not sp.is_file():
-            out.append(f"{sp}: {'not a regular file' if sp.exists() else 'missing'}")
-        elif sp.stat().st_size != rec.get("bytes"):
-            out.append(f"{sp}: {sp.stat().st_size} bytes, its manifest says {rec.get('bytes')}")
+        if not storage.exists(sp):
+            out.append(f"{sp}: missing")
+        elif not storage.is_remote(sp) and not Path(sp).is_file():
+            out.append(f"{sp}: not a regular file")
+        elif (size := storage.size_of(sp)) != rec.get("bytes"):
+            out.append(f"{sp}: {size} bytes, its manifest says {rec.get('bytes')}")
         elif sha256_file(sp) != rec.get("sha256"):
             out.append(f"{sp}: sha256 differs from its manifest's")
     return out
@@ -163,6 +168,9 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
 def _check_target(od: Path, ins: list[SetInput], overwrite: bool, *, flag: str) -> None:
     """Refuse, before anything is read or written, an output that overlaps an input, holds someone else's files,
     or holds a set that may not be replaced."""
+    if storage.is_remote(od):
+        _remote_listing(str(od), overwrite)
+        return
     outdir.check_separate(od, [i.directory for i in ins], flag=flag)
     state = outdir.inspect_output(od)
     outdir.refuse_foreign(od, state)
@@ -177,6 +185,8 @@ def _write(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, 
            options: dict, corrupt: dict) -> dict:
     """Build the set in a staging folder beside ``od`` and move it in once complete: a failure leaves ``od`` as
     it was (an old set stays intact), and only the old set's own files are ever removed."""
+    if storage.is_remote(od):
+        return _write_remote(ins, str(od), wanted, src, sps, msb, overwrite, options, corrupt)
     staging = outdir.staging_dir(od)
     outdir.check_separate(staging, [i.directory for i in ins])
     created = not od.exists()
@@ -238,3 +248,75 @@ def _wanted_members(ins: list[SetInput], wanted: set[str]) -> Iterator[tuple[str
             for ss in scan_shard(sp, decode=False):
                 if ss.tar.key in wanted and ss.tar.problem is None:
                     yield ss.tar.key, ss.tar.members
+
+
+def _open_remote_input(d: str) -> SetInput:
+    """A set (or a conversion part: unit records, no manifest) at a URL."""
+    from ..storage import fs as rfs
+
+    if storage.exists(storage.join(d, mf.MANIFEST_NAME)):
+        m = mf.load_manifest(d)
+        return SetInput(d, [storage.join(d, s["path"]) for s in m["shards"]], m["source"], m, m["shards"])
+    try:
+        names = sorted(n for n in rfs.list_objects(d) if n.startswith(f"{UNITS_DIR}/unit-") and n.endswith(".json"))
+    except storage.StorageError as e:
+        raise SetOpError(str(e)) from e
+    if not names:
+        raise SetOpError(f"{storage.display(d)}: neither a set (manifest.json) nor a conversion part (units/*.json)")
+    shards, source, recorded = [], "", []
+    for n in names:
+        try:
+            rec = json.loads(rfs.read_bytes(str(storage.join(d, n))))
+            part = [s for s in rec["shards"] if isinstance(s, dict)]
+        except (ValueError, KeyError, TypeError, storage.StorageError) as e:
+            raise SetOpError(f"{storage.display(d)}/{n}: unreadable unit record ({e})") from e
+        bad = [s.get("path") for s in part if not mf.safe_relative_path(s.get("path"))]
+        if bad:
+            raise SetOpError(f"{storage.display(d)}/{n}: unsafe shard path {bad[0]!r}")
+        shards += [storage.join(d, s["path"]) for s in part]
+        recorded += part
+    plan = storage.join(d, ".plan/plan.json")
+    if storage.exists(plan):
+        try:
+            source = str(json.loads(rfs.read_bytes(str(plan)))["spec"]["source"])
+        except (ValueError, KeyError, TypeError, storage.StorageError) as e:
+            raise SetOpError(f"{storage.display(plan)}: unreadable plan ({e})") from e
+    return SetInput(d, shards, source, None, recorded)
+
+
+def _remote_listing(url: str, overwrite: bool) -> dict[str, int]:
+    """The objects under an output URL; refuses a read-only scheme, and a non-empty prefix without --overwrite."""
+    from ..storage import fs as rfs
+    from ..storage.urls import READ_ONLY, scheme_of
+
+    try:
+        url = storage.check_url(url)
+        if scheme_of(url) in READ_ONLY:
+            raise SetOpError(f"{storage.display(url)}: {scheme_of(url)}:// locations are read-only")
+        listing = rfs.list_objects(url)
+    except storage.StorageError as e:
+        raise SetOpError(str(e)) from e
+    if mf.MANIFEST_NAME in listing and not overwrite:
+        raise SetOpError(f"{storage.display(url)} already holds a finished set; pass --overwrite to replace it")
+    if listing and not overwrite:
+        raise SetOpError(f"{storage.display(url)} is not empty ({len(listing)} objects, e.g. {sorted(listing)[0]}); "
+                         "choose an empty prefix or pass --overwrite")
+    return listing
+
+
+def _write_remote(ins: list[SetInput], url: str, wanted: set[str], src: str, sps: int, msb: int, overwrite: bool,
+                  options: dict, corrupt: dict) -> dict:
+    """Build the set in a local staging folder, then upload shards, index and manifest, in that order (object
+    stores have no rename: the manifest, last, is what makes the set exist)."""
+    from ..convert.remote_out import remove_old_set
+    from ..storage.upload import staging_dir, upload_in_order
+
+    listing = _remote_listing(url, overwrite)
+    staged = staging_dir(url)
+    outdir.remove_owned(staged)
+    man = _build(ins, staged, wanted, src, sps, msb, options, corrupt)  # the inputs are read in full first
+    if listing:
+        remove_old_set(url, listing)
+    upload_in_order(staged, url, [[s["path"] for s in man["shards"]], [mf.INDEX_NAME], [mf.MANIFEST_NAME]])
+    outdir.remove_owned(staged)
+    return man

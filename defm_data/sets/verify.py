@@ -20,6 +20,7 @@ from ..convert.units import index_row
 from ..format.manifest import INDEX_NAME, INDEX_SCHEMA, ManifestError, load_manifest, read_index, resolve_set_dir
 from ..format.sample import depth_summary
 from ..format.shards import sha256_file
+from .. import storage
 from .reader import IndexRow, ReadErrors, scan_shard
 
 _MAX_ROW_PROBLEMS = 5  # per shard: the first few index disagreements are listed, then a count
@@ -28,7 +29,7 @@ _FLOAT_COLUMNS = ("valid_fraction", "depth_min", "depth_median", "depth_max")
 
 @dataclass
 class VerifyReport:
-    set_dir: Path
+    set_dir: Path | str
     shards_checked: int = 0
     samples_checked: int = 0
     problems: list[str] = field(default_factory=list)
@@ -131,9 +132,9 @@ def verify_set(path: str | Path, *, decode: bool = True, progress: bool = False)
     except ManifestError as e:
         rep.problems.append(str(e))
         return rep
-    idx_path = d / m.get("index", INDEX_NAME)
+    idx_path = storage.join(d, m.get("index", INDEX_NAME))
     by_shard: dict[str, list[dict[str, Any]]] | None = None
-    if idx_path.exists():
+    if storage.exists(idx_path):
         by_shard = _read_index(idx_path, rep, m["num_samples"])
         if by_shard is not None:
             n_rows = sum(len(v) for v in by_shard.values())
@@ -152,12 +153,15 @@ def verify_set(path: str | Path, *, decode: bool = True, progress: bool = False)
 
         it = tqdm(shards, desc="verify", unit="shard")
     for s in it:
-        sp = d / s["path"]
+        sp = storage.join(d, s["path"])
         rep.shards_checked += 1
-        if not sp.is_file():  # also keeps a FIFO or a device from being read
-            rep.problems.append(f"{sp}: {'not a regular file' if sp.exists() else 'missing'}")
+        if not storage.exists(sp):
+            rep.problems.append(f"{sp}: missing")
             continue
-        size = sp.stat().st_size
+        if not storage.is_remote(sp) and not Path(sp).is_file():  # also keeps a FIFO or a device from being read
+            rep.problems.append(f"{sp}: not a regular file")
+            continue
+        size = storage.size_of(sp)
         if size != s["bytes"]:
             rep.problems.append(f"{sp}: {size} bytes, manifest says {s['bytes']}")
         digest = sha256_file(sp)

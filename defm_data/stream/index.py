@@ -26,6 +26,7 @@ import pyarrow.compute as pc
 from ..format.limits import max_sample_bytes
 from ..format.manifest import INDEX_NAME, ManifestError, load_manifest, read_index
 from .plan import mix64
+from .. import storage
 
 log = logging.getLogger("defm_data.stream")
 
@@ -136,8 +137,8 @@ class StreamIndexError(ManifestError):
 class SourceIndex:
     """The samples of one mixture source (one or several sets), addressable by id."""
 
-    def __init__(self, set_dirs: Sequence[Path], *, cache_root: Path | None | bool = None):
-        self.set_dirs = [Path(d) for d in set_dirs]
+    def __init__(self, set_dirs: Sequence[Path | str], *, cache_root: Path | None | bool = None):
+        self.set_dirs = [d if storage.is_remote(d) else Path(d) for d in set_dirs]
         self.shard_paths: list[str] = []
         counts: list[int] = []
         h = hashlib.sha256(f"v{CACHE_VERSION}".encode())
@@ -146,16 +147,22 @@ class SourceIndex:
             m = load_manifest(d)
             self._manifests.append(m)
             for s in m["shards"]:
-                self.shard_paths.append(str(d / s["path"]))
+                self.shard_paths.append(str(storage.join(d, s["path"])))
                 counts.append(int(s["num_samples"]))
                 h.update(f"{s['path']}:{s['sha256']}:{s['num_samples']};".encode())
             h.update(b"|")
         self.digest = h.hexdigest()[:32]
         for d, m in zip(self.set_dirs, self._manifests):  # the cache also follows edits of the index files
+            ip = storage.join(d, m.get("index", INDEX_NAME))
             try:
-                st = os.stat(d / m.get("index", INDEX_NAME))
-                h.update(f"{st.st_size}:{st.st_mtime_ns}|".encode())
-            except OSError:
+                if storage.is_remote(ip):
+                    from ..storage import fs as rfs
+
+                    h.update(f"{rfs.info(str(ip)).get('etag')}|".encode())
+                else:
+                    st = os.stat(ip)
+                    h.update(f"{st.st_size}:{st.st_mtime_ns}|".encode())
+            except (OSError, storage.StorageError):
                 h.update(b"-|")
         self._cache_key = h.hexdigest()[:32]
         self.shard_counts = np.asarray(counts, dtype=np.int64)
@@ -173,7 +180,7 @@ class SourceIndex:
         max_size = min(max_sample_bytes(), np.iinfo(np.int32).max)
         for d, m in zip(self.set_dirs, self._manifests):
             names = [s["path"] for s in m["shards"]]
-            ip = d / m.get("index", INDEX_NAME)
+            ip = storage.join(d, m.get("index", INDEX_NAME))
             try:
                 t = read_index(ip, ["key", "shard", "offset", "size"],
                                max_rows=sum(int(s["num_samples"]) for s in m["shards"]))
