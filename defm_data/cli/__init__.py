@@ -55,25 +55,19 @@ app = typer.Typer(cls=DefmGroup,
 
 @app.callback()
 def _root(debug: bool = typer.Option(False, "--debug", envvar="DEFM_DEBUG",
-                                     help="on an error, also print the traceback")) -> None:
-    pass
-
-
-register_converters()
-
-
-@app.callback()
-def _storage_options(storage_option: List[str] = typer.Option(
-        [], "--storage-option", metavar="KEY=VALUE",
-        help="fsspec option for every s3:// gs:// az:// https:// location (repeatable; dotted keys nest, e.g. "
-             "config_kwargs.read_timeout=30); the standard environment (AWS_ENDPOINT_URL, AWS_PROFILE, "
-             "AWS_ACCESS_KEY_ID/SECRET, GOOGLE_APPLICATION_CREDENTIALS, AZURE_STORAGE_*) needs no flag")) -> None:
+                                     help="on an error, also print the traceback"),
+          storage_option: List[str] = typer.Option(
+              [], "--storage-option", metavar="KEY=VALUE",
+              help="fsspec option for every s3:// gs:// az:// https:// location (repeatable; dotted keys nest, e.g. "
+                   "config_kwargs.read_timeout=30); the standard environment (AWS_ENDPOINT_URL, AWS_PROFILE, "
+                   "AWS_ACCESS_KEY_ID/SECRET, GOOGLE_APPLICATION_CREDENTIALS, AZURE_STORAGE_*) needs no flag")) -> None:
     if storage_option:
         from .. import storage
 
         storage.set_cli_options(storage.parse_option_args(storage_option))
 
 
+register_converters()
 app.add_typer(convert_app, name="convert")
 model_cmds.register(app)
 app.command()(train_cmd.train)
@@ -195,13 +189,7 @@ def stream(mixture: str = typer.Argument(..., help="a mixture YAML, a set direct
 
 
 def main() -> None:
-    from ..errors import DefmError
-
-    try:
-        app()
-    except DefmError as e:  # a user-caused failure: one line, no traceback
-        typer.echo(f"error: {e}", err=True)
-        raise SystemExit(2)
+    app()
 
 
 if __name__ == "__main__":

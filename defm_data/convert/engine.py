@@ -19,6 +19,7 @@ from .. import storage
 from ..format import outdir
 from ..format.outdir import OutputLock
 from .converter import ConversionError, Converter
+from .dry_run import dry_run as run_dry
 from .executors import get_executor
 from .limits import pixel_limit
 from .plan import PLAN_DIR, ConvertSpec, Plan, converter_for, iter_plan_items, load_input_report, \
@@ -64,7 +65,7 @@ def convert(spec: ConvertSpec, *, workers: int = 1, part: str | None = None, ove
     with pixel_limit(spec.max_pixels):
         plan = make_plan(spec, conv)
         if dry_run:
-            return dry_run(plan, conv, t0)
+            return run_dry(plan, conv, t0)
     if not replacing:
         outdir.make_dir(out)
         units = _part_units(plan, part_slice)

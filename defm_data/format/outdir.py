@@ -27,9 +27,10 @@ import sys
 import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePath, PurePosixPath
 from typing import Iterable, Iterator
 
+from .. import storage
 from ..errors import DefmError
 from .manifest import FORMAT_NAME, INDEX_NAME, MANIFEST_NAME, atomic_write_bytes
 
@@ -57,22 +58,31 @@ class OutputBusy(OutputError):
 # ---------------------------------------------------------------------------------------------------------
 # inputs and outputs apart
 
-def _real(p: str | os.PathLike) -> Path:
-    return Path(os.path.realpath(os.fspath(p)))
+def _real(p: str | os.PathLike) -> tuple[str, PurePath]:
+    """Where ``p`` is, comparable with another location: a local path resolved through links, or a URL's
+    scheme and path (only locations of the same kind can overlap)."""
+    if storage.is_remote(p):
+        scheme, rest = os.fspath(p).rstrip("/").split("://", 1)
+        return scheme, PurePosixPath("/" + rest)
+    return "", Path(os.path.realpath(os.fspath(p)))
 
 
 def check_separate(out: str | os.PathLike, inputs: Iterable[str | os.PathLike], *, flag: str = "--out") -> None:
     """Refuse an output that is, contains or lies inside one of ``inputs`` (both resolved through links)."""
-    ro = _real(out)
+    (ko, ro), where = _real(out), storage.display(out)
     for inp in inputs:
-        ri = _real(inp)
+        ki, ri = _real(inp)
+        if ki != ko:
+            continue
         if ro == ri:
-            raise OutputError(f"{out}: {flag} is the input {inp} itself; choose a new folder for the output")
+            raise OutputError(f"{where}: {flag} is the input {storage.display(inp)} itself; choose a new folder for "
+                              "the output")
         if ri in ro.parents:
-            raise OutputError(f"{out}: {flag} lies inside the input {inp} (its files would become inputs); "
-                              "choose a folder outside it")
+            raise OutputError(f"{where}: {flag} lies inside the input {storage.display(inp)} (its files would become "
+                              "inputs); choose a folder outside it")
         if ro in ri.parents:
-            raise OutputError(f"{out}: {flag} contains the input {inp}; choose a folder that does not")
+            raise OutputError(f"{where}: {flag} contains the input {storage.display(inp)}; choose a folder that "
+                              "does not")
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -137,7 +137,7 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
     # the outputs are checked before any input is read: a refusal costs nothing and touches nothing
     if val_fraction:
         outdir.check_separate(val_out, [out], flag="--val-out")
-    for od, flag in [(Path(out), "--out")] + ([(Path(val_out), "--val-out")] if val_fraction else []):
+    for od, flag in [(_location(out), "--out")] + ([(_location(val_out), "--val-out")] if val_fraction else []):
         _check_target(od, ins, overwrite, flag=flag)
     damaged = _checked_inputs(ins, skip_corrupt)
     errors = ReadErrors()
@@ -154,15 +154,20 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
         raise SetOpError(f"--target-count {target_count} but only {len(train_ranked)} samples available")
     sources = sorted({i.source for i in ins})
     src = name or (sources[0] if len(sources) == 1 else "+".join(sources))
-    outs = {"out": (Path(out), keep)}
+    outs = {"out": (_location(out), keep)}
     if n_val:
-        outs["val"] = (Path(val_out), val_keys)
+        outs["val"] = (_location(val_out), val_keys)
     written = {}
     for role, (od, wanted) in outs.items():
         written[role] = _write(ins, od, wanted, src, samples_per_shard, max_shard_bytes, overwrite,
                                {"inputs": [str(i.directory) for i in ins], "seed": seed, "role": role,
                                 "target_count": target_count, "val_fraction": val_fraction}, corrupt)
     return written
+
+
+def _location(p: str | Path) -> str | Path:
+    """A URL stays a string (``Path`` would fold ``s3://`` into ``s3:/``); a local path becomes a Path."""
+    return p if storage.is_remote(p) else Path(p)
 
 
 def _check_target(od: Path, ins: list[SetInput], overwrite: bool, *, flag: str) -> None:
