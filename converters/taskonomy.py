@@ -69,7 +69,7 @@ class Taskonomy(Uint16PngConverter):
     """Taskonomy: 4.5M renders of 600 scanned buildings."""
 
     name = "taskonomy"
-    kind = "real"  # renders of real building scans; the issue groups it with the real sources
+    kind = "real"  # renders of real building scans, grouped with the real sensors' sources
     summary = "Taskonomy zbuffer (/512, 65535 invalid) or depth_euclidean ray distance -> planar; FoV per image"
     layout = """ROOT/<building>/depth_zbuffer/point_<p>_view_<v>_domain_depth_zbuffer.png   uint16 /512 m, 65535 invalid
     ROOT/<building>/depth_euclidean/..._domain_depth_euclidean.png (ray distance; --domain euclidean)
