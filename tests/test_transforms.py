@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from defm_data.data.transforms import DEFM_MEAN, DEFM_STD, Log1p3Transform, load_stats, log1p3
 
@@ -224,3 +226,85 @@ def test_real_frame_defm_preset():
     np.testing.assert_allclose(got[1:], ref[1:], rtol=2e-6, atol=2e-6)
     full = log1p3(d, "defm", normalize=False)
     assert full.shape == (3, 480, 640) and np.isfinite(full).all()
+
+
+# ------------------------------------------------------------------ the fast kernels against the op sequences, bit for bit
+
+def release_op_sequence(d: torch.Tensor, normalize: bool = True) -> torch.Tensor:
+    """(N,H,W) → (N,3,H,W): the release's preprocessing as plain vectorised torch ops, then Normalize."""
+    from torchvision.transforms import v2 as tv
+
+    n = d.shape[0]
+    t = torch.clamp(torch.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0), 0.0, 100.0)
+    lg = torch.log1p(t).unsqueeze(1)
+    c1 = lg / math.log1p(100.0)
+    c2 = torch.clamp(lg / math.log1p(9.0), 0.0, 1.0)
+    mn = lg.reshape(n, -1).min(1)[0].view(n, 1, 1, 1)
+    mx = lg.reshape(n, -1).max(1)[0].view(n, 1, 1, 1)
+    den = mx - mn
+    c3 = torch.where(den > 0, (lg - mn) / torch.where(den > 0, den, torch.ones_like(den)), torch.zeros_like(lg))
+    x = torch.cat([c1, c2, c3], 1)
+    return tv.Normalize(mean=list(DEFM_MEAN), std=list(DEFM_STD))(x) if normalize else x
+
+
+def paper_op_sequence(d: torch.Tensor) -> torch.Tensor:
+    """(N,H,W) → (N,3,H,W): the paper preset as masked vectorised torch ops (holes zeroed after the channel math)."""
+    n = d.shape[0]
+    valid = (torch.isfinite(d) & (d > 0)).unsqueeze(1)
+    lg = torch.log1p(torch.where(valid[:, 0], d, torch.zeros_like(d))).unsqueeze(1)
+    inf = torch.tensor(float("inf"))
+    lo = torch.where(valid, lg, inf).reshape(n, -1).amin(1).view(n, 1, 1, 1)
+    hi = torch.where(valid, lg, -inf).reshape(n, -1).amax(1).view(n, 1, 1, 1)
+    ok = torch.isfinite(lo) & (hi > lo)
+    c1 = torch.where(ok, (lg - torch.where(ok, lo, 0.0)) / torch.where(ok, hi - lo, 1.0), torch.zeros_like(lg))
+    x = torch.cat([c1, lg / math.log1p(10.0), lg / math.log1p(100.0)], 1)
+    return torch.where(valid, x, torch.zeros_like(x))
+
+
+def _same_bits(a, b) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    return a.shape == b.shape and np.array_equal(a.view(np.uint32), b.view(np.uint32))
+
+
+_special = st.sampled_from([0.0, -0.0, -1.0, float("nan"), float("inf"), float("-inf"), 1e-45, 1e-38, 2.0 ** -61,
+                            3.0, 100.0, 150.0, 3.4e38])
+
+
+@st.composite
+def depth_batches(draw) -> np.ndarray:
+    n, h, w = draw(st.integers(1, 3)), draw(st.integers(1, 23)), draw(st.integers(1, 23))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    scale = draw(st.sampled_from([0.0, 1e-40, 1e-3, 1.0, 10.0, 120.0, 1e6]))
+    d = (rng.random((n, h, w)) * scale).astype(np.float32)
+    if draw(st.booleans()):
+        d[:] = draw(_special)  # flat, all-hole or all one special value
+    for _ in range(draw(st.integers(0, 12))):  # a few special values at random places
+        d[draw(st.integers(0, n - 1)), draw(st.integers(0, h - 1)), draw(st.integers(0, w - 1))] = draw(_special)
+    return d
+
+
+@settings(max_examples=300, deadline=None)
+@given(depth_batches())
+@example(np.array([[[0.0, -0.0, 2.0]]], np.float32))  # +0.0 and -0.0: which zero is the minimum reaches L - min
+@example(np.array([[[2.0, -0.0, 0.0]], [[-0.0, -0.0, -0.0]]], np.float32))
+@example(np.array([[[1e-45, 3.0]], [[0.0, 2.0 ** -61]]], np.float32))  # subnormal and tiny depths
+def test_fast_kernels_give_the_op_sequences_bits(d):
+    """Holes of every kind, -0.0, subnormals, flat and all-hole images, batches: the same float32 bits."""
+    t = torch.from_numpy(d)
+    assert _same_bits(log1p3(d, "defm"), release_op_sequence(t))
+    assert _same_bits(log1p3(d, "defm", normalize=False), release_op_sequence(t, normalize=False))  # signed zeros
+    assert _same_bits(log1p3(t, "paper"), paper_op_sequence(t))
+    assert _same_bits(log1p3(d[0], "paper", normalize=False), paper_op_sequence(t[:1])[0])
+    assert _same_bits(log1p3(t[:, None], "defm"), release_op_sequence(t))
+
+
+def test_fast_kernels_on_a_real_frame_bitwise():
+    import cv2
+
+    path = REALDATA / "open3d_rgbd" / "depth" / "00000.png"
+    if not path.exists():
+        pytest.skip(f"real data not found at {path}")
+    d = torch.from_numpy(cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.float32) / np.float32(1000.0))
+    batch = torch.stack([d, d * 7.5, torch.flip(d, (1,))])
+    assert _same_bits(log1p3(batch, "defm"), release_op_sequence(batch))
+    assert _same_bits(log1p3(batch, "paper"), paper_op_sequence(batch))

@@ -22,12 +22,17 @@ Two presets, both on metric depth in metres with 0 = invalid:
   pins the minimum to 0), zeros when flat;
 * then ``(x - mean) / std`` with the release constants :data:`DEFM_MEAN` / :data:`DEFM_STD`.
 
-The defm preset runs the release's vectorised op sequence in float32 torch (``nan_to_num`` → ``clamp`` →
-``log1p`` → division by the Python-float constants → ``cat`` → torchvision-style ``sub(mean).div(std)`` with float32
-mean/std), so at native resolution it reproduces ``preprocess_depth_batch`` bit for bit. The release resizes
-*after* the channel math; our multi-crop resizes metres first (nearest / hole-aware) and then applies this per crop.
+The defm preset computes every element with the float32 torch operation the release's vectorised sequence uses
+(``nan_to_num`` → ``clamp`` → ``log1p`` → division by the Python-float constants → torchvision-style
+``sub(mean).div(std)`` with float32 mean/std), so at native resolution it reproduces ``preprocess_depth_batch`` bit
+for bit. The release resizes *after* the channel math; our multi-crop resizes metres first (nearest / hole-aware)
+and then applies this per crop.
 
-numpy input goes through the same torch kernels, so numpy and torch results are identical.
+How it is fast without changing a bit: each preset writes into one output buffer (the log depth lives in a channel
+slot until that channel is computed), the per-image reductions run on numpy views of CPU memory, and the
+full-image masks (``where``), which cost more than the arithmetic on a CPU, are replaced by arithmetic that gives
+the same bits (see :func:`_paper_channels`). ``log1p`` is always torch's own, whose bits numpy's does not share.
+numpy input goes through the same kernels, so numpy and torch results are identical.
 """
 from __future__ import annotations
 
@@ -113,24 +118,100 @@ def _as_batch(depth: torch.Tensor) -> tuple[torch.Tensor, tuple[int, ...]]:
     return t.to(torch.float32), lead
 
 
+def _min_positive(flat: np.ndarray) -> np.ndarray:
+    """Per-row minimum over the positive entries of an (N, P) float32 array whose other entries are +0.0.
+
+    Seen as uint32, ``bits - 1`` maps +0.0 to the largest uint32 and keeps the order of every positive float, so a
+    plain min skips the zeros without a mask. A row without a positive entry gives +inf.
+    """
+    lo = (np.subtract(flat.view(np.uint32), np.uint32(1)).min(axis=1) + np.uint32(1)).view(np.float32)
+    return np.where(lo > 0, lo, np.float32(np.inf))
+
+
+#: below this depth log1p could round to 0 and a valid pixel would look like a hole to :func:`_min_positive`
+_SMALLEST_SAFE_DEPTH = np.float32(2.0 ** -60)
+
+
 def _defm_channels(t: torch.Tensor) -> torch.Tensor:
-    """(N,H,W) → (N,3,H,W), the release's op sequence (see module docstring)."""
-    n = t.shape[0]
-    d = torch.clamp(torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0), min=0.0, max=_DEFM_MAX_C1)
-    log_d = torch.log1p(d).unsqueeze(1)  # (N,1,H,W)
-    c_far = log_d / math.log1p(_DEFM_MAX_C1)
-    c_mid = torch.clamp(log_d / math.log1p(_DEFM_MAX_C2), min=0.0, max=1.0)
-    flat = log_d.reshape(n, -1)
-    lo = flat.min(dim=1)[0].view(n, 1, 1, 1)
-    hi = flat.max(dim=1)[0].view(n, 1, 1, 1)
-    span = hi - lo
-    ok = span > 0.0
-    c_rel = torch.where(ok, (log_d - lo) / torch.where(ok, span, torch.ones_like(span)), torch.zeros_like(log_d))
-    return torch.cat([c_far, c_mid, c_rel], dim=1)
+    """(N,H,W) → (N,3,H,W), the release's op sequence (see module docstring), written into one output buffer.
+
+    Every element comes from the same float32 operation as in the release (``nan_to_num``, ``clamp``, ``log1p``,
+    division by the Python-float constant, ``clamp``, ``(L - min) / span``), so the bits are the same; only the
+    temporaries and the full-image ``where`` are gone.
+    """
+    n, h, w = t.shape
+    out = torch.empty((n, 3, h, w), dtype=torch.float32, device=t.device)
+    log_d = out[:, 2]  # the min-max channel's slot holds L until that channel overwrites it
+    torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0, out=log_d)
+    log_d.clamp_(min=0.0, max=_DEFM_MAX_C1).log1p_()
+    torch.div(log_d, math.log1p(_DEFM_MAX_C1), out=out[:, 0])
+    torch.div(log_d, math.log1p(_DEFM_MAX_C2), out=out[:, 1]).clamp_(min=0.0, max=1.0)
+    if t.device.type != "cpu":  # the release's batched form; masks are cheap off the CPU
+        flat = log_d.reshape(n, -1)
+        lo, hi = flat.min(dim=1)[0].view(n, 1, 1), flat.max(dim=1)[0].view(n, 1, 1)
+        span = hi - lo
+        ok = span > 0.0
+        log_d.copy_(torch.where(ok, (log_d - lo) / torch.where(ok, span, torch.ones_like(span)),
+                                torch.zeros_like(log_d)))
+        return out
+    for i, (lo, hi) in enumerate(zip(*_image_min_max(log_d))):
+        span = hi - lo
+        if span > 0.0:
+            log_d[i].sub_(lo).div_(span)
+        else:  # flat image: the release's zeros
+            log_d[i].zero_()
+    return out
+
+
+def _image_min_max(log_d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-image min and max of (N,H,W) CPU log depth (>= 0 or -0.0), as the release's ``min(dim=1)`` gives them.
+
+    numpy's reductions are several times faster. They differ from torch's only in which zero is the minimum when
+    +0.0 and -0.0 both occur, and that sign reaches ``L - min``; so where an image holds a -0.0 (an int32 minimum of
+    INT_MIN) and its minimum is zero, torch's own ``min`` decides.
+    """
+    n = log_d.shape[0]
+    flat = log_d.numpy().reshape(n, -1)  # a view: each image's slot is contiguous
+    lo, hi = flat.min(axis=1), flat.max(axis=1)
+    for i in np.flatnonzero(lo == 0):
+        if flat[i].view(np.int32).min() == np.iinfo(np.int32).min:
+            lo[i] = log_d[i].reshape(1, -1).min(dim=1)[0].item()
+    return torch.from_numpy(lo), torch.from_numpy(hi)
 
 
 def _paper_channels(t: torch.Tensor) -> torch.Tensor:
-    """(N,H,W) → (N,3,H,W): [C1 min-max over valid, C2 /log1p(10), C3 /log1p(100)], holes 0 everywhere."""
+    """(N,H,W) → (N,3,H,W): [C1 min-max over valid, C2 /log1p(10), C3 /log1p(100)], holes 0 everywhere.
+
+    On the CPU, holes (0, negative, NaN, ±inf) become exactly +0.0 before ``log1p``, so C2 and C3 are already 0
+    there, and C1 is computed as ``(max(L, L_min) - L_min) / span``: ``(L - L_min) / span`` on valid pixels and
+    +0.0 on holes. Every element gets the bits of :func:`_paper_channels_masked` (the definition, used on other
+    devices and for subnormal depths), without its full-image masks, which cost more than the arithmetic on a CPU.
+    """
+    if t.device.type != "cpu":
+        return _paper_channels_masked(t)
+    n, h, w = t.shape
+    out = torch.empty((n, 3, h, w), dtype=torch.float32)
+    log_d = out[:, 0]  # C1's slot holds L until C1 overwrites it
+    torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0, out=log_d)
+    log_d.clamp_(min=0.0).abs_()  # abs: a -0.0 input becomes +0.0 like every other hole
+    flat = log_d.numpy().reshape(n, -1)
+    d_min = _min_positive(flat)
+    if (d_min < _SMALLEST_SAFE_DEPTH).any():
+        return _paper_channels_masked(t)
+    log_d.log1p_()  # now every valid pixel is > 0 and every hole +0.0
+    torch.div(log_d, math.log1p(10.0), out=out[:, 1])
+    torch.div(log_d, math.log1p(100.0), out=out[:, 2])
+    for i, (lo, hi) in enumerate(zip(_min_positive(flat), flat.max(axis=1))):
+        if np.isfinite(lo) and hi > lo:  # else no valid pixel or a flat image: C1 = 0
+            lo_t = torch.tensor(lo)
+            torch.maximum(log_d[i], lo_t, out=log_d[i]).sub_(lo_t).div_(torch.tensor(hi - lo))
+        else:
+            log_d[i].zero_()
+    return out
+
+
+def _paper_channels_masked(t: torch.Tensor) -> torch.Tensor:
+    """The paper preset with explicit masks: the definition, used off the CPU and for subnormal depths."""
     n = t.shape[0]
     valid = torch.isfinite(t) & (t > 0)
     log_d = torch.log1p(torch.where(valid, t, torch.zeros_like(t))).unsqueeze(1)
@@ -140,13 +221,11 @@ def _paper_channels(t: torch.Tensor) -> torch.Tensor:
     inf = torch.tensor(float("inf"), dtype=t.dtype, device=t.device)
     lo = torch.where(vflat, flat, inf).amin(dim=1).view(n, 1, 1, 1)
     hi = torch.where(vflat, flat, -inf).amax(dim=1).view(n, 1, 1, 1)
-    ok = torch.isfinite(lo) & (hi > lo)  # no valid pixel → lo=+inf; flat → hi == lo
+    ok = torch.isfinite(lo) & (hi > lo)
     span = torch.where(ok, hi - lo, torch.ones_like(hi))
     base = torch.where(ok, lo, torch.zeros_like(lo))
     c1 = torch.where(ok, (log_d - base) / span, torch.zeros_like(log_d))
-    c2 = log_d / math.log1p(10.0)
-    c3 = log_d / math.log1p(100.0)
-    x = torch.cat([c1, c2, c3], dim=1)
+    x = torch.cat([c1, log_d / math.log1p(10.0), log_d / math.log1p(100.0)], dim=1)
     return torch.where(v, x, torch.zeros_like(x))
 
 
@@ -184,7 +263,7 @@ def log1p3(
     if norm is not None:
         m = torch.as_tensor(norm[0], dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
         s = torch.as_tensor(norm[1], dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
-        x = x.sub(m).div_(s)  # torchvision Normalize's order of operations
+        x.sub_(m).div_(s)  # torchvision Normalize's order of operations, in place on the fresh output
     x = x.reshape(*lead, 3, *x.shape[-2:]) if lead else x[0]
     return x.numpy() if is_numpy else x
 

@@ -1,0 +1,76 @@
+"""``log1p3`` per 640×480 frame on one core, both presets, numpy and torch input, beside its floor.
+
+The floor is the work no implementation of either preset can avoid: torch's ``log1p`` over the frame (the one
+transcendental, and the one whose bits the release fixes) written into the third output channel, plus one
+division into each of the other two. ``masked`` is the paper preset written with full-image masks (its definition, and what ran before), for
+scale. Variants are interleaved round by round, so a busy machine slows them alike; the figure is the median
+round. Frames: the real Redwood / TUM / SUN / GraspNet depth of bench_loader, cropped and rescaled, in metres.
+
+Run: ``python benchmarks/bench_transforms.py [--frames 24] [--rounds 15]``.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from bench_loader import base_frames, make_frame  # noqa: E402
+
+from defm_data.data.transforms import _paper_channels_masked, log1p3  # noqa: E402
+
+
+def floor(depth: torch.Tensor) -> torch.Tensor:
+    out = torch.empty((3, *depth.shape))
+    lg = torch.log1p(depth, out=out[2])
+    torch.div(lg, math.log1p(100.0), out=out[0])
+    torch.div(lg, math.log1p(10.0), out=out[1])
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=24)
+    ap.add_argument("--rounds", type=int, default=15)
+    ap.add_argument("--realdata", type=Path, default=REPO.parent / "shared" / "realdata")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    bases = base_frames(args.realdata)
+    frames = [make_frame(bases, i).astype(np.float32) / np.float32(1000.0) for i in range(args.frames)]
+    tensors = [torch.from_numpy(f) for f in frames]
+    variants = {
+        "floor (log1p + 3 channel writes)": lambda: [floor(t) for t in tensors],
+        "paper, numpy in": lambda: [log1p3(f, "paper") for f in frames],
+        "paper, torch in": lambda: [log1p3(t, "paper") for t in tensors],
+        "defm, numpy in": lambda: [log1p3(f, "defm") for f in frames],
+        "defm, torch in": lambda: [log1p3(t, "defm") for t in tensors],
+        "paper, masked definition": lambda: [_paper_channels_masked(t[None]) for t in tensors],
+    }
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    for fn in variants.values():
+        fn()  # warm-up
+    for _ in range(args.rounds):
+        for name, fn in variants.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append((time.perf_counter() - t0) / len(frames))
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"log1p3 on {len(frames)} real-derived 640x480 frames, 1 thread, median of {args.rounds} interleaved rounds "
+          f"(load average {load:.2f}, {os.cpu_count()} cores)")
+    fl = float(np.median(times["floor (log1p + 3 channel writes)"]))
+    print(f"{'variant':34s} {'ms/frame':>9s} {'x floor':>8s}")
+    for name, ts in times.items():
+        ms = float(np.median(ts))
+        print(f"{name:34s} {ms * 1e3:9.2f} {ms / fl:8.2f}")
+
+
+if __name__ == "__main__":
+    main()
