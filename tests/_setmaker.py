@@ -28,8 +28,13 @@ def default_depth(i: int, h: int, w: int) -> np.ndarray:
 
 def make_set(directory: Path, name: str, shard_sizes: Sequence[int], *, h: int = 6, w: int = 8,
              codes_fn: Callable[[int, int, int], np.ndarray] = default_depth,
-             extra_members: dict[int, dict[str, bytes]] | None = None) -> Path:
-    """A finished set (shards, index.parquet, manifest.json) of ``sum(shard_sizes)`` samples at ``directory``."""
+             extra_members: dict[int, dict[str, bytes]] | None = None,
+             divisor_fn: Callable[[int], float] = lambda i: 1000.0,
+             metres_fn: Callable[[int, int, int], np.ndarray] | None = None, float_storage: str = "f16") -> Path:
+    """A finished set (shards, index.parquet, manifest.json) of ``sum(shard_sizes)`` samples at ``directory``.
+
+    Sample ``i`` holds ``codes_fn(i, h, w)`` with divisor ``divisor_fn(i)``, or, with ``metres_fn``, float metres
+    stored as ``float_storage``."""
     directory.mkdir(parents=True, exist_ok=True)
     shards, rows = [], []
     i = 0
@@ -37,9 +42,9 @@ def make_set(directory: Path, name: str, shard_sizes: Sequence[int], *, h: int =
         sink = ShardSink(directory, f"{name}-{j:04d}", max_count=10**9)
         for _ in range(n):
             key = sample_key(name, i)
-            s = DepthSample(origin={"path": f"{i:06d}"}, codes=codes_fn(i, h, w), divisor=1000.0,
-                            labels={"class": i % 7})
-            members, rec = encode_sample(s, source=name, key=key, level=1)
+            depth = {"depth": metres_fn(i, h, w)} if metres_fn else {"codes": codes_fn(i, h, w), "divisor": divisor_fn(i)}
+            s = DepthSample(origin={"path": f"{i:06d}"}, labels={"class": i % 7}, **depth)
+            members, rec = encode_sample(s, source=name, key=key, level=1, float_storage=float_storage)
             members.update((extra_members or {}).get(i, {}))
             sink.add(key, members, {"width": rec["width"], "height": rec["height"],
                                     "valid_fraction": rec["valid_fraction"], "depth_min": rec["depth_min"],

@@ -9,8 +9,10 @@ import pytest
 import torch
 
 from _setmaker import make_set
+from defm_data.parallel import run_tasks
 from defm_data.sets.reader import iter_samples
-from defm_data.sets.stats import HIST_BINS, Moments, compute_stats, transform_fingerprint
+from defm_data.sets import stats as stats_mod
+from defm_data.sets.stats import HIST_BINS, Moments, compute_stats, count_values, processes_for, transform_fingerprint
 from defm_data.data.transforms import log1p3
 
 torch.set_num_threads(1)
@@ -127,3 +129,77 @@ def test_moments_merge_is_exact_and_stable():
         m = m.merge(Moments.of(p))
     assert np.allclose(m.mean, x.mean(axis=1), rtol=1e-15)
     assert np.allclose(m.std, x.std(axis=1), rtol=1e-9)
+
+
+def _metres(seed: int):
+    def fn(i: int, h: int, w: int) -> np.ndarray:
+        rng = np.random.default_rng(seed * 1000 + i)
+        d = np.exp(rng.uniform(np.log(0.02), np.log(300.0), (h, w))).astype(np.float32)  # beyond both clip limits
+        d[rng.random((h, w)) < 0.1] = 0.0
+        return d
+    return fn
+
+
+def _two_pass(xs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    allx = np.concatenate(xs, axis=1)
+    mean = allx.mean(axis=1)
+    return mean, np.sqrt(((allx - mean[:, None]) ** 2).mean(axis=1))
+
+
+@pytest.mark.parametrize("preset", ["paper", "defm"])
+def test_every_stored_dtype_and_mixed_divisors_match_float64_two_pass(tmp_path, preset):
+    """uint16 codes with a divisor per frame, float16 (counted per bit pattern, holes and all) and float32 (the
+    per-pixel path) give the moments and histograms of a float64 two-pass over every transformed pixel."""
+    make_set(tmp_path / "codes", "codes", [7, 5], h=9, w=11, codes_fn=_codes(4),
+             divisor_fn=lambda i: (1000.0, 5000.0, 256.0, 6553.5)[i % 4])
+    make_set(tmp_path / "f16", "f16", [6, 6], h=10, w=7, metres_fn=_metres(5))
+    make_set(tmp_path / "f32", "f32", [4], h=5, w=13, metres_fn=_metres(6), float_storage="f32")
+    mix = {"seed": 0, "epoch_samples": 40, "sources": [{"name": n, "path": str(tmp_path / n), "weight": 1.0}
+                                                       for n in ("codes", "f16", "f32")]}
+    res = compute_stats(mix, tmp_path / "s.json", preset=preset, progress=False, plot=False)
+    xs = {n: [log1p3(s["depth"], preset, normalize=False).reshape(3, -1).astype(np.float64)
+              for s in iter_samples(tmp_path / n)] for n in ("codes", "f16", "f32")}
+    mean, std = _two_pass([x for v in xs.values() for x in v])
+    assert np.allclose(res["mean"], mean, rtol=1e-10, atol=1e-12) and np.allclose(res["std"], std, rtol=1e-10)
+    for n, x in xs.items():
+        m, sd = _two_pass(x)
+        ps = res["per_source"][n]
+        assert np.allclose(ps["mean"], m, rtol=1e-10, atol=1e-12) and np.allclose(ps["std"], sd, rtol=1e-10)
+        depths = [s["depth"] for s in iter_samples(tmp_path / n)]
+        valid = np.concatenate([d[d > 0] for d in depths])
+        h = res["histograms"][n]
+        assert h["counts"] == np.histogram(valid, bins=np.asarray(h["edges_m"]))[0].tolist()
+        assert h["invalid"] == sum(int((d <= 0).sum()) for d in depths)
+        assert sum(h["counts"]) + h["below"] + h["above"] == valid.size
+        vf = res["valid_fraction"][n]
+        assert np.isclose(vf["mean"], np.mean([(d > 0).mean() for d in depths]), rtol=1e-12)
+
+
+def test_count_values_exact_for_every_countable_dtype(monkeypatch):
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 65536, (37, 41)).astype(np.uint16), rng.integers(0, 256, (5, 300)).astype(np.uint8),
+              rng.standard_normal((20, 30)).astype(np.float16), np.full((3, 4), 7, np.uint16)]
+    frames[2][0, :4] = [np.nan, np.inf, -0.0, 0.0]
+    for f in frames:
+        for cv2_limit in (stats_mod._CV2_MAX_PIXELS, 0):  # OpenCV's histogram and numpy's for huge frames
+            monkeypatch.setattr(stats_mod, "_CV2_MAX_PIXELS", cv2_limit)
+            values, counts = count_values(f)
+            want_v, want_c = np.unique(f.view(np.uint16 if f.itemsize == 2 else np.uint8), return_counts=True)
+            assert values.dtype == f.dtype and np.array_equal(values.view(want_v.dtype), want_v)
+            assert np.array_equal(counts, want_c)
+    assert count_values(np.zeros((2, 2), np.float32)) is None
+
+
+def test_workers_give_the_same_bytes_and_small_jobs_stay_in_one_process(two_sets, tmp_path, monkeypatch):
+    assert processes_for(8, frames=39, tasks=5) == 1  # too little work for a second process
+    assert processes_for(2, frames=10_000, tasks=1) == 1 and processes_for(1, frames=10_000, tasks=9) == 1
+    serial = compute_stats(_mixture(two_sets), tmp_path / "a.json", progress=False, plot=False, resume=False)
+    monkeypatch.setattr(stats_mod, "MIN_FRAMES_PER_PROCESS", 1)
+    monkeypatch.setattr(stats_mod, "usable_cpus", lambda: 4)
+    used = []
+    monkeypatch.setattr(stats_mod, "run_tasks", lambda *a, **kw: used.append(kw["processes"]) or run_tasks(*a, **kw))
+    parallel = compute_stats(_mixture(two_sets), tmp_path / "b.json", progress=False, plot=False, resume=False,
+                             workers=3)
+    assert parallel["shards"]["computed"] == 5 and used == [3]
+    for k in ("mean", "std", "modes", "per_source", "histograms", "valid_fraction", "errors"):
+        assert parallel[k] == serial[k]

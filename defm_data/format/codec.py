@@ -107,12 +107,30 @@ def float_dtype_for(name: str) -> np.dtype:
 
 def depth_from_storage(payload: bytes, storage: dict[str, Any]) -> np.ndarray:
     """Decode a depth member to float32 metres, invalid = 0."""
+    return stored_to_metres(stored_depth(payload, storage), storage)
+
+
+def stored_depth(payload: bytes, storage: dict[str, Any]) -> np.ndarray:
+    """Decode a depth member to the stored array (integer codes or floats), checked against its record."""
     arr = decode_array(payload, storage)
     if arr.dtype.kind in "ui":
-        divisor = storage.get("divisor")
-        if not divisor or divisor <= 0:
-            raise CodecError("integer depth without a positive divisor")
-        return codes_to_metres(arr, divisor)
+        depth_divisor(storage)
+    return arr
+
+
+def depth_divisor(storage: dict[str, Any]) -> float:
+    """The positive divisor of integer depth (metres = codes / divisor)."""
+    divisor = storage.get("divisor")
+    if not divisor or divisor <= 0:
+        raise CodecError("integer depth without a positive divisor")
+    return divisor
+
+
+def stored_to_metres(arr: np.ndarray, storage: dict[str, Any]) -> np.ndarray:
+    """The one decode of stored depth values to float32 metres (invalid = 0), for a whole frame or for any array
+    of values in the frame's stored dtype."""
+    if arr.dtype.kind in "ui":
+        return codes_to_metres(arr, depth_divisor(storage))
     out = arr.astype(np.float32)
     out[~np.isfinite(out)] = 0.0
     return out

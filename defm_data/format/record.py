@@ -86,8 +86,13 @@ def encode_sample_with_depth(
     return members, record, metres
 
 
-def decode_members(key: str, members: dict[str, bytes], *, with_seg: bool = True) -> dict[str, Any]:
-    """Decode one sample's members; only ``json``, ``depth.zst`` and ``seg.zst`` are ever read."""
+def decode_members(key: str, members: dict[str, bytes], *, with_seg: bool = True,
+                   stored: bool = False) -> dict[str, Any]:
+    """Decode one sample's members; only ``json``, ``depth.zst`` and ``seg.zst`` are ever read.
+
+    ``stored=True`` gives the stored array as ``"stored"`` instead of metres as ``"depth"`` (same checks; convert
+    with :func:`defm_data.format.codec.stored_to_metres`), for readers that work on the codes themselves.
+    """
     check_key(key)
     if "json" not in members:
         raise SampleError(f"{key}: no json member")
@@ -102,10 +107,10 @@ def decode_members(key: str, members: dict[str, bytes], *, with_seg: bool = True
     if member not in members:
         raise SampleError(f"{key}: record names member {member!r}, which is missing")
     try:
-        depth = codec.depth_from_storage(members[member], storage)
+        depth = (codec.stored_depth if stored else codec.depth_from_storage)(members[member], storage)
     except codec.CodecError as e:
         raise SampleError(f"{key}.{member}: {e}") from e
-    out: dict[str, Any] = {"key": key, "depth": depth, "meta": meta}
+    out: dict[str, Any] = {"key": key, "stored" if stored else "depth": depth, "meta": meta}
     if with_seg and "seg" in meta:
         seg_member = meta["seg"].get("member", codec.SEG_MEMBER)
         if seg_member not in members:

@@ -38,10 +38,11 @@ class ReadErrors:
 
 
 def iter_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True,
-               skip: int = 0) -> Iterator[dict[str, Any]]:
+               skip: int = 0, stored: bool = False) -> Iterator[dict[str, Any]]:
     """Decoded samples of one shard. Corrupt samples and a truncated tail are skipped and counted.
 
-    ``skip`` samples at the start are passed over without decoding (used by exact resume).
+    ``skip`` samples at the start are passed over without decoding (used by exact resume). ``stored=True`` yields
+    the stored depth array as ``"stored"`` instead of metres (see :func:`defm_data.format.record.decode_members`).
     """
     errors = errors if errors is not None else ReadErrors()
     n = 0
@@ -51,7 +52,7 @@ def iter_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, wit
             if n <= skip:
                 continue
             try:
-                yield decode_members(key, members, with_seg=with_seg)
+                yield decode_members(key, members, with_seg=with_seg, stored=stored)
             except (SampleError, ValueError) as e:
                 errors.add("corrupt_sample", f"{path}: {e}")
     except ShardReadError as e:

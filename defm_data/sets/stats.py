@@ -5,9 +5,11 @@ as the model sees it before normalisation, holes included with whatever value th
 channel for ``paper``; for ``defm`` a hole is 0 in the log channels and pins the min-max channel's minimum).
 Std is the population std (divide by n).
 
-Exactness: per image, float64 two-pass (mean, then Σ(x − mean)²); images and shards are combined with Chan et al.'s
-pairwise update of (n, mean, M2), which is exact in exact arithmetic and numerically stable in float64, so the
-result agrees with a float64 two-pass over all pixels to ~1e-12 relative.
+Exactness: float64 two-pass (mean, then Σ(x − mean)²) over a batch of frames; batches and shards are combined with
+Chan et al.'s pairwise update of (n, mean, M2), which is exact in exact arithmetic and numerically stable in float64, so the
+result agrees with a float64 two-pass over all pixels to ~1e-12 relative. Frames stored as uint16 codes or float16
+are not transformed pixel by pixel: the transform is evaluated once per distinct stored value and weighted by the
+value's count (see :class:`PartialBuilder` for why that is exact), which costs about what decoding the frame does.
 
 Two ways to combine sources (both written to stats.json; ``mode`` picks the top-level ``mean``/``std``):
 
@@ -21,6 +23,8 @@ Parallel and resumable: the unit of work is one shard. Its partial (n, mean, M2,
 written to ``<set>/.stats/<preset>/<shard>.json`` keyed by the shard's sha256 and a fingerprint of the transform's
 output on a probe image, so a rerun — or another mixture using the same sets — reuses it, and an interrupted run
 redoes only unfinished shards. Where a set folder is read-only, partials go under ``<out folder>/.stats-cache``.
+``workers=N`` runs shards in this process and up to N − 1 workers (:mod:`defm_data.parallel`), fewer when there is
+too little work for them to pay off (:func:`processes_for`).
 """
 from __future__ import annotations
 
@@ -29,19 +33,18 @@ import json
 import logging
 import math
 import os
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
 from ..format.manifest import atomic_write_json, load_manifest
+from ..parallel import run_tasks, usable_cpus
 
 log = logging.getLogger("defm_data.sets.stats")
 
-STATS_VERSION = 1
+STATS_VERSION = 2
 MODES = ("pixels", "weighted")
 HIST_BINS = 64
 HIST_RANGE = (0.01, 1000.0)  # metres, log-spaced
@@ -160,64 +163,178 @@ def transform_fingerprint(preset: str) -> str:
     return hashlib.sha256(f"{preset}:{out.shape}".encode() + out.tobytes()).hexdigest()[:16]
 
 
-def depth_partial(depths: Iterable[np.ndarray], transform: Callable[[np.ndarray], np.ndarray]) -> Partial:
-    """The partial of a sequence of float32 depth frames (metres, 0 = invalid); batches same-shape frames."""
-    p = Partial.empty()
-    edges = hist_edges()
-    batch: list[np.ndarray] = []
+#: stored dtypes whose values are counted in a histogram of their bit patterns (at most 65 536 distinct values)
+_COUNTABLE = {np.dtype("<u2"): np.uint16, np.dtype("|u1"): np.uint8, np.dtype("<u1"): np.uint8,
+              np.dtype("<f2"): np.uint16}
+#: cv2.calcHist counts in float32, exact up to 2**24 per bin; larger frames are counted with numpy
+_CV2_MAX_PIXELS = 1 << 24
 
-    def flush() -> None:
-        nonlocal p
-        if not batch:
+
+def count_values(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The distinct bit patterns of a stored uint8 / uint16 / float16 frame (ascending, in the frame's dtype) and
+    how often each occurs (int64); None for other dtypes."""
+    view = _COUNTABLE.get(arr.dtype)
+    if view is None:
+        return None
+    bits = np.ascontiguousarray(arr).view(view)
+    bits = bits.reshape(bits.shape[0], -1) if bits.ndim >= 2 else bits.reshape(1, -1)
+    import cv2
+
+    lo, hi = (int(v) for v in cv2.minMaxLoc(bits)[:2])  # one pass for both
+    if bits.size < _CV2_MAX_PIXELS:
+        # a quarter of numpy's time on a 640x480 frame (no cast to intp, no min/max pass), over the used range only
+        hist = cv2.calcHist([bits], [0], None, [hi - lo + 1], [lo, hi + 1], accumulate=False).reshape(-1)
+    else:
+        hist = np.bincount(bits.reshape(-1) - lo, minlength=hi - lo + 1)
+    present = np.flatnonzero(hist)
+    return (present + lo).astype(view).view(arr.dtype), hist[present].astype(np.int64)
+
+
+class PartialBuilder:
+    """Accumulates one shard's :class:`Partial`, frame by frame, in the shard's order.
+
+    Frames stored as uint16 codes or float16 (every integer source, and floats by default) are not transformed
+    pixel by pixel: a frame's histogram of stored values says how often each value occurs, and the transform is
+    evaluated once per distinct value. That is exact, because every channel of both presets is a function of the
+    pixel's stored value and of per-image quantities that depend only on *which* values occur (the min-max
+    channel's minimum and maximum, over valid pixels for ``paper`` and over all pixels for ``defm``): the transform
+    of a 1 × K image of the K distinct values, holes included, gives each value the float32 channel values it has in
+    the full frame. Moments are then float64 two-pass sums weighted by the counts. float32 storage (up to 2**32
+    values) takes the direct path: transform every pixel, two-pass moments over the pixels.
+    """
+
+    #: frames whose distinct values are transformed in one call (amortises the call over small arrays)
+    BATCH = 32
+
+    def __init__(self, preset: str):
+        self._transform = _transform(preset)
+        self.partial = Partial.empty()
+        self._pending: list[tuple[np.ndarray, np.ndarray, int]] = []  # (metres of distinct values, counts, size)
+        # the depth histogram needs only the shard's total count of each stored value, per stored decode
+        self._value_counts: dict[tuple, tuple[np.ndarray, dict[str, Any], np.dtype]] = {}
+
+    def add_stored(self, arr: np.ndarray, storage: dict[str, Any]) -> None:
+        """One frame as stored (``iter_shard(..., stored=True)``); ``storage`` is its record's ``storage``."""
+        from ..format.codec import stored_to_metres
+
+        counted = count_values(arr)
+        if counted is None:
+            self.add_metres(stored_to_metres(arr, storage))
             return
-        stack = np.stack(batch)
-        x = transform(stack)  # (B, 3, H, W)
-        for i, d in enumerate(batch):
-            m = Moments.of(x[i])
-            valid = d > 0
-            nv = int(valid.sum())
-            # bin i = [edge_i, edge_i+1), compared in float64 so boundary values land where the edges say
-            idx = np.searchsorted(edges, d[valid].astype(np.float64), side="right") - 1
-            below, above = int((idx < 0).sum()), int((idx >= HIST_BINS).sum())
-            h = np.bincount(idx[(idx >= 0) & (idx < HIST_BINS)], minlength=HIST_BINS)
-            vf = nv / d.size
-            vh = np.zeros(VF_BINS, np.int64)
-            vh[min(int(vf * VF_BINS), VF_BINS - 1)] = 1
-            p = p.merge(Partial(m, 1, h.astype(np.int64), below, above, d.size - nv, vh, vf, {}))
-        batch.clear()
+        values, counts = counted
+        self._pending.append((stored_to_metres(values, storage), counts, arr.size))
+        decode = (arr.dtype.str, storage.get("divisor"))
+        if decode not in self._value_counts:
+            self._value_counts[decode] = (np.zeros(1 << (8 * arr.dtype.itemsize), np.int64), storage, arr.dtype)
+        np.add.at(self._value_counts[decode][0], values.view(_COUNTABLE[arr.dtype]), counts)
+        if len(self._pending) >= self.BATCH:
+            self._flush()
 
+    def add_metres(self, depth: np.ndarray) -> None:
+        """One frame in float32 metres (0 = invalid), transformed pixel by pixel."""
+        self._flush()
+        d = np.asarray(depth, dtype=np.float32)
+        valid = d > 0
+        h, below, above = _depth_hist(d[valid].astype(np.float64))
+        nv = int(np.count_nonzero(valid))
+        self._add(Moments.of(self._transform(d)), [nv], [d.size], h, below, above)
+
+    def finish(self) -> Partial:
+        from ..format.codec import stored_to_metres
+
+        self._flush()
+        for counts, storage, dtype in self._value_counts.values():
+            present = np.flatnonzero(counts)
+            metres = stored_to_metres(present.astype(_COUNTABLE[dtype]).view(dtype), storage)
+            valid = metres > 0
+            self._add(Moments.empty(), [], [], *_depth_hist(metres[valid].astype(np.float64), counts[present][valid]))
+        self._value_counts.clear()
+        return self.partial
+
+    def _flush(self) -> None:
+        """Transform the pending frames' distinct values in one call; their moments in one weighted two-pass."""
+        if not self._pending:
+            return
+        batch, self._pending = self._pending, []
+        width = max(len(v) for v, _, _ in batch)
+        values = np.empty((len(batch), 1, width), np.float32)
+        weights = np.zeros((len(batch), width), np.float64)
+        for i, (v, c, _) in enumerate(batch):
+            values[i, 0, :len(v)] = v
+            values[i, 0, len(v):] = v[0]  # padding repeats a present value (count 0): min and max are unchanged
+            weights[i, :len(v)] = c
+        x = self._transform(values).reshape(len(batch), 3, width).astype(np.float64)  # (B, 3, K)
+        sizes = [size for _, _, size in batch]
+        n = sum(sizes)
+        mean = np.einsum("bck,bk->c", x, weights) / n
+        dev = x - mean[None, :, None]
+        m2 = np.einsum("bck,bck,bk->c", dev, dev, weights)
+        valid = [size - int(c[v <= 0].sum()) for v, c, size in batch]  # the reader's holes decode to 0
+        self._add(Moments(n, mean, m2), valid, sizes, np.zeros(HIST_BINS, np.int64), 0, 0)
+
+    def _add(self, m: Moments, valid: list[int], sizes: list[int], hist: np.ndarray, below: int, above: int) -> None:
+        """Merge moments, frames (valid and total pixel counts, in shard order) and depth-histogram counts."""
+        p = self.partial
+        vf_hist = p.vf_hist.copy()
+        vf_sum = p.vf_sum
+        for nv, size in zip(valid, sizes):
+            vf = nv / size
+            vf_hist[min(int(vf * VF_BINS), VF_BINS - 1)] += 1
+            vf_sum += vf
+        self.partial = Partial(p.moments.merge(m), p.samples + len(sizes), p.depth_hist + hist, p.below + below,
+                               p.above + above, p.invalid + sum(sizes) - sum(valid), vf_hist, vf_sum, p.errors)
+
+
+def _depth_hist(valid_m: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, int, int]:
+    """Counts of valid depth (float64 metres; each value ``weights`` times) in the log-spaced bins, and the counts
+    below and above them."""
+    # bin i = [edge_i, edge_i+1), compared in float64 so boundary values land where the edges say
+    idx = np.searchsorted(hist_edges(), valid_m, side="right") - 1
+    w = np.ones(len(idx), np.int64) if weights is None else np.asarray(weights, np.int64)
+    inside = (idx >= 0) & (idx < HIST_BINS)
+    return (np.bincount(idx[inside], weights=w[inside], minlength=HIST_BINS).astype(np.int64),
+            int(w[idx < 0].sum()), int(w[idx >= HIST_BINS].sum()))
+
+
+def depth_partial(depths: Iterable[np.ndarray], preset: str) -> Partial:
+    """The partial of a sequence of float32 depth frames (metres, 0 = invalid), each transformed pixel by pixel."""
+    b = PartialBuilder(preset)
     for d in depths:
-        d = np.asarray(d, dtype=np.float32)
-        if batch and (d.shape != batch[0].shape or len(batch) >= _BATCH):
-            flush()
-        batch.append(d)
-    flush()
-    return p
+        b.add_metres(d)
+    return b.finish()
 
 
 def shard_partial(shard: str, preset: str) -> Partial:
     from .reader import ReadErrors, iter_shard
 
     errors = ReadErrors()
-    p = depth_partial((s["depth"] for s in iter_shard(shard, errors=errors, with_seg=False)), _transform(preset))
+    b = PartialBuilder(preset)
+    for s in iter_shard(shard, errors=errors, with_seg=False, stored=True):
+        b.add_stored(s["stored"], s["meta"]["storage"])
+    p = b.finish()
     p.errors = dict(errors.counts)
     return p
 
 
-def _shard_task(shard: str, cache_file: str, key: dict[str, Any], preset: str) -> dict[str, Any]:
-    try:
-        import torch
-
-        torch.set_num_threads(1)  # one process per core; the pool is the parallelism
-    except ImportError:
-        pass
+def _shard_task(task: tuple[str, str, dict[str, Any], str]) -> dict[str, Any]:
+    """One shard's partial, written to its cache file; runs in this process or in a worker."""
+    shard, cache_file, key, preset = task
     part = shard_partial(shard, preset).to_json()
-    record = {"key": key, "partial": part}
     try:
-        atomic_write_json(Path(cache_file), record)
+        atomic_write_json(Path(cache_file), {"key": key, "partial": part}, fsync=False)  # a torn cache is recomputed
     except OSError as e:
         log.warning("cannot cache stats partial %s (%s)", cache_file, e)
     return part
+
+
+#: a worker process must have at least this many frames of work to pay for its start and its last, unshared shard
+MIN_FRAMES_PER_PROCESS = 200
+
+
+def processes_for(workers: int, frames: int, tasks: int) -> int:
+    """How many processes (this one included) to use: no more than asked, than cores, than tasks, and one per
+    :data:`MIN_FRAMES_PER_PROCESS` frames of work, so a small job runs here alone."""
+    return max(1, min(workers, usable_cpus(), tasks, frames // MIN_FRAMES_PER_PROCESS))
 
 
 # ------------------------------------------------------------------------------------------------- the whole job
@@ -304,22 +421,18 @@ def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = 
     todo_set = set(todo)
     bar = tqdm(total=sum(s.samples for s in shards), unit="frame", desc=f"stats {preset}", disable=not progress,
                initial=sum(s.samples for i, s in enumerate(shards) if i not in todo_set))
+    # longest first, so the last shard to finish is a short one
+    order = sorted(todo, key=lambda i: -shards[i].samples)
+
+    def on_result(j: int, part: dict[str, Any]) -> None:
+        i = order[j]
+        partials[i] = Partial.from_json(part)
+        bar.update(shards[i].samples)
+
     try:
-        if workers <= 1 or len(todo) <= 1:
-            for i in todo:
-                partials[i] = Partial.from_json(_shard_task(shards[i].path, str(shards[i].cache), shards[i].key, preset))
-                bar.update(shards[i].samples)
-        else:
-            # spawn: clean workers (no forked torch thread pools); each writes its own partial as it finishes
-            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-                pending = {pool.submit(_shard_task, shards[i].path, str(shards[i].cache), shards[i].key, preset): i
-                           for i in todo}
-                while pending:
-                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                    for f in done:
-                        i = pending.pop(f)
-                        partials[i] = Partial.from_json(f.result())
-                        bar.update(shards[i].samples)
+        run_tasks(_shard_task, [(shards[i].path, str(shards[i].cache), shards[i].key, preset) for i in order],
+                  processes=processes_for(workers, sum(shards[i].samples for i in todo), len(todo)),
+                  on_result=on_result)
     finally:
         bar.close()
 

@@ -1,0 +1,127 @@
+"""Run independent tasks on several cores, with the calling process working too.
+
+``run_tasks(fn, tasks, processes=N, on_result=...)`` runs ``fn(task)`` for every task. The calling process and
+``N - 1`` worker processes take the next unclaimed task from a shared counter, so nobody waits for a process that
+is still starting: on a small job the caller simply does everything itself, and a worker that finds no task left
+exits. ``on_result(i, result)`` runs in the calling process as results arrive (completion order), so callers can
+report progress and commit results as they come.
+
+Workers are forked where the platform allows it (Linux): they start in milliseconds, with the caller's imports,
+which is what makes parallelism pay off on jobs of a few seconds. A freshly spawned interpreter has to import
+numpy, OpenCV and torch again, which costs seconds. Elsewhere they are spawned. Workers set torch to one thread
+(one process per core is the parallelism).
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import pickle
+import queue
+import traceback
+from typing import Any, Callable, Sequence, TypeVar
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+#: how often the caller checks, while waiting for the last results, that the workers are still alive (seconds)
+_POLL_S = 0.5
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on (the affinity mask where the platform has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
+
+
+def start_method() -> str:
+    return "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+
+
+class WorkerError(RuntimeError):
+    """A worker process died without reporting its task's result."""
+
+
+def _claim(counter: Any, n: int) -> int | None:
+    with counter.get_lock():
+        i = counter.value
+        if i >= n:
+            return None
+        counter.value = i + 1
+        return i
+
+
+def _worker(fn: Callable[[Any], Any], tasks: Sequence[Any], counter: Any, results: Any) -> None:
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+    while (i := _claim(counter, len(tasks))) is not None:
+        try:
+            results.put((i, True, fn(tasks[i])))
+        except BaseException as e:  # reported to the caller, which raises it
+            try:
+                pickle.dumps(e)
+                err: BaseException = e
+            except Exception:
+                err = RuntimeError(f"task {i} failed in a worker:\n{traceback.format_exc()}")
+            results.put((i, False, err))
+            return
+
+
+def run_tasks(fn: Callable[[T], R], tasks: Sequence[T], *, processes: int,
+              on_result: Callable[[int, R], None]) -> None:
+    """``fn(task)`` for every task, here and in ``processes - 1`` workers; ``on_result(i, result)`` here.
+
+    ``fn`` must be a module-level function and tasks and results picklable. A worker's exception is raised here;
+    so is :class:`WorkerError` when a worker dies without a word (killed, out of memory).
+    """
+    n = len(tasks)
+    processes = max(1, min(processes, n))
+    if processes == 1:
+        for i, t in enumerate(tasks):
+            on_result(i, fn(t))
+        return
+    ctx = mp.get_context(start_method())
+    counter = ctx.Value("l", 0)
+    results = ctx.Queue()
+    workers = [ctx.Process(target=_worker, args=(fn, tasks, counter, results), daemon=True)
+               for _ in range(processes - 1)]
+    for w in workers:
+        w.start()
+    done: set[int] = set()
+
+    def take(block: bool) -> bool:
+        try:
+            i, ok, value = results.get(timeout=_POLL_S) if block else results.get_nowait()
+        except queue.Empty:
+            return False
+        if not ok:
+            raise value
+        done.add(i)
+        on_result(i, value)
+        return True
+
+    try:
+        while (i := _claim(counter, n)) is not None:
+            on_result(i, fn(tasks[i]))
+            done.add(i)
+            while take(block=False):
+                pass
+        # every task is claimed; wait for the workers' last ones
+        while len(done) < n:
+            if not take(block=True) and len(done) < n and not any(w.is_alive() for w in workers):
+                while take(block=False):  # results sent just before the last worker exited
+                    pass
+                if len(done) < n:
+                    codes = sorted({w.exitcode for w in workers})
+                    raise WorkerError(f"a worker process died (exit codes {codes}) before finishing its task")
+    finally:
+        for w in workers:
+            if w.is_alive():
+                w.kill()  # only on an error (or a worker that never got a task): the tasks are done otherwise
+            w.join()
+        results.close()
