@@ -1,14 +1,26 @@
-"""``compute_stats`` throughput: cold (every shard computed) with 1 and N workers, warm (all partials reused),
-plus where the time goes per frame (decode, log1p3, float64 moments + histograms) and the exactness against a
-float64 two-pass over all pixels.
+"""``compute_stats`` beside its floor, from one run: decoding the same set with ``iter_samples``.
 
-Run: ``python benchmarks/bench_stats.py [--samples 400] [--workers 2] [--preset paper]``. Frames are the
-bench_loader frames (real Redwood/TUM/SUN/GraspNet depth, cropped/flipped/rescaled, 640×480), stored as the
-project's shards.
+Rows, interleaved round by round so a busy machine slows them alike (the figure is the median round):
+
+* ``decode``: ``iter_samples`` over the set, the floor;
+* ``stats <preset>, cold, 1 worker``: every shard computed, both presets;
+* ``stats paper, cold, N workers`` on the same set (``--shards`` ≥ 8 shards) and on a small set;
+* ``warm``: every partial reused.
+
+Then the exactness of both presets against a float64 two-pass over every transformed pixel of a subset.
+
+Frames: the bench_loader frames (real Redwood / TUM / SUN / GraspNet depth, cropped, flipped, rescaled; 640×480,
+uint16 mm) as the project's shards. To keep the set cheap to build, ``--distinct`` frames are encoded once and
+each is stored under several keys; decoding and statistics cost the same per sample either way.
+
+Run: ``python benchmarks/bench_stats.py [--shards 16] [--per-shard 400] [--workers 2] [--rounds 3]``.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
 import sys
 import tempfile
 import time
@@ -17,75 +29,123 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from bench_loader import base_frames, make_frame, write_ours  # noqa: E402
+from bench_loader import base_frames, make_frame  # noqa: E402
 
-from defm_data.sets.reader import iter_samples  # noqa: E402
-from defm_data.sets.stats import Moments, compute_stats, depth_partial  # noqa: E402
 from defm_data.data.transforms import log1p3  # noqa: E402
+from defm_data.format import manifest as mf  # noqa: E402
+from defm_data.format.record import encode_sample  # noqa: E402
+from defm_data.format.sample import DepthSample  # noqa: E402
+from defm_data.format.shards import ShardSink  # noqa: E402
+from defm_data.sets.reader import iter_samples  # noqa: E402
+from defm_data.sets.stats import compute_stats  # noqa: E402
+
+
+def write_set(encoded: list[tuple[dict[str, bytes], dict]], d: Path, shards: int, per_shard: int) -> Path:
+    """``shards`` × ``per_shard`` samples cycling through the encoded frames, each under its own key and record."""
+    d.mkdir(parents=True)
+    sink = ShardSink(d, "bench", max_count=per_shard)
+    for i in range(shards * per_shard):
+        members, rec = encoded[i % len(encoded)]
+        key = f"bench_{i:07d}"
+        rec = {**rec, "key": key, "origin": {"path": f"{i:07d}"}}
+        sink.add(key, {**members, "json": json.dumps(rec, sort_keys=True, separators=(",", ":")).encode()},
+                 {k: rec[k] for k in ("width", "height", "valid_fraction", "depth_min", "depth_median", "depth_max")})
+    done, rows = sink.close()
+    mf.write_index(d / mf.INDEX_NAME, rows)
+    mf.atomic_write_json(d / mf.MANIFEST_NAME, mf.new_manifest(
+        source="bench", options={}, curation_options=None, shards=[s.to_json() for s in done], skipped={},
+        curation={"kept": shards * per_shard, "dropped": {}}))
+    return d
+
+
+def two_pass(set_dir: Path, preset: str, limit: int) -> tuple[np.ndarray, np.ndarray]:
+    """float64 two-pass over every pixel of the first ``limit`` samples, one frame in memory at a time."""
+    def frames():
+        for j, s in enumerate(iter_samples(set_dir)):
+            if j >= limit:
+                return
+            yield np.asarray(log1p3(s["depth"], preset, normalize=False)).reshape(3, -1).astype(np.float64)
+
+    n, sums = 0, [[], [], []]
+    for x in frames():
+        n += x.shape[1]
+        for c in range(3):
+            sums[c].append(x[c].sum())
+    mean = np.array([math.fsum(v) / n for v in sums])
+    sq = [[], [], []]
+    for x in frames():
+        for c in range(3):
+            sq[c].append(((x[c] - mean[c]) ** 2).sum())
+    return mean, np.sqrt(np.array([math.fsum(v) / n for v in sq]))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--samples", type=int, default=400)
-    ap.add_argument("--per-shard", type=int, default=50)
+    ap.add_argument("--shards", type=int, default=16)
+    ap.add_argument("--per-shard", type=int, default=400)
+    ap.add_argument("--distinct", type=int, default=64)
+    ap.add_argument("--small", type=int, nargs=2, default=[4, 50], metavar=("SHARDS", "PER_SHARD"))
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--exact-frames", type=int, default=24)
     ap.add_argument("--realdata", type=Path, default=REPO.parent / "shared" / "realdata")
     args = ap.parse_args()
-    import torch
-
-    torch.set_num_threads(1)
     bases = base_frames(args.realdata)
+    encoded = [encode_sample(DepthSample(origin={"path": str(i)}, codes=make_frame(bases, i), divisor=1000.0),
+                             source="bench", key=f"bench_{i:07d}") for i in range(args.distinct)]
     with tempfile.TemporaryDirectory(prefix="bench_stats_") as tmp:
         root = Path(tmp)
-        d = write_ours([make_frame(bases, i) for i in range(args.samples)], root / "set", args.per_shard)
-        mpix = args.samples * 640 * 480 / 1e6
-        rows = []
-        for label, kw in (("cold, 1 worker", {"workers": 1, "resume": False}),
-                          (f"cold, {args.workers} workers", {"workers": args.workers, "resume": False}),
-                          ("warm (partials reused)", {"workers": 1, "resume": True})):
-            t0 = time.perf_counter()
-            res = compute_stats(d, root / "stats.json", preset=args.preset, progress=False, plot=False, **kw)
-            dt = time.perf_counter() - t0
-            rows.append((label, dt, res))
-        print(f"compute_stats, {args.samples} frames 640x480 ({mpix:.0f} MPix), preset {args.preset}")
-        print(f"{'run':26s} {'seconds':>8s} {'frames/s':>9s} {'MPix/s':>7s}  shards computed/reused")
-        for label, dt, res in rows:
-            sh = res["shards"]
-            print(f"{label:26s} {dt:8.2f} {args.samples / dt:9.1f} {mpix / dt:7.1f}  {sh['computed']}/{sh['reused']}")
+        big = write_set(encoded, root / "big", args.shards, args.per_shard)
+        small = write_set(encoded, root / "small", *args.small)
+        n_big, n_small = args.shards * args.per_shard, args.small[0] * args.small[1]
 
-        # per-frame breakdown on one process
-        depths = []
-        t0 = time.perf_counter()
-        for s in iter_samples(d, with_seg=False):
-            depths.append(s["depth"])
-        t_dec = (time.perf_counter() - t0) / len(depths)
-        sub = depths[: min(64, len(depths))]
-        t0 = time.perf_counter()
-        xs = [log1p3(x, args.preset, normalize=False) for x in sub]
-        t_tr = (time.perf_counter() - t0) / len(sub)
-        t0 = time.perf_counter()
-        for x in xs:
-            Moments.of(x)
-        t_mom = (time.perf_counter() - t0) / len(sub)
-        t0 = time.perf_counter()
-        depth_partial(sub, lambda b: np.asarray(log1p3(b, args.preset, normalize=False)))
-        t_all = (time.perf_counter() - t0) / len(sub)
-        print(f"\nper frame: decode {t_dec * 1e3:.2f} ms, log1p3 {t_tr * 1e3:.2f} ms, float64 moments "
-              f"{t_mom * 1e3:.2f} ms; whole partial (batched transform + moments + histograms) {t_all * 1e3:.2f} ms")
+        def stats(d: Path, **kw) -> None:
+            compute_stats(d, root / "stats.json", progress=False, plot=False, **kw)
 
-        # exactness on the full set against a float64 two-pass
-        allx = np.concatenate([np.asarray(log1p3(x, args.preset, normalize=False)).reshape(3, -1).astype(np.float64)
-                               for x in depths], axis=1)
-        mean = allx.mean(axis=1)
-        std = np.sqrt(((allx - mean[:, None]) ** 2).mean(axis=1))
-        res = rows[-1][2]
-        print(f"max |Δmean| {np.abs(np.asarray(res['mean']) - mean).max():.2e}, "
-              f"max |Δstd| {np.abs(np.asarray(res['std']) - std).max():.2e} vs float64 two-pass "
-              f"(mean {np.round(mean, 5).tolist()}, std {np.round(std, 5).tolist()})")
+        def decode() -> None:
+            for _ in iter_samples(big):
+                pass
+
+        w = args.workers
+        runs = {
+            "decode (iter_samples), the floor": (n_big, decode),
+            "stats paper, cold, 1 worker": (n_big, lambda: stats(big, preset="paper", resume=False)),
+            "stats defm, cold, 1 worker": (n_big, lambda: stats(big, preset="defm", resume=False)),
+            f"stats paper, cold, {w} workers": (n_big, lambda: stats(big, preset="paper", resume=False, workers=w)),
+            "stats paper, warm (partials reused)": (n_big, lambda: stats(big, preset="paper")),
+            "small set: stats paper, 1 worker": (n_small, lambda: stats(small, preset="paper", resume=False)),
+            f"small set: stats paper, {w} workers": (n_small, lambda: stats(small, preset="paper", resume=False,
+                                                                          workers=w)),
+        }
+        rates: dict[str, list[float]] = {k: [] for k in runs}
+        for _ in range(args.rounds):
+            for name, (n, fn) in runs.items():
+                t0 = time.perf_counter()
+                fn()
+                rates[name].append(n / (time.perf_counter() - t0))
+        rate = {k: float(np.median(v)) for k, v in rates.items()}
+        load = os.getloadavg()[0]
+        print(f"compute_stats on {n_big} frames 640x480 in {args.shards} shards ({n_big * 0.3072:.0f} MPix); small set "
+              f"{n_small} frames in {args.small[0]} shards; median of {args.rounds} interleaved rounds; "
+              f"{os.cpu_count()} cores, load average {load:.2f} at the end")
+        floor = rate["decode (iter_samples), the floor"]
+        print(f"{'run':40s} {'frames/s':>9s} {'x decode':>9s}")
+        for name in runs:
+            if not name.startswith("small"):
+                print(f"{name:40s} {rate[name]:9.1f} {rate[name] / floor:9.2f}")
+        one, many = rate["stats paper, cold, 1 worker"], rate[f"stats paper, cold, {w} workers"]
+        s1, sn = rate["small set: stats paper, 1 worker"], rate[f"small set: stats paper, {w} workers"]
+        print(f"{w} workers vs 1: {many / one:.2f}x on {args.shards} shards (target >= {0.9 * w:.1f}x on idle cores); "
+              f"small set {sn / s1:.2f}x ({s1:.0f} vs {sn:.0f} frames/s; target >= 1)")
+        for preset in ("paper", "defm"):
+            sub = write_set(encoded, root / f"exact_{preset}", 1, args.exact_frames)
+            res = compute_stats(sub, root / "exact.json", preset=preset, progress=False, plot=False, resume=False)
+            mean, std = two_pass(sub, preset, args.exact_frames)
+            print(f"exactness {preset}: max relative deviation from a float64 two-pass over all "
+                  f"{args.exact_frames * 307200 * 3} values: mean {np.max(np.abs(res['mean'] - mean) / np.abs(mean)):.1e}, "
+                  f"std {np.max(np.abs(res['std'] - std) / std):.1e}")
 
 
 if __name__ == "__main__":

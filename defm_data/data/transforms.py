@@ -154,12 +154,12 @@ def _defm_channels(t: torch.Tensor) -> torch.Tensor:
         log_d.copy_(torch.where(ok, (log_d - lo) / torch.where(ok, span, torch.ones_like(span)),
                                 torch.zeros_like(log_d)))
         return out
-    for i, (lo, hi) in enumerate(zip(*_image_min_max(log_d))):
-        span = hi - lo
-        if span > 0.0:
-            log_d[i].sub_(lo).div_(span)
-        else:  # flat image: the release's zeros
-            log_d[i].zero_()
+    lo, hi = _image_min_max(log_d)
+    span = hi - lo
+    flat = span <= 0.0  # the release gives a flat image zeros
+    log_d.sub_(lo.view(n, 1, 1)).div_(torch.where(flat, torch.ones_like(span), span).view(n, 1, 1))
+    for i in torch.nonzero(flat).view(-1).tolist():
+        log_d[i].zero_()
     return out
 
 
@@ -201,12 +201,13 @@ def _paper_channels(t: torch.Tensor) -> torch.Tensor:
     log_d.log1p_()  # now every valid pixel is > 0 and every hole +0.0
     torch.div(log_d, math.log1p(10.0), out=out[:, 1])
     torch.div(log_d, math.log1p(100.0), out=out[:, 2])
-    for i, (lo, hi) in enumerate(zip(_min_positive(flat), flat.max(axis=1))):
-        if np.isfinite(lo) and hi > lo:  # else no valid pixel or a flat image: C1 = 0
-            lo_t = torch.tensor(lo)
-            torch.maximum(log_d[i], lo_t, out=log_d[i]).sub_(lo_t).div_(torch.tensor(hi - lo))
-        else:
-            log_d[i].zero_()
+    lo, hi = _min_positive(flat), flat.max(axis=1)
+    ok = np.isfinite(lo) & (hi > lo)  # else no valid pixel or a flat image: C1 = 0
+    lo_t = torch.from_numpy(np.where(ok, lo, np.float32(0))).view(n, 1, 1)
+    span_t = torch.from_numpy(np.where(ok, hi - lo, np.float32(1))).view(n, 1, 1)
+    torch.maximum(log_d, lo_t, out=log_d).sub_(lo_t).div_(span_t)
+    for i in np.flatnonzero(~ok):
+        log_d[i].zero_()
     return out
 
 

@@ -33,9 +33,10 @@ import json
 import logging
 import math
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any, Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 
@@ -327,6 +328,18 @@ def _shard_task(task: tuple[str, str, dict[str, Any], str]) -> dict[str, Any]:
     return part
 
 
+@contextmanager
+def _one_torch_thread() -> Iterator[None]:
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 #: a worker process must have at least this many frames of work to pay for its start and its last, unshared shard
 MIN_FRAMES_PER_PROCESS = 200
 
@@ -430,9 +443,10 @@ def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = 
         bar.update(shards[i].samples)
 
     try:
-        run_tasks(_shard_task, [(shards[i].path, str(shards[i].cache), shards[i].key, preset) for i in order],
-                  processes=processes_for(workers, sum(shards[i].samples for i in todo), len(todo)),
-                  on_result=on_result)
+        with _one_torch_thread():  # the transform runs on arrays of a few thousand values: threads only cost here
+            run_tasks(_shard_task, [(shards[i].path, str(shards[i].cache), shards[i].key, preset) for i in order],
+                      processes=processes_for(workers, sum(shards[i].samples for i in todo), len(todo)),
+                      on_result=on_result)
     finally:
         bar.close()
 
