@@ -1,14 +1,20 @@
-"""Conversion throughput: the `folder` converter beside its floor, and the 2-worker speed-up, from one run.
+"""Conversion throughput: ``convert folder`` beside its floor, and the 2-worker speed-up, from one run.
 
-The floor is the work no converter can avoid: decode each source PNG and encode it in the stored format.
-Inputs: the real Redwood / TUM / GraspNet frames, each written N times with a small per-copy offset (so zstd
-cannot cheat on identical files). Run: ``python benchmarks/bench_convert.py [--copies 60]``.
+The floor is the work no converter can avoid, in one process: decode each source PNG and encode it in the stored
+format (zstd at the set's level over the raw uint16 codes). Inputs: noisy 640×480 16-bit PNGs made from the real
+Redwood / TUM / SUN / GraspNet frames of bench_loader (cropped, flipped, rescaled) plus per-pixel sensor noise, so
+neither PNG nor zstd sees repeated frames. Each row converts the same folder into a fresh set; ``--shard-sizes``
+covers a set cut into many shards and the default of 1000 samples per shard (1200 frames = one full and one
+partial shard). Rows run in turn, round by round; the figure is the median round.
+
+Run: ``python benchmarks/bench_convert.py [--frames 1200] [--shard-sizes 100 1000] [--rounds 1]``.
 """
 from __future__ import annotations
 
 import argparse
 import os
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -16,61 +22,80 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from defm_data.format import codec
-from defm_data.convert.engine import ConvertSpec, convert
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
 
-REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
+from bench_loader import base_frames, make_frame  # noqa: E402
+
+from defm_data.convert.engine import ConvertSpec, convert  # noqa: E402
+from defm_data.format import codec  # noqa: E402
 
 
-def make_inputs(root: Path, copies: int) -> list[Path]:
-    frames = [REALDATA / "open3d_rgbd/depth/00000.png", REALDATA / "open3d_rgbd/depth/00001.png",
-              REALDATA / "open3d_rgbd/other_formats/TUM_depth.png", REALDATA / "graspnet/depth.png"]
+def make_inputs(root: Path, frames: int, realdata: Path) -> list[Path]:
+    bases = base_frames(realdata)
+    rng = np.random.default_rng(0)
     paths = []
-    for f in frames:
-        base = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        for i in range(copies):
-            a = np.where(base > 0, base + i, 0).astype(np.uint16)
-            p = root / f.stem / f"{i:05d}.png"
-            p.parent.mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(p), a)
-            paths.append(p)
+    for i in range(frames):
+        f = make_frame(bases, i).astype(np.int32)
+        noisy = np.where(f > 0, f + np.round(rng.normal(0.0, 2.0, f.shape)), 0)  # ~2 mm of sensor noise
+        p = root / f"seq{i // 300:02d}" / f"{i:05d}.png"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(p), np.clip(noisy, 0, 65535).astype(np.uint16))
+        paths.append(p)
     return paths
 
 
-def floor_rate(paths: list[Path], level: int) -> float:
+def floor_seconds(paths: list[Path], level: int) -> float:
     t0 = time.perf_counter()
     for p in paths:
-        a = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        codec.encode_array(a, level=level)
-    return len(paths) / (time.perf_counter() - t0)
+        codec.encode_array(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), level=level)
+    return time.perf_counter() - t0
 
 
-def convert_rate(root: Path, out: Path, workers: int, level: int) -> float:
-    if out.exists():
-        shutil.rmtree(out)
+def convert_seconds(root: Path, out: Path, workers: int, per_shard: int, level: int) -> float:
+    shutil.rmtree(out, ignore_errors=True)
     spec = ConvertSpec(source="folder", root=str(root), out=str(out), options={"scale": 0.001},
-                       samples_per_shard=50, zstd_level=level)
+                       samples_per_shard=per_shard, zstd_level=level)
     t0 = time.perf_counter()
-    s = convert(spec, workers=workers, progress=False)
-    return s.num_samples / (time.perf_counter() - t0)
+    convert(spec, workers=workers, progress=False)
+    dt = time.perf_counter() - t0
+    shutil.rmtree(out)
+    return dt
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--copies", type=int, default=60)
-    ap.add_argument("--levels", type=int, nargs="+", default=[3, 12])
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=1200)
+    ap.add_argument("--shard-sizes", type=int, nargs="+", default=[100, 1000])
+    ap.add_argument("--level", type=int, default=codec.DEFAULT_LEVEL)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--realdata", type=Path, default=REPO.parent / "shared" / "realdata")
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as td:
+    with tempfile.TemporaryDirectory(prefix="bench_convert_") as td:
         root = Path(td) / "in"
-        paths = make_inputs(root, args.copies)
-        px = sum(cv2.imread(str(p), cv2.IMREAD_UNCHANGED).size for p in paths) / len(paths)
-        print(f"{len(paths)} real-derived frames, mean {px / 1e3:.0f} kpx; {os.cpu_count()} cores")
-        print(f"{'zstd level':>10s} {'floor f/s':>10s} {'1 worker':>10s} {'/floor':>7s} {'2 workers':>10s} {'speed-up':>9s}")
-        for level in args.levels:
-            fl = floor_rate(paths, level)
-            r1 = convert_rate(root, Path(td) / "o1", 1, level)
-            r2 = convert_rate(root, Path(td) / "o2", 2, level)
-            print(f"{level:10d} {fl:10.1f} {r1:10.1f} {r1 / fl:7.2f} {r2:10.1f} {r2 / r1:8.2f}x")
+        paths = make_inputs(root, args.frames, args.realdata)
+        mb = sum(p.stat().st_size for p in paths) / 1e6
+        w = args.workers
+        runs = {"floor (PNG decode + zstd encode, 1 process)": lambda: floor_seconds(paths, args.level)}
+        for k in args.shard_sizes:
+            runs[f"convert, {k}/shard, 1 worker"] = lambda k=k: convert_seconds(root, Path(td) / "out", 1, k, args.level)
+            runs[f"convert, {k}/shard, {w} workers"] = lambda k=k: convert_seconds(root, Path(td) / "out", w, k,
+                                                                                 args.level)
+        secs: dict[str, list[float]] = {name: [] for name in runs}
+        for _ in range(args.rounds):
+            for name, fn in runs.items():
+                secs[name].append(fn())
+        rate = {name: args.frames / float(np.median(v)) for name, v in secs.items()}
+        print(f"{args.frames} noisy 640x480 16-bit PNGs ({mb:.0f} MB), zstd level {args.level}; {os.cpu_count()} cores, "
+              f"load average {os.getloadavg()[0]:.2f} at the end; median of {args.rounds} round(s)")
+        floor = rate["floor (PNG decode + zstd encode, 1 process)"]
+        print(f"{'run':46s} {'frames/s':>9s} {'x floor':>8s} {'x 1 worker':>11s}")
+        for name, r in rate.items():
+            one = next((rate[n] for n in rate if n.endswith("1 worker") and n.split(",")[1] == name.split(",")[1]),
+                       None) if name.startswith("convert") else None
+            speed = f"{r / one:11.2f}" if one and not name.endswith("1 worker") else ""
+            print(f"{name:46s} {r:9.1f} {r / floor:8.2f} {speed}")
 
 
 if __name__ == "__main__":

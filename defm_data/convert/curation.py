@@ -72,11 +72,37 @@ class Curator:
 
     def decide(self, key: str, sequence: str, depth_m: np.ndarray, summary: dict[str, float]) -> str | None:
         """None to keep, else the reason for dropping."""
-        o = self.o
+        if self._stride_drops(sequence):
+            return "stride"
+        reason = self._screen_reason(key, depth_m, summary)
+        if reason is not None:
+            return reason
+        return self._near_duplicate(sequence, _thumb(depth_m)) if self.o.dedup_threshold > 0 else None
+
+    def screen(self, key: str, depth_m: np.ndarray, summary: dict[str, float]) -> tuple[str | None, np.ndarray | None]:
+        """The checks that look at one sample alone, for a sample decided later by :meth:`decide_screened`: the
+        first reason that applies, else None and the thumbnail the near-duplicate test needs (None when it is off).
+        Keeps no state, so samples can be screened anywhere, in any order."""
+        reason = self._screen_reason(key, depth_m, summary)
+        if reason is not None or self.o.dedup_threshold <= 0:
+            return reason, None
+        return None, _thumb(depth_m)
+
+    def decide_screened(self, sequence: str, reason: str | None, thumb: np.ndarray | None) -> str | None:
+        """:meth:`decide` for a sample already :meth:`screen`-ed, called in input order: the same decision."""
+        if self._stride_drops(sequence):
+            return "stride"
+        if reason is not None:
+            return reason
+        return self._near_duplicate(sequence, thumb) if self.o.dedup_threshold > 0 else None
+
+    def _stride_drops(self, sequence: str) -> bool:
         idx = self._seen_in_seq.get(sequence, 0)
         self._seen_in_seq[sequence] = idx + 1
-        if o.stride > 1 and idx % o.stride != 0:
-            return "stride"
+        return self.o.stride > 1 and idx % self.o.stride != 0
+
+    def _screen_reason(self, key: str, depth_m: np.ndarray, summary: dict[str, float]) -> str | None:
+        o = self.o
         if o.keep_fraction < 1.0 and _hash01(key, o.seed) >= o.keep_fraction:
             return "subsample"
         if summary["valid_fraction"] < o.min_valid_fraction:
@@ -91,14 +117,15 @@ class Curator:
             lo, hi = np.percentile(valid, [2, 98])
             if hi - lo < o.min_depth_spread:
                 return "near_constant"
-        if o.dedup_threshold > 0:
-            th = _thumb(depth_m)
-            prev = self._last_kept.get(sequence)
-            if prev is not None:
-                both = (th > 0) & (prev > 0)
-                if both.any() and float(np.abs(th[both] - prev[both]).mean()) < o.dedup_threshold:
-                    return "near_duplicate"
-            self._last_kept[sequence] = th
+        return None
+
+    def _near_duplicate(self, sequence: str, th: np.ndarray) -> str | None:
+        prev = self._last_kept.get(sequence)
+        if prev is not None:
+            both = (th > 0) & (prev > 0)
+            if both.any() and float(np.abs(th[both] - prev[both]).mean()) < self.o.dedup_threshold:
+                return "near_duplicate"
+        self._last_kept[sequence] = th
         return None
 
 

@@ -1,7 +1,10 @@
 """Planning a conversion: the spec, the frozen input list and its cut into work units.
 
 The converter's inputs are enumerated once, sorted, and frozen in ``.plan/`` (so a resume, a worker, a Ray task
-or another ``--part`` sees exactly the same list). Unit ``u`` is ``items[u*K:(u+1)*K]``.
+or another ``--part`` sees exactly the same list). Unit ``u`` is ``items[u*K:(u+1)*K]``; it names its shards and
+commits them together. For local workers a unit may be cut further into fragments (:func:`plan_tasks`), prepared
+in parallel and assembled into the unit's shards in order (:mod:`.fragments`), so that two workers share even a
+set of one and a bit units.
 """
 from __future__ import annotations
 
@@ -142,3 +145,48 @@ def parse_part(part: str | None) -> tuple[int, int] | None:
 def iter_plan_items(out: Path) -> Iterable[str]:
     _, pi = _plan_paths(out)
     return pi.read_text().split("\n") if pi.exists() else []
+
+
+#: a fragment holds at least this many inputs (below that, its fixed costs start to show)
+MIN_FRAGMENT_ITEMS = 16
+#: aim for this many tasks per process, so the last one to finish is short
+TASKS_PER_PROCESS = 8
+
+
+@dataclass(frozen=True)
+class UnitTask:
+    """A whole unit, run and committed by one process."""
+
+    unit: int
+
+
+@dataclass(frozen=True)
+class FragmentTask:
+    """Inputs ``[start, stop)`` of a unit's items, fragment ``index`` of ``count``."""
+
+    unit: int
+    index: int
+    count: int
+    start: int
+    stop: int
+
+
+def plan_tasks(plan: Plan, todo: list[int], processes: int, *, splittable: bool) -> list[UnitTask | FragmentTask]:
+    """The tasks that run ``todo`` on ``processes`` processes, in plan order.
+
+    Units are cut into near-equal fragments of at least :data:`MIN_FRAGMENT_ITEMS` inputs when that gives each
+    process about :data:`TASKS_PER_PROCESS` tasks; ``splittable=False`` (a converter that reads across the inputs
+    of a unit, e.g. batched model inference) keeps units whole, as does a unit of a single input.
+    """
+    total = sum(len(plan.unit_items(u)) for u in todo)
+    size = max(MIN_FRAGMENT_ITEMS, -(-total // max(1, processes * TASKS_PER_PROCESS)))
+    tasks: list[UnitTask | FragmentTask] = []
+    for u in todo:
+        n = len(plan.unit_items(u))
+        count = -(-n // size) if splittable else 1
+        if count <= 1:
+            tasks.append(UnitTask(u))
+            continue
+        bounds = [n * f // count for f in range(count + 1)]
+        tasks += [FragmentTask(u, f, count, bounds[f], bounds[f + 1]) for f in range(count)]
+    return tasks

@@ -6,8 +6,12 @@ stray shards are removed, so every unit is safe to run again after a crash.
 from __future__ import annotations
 
 import json
+import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator
+
+import numpy as np
 
 from ..format import manifest as mf
 from ..format.keys import make_key
@@ -21,6 +25,7 @@ from .plan import ConvertSpec, converter_for, curation_for
 UNITS_DIR = "units"
 
 _CONVERTER_CACHE: dict[str, Converter] = {}
+_CACHE_PID = [os.getpid()]
 
 
 def reset_converter_cache() -> None:
@@ -29,6 +34,9 @@ def reset_converter_cache() -> None:
 
 
 def _cached_converter(spec: ConvertSpec) -> Converter:
+    if _CACHE_PID[0] != os.getpid():  # a forked worker: never share the parent's open files
+        _CONVERTER_CACHE.clear()
+        _CACHE_PID[0] = os.getpid()
     key = json.dumps(spec.fingerprint(), sort_keys=True)
     if key not in _CONVERTER_CACHE:
         _CONVERTER_CACHE.clear()
@@ -40,6 +48,21 @@ def unit_name(u: int) -> str:
     return f"unit-{u:06d}"
 
 
+#: under ``units/``: the pieces of units being prepared by several processes (:mod:`.fragments`)
+FRAGMENTS_DIR = "fragments"
+
+
+def fragment_path(out: Path, u: int, f: int) -> Path:
+    return out / UNITS_DIR / FRAGMENTS_DIR / f"{unit_name(u)}-{f:04d}.part"
+
+
+def remove_fragments(out: Path, u: int) -> None:
+    """Every fragment file of unit ``u``, finished or not."""
+    d = out / UNITS_DIR / FRAGMENTS_DIR
+    for p in list(d.glob(f"{unit_name(u)}-*.part")) + list(d.glob(f".{unit_name(u)}-*.part.tmp")):
+        p.unlink(missing_ok=True)
+
+
 def add_skip(skipped: dict, reason: str, example: str) -> None:
     slot = skipped.setdefault(reason, {"count": 0, "examples": []})
     slot["count"] += 1
@@ -47,17 +70,46 @@ def add_skip(skipped: dict, reason: str, example: str) -> None:
         slot["examples"].append(example)
 
 
-def curated_samples(spec: ConvertSpec, conv: Converter, items: list[str], seq_offsets: dict[str, int] | None,
-                    skipped: dict, dropped: dict[str, int], *, level: int) -> Iterator[tuple[str, dict[str, bytes], dict]]:
-    """``(key, members, record)`` of every sample of ``items`` that is kept; skips and curation drops are counted
-    into ``skipped`` and ``dropped``. A real unit and a dry run both go through here, so they decide alike."""
-    curator = Curator(curation_for(type(conv), spec.curation), seq_offsets)
+@dataclass
+class Skip:
+    """A skipped input (or frame of one), in input order."""
+
+    reason: str
+    example: str | None  # None where the reader had already kept enough examples of this reason
+
+
+@dataclass
+class Prepared:
+    """One sample of a unit, read, encoded and screened by curation, awaiting the unit's in-order decisions
+    (:func:`decide_samples`). Everything here depends on the sample alone, so samples can be prepared anywhere."""
+
+    item: str
+    key: str
+    origin: dict[str, Any]
+    sequence: str = ""
+    members: dict[str, bytes] | None = None  # None for a repeat of a key prepared before it, or when not encodable
+    record: dict[str, Any] | None = None
+    error: str | None = None  # why it could not be encoded (invalid_sample)
+    reason: str | None = None  # the curation screen's reason to drop it
+    thumb: np.ndarray | None = None  # for the near-duplicate test
+    #: where a fragment stored its members (:mod:`.fragments`): (fragment, offset, size), shard-cut estimate, index row
+    blob: tuple[int, int, int] | None = None
+    size_estimate: int = 0
+    row: dict[str, Any] | None = None
+
+
+def prepare_samples(spec: ConvertSpec, conv: Converter, items: list[str], curator: Curator, *,
+                    level: int) -> Iterator[Skip | Prepared]:
+    """Read, encode and screen every sample of ``items``, in order, with the skips where they happen."""
     seen_keys: set[str] = set()
     for item, samples in conv.read_unit(items):
-        for sample in guard(item, samples, skipped):
+        local: dict[str, dict] = {}  # guard's skips of this item, handed on as Skip events in order
+        handed: dict[str, int] = {}
+        for sample in guard(item, samples, local):
+            yield from _new_skips(local, handed)
             key = make_key(spec.source, sample.origin)
             if key in seen_keys:
-                add_skip(skipped, "duplicate_origin", f"{item}: origin {sample.origin} appears twice")
+                yield Prepared(item, key, sample.origin)
                 continue
             seen_keys.add(key)
             try:
@@ -65,22 +117,62 @@ def curated_samples(spec: ConvertSpec, conv: Converter, items: list[str], seq_of
                 members, rec, depth_m = encode_sample_with_depth(
                     sample, source=spec.source, key=key, float_storage=spec.float_storage, level=level)
             except ValueError as e:
-                add_skip(skipped, "invalid_sample", f"{item}: {e}")
+                yield Prepared(item, key, sample.origin, error=f"{item}: {e}")
                 continue
-            reason = curator.decide(key, conv.sequence_of_sample(item, sample), depth_m, rec)
-            if reason is not None:
-                dropped[reason] = dropped.get(reason, 0) + 1
-                continue
-            yield key, members, rec
+            reason, thumb = curator.screen(key, depth_m, rec)
+            yield Prepared(item, key, sample.origin, conv.sequence_of_sample(item, sample), members, rec,
+                           reason=reason, thumb=thumb)
+        yield from _new_skips(local, handed)
+
+
+def _new_skips(local: dict[str, dict], handed: dict[str, int]) -> Iterator[Skip]:
+    for reason, slot in local.items():
+        for j in range(handed.get(reason, 0), slot["count"]):
+            yield Skip(reason, slot["examples"][j] if j < len(slot["examples"]) else None)
+        handed[reason] = slot["count"]
+
+
+def decide_samples(events: Iterable[Skip | Prepared], curator: Curator, skipped: dict,
+                   dropped: dict[str, int]) -> Iterator[Prepared]:
+    """The kept samples of a unit's prepared stream; skips, repeats, unencodable samples and curation drops are
+    counted into ``skipped`` and ``dropped``. Stateful (keys seen, stride positions, the last kept frame), so it runs
+    once per unit over its events in input order, wherever they were prepared."""
+    seen_keys: set[str] = set()
+    for ev in events:
+        if isinstance(ev, Skip):
+            slot = skipped.setdefault(ev.reason, {"count": 0, "examples": []})
+            slot["count"] += 1
+            if ev.example is not None and len(slot["examples"]) < mf.MAX_EXAMPLES:
+                slot["examples"].append(ev.example)
+            continue
+        if ev.key in seen_keys:
+            add_skip(skipped, "duplicate_origin", f"{ev.item}: origin {ev.origin} appears twice")
+            continue
+        seen_keys.add(ev.key)
+        if ev.error is not None:
+            add_skip(skipped, "invalid_sample", ev.error)
+            continue
+        reason = curator.decide_screened(ev.sequence, ev.reason, ev.thumb)
+        if reason is not None:
+            dropped[reason] = dropped.get(reason, 0) + 1
+            continue
+        yield ev
+
+
+def curated_samples(spec: ConvertSpec, conv: Converter, items: list[str], seq_offsets: dict[str, int] | None,
+                    skipped: dict, dropped: dict[str, int], *, level: int) -> Iterator[tuple[str, dict[str, bytes], dict]]:
+    """``(key, members, record)`` of every sample of ``items`` that is kept; skips and curation drops are counted
+    into ``skipped`` and ``dropped``. A real unit and a dry run both go through here, so they decide alike."""
+    curator = Curator(curation_for(type(conv), spec.curation), seq_offsets)
+    for ev in decide_samples(prepare_samples(spec, conv, items, curator, level=level), curator, skipped, dropped):
+        yield ev.key, ev.members, ev.record
 
 
 def run_unit(spec: ConvertSpec, u: int, items: list[str], seq_offsets: dict[str, int] | None = None) -> dict[str, Any]:
     """Convert one unit and commit it; returns its record. Safe to call again after a crash."""
     out = Path(spec.out)
     conv = _cached_converter(spec)
-    prefix = f"{spec.source}-{u:06d}"
-    _remove_unit_leftovers(out, prefix)
-    sink = ShardSink(out, prefix, max_count=spec.samples_per_shard, max_bytes=spec.max_shard_bytes)
+    sink = open_unit(spec, u)
     skipped: dict[str, dict] = {}
     dropped: dict[str, int] = {}
     kept = 0
@@ -93,11 +185,27 @@ def run_unit(spec: ConvertSpec, u: int, items: list[str], seq_offsets: dict[str,
     except BaseException:
         sink.abort()
         raise
+    record = commit_unit(out, u, len(items), shards, rows, skipped, {"kept": kept, "dropped": dropped})
+    remove_fragments(out, u)  # what an interrupted parallel attempt at this unit left
+    return record
+
+
+def open_unit(spec: ConvertSpec, u: int) -> ShardSink:
+    """The shard sink of unit ``u``, after removing what an interrupted attempt left of its shards."""
+    out = Path(spec.out)
+    prefix = f"{spec.source}-{u:06d}"
+    _remove_unit_leftovers(out, prefix)
+    return ShardSink(out, prefix, max_count=spec.samples_per_shard, max_bytes=spec.max_shard_bytes)
+
+
+def commit_unit(out: Path, u: int, num_items: int, shards: list, rows: list[dict], skipped: dict,
+                curation: dict[str, Any]) -> dict[str, Any]:
+    """Write the unit's index rows, then its record (the commit marker); returns the record."""
     units = out / UNITS_DIR
     units.mkdir(exist_ok=True)
     mf.write_index(units / f"{unit_name(u)}.parquet", rows)
-    record = {"unit": u, "num_items": len(items), "shards": [s.to_json() for s in shards], "skipped": skipped,
-              "curation": {"kept": kept, "dropped": dropped}}
+    record = {"unit": u, "num_items": num_items, "shards": [s.to_json() for s in shards], "skipped": skipped,
+              "curation": curation}
     mf.atomic_write_json(units / f"{unit_name(u)}.json", record)
     return record
 

@@ -10,7 +10,6 @@ exactly as webdataset does; only the extensions the caller asks for are kept.
 from __future__ import annotations
 
 import hashlib
-import io
 import os
 import tarfile
 from dataclasses import dataclass, field
@@ -61,8 +60,31 @@ def sha256_file(path: str | os.PathLike, bufsize: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def member_bytes(key: str, members: dict[str, bytes]) -> bytes:
+    """One sample's tar members in the fixed order: each header, its data and the padding to a 512-byte block.
+
+    Tar members are position-independent (a header holds no offset), so these are the sample's bytes at any place
+    of any shard; the shard writer and the fragments of a parallel conversion both produce them here.
+    """
+    parts = []
+    for ext in sorted(members, key=lambda e: (MEMBER_ORDER.index(e) if e in MEMBER_ORDER else 99, e)):
+        data = members[ext]
+        # exactly what TarFile.addfile writes for this header in GNU format
+        parts.append(_tarinfo(f"{key}.{ext}", len(data)).tobuf(tarfile.GNU_FORMAT, tarfile.ENCODING, "surrogateescape"))
+        parts.append(data)
+        parts.append(tarfile.NUL * (-len(data) % tarfile.BLOCKSIZE))
+    return b"".join(parts)
+
+
+def end_of_archive(size: int) -> bytes:
+    """What TarFile.close appends to a tar of ``size`` bytes: two zero blocks, then zeros to a whole record."""
+    size += 2 * tarfile.BLOCKSIZE
+    return tarfile.NUL * (2 * tarfile.BLOCKSIZE + (-size % tarfile.RECORDSIZE))
+
+
 class TarShard:
-    """One shard being written: ``add(key, members)`` then ``close()`` (atomic rename)."""
+    """One shard being written: ``add(key, members)`` (or ``add_raw`` with :func:`member_bytes`) then ``close()``
+    (atomic rename). The sha256 is computed as the bytes are written, so it costs no second read."""
 
     def __init__(self, directory: Path, name: str):
         self.final = directory / name
@@ -70,22 +92,26 @@ class TarShard:
         self.name = name
         self._f = open(self.tmp, "wb")
         self._hash = hashlib.sha256()
-        self._tar = tarfile.open(fileobj=_HashingWriter(self._f, self._hash), mode="w", format=tarfile.GNU_FORMAT)
         self.entries: list[_Entry] = []
         self.bytes = 0
 
     def add(self, key: str, members: dict[str, bytes]) -> _Entry:
-        start = self._tar.offset
-        for ext in sorted(members, key=lambda e: (MEMBER_ORDER.index(e) if e in MEMBER_ORDER else 99, e)):
-            data = members[ext]
-            self._tar.addfile(_tarinfo(f"{key}.{ext}", len(data)), io.BytesIO(data))
-        entry = _Entry(key, start, self._tar.offset - start)
+        return self.add_raw(key, member_bytes(key, members))
+
+    def add_raw(self, key: str, blob: bytes | memoryview) -> _Entry:
+        """Append one sample's :func:`member_bytes`."""
+        self._write(blob)
+        entry = _Entry(key, self.bytes - len(blob), len(blob))
         self.entries.append(entry)
-        self.bytes = self._tar.offset
         return entry
 
+    def _write(self, b: bytes | memoryview) -> None:
+        self._hash.update(b)
+        self._f.write(b)
+        self.bytes += len(b)
+
     def close(self) -> ShardInfo:
-        self._tar.close()
+        self._write(end_of_archive(self.bytes))
         self._f.flush()
         os.fsync(self._f.fileno())
         self._f.close()
@@ -95,29 +121,15 @@ class TarShard:
 
     def abort(self) -> None:
         try:
-            self._tar.close()
             self._f.close()
         finally:
             self.tmp.unlink(missing_ok=True)
 
 
-class _HashingWriter(io.RawIOBase):
-    """Hashes what tarfile writes, so a shard's sha256 costs no second read."""
-
-    def __init__(self, f, h):
-        self._f, self._h, self._pos = f, h, 0
-
-    def writable(self) -> bool:
-        return True
-
-    def tell(self) -> int:
-        return self._pos
-
-    def write(self, b) -> int:
-        self._h.update(b)
-        n = self._f.write(b)
-        self._pos += n
-        return n
+def sample_size_estimate(members: dict[str, bytes]) -> int:
+    """The bytes a sample adds to a shard, as the shard cut counts them (data plus one header block per member,
+    plus one block of slack)."""
+    return sum(len(v) for v in members.values()) + 512 * (len(members) + 1)
 
 
 @dataclass
@@ -136,13 +148,24 @@ class ShardSink:
     _cur: TarShard | None = None
 
     def add(self, key: str, members: dict[str, bytes], row: dict) -> None:
-        size = sum(len(v) for v in members.values()) + 512 * (len(members) + 1)
+        self._cut(sample_size_estimate(members))
+        self._record(key, self._cur.add(key, members), row)
+
+    def add_raw(self, key: str, blob: bytes | memoryview, size_estimate: int, row: dict) -> None:
+        """Like :meth:`add` for a sample already turned into :func:`member_bytes`; ``size_estimate`` is its
+        :func:`sample_size_estimate`, so the shards are cut exactly where :meth:`add` would cut them."""
+        self._cut(size_estimate)
+        self._record(key, self._cur.add_raw(key, blob), row)
+
+    def _cut(self, size: int) -> None:
         if self._cur is not None and (len(self._cur.entries) >= self.max_count or
                                       (self._cur.entries and self._cur.bytes + size > self.max_bytes)):
             self._close_current()
         if self._cur is None:
             self._cur = TarShard(self.directory, f"{self.prefix}-{len(self.shards):04d}.tar")
-        entry = self._cur.add(key, members)
+
+    def _record(self, key: str, entry: _Entry, row: dict) -> None:
+        assert self._cur is not None
         self.rows.append({**row, "key": key, "shard": self._cur.name, "offset": entry.offset, "size": entry.size})
 
     def _close_current(self) -> None:
