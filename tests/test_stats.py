@@ -12,7 +12,7 @@ from _setmaker import make_set
 from defm_data.parallel import run_tasks
 from defm_data.sets.reader import iter_samples
 from defm_data.sets import stats as stats_mod
-from defm_data.sets.stats import HIST_BINS, Moments, compute_stats, count_values, processes_for, transform_fingerprint
+from defm_data.sets.stats import HIST_BINS, Moments, compute_stats, processes_for, transform_fingerprint
 from defm_data.data.transforms import log1p3
 
 torch.set_num_threads(1)
@@ -173,21 +173,6 @@ def test_every_stored_dtype_and_mixed_divisors_match_float64_two_pass(tmp_path, 
         assert sum(h["counts"]) + h["below"] + h["above"] == valid.size
         vf = res["valid_fraction"][n]
         assert np.isclose(vf["mean"], np.mean([(d > 0).mean() for d in depths]), rtol=1e-12)
-
-
-def test_count_values_exact_for_every_countable_dtype(monkeypatch):
-    rng = np.random.default_rng(0)
-    frames = [rng.integers(0, 65536, (37, 41)).astype(np.uint16), rng.integers(0, 256, (5, 300)).astype(np.uint8),
-              rng.standard_normal((20, 30)).astype(np.float16), np.full((3, 4), 7, np.uint16)]
-    frames[2][0, :4] = [np.nan, np.inf, -0.0, 0.0]
-    for f in frames:
-        for cv2_limit in (stats_mod._CV2_MAX_PIXELS, 0):  # OpenCV's histogram and numpy's for huge frames
-            monkeypatch.setattr(stats_mod, "_CV2_MAX_PIXELS", cv2_limit)
-            values, counts = count_values(f)
-            want_v, want_c = np.unique(f.view(np.uint16 if f.itemsize == 2 else np.uint8), return_counts=True)
-            assert values.dtype == f.dtype and np.array_equal(values.view(want_v.dtype), want_v)
-            assert np.array_equal(counts, want_c)
-    assert count_values(np.zeros((2, 2), np.float32)) is None
 
 
 def test_workers_give_the_same_bytes_and_small_jobs_stay_in_one_process(two_sets, tmp_path, monkeypatch):

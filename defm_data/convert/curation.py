@@ -70,6 +70,11 @@ class Curator:
         self._seen_in_seq: dict[str, int] = dict(seq_offsets or {})
         self._last_kept: dict[str, np.ndarray] = {}
 
+    @property
+    def looks_at_depth(self) -> bool:
+        """Whether :meth:`screen` reads the depth itself (else the record's summary is enough)."""
+        return self.o.min_depth_spread > 0 or self.o.dedup_threshold > 0
+
     def decide(self, key: str, sequence: str, depth_m: np.ndarray, summary: dict[str, float]) -> str | None:
         """None to keep, else the reason for dropping."""
         if self._stride_drops(sequence):

@@ -115,7 +115,8 @@ def prepare_samples(spec: ConvertSpec, conv: Converter, items: list[str], curato
             try:
                 # depth_m is what readers will decode (float16 rounding and all): curation judges that
                 members, rec, depth_m = encode_sample_with_depth(
-                    sample, source=spec.source, key=key, float_storage=spec.float_storage, level=level)
+                    sample, source=spec.source, key=key, float_storage=spec.float_storage, level=level,
+                    with_metres=curator.looks_at_depth)
             except ValueError as e:
                 yield Prepared(item, key, sample.origin, error=f"{item}: {e}")
                 continue

@@ -15,7 +15,7 @@ import numpy as np
 
 from . import codec
 from .keys import check_key
-from .sample import DepthSample, codes_to_metres, depth_summary, sanitize_metres
+from .sample import DepthSample, codes_to_metres, count_values, depth_summary, sanitize_metres, summary_of_counts
 
 RECORD_VERSION = 1
 
@@ -32,29 +32,45 @@ def encode_sample(sample: DepthSample, *, source: str, key: str, **kw: Any) -> t
 
 def encode_sample_with_depth(
     sample: DepthSample, *, source: str, key: str, float_storage: str = "f16", filter: str = codec.DEFAULT_FILTER,
-    level: int = codec.DEFAULT_LEVEL,
-) -> tuple[dict[str, bytes], dict[str, Any], np.ndarray]:
-    """Like :func:`encode_sample`, plus the float32 metres a reader will decode (for curation, without a decode)."""
+    level: int = codec.DEFAULT_LEVEL, with_metres: bool = True,
+) -> tuple[dict[str, bytes], dict[str, Any], np.ndarray | None]:
+    """Like :func:`encode_sample`, plus the float32 metres a reader will decode (for curation, without a decode);
+    ``with_metres=False`` returns None instead, for callers that do not look at them.
+
+    uint16 codes and float16 depth are summarised from a histogram of their stored values (the same numbers as
+    :func:`depth_summary` of the metres, at a fraction of the cost of sorting for the median).
+    """
     h, w = sample.shape
     if sample.codes is not None:
         codes = np.asarray(sample.codes)
-        if codes.min(initial=0) < 0 or codes.max(initial=0) > 65535:
-            raise ValueError(f"integer depth codes outside uint16 range [{codes.min()}, {codes.max()}]")
-        codes = codes.astype(np.uint16)
-        metres = codes_to_metres(codes, sample.divisor)
+        if codes.dtype != np.uint16:
+            if codes.min(initial=0) < 0 or codes.max(initial=0) > 65535:
+                raise ValueError(f"integer depth codes outside uint16 range [{codes.min()}, {codes.max()}]")
+            codes = codes.astype(np.uint16)
+        values, counts = count_values(codes)
+        values_m = codes_to_metres(values, sample.divisor)
         # Codes that decode outside the valid range become 0 so reader and summary agree.
-        bad = (metres > sample.max_depth) | (metres < sample.min_depth)
-        if bad.any():
-            codes = codes.copy()
-            codes[bad] = 0
+        if ((values_m > sample.max_depth) | (values_m < sample.min_depth)).any():
             metres = codes_to_metres(codes, sample.divisor)
+            codes = codes.copy()
+            codes[(metres > sample.max_depth) | (metres < sample.min_depth)] = 0
+            values, counts = count_values(codes)
+            values_m = codes_to_metres(values, sample.divisor)
+        summary = summary_of_counts(values_m, counts)
+        metres = codes_to_metres(codes, sample.divisor) if with_metres else None
         payload, storage = codec.encode_array(codes, filter=filter, level=level)
         storage["divisor"] = float(sample.divisor)
     else:
         metres = sanitize_metres(sample.depth, min_depth=sample.min_depth, max_depth=sample.max_depth)
         stored = metres.astype(codec.float_dtype_for(float_storage))
         payload, storage = codec.encode_array(stored, filter=filter, level=level)
-        metres = stored.astype(np.float32)  # what a reader will see (summary must describe the stored data)
+        counted = count_values(stored)
+        if counted is not None:  # float16: at most 65 536 values, all >= +0.0 after sanitising (ordered as bits)
+            summary = summary_of_counts(counted[0].astype(np.float32), counted[1])
+            metres = stored.astype(np.float32) if with_metres else None
+        else:
+            metres = stored.astype(np.float32)  # what a reader will see (summary must describe the stored data)
+            summary = depth_summary(metres)
     storage.update({"member": codec.DEPTH_MEMBER, "invalid": 0, "unit": "m"})
     members: dict[str, bytes] = {codec.DEPTH_MEMBER: payload}
     record: dict[str, Any] = {
@@ -70,7 +86,7 @@ def encode_sample_with_depth(
         "depth_type": sample.depth_type,
         "source_encoding": sample.source_encoding,
         "storage": storage,
-        **depth_summary(metres),
+        **summary,
         "labels": sample.labels or {},
     }
     if sample.seg is not None:

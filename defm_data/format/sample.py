@@ -98,6 +98,56 @@ def codes_to_metres(codes: np.ndarray, divisor: float) -> np.ndarray:
     return np.divide(codes, np.float32(divisor), dtype=np.float32)
 
 
+#: stored dtypes whose values are counted in a histogram of their bit patterns (at most 65 536 distinct values)
+COUNTABLE = {np.dtype("<u2"): np.uint16, np.dtype("|u1"): np.uint8, np.dtype("<u1"): np.uint8,
+             np.dtype("<f2"): np.uint16}
+#: cv2.calcHist counts in float32, exact up to 2**24 per bin; larger frames are counted with numpy
+_CV2_MAX_PIXELS = 1 << 24
+
+
+def count_values(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The distinct bit patterns of a uint8 / uint16 / float16 frame (ascending, in the frame's dtype) and how often
+    each occurs (int64); None for other dtypes. Costs about what one pass over the frame does."""
+    view = COUNTABLE.get(arr.dtype)
+    if view is None:
+        return None
+    import cv2
+
+    bits = np.ascontiguousarray(arr).view(view)
+    bits = bits.reshape(bits.shape[0], -1) if bits.ndim >= 2 else bits.reshape(1, -1)
+    lo, hi = (int(v) for v in cv2.minMaxLoc(bits)[:2])  # one pass for both
+    if bits.size < _CV2_MAX_PIXELS:
+        # a quarter of numpy's time on a 640x480 frame (no cast to intp), over the used range only
+        hist = cv2.calcHist([bits], [0], None, [hi - lo + 1], [lo, hi + 1], accumulate=False).reshape(-1)
+    else:
+        hist = np.bincount((bits.reshape(-1) - lo).astype(np.intp), minlength=hi - lo + 1)
+    present = np.flatnonzero(hist)
+    return (present + lo).astype(view).view(arr.dtype), hist[present].astype(np.int64)
+
+
+def summary_of_counts(values_m: np.ndarray, counts: np.ndarray) -> dict[str, float]:
+    """:func:`depth_summary` of a frame given as its distinct float32 metres (ascending) and their counts.
+
+    The median is ``np.median`` of the one or two middle values, which is what ``np.median`` of the whole frame
+    computes once it has found them, so every field has the bits of :func:`depth_summary`.
+    """
+    n = int(counts.sum())
+    valid = values_m > 0
+    vals, cnt = values_m[valid], counts[valid]
+    nv = int(cnt.sum())
+    if nv == 0:
+        return {"valid_fraction": 0.0, "depth_min": 0.0, "depth_median": 0.0, "depth_max": 0.0}
+    ends = np.cumsum(cnt)  # sorted position of each value's last copy, + 1
+    middle = [nv // 2 - 1, nv // 2] if nv % 2 == 0 else [nv // 2]
+    mids = vals[np.searchsorted(ends, middle, side="right")]
+    return {
+        "valid_fraction": round(nv / n, 6),
+        "depth_min": _f(vals[0]),
+        "depth_median": _f(np.median(mids)),
+        "depth_max": _f(vals[-1]),
+    }
+
+
 def depth_summary(depth_m: np.ndarray) -> dict[str, float]:
     """valid fraction and min/median/max of valid depth (0 when nothing is valid)."""
     valid = depth_m[depth_m > 0]
@@ -134,6 +184,12 @@ def from_raw(raw: np.ndarray, *, origin: dict[str, Any], divisor: float | None =
     if np.issubdtype(raw.dtype, np.integer):
         if divisor is None:
             raise ValueError("integer depth needs a divisor (units per metre) or a scale")
+        if raw.dtype.kind == "u" and raw.dtype.itemsize <= 2:  # fits uint16 as it is: no int64 round trip
+            codes16 = raw.astype(np.uint16, copy=bool(invalid))  # a copy only where invalid values are zeroed
+            for v in invalid:
+                if 0 <= int(v) <= 65535:
+                    codes16[codes16 == int(v)] = 0
+            return DepthSample(origin=origin, codes=codes16, divisor=divisor, **fields)
         codes = raw.astype(np.int64)
         for v in invalid:
             codes[codes == int(v)] = 0

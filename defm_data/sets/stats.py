@@ -41,6 +41,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping
 import numpy as np
 
 from ..format.manifest import atomic_write_json, load_manifest
+from ..format.sample import COUNTABLE, count_values
 from ..parallel import run_tasks, usable_cpus
 
 log = logging.getLogger("defm_data.sets.stats")
@@ -164,33 +165,6 @@ def transform_fingerprint(preset: str) -> str:
     return hashlib.sha256(f"{preset}:{out.shape}".encode() + out.tobytes()).hexdigest()[:16]
 
 
-#: stored dtypes whose values are counted in a histogram of their bit patterns (at most 65 536 distinct values)
-_COUNTABLE = {np.dtype("<u2"): np.uint16, np.dtype("|u1"): np.uint8, np.dtype("<u1"): np.uint8,
-              np.dtype("<f2"): np.uint16}
-#: cv2.calcHist counts in float32, exact up to 2**24 per bin; larger frames are counted with numpy
-_CV2_MAX_PIXELS = 1 << 24
-
-
-def count_values(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """The distinct bit patterns of a stored uint8 / uint16 / float16 frame (ascending, in the frame's dtype) and
-    how often each occurs (int64); None for other dtypes."""
-    view = _COUNTABLE.get(arr.dtype)
-    if view is None:
-        return None
-    bits = np.ascontiguousarray(arr).view(view)
-    bits = bits.reshape(bits.shape[0], -1) if bits.ndim >= 2 else bits.reshape(1, -1)
-    import cv2
-
-    lo, hi = (int(v) for v in cv2.minMaxLoc(bits)[:2])  # one pass for both
-    if bits.size < _CV2_MAX_PIXELS:
-        # a quarter of numpy's time on a 640x480 frame (no cast to intp, no min/max pass), over the used range only
-        hist = cv2.calcHist([bits], [0], None, [hi - lo + 1], [lo, hi + 1], accumulate=False).reshape(-1)
-    else:
-        hist = np.bincount(bits.reshape(-1) - lo, minlength=hi - lo + 1)
-    present = np.flatnonzero(hist)
-    return (present + lo).astype(view).view(arr.dtype), hist[present].astype(np.int64)
-
-
 class PartialBuilder:
     """Accumulates one shard's :class:`Partial`, frame by frame, in the shard's order.
 
@@ -227,7 +201,7 @@ class PartialBuilder:
         decode = (arr.dtype.str, storage.get("divisor"))
         if decode not in self._value_counts:
             self._value_counts[decode] = (np.zeros(1 << (8 * arr.dtype.itemsize), np.int64), storage, arr.dtype)
-        np.add.at(self._value_counts[decode][0], values.view(_COUNTABLE[arr.dtype]), counts)
+        np.add.at(self._value_counts[decode][0], values.view(COUNTABLE[arr.dtype]), counts)
         if len(self._pending) >= self.BATCH:
             self._flush()
 
@@ -246,7 +220,7 @@ class PartialBuilder:
         self._flush()
         for counts, storage, dtype in self._value_counts.values():
             present = np.flatnonzero(counts)
-            metres = stored_to_metres(present.astype(_COUNTABLE[dtype]).view(dtype), storage)
+            metres = stored_to_metres(present.astype(COUNTABLE[dtype]).view(dtype), storage)
             valid = metres > 0
             self._add(Moments.empty(), [], [], *_depth_hist(metres[valid].astype(np.float64), counts[present][valid]))
         self._value_counts.clear()
