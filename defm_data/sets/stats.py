@@ -296,7 +296,7 @@ def _shard_task(task: tuple[str, str, dict[str, Any], str]) -> dict[str, Any]:
     shard, cache_file, key, preset = task
     part = shard_partial(shard, preset).to_json()
     try:
-        atomic_write_json(Path(cache_file), {"key": key, "partial": part}, fsync=False)  # a torn cache is recomputed
+        atomic_write_json(Path(cache_file), {"key": key, "partial": part})
     except OSError as e:
         log.warning("cannot cache stats partial %s (%s)", cache_file, e)
     return part
