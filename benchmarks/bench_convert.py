@@ -79,7 +79,8 @@ def main() -> None:
         w = args.workers
         runs = {"floor (PNG decode + zstd encode, 1 process)": lambda: floor_seconds(paths, args.level)}
         for k in args.shard_sizes:
-            runs[f"convert, {k}/shard, 1 worker"] = lambda k=k: convert_seconds(root, Path(td) / "out", 1, k, args.level)
+            runs[f"convert, {k}/shard, 1 worker"] = lambda k=k: convert_seconds(root, Path(td) / "out", 1, k,
+                                                                                args.level)
             runs[f"convert, {k}/shard, {w} workers"] = lambda k=k: convert_seconds(root, Path(td) / "out", w, k,
                                                                                  args.level)
         secs: dict[str, list[float]] = {name: [] for name in runs}
@@ -87,7 +88,8 @@ def main() -> None:
             for name, fn in runs.items():
                 secs[name].append(fn())
         rate = {name: args.frames / float(np.median(v)) for name, v in secs.items()}
-        print(f"{args.frames} noisy 640x480 16-bit PNGs ({mb:.0f} MB), zstd level {args.level}; {os.cpu_count()} cores, "
+        print(f"{args.frames} noisy 640x480 16-bit PNGs ({mb:.0f} MB), zstd level {args.level}; "
+              f"{os.cpu_count()} cores, "
               f"load average {os.getloadavg()[0]:.2f} at the end; median of {args.rounds} round(s)")
         floor = rate["floor (PNG decode + zstd encode, 1 process)"]
         print(f"{'run':46s} {'frames/s':>9s} {'x floor':>8s} {'x 1 worker':>11s}")

@@ -144,7 +144,8 @@ def main() -> None:
             res = compute_stats(sub, root / "exact.json", preset=preset, progress=False, plot=False, resume=False)
             mean, std = two_pass(sub, preset, args.exact_frames)
             print(f"exactness {preset}: max relative deviation from a float64 two-pass over all "
-                  f"{args.exact_frames * 307200 * 3} values: mean {np.max(np.abs(res['mean'] - mean) / np.abs(mean)):.1e}, "
+                  f"{args.exact_frames * 307200 * 3} values: "
+                  f"mean {np.max(np.abs(res['mean'] - mean) / np.abs(mean)):.1e}, "
                   f"std {np.max(np.abs(res['std'] - std) / std):.1e}")
 
 

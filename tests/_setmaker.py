@@ -42,7 +42,8 @@ def make_set(directory: Path, name: str, shard_sizes: Sequence[int], *, h: int =
         sink = ShardSink(directory, f"{name}-{j:04d}", max_count=10**9)
         for _ in range(n):
             key = sample_key(name, i)
-            depth = {"depth": metres_fn(i, h, w)} if metres_fn else {"codes": codes_fn(i, h, w), "divisor": divisor_fn(i)}
+            depth = ({"depth": metres_fn(i, h, w)} if metres_fn else
+                     {"codes": codes_fn(i, h, w), "divisor": divisor_fn(i)})
             s = DepthSample(origin={"path": f"{i:06d}"}, labels={"class": i % 7}, **depth)
             members, rec = encode_sample(s, source=name, key=key, level=1, float_storage=float_storage)
             members.update((extra_members or {}).get(i, {}))

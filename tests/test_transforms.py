@@ -228,7 +228,7 @@ def test_real_frame_defm_preset():
     assert full.shape == (3, 480, 640) and np.isfinite(full).all()
 
 
-# ------------------------------------------------------------------ the fast kernels against the op sequences, bit for bit
+# ------------------------------------------------------- the fast kernels against the op sequences, bit for bit
 
 def release_op_sequence(d: torch.Tensor, normalize: bool = True) -> torch.Tensor:
     """(N,H,W) → (N,3,H,W): the release's preprocessing as plain vectorised torch ops, then Normalize."""

@@ -161,7 +161,8 @@ def decide_samples(events: Iterable[Skip | Prepared], curator: Curator, skipped:
 
 
 def curated_samples(spec: ConvertSpec, conv: Converter, items: list[str], seq_offsets: dict[str, int] | None,
-                    skipped: dict, dropped: dict[str, int], *, level: int) -> Iterator[tuple[str, dict[str, bytes], dict]]:
+                    skipped: dict, dropped: dict[str, int], *,
+                    level: int) -> Iterator[tuple[str, dict[str, bytes], dict]]:
     """``(key, members, record)`` of every sample of ``items`` that is kept; skips and curation drops are counted
     into ``skipped`` and ``dropped``. A real unit and a dry run both go through here, so they decide alike."""
     curator = Curator(curation_for(type(conv), spec.curation), seq_offsets)
