@@ -3,8 +3,8 @@
 The floor is the work no implementation of either preset can avoid: torch's ``log1p`` over the frame (the one
 transcendental, and the one whose bits the release fixes) written into the third output channel, plus one
 division into each of the other two. ``masked`` is the paper preset written with full-image masks (its definition,
-and how it ran before), for scale. Variants are interleaved round by round, so a busy machine slows them alike; the figure is the median
-round. Frames: the real Redwood / TUM / SUN / GraspNet depth of bench_loader, cropped and rescaled, in metres.
+and how it ran before), for scale. Variants are interleaved round by round, so a busy machine slows them alike;
+the figure is the median round. Frames: the real Redwood / TUM / SUN / GraspNet depth of bench_loader, cropped and rescaled, in metres.
 
 Run: ``python benchmarks/bench_transforms.py [--frames 24] [--rounds 15]``.
 """

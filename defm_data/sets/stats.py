@@ -7,9 +7,10 @@ Std is the population std (divide by n).
 
 Exactness: float64 two-pass (mean, then Σ(x − mean)²) over a batch of frames; batches and shards are combined
 with Chan et al.'s pairwise update of (n, mean, M2), which is exact in exact arithmetic and numerically stable in
-float64, so the result agrees with a float64 two-pass over all pixels to ~1e-12 relative. Frames stored as uint16 codes or float16
-are not transformed pixel by pixel: the transform is evaluated once per distinct stored value and weighted by the
-value's count (see :class:`PartialBuilder` for why that is exact), which costs about what decoding the frame does.
+float64, so the result agrees with a float64 two-pass over all pixels to ~1e-12 relative. Frames stored as uint16
+codes or float16 are not transformed pixel by pixel: the transform is evaluated once per distinct stored value and
+weighted by the value's count (see :class:`PartialBuilder` for why that is exact), which costs about what decoding
+the frame does.
 
 Two ways to combine sources (both written to stats.json; ``mode`` picks the top-level ``mean``/``std``):
 
