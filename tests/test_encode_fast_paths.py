@@ -75,7 +75,7 @@ def test_count_values_of_every_countable_dtype(monkeypatch):
               rng.standard_normal((20, 30)).astype(np.float16), np.full((3, 4), 7, np.uint16)]
     frames[2][0, :4] = [np.nan, np.inf, -0.0, 0.0]
     for f in frames:
-        for cv2_limit in (sample._CV2_MAX_PIXELS, 0):  # OpenCV's histogram, and numpy's for huge frames
+        for cv2_limit in (sample._CV2_MAX_PIXELS, 7):  # in one piece, and in pieces as huge frames are
             monkeypatch.setattr(sample, "_CV2_MAX_PIXELS", cv2_limit)
             values, counts = count_values(f)
             want_v, want_c = np.unique(f.view(np.uint16 if f.itemsize == 2 else np.uint8), return_counts=True)

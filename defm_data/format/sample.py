@@ -101,8 +101,8 @@ def codes_to_metres(codes: np.ndarray, divisor: float) -> np.ndarray:
 #: stored dtypes whose values are counted in a histogram of their bit patterns (at most 65 536 distinct values)
 COUNTABLE = {np.dtype("<u2"): np.uint16, np.dtype("|u1"): np.uint8, np.dtype("<u1"): np.uint8,
              np.dtype("<f2"): np.uint16}
-#: cv2.calcHist counts in float32, exact up to 2**24 per bin; larger frames are counted with numpy
-_CV2_MAX_PIXELS = 1 << 24
+#: cv2.calcHist counts in float32, exact up to 2**24 per bin: larger frames are counted in pieces this long
+_CV2_MAX_PIXELS = (1 << 24) - 1
 
 
 def count_values(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -113,16 +113,15 @@ def count_values(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         return None
     import cv2
 
-    bits = np.ascontiguousarray(arr).view(view)
-    bits = bits.reshape(bits.shape[0], -1) if bits.ndim >= 2 else bits.reshape(1, -1)
-    lo, hi = (int(v) for v in cv2.minMaxLoc(bits)[:2])  # one pass for both
-    if bits.size < _CV2_MAX_PIXELS:
-        # a quarter of numpy's time on a 640x480 frame (no cast to intp), over the used range only
-        hist = cv2.calcHist([bits], [0], None, [hi - lo + 1], [lo, hi + 1], accumulate=False).reshape(-1)
-    else:
-        hist = np.bincount((bits.reshape(-1) - lo).astype(np.intp), minlength=hi - lo + 1)
+    bits = np.ascontiguousarray(arr).view(view).reshape(-1)
+    pieces = [bits[i:i + _CV2_MAX_PIXELS].reshape(1, -1) for i in range(0, bits.size, _CV2_MAX_PIXELS)]
+    extremes = [cv2.minMaxLoc(p)[:2] for p in pieces]  # one pass for both
+    lo, hi = int(min(e[0] for e in extremes)), int(max(e[1] for e in extremes))
+    hist = np.zeros(hi - lo + 1, np.int64)
+    for p in pieces:  # a third of np.bincount's time (no cast to intp), over the used range only
+        hist += cv2.calcHist([p], [0], None, [hi - lo + 1], [lo, hi + 1], accumulate=False).reshape(-1).astype(np.int64)
     present = np.flatnonzero(hist)
-    return (present + lo).astype(view).view(arr.dtype), hist[present].astype(np.int64)
+    return (present + lo).astype(view).view(arr.dtype), hist[present]
 
 
 def summary_of_counts(values_m: np.ndarray, counts: np.ndarray) -> dict[str, float]:
