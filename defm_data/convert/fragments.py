@@ -20,13 +20,13 @@ from typing import Any, Iterator
 from ..format.shards import member_bytes, sample_size_estimate
 from .curation import Curator
 from .plan import ConvertSpec, FragmentTask, curation_for
-from .units import Prepared, Skip, _cached_converter, commit_unit, decide_samples, fragment_path, index_row, \
+from .units import Prepared, Skip, cached_converter, commit_unit, decide_samples, fragment_path, index_row, \
     open_unit, prepare_samples, remove_fragments
 
 def run_fragment(spec: ConvertSpec, task: FragmentTask, items: list[str]) -> dict[str, Any]:
     """Prepare ``items`` (the fragment's slice of its unit), write their members; return the events."""
     out = Path(spec.out)
-    conv = _cached_converter(spec)
+    conv = cached_converter(spec)
     curator = Curator(curation_for(type(conv), spec.curation))  # only its stateless screen is used here
     final = fragment_path(out, task.unit, task.index)
     final.parent.mkdir(parents=True, exist_ok=True)
@@ -55,7 +55,7 @@ def assemble_unit(spec: ConvertSpec, u: int, num_items: int, seq_offsets: dict[s
     """Decide unit ``u`` over its fragments' events (``fragments`` in order), write its shards from the fragment
     files, commit it and delete the fragments; returns the unit's record."""
     out = Path(spec.out)
-    conv = _cached_converter(spec)
+    conv = cached_converter(spec)
     curator = Curator(curation_for(type(conv), spec.curation), seq_offsets)
     skipped: dict[str, dict] = {}
     dropped: dict[str, int] = {}

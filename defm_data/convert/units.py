@@ -2,6 +2,11 @@
 
 The record (``units/unit-<u>.json``) is the commit marker: a unit without one is redone from scratch, after its
 stray shards are removed, so every unit is safe to run again after a crash.
+
+A unit's samples go through two steps: :func:`prepare_samples` (read, encode, screen by curation: depends on the
+sample alone) and :func:`decide_samples` (repeated keys, stride, near-duplicates: depends on the unit's earlier
+samples, so it runs once, in input order). Between them the samples may travel: several processes can prepare
+fragments of one unit (:mod:`.fragments`) and the decisions are the ones a single process makes.
 """
 from __future__ import annotations
 
@@ -33,7 +38,8 @@ def reset_converter_cache() -> None:
     _CONVERTER_CACHE.clear()
 
 
-def _cached_converter(spec: ConvertSpec) -> Converter:
+def cached_converter(spec: ConvertSpec) -> Converter:
+    """This process's converter for ``spec`` (built once per conversion and process)."""
     if _CACHE_PID[0] != os.getpid():  # a forked worker: never share the parent's open files
         _CONVERTER_CACHE.clear()
         _CACHE_PID[0] = os.getpid()
@@ -173,7 +179,7 @@ def curated_samples(spec: ConvertSpec, conv: Converter, items: list[str], seq_of
 def run_unit(spec: ConvertSpec, u: int, items: list[str], seq_offsets: dict[str, int] | None = None) -> dict[str, Any]:
     """Convert one unit and commit it; returns its record. Safe to call again after a crash."""
     out = Path(spec.out)
-    conv = _cached_converter(spec)
+    conv = cached_converter(spec)
     sink = open_unit(spec, u)
     skipped: dict[str, dict] = {}
     dropped: dict[str, int] = {}
