@@ -188,3 +188,24 @@ def test_workers_give_the_same_bytes_and_small_jobs_stay_in_one_process(two_sets
     assert parallel["shards"]["computed"] == 5 and used == [3]
     for k in ("mean", "std", "modes", "per_source", "histograms", "valid_fraction", "errors"):
         assert parallel[k] == serial[k]
+
+
+def test_a_sample_the_reader_refuses_is_counted_not_used(tmp_path):
+    """The stats path reads stored codes through the reader's decode, so a record it refuses (here a divisor of 0)
+    is a counted corrupt sample, and the moments are those of the other samples."""
+    import json as _json
+
+    from defm_data.format.record import encode_sample
+    from defm_data.format.sample import DepthSample
+
+    codes = _codes(7)
+    _, bad_rec = encode_sample(DepthSample(origin={"path": "000003"}, codes=codes(3, 12, 16), divisor=1000.0),
+                                         source="c", key="c_000003", level=1)
+    bad_rec["storage"]["divisor"] = 0
+    d = make_set(tmp_path / "c", "c", [6], h=12, w=16, codes_fn=codes,
+                 extra_members={3: {"json": _json.dumps(bad_rec).encode()}})
+    res = compute_stats(d, tmp_path / "s.json", progress=False, plot=False)
+    assert res["errors"] == {"corrupt_sample": 1} and res["num_samples"] == 5
+    mean, std = _two_pass([log1p3(s["depth"], "paper", normalize=False).reshape(3, -1).astype(np.float64)
+                           for s in iter_samples(d)])
+    assert np.allclose(res["mean"], mean, rtol=1e-10) and np.allclose(res["std"], std, rtol=1e-10)
