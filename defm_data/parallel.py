@@ -8,17 +8,19 @@ report progress and commit results as they come.
 
 Workers are forked where the platform allows it (Linux): they start in milliseconds, with the caller's imports,
 which is what makes parallelism pay off on jobs of a few seconds. A freshly spawned interpreter has to import
-numpy, OpenCV and torch again, which costs seconds. Elsewhere they are spawned. Workers set torch to one thread
-(one process per core is the parallelism).
+numpy, OpenCV and torch again, which costs seconds. Elsewhere they are spawned. While tasks run, every process
+uses one thread for torch and the BLAS libraries (one process per core is the parallelism).
 """
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import pickle
 import queue
+import sys
 import traceback
-from typing import Any, Callable, Sequence, TypeVar
+from typing import Any, Callable, Iterator, Sequence, TypeVar
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -52,13 +54,32 @@ def _claim(counter: Any, n: int) -> int | None:
         return i
 
 
-def _worker(fn: Callable[[Any], Any], tasks: Sequence[Any], counter: Any, results: Any) -> None:
-    try:
-        import torch
+def _one_thread_per_process() -> None:
+    """In a worker: one thread for the numeric libraries, loaded already or later (one process per core is the
+    parallelism). torch is configured only when it is loaded: importing it here would cost seconds of CPU."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = "1"
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
 
-        torch.set_num_threads(1)
-    except ImportError:
-        pass
+
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """torch's intra-op threads set to ``n`` in this process for the block (if torch is loaded), then restored."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _worker(fn: Callable[[Any], Any], tasks: Sequence[Any], counter: Any, results: Any) -> None:
+    _one_thread_per_process()
     while (i := _claim(counter, len(tasks))) is not None:
         try:
             results.put((i, True, fn(tasks[i])))
@@ -106,11 +127,12 @@ def run_tasks(fn: Callable[[T], R], tasks: Sequence[T], *, processes: int,
         return True
 
     try:
-        while (i := _claim(counter, n)) is not None:
-            on_result(i, fn(tasks[i]))
-            done.add(i)
-            while take(block=False):
-                pass
+        with torch_threads(1):  # this process is one of the workers now
+            while (i := _claim(counter, n)) is not None:
+                on_result(i, fn(tasks[i]))
+                done.add(i)
+                while take(block=False):
+                    pass
         # every task is claimed; wait for the workers' last ones
         while len(done) < n:
             if not take(block=True) and len(done) < n and not any(w.is_alive() for w in workers):

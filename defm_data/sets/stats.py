@@ -34,16 +34,15 @@ import json
 import logging
 import math
 import os
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
 from ..format.manifest import atomic_write_json, load_manifest
 from ..format.sample import COUNTABLE, count_values
-from ..parallel import run_tasks, usable_cpus
+from ..parallel import run_tasks, torch_threads, usable_cpus
 
 log = logging.getLogger("defm_data.sets.stats")
 
@@ -303,18 +302,6 @@ def _shard_task(task: tuple[str, str, dict[str, Any], str]) -> dict[str, Any]:
     return part
 
 
-@contextmanager
-def _one_torch_thread() -> Iterator[None]:
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 #: a worker process must have at least this many frames of work to pay for its start and its last, unshared shard
 MIN_FRAMES_PER_PROCESS = 200
 
@@ -418,7 +405,8 @@ def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = 
         bar.update(shards[i].samples)
 
     try:
-        with _one_torch_thread():  # the transform runs on arrays of a few thousand values: threads only cost here
+        # the transform runs on arrays of a few thousand values: threads only cost here, even in one process
+        with torch_threads(1):
             run_tasks(_shard_task, [(shards[i].path, str(shards[i].cache), shards[i].key, preset) for i in order],
                       processes=processes_for(workers, sum(shards[i].samples for i in todo), len(todo)),
                       on_result=on_result)
