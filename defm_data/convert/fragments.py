@@ -23,6 +23,7 @@ from .plan import ConvertSpec, FragmentTask, curation_for
 from .units import Prepared, Skip, cached_converter, commit_unit, decide_samples, fragment_path, index_row, \
     open_unit, prepare_samples, remove_fragments
 
+
 def run_fragment(spec: ConvertSpec, task: FragmentTask, items: list[str]) -> dict[str, Any]:
     """Prepare ``items`` (the fragment's slice of its unit), write their members; return the events."""
     out = Path(spec.out)
