@@ -82,3 +82,13 @@ def test_count_values_of_every_countable_dtype(monkeypatch):
             assert values.dtype == f.dtype and np.array_equal(values.view(want_v.dtype), want_v)
             assert np.array_equal(counts, want_c)
     assert count_values(np.zeros((2, 2), np.float32)) is None
+
+
+def test_count_values_checks_its_range_guess():
+    rng = np.random.default_rng(1)
+    f = rng.integers(300, 4000, (30, 40)).astype(np.uint16)
+    f[0, :5] = 0
+    want = count_values(f)
+    for guess in ((0, 3999), (0, 65535), (300, 3999), (1, 2), (5000, 6000), (0, 0), (7, 3)):  # right, wide, wrong
+        got = count_values(f, guess)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]), guess

@@ -105,21 +105,39 @@ COUNTABLE = {np.dtype("<u2"): np.uint16, np.dtype("|u1"): np.uint8, np.dtype("<u
 _CV2_MAX_PIXELS = (1 << 24) - 1
 
 
-def count_values(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+def count_values(arr: np.ndarray, guess: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """The distinct bit patterns of a uint8 / uint16 / float16 frame (ascending, in the frame's dtype) and how often
-    each occurs (int64); None for other dtypes. Costs about what one pass over the frame does."""
+    each occurs (int64); None for other dtypes. Costs about what one pass over the frame does.
+
+    ``guess``: the range of bit patterns the frame probably spans (from its record), which saves the pass that
+    finds it. It is only a guess: when the counts in it do not add up to every pixel, the range is measured.
+    """
     view = COUNTABLE.get(arr.dtype)
     if view is None:
         return None
     import cv2
 
-    bits = np.ascontiguousarray(arr).view(view).reshape(-1)
-    pieces = [bits[i:i + _CV2_MAX_PIXELS].reshape(1, -1) for i in range(0, bits.size, _CV2_MAX_PIXELS)]
-    extremes = [cv2.minMaxLoc(p)[:2] for p in pieces]  # one pass for both
-    lo, hi = int(min(e[0] for e in extremes)), int(max(e[1] for e in extremes))
-    hist = np.zeros(hi - lo + 1, np.int64)
-    for p in pieces:  # a third of np.bincount's time (no cast to intp), over the used range only
-        hist += cv2.calcHist([p], [0], None, [hi - lo + 1], [lo, hi + 1], accumulate=False).reshape(-1).astype(np.int64)
+    bits = np.ascontiguousarray(arr).view(view).reshape(1, -1)
+    if bits.size <= _CV2_MAX_PIXELS:
+        hist = None
+        if guess is not None and 0 <= guess[0] <= guess[1] < (1 << (8 * bits.itemsize)):
+            lo, hi = guess
+            hist = cv2.calcHist([bits], [0], None, [hi - lo + 1], [lo, hi + 1]).reshape(-1)
+            if int(hist.sum(dtype=np.float64)) != bits.size:
+                hist = None  # pixels outside the guessed range
+        if hist is None:
+            lo, hi = (int(v) for v in cv2.minMaxLoc(bits)[:2])  # one pass for both
+            # a third of np.bincount's time (no cast to intp), over the used range only
+            hist = cv2.calcHist([bits], [0], None, [hi - lo + 1], [lo, hi + 1]).reshape(-1)
+        present = np.flatnonzero(hist)
+        return (present + lo).astype(view).view(arr.dtype), hist[present].astype(np.int64)
+    else:  # in pieces
+        pieces = [bits[:, i:i + _CV2_MAX_PIXELS] for i in range(0, bits.size, _CV2_MAX_PIXELS)]
+        extremes = [cv2.minMaxLoc(p)[:2] for p in pieces]
+        lo, hi = int(min(e[0] for e in extremes)), int(max(e[1] for e in extremes))
+        hist = np.zeros(hi - lo + 1, np.int64)
+        for p in pieces:
+            hist += cv2.calcHist([p], [0], None, [hi - lo + 1], [lo, hi + 1]).reshape(-1).astype(np.int64)
     present = np.flatnonzero(hist)
     return (present + lo).astype(view).view(arr.dtype), hist[present]
 

@@ -185,23 +185,27 @@ class PartialBuilder:
         self._transform = _transform(preset)
         self.partial = Partial.empty()
         self._pending: list[tuple[np.ndarray, np.ndarray, int]] = []  # (metres of distinct values, counts, size)
-        # the depth histogram needs only the shard's total count of each stored value, per stored decode
-        self._value_counts: dict[tuple, tuple[np.ndarray, dict[str, Any], np.dtype]] = {}
+        # the depth histogram needs only the shard's total count of each stored value, per stored decode:
+        # (values of each frame, their counts, storage, dtype)
+        self._value_counts: dict[tuple, tuple[list, list, dict[str, Any], np.dtype]] = {}
 
-    def add_stored(self, arr: np.ndarray, storage: dict[str, Any]) -> None:
-        """One frame as stored (``iter_shard(..., stored=True)``); ``storage`` is its record's ``storage``."""
+    def add_stored(self, arr: np.ndarray, meta: dict[str, Any]) -> None:
+        """One frame as stored (``iter_shard(..., stored=True)``) and its record."""
         from ..format.codec import stored_to_metres
 
-        counted = count_values(arr)
+        storage = meta["storage"]
+        counted = count_values(arr, _stored_range(arr.dtype, meta))
         if counted is None:
             self.add_metres(stored_to_metres(arr, storage))
             return
         values, counts = counted
         self._pending.append((stored_to_metres(values, storage), counts, arr.size))
         decode = (arr.dtype.str, storage.get("divisor"))
-        if decode not in self._value_counts:
-            self._value_counts[decode] = (np.zeros(1 << (8 * arr.dtype.itemsize), np.int64), storage, arr.dtype)
-        np.add.at(self._value_counts[decode][0], values.view(COUNTABLE[arr.dtype]), counts)
+        seen = self._value_counts.get(decode)
+        if seen is None:
+            seen = self._value_counts[decode] = ([], [], storage, arr.dtype)
+        seen[0].append(values)
+        seen[1].append(counts)
         if len(self._pending) >= self.BATCH:
             self._flush()
 
@@ -218,11 +222,14 @@ class PartialBuilder:
         from ..format.codec import stored_to_metres
 
         self._flush()
-        for counts, storage, dtype in self._value_counts.values():
-            present = np.flatnonzero(counts)
+        for values, counts, storage, dtype in self._value_counts.values():
+            total = np.bincount(np.concatenate(values).view(COUNTABLE[dtype]), weights=np.concatenate(counts),
+                                minlength=1 << (8 * dtype.itemsize))  # float64 counts: exact below 2**53
+            present = np.flatnonzero(total)
             metres = stored_to_metres(present.astype(COUNTABLE[dtype]).view(dtype), storage)
             valid = metres > 0
-            self._add(Moments.empty(), [], [], *_depth_hist(metres[valid].astype(np.float64), counts[present][valid]))
+            self._add(Moments.empty(), [], [], *_depth_hist(metres[valid].astype(np.float64),
+                                                            total[present][valid].astype(np.int64)))
         self._value_counts.clear()
         return self.partial
 
@@ -260,6 +267,21 @@ class PartialBuilder:
                                p.above + above, p.invalid + sum(sizes) - sum(valid), vf_hist, vf_sum, p.errors)
 
 
+def _stored_range(dtype: np.dtype, meta: dict[str, Any]) -> tuple[int, int] | None:
+    """The stored values a frame spans according to its record's summary (holes are 0), as bit patterns: a guess
+    for :func:`~defm_data.format.sample.count_values`, which checks it."""
+    try:
+        vf, d_min, d_max = float(meta["valid_fraction"]), float(meta["depth_min"]), float(meta["depth_max"])
+        if dtype.kind == "u":
+            div = float(meta["storage"]["divisor"])
+            lo, hi = round(d_min * div), round(d_max * div)
+        else:
+            lo, hi = (int(np.float16(v).view(np.uint16)) for v in (d_min, d_max))
+        return (0 if vf < 1.0 else int(lo)), int(hi)
+    except (KeyError, TypeError, ValueError, OverflowError):
+        return None
+
+
 def _depth_hist(valid_m: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, int, int]:
     """Counts of valid depth (float64 metres; each value ``weights`` times) in the log-spaced bins, and the counts
     below and above them."""
@@ -285,7 +307,7 @@ def shard_partial(shard: str, preset: str) -> Partial:
     errors = ReadErrors()
     b = PartialBuilder(preset)
     for s in iter_shard(shard, errors=errors, with_seg=False, stored=True):
-        b.add_stored(s["stored"], s["meta"]["storage"])
+        b.add_stored(s["stored"], s["meta"])
     p = b.finish()
     p.errors = dict(errors.counts)
     return p
