@@ -52,7 +52,7 @@ def main() -> None:
         "paper, torch in": lambda: [log1p3(t, "paper") for t in tensors],
         "defm, numpy in": lambda: [log1p3(f, "defm") for f in frames],
         "defm, torch in": lambda: [log1p3(t, "defm") for t in tensors],
-        "paper, masked definition": lambda: [_paper_channels_masked(t[None]) for t in tensors],
+        "paper, masked definition": lambda: [_paper_channels_masked(t[None], None) for t in tensors],
     }
     times: dict[str, list[float]] = {k: [] for k in variants}
     for fn in variants.values():

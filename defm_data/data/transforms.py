@@ -132,20 +132,30 @@ def _min_positive(flat: np.ndarray) -> np.ndarray:
 _SMALLEST_SAFE_DEPTH = np.float32(2.0 ** -60)
 
 
-def _defm_channels(t: torch.Tensor) -> torch.Tensor:
+MeanStd = tuple[torch.Tensor, torch.Tensor]  # float32 (3,) mean and std on the output's device
+
+
+def _normalize_(x: torch.Tensor, c: int, mean_std: MeanStd | None) -> torch.Tensor:
+    """Channel ``c`` of the output, ``x`` (N,H,W), normalised in place (while it is still in cache)."""
+    if mean_std is not None:
+        x.sub_(mean_std[0][c]).div_(mean_std[1][c])  # torchvision Normalize's order of operations
+    return x
+
+
+def _defm_channels(t: torch.Tensor, mean_std: MeanStd | None) -> torch.Tensor:
     """(N,H,W) → (N,3,H,W), the release's op sequence (see module docstring), written into one output buffer.
 
     Every element comes from the same float32 operation as in the release (``nan_to_num``, ``clamp``, ``log1p``,
-    division by the Python-float constant, ``clamp``, ``(L - min) / span``), so the bits are the same; only the
-    temporaries and the full-image ``where`` are gone.
+    division by the Python-float constant, ``clamp``, ``(L - min) / span``, then ``(x - mean) / std``), so the
+    bits are the same; only the temporaries and the full-image ``where`` are gone.
     """
     n, h, w = t.shape
     out = torch.empty((n, 3, h, w), dtype=torch.float32, device=t.device)
     log_d = out[:, 2]  # the min-max channel's slot holds L until that channel overwrites it
     torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0, out=log_d)
     log_d.clamp_(min=0.0, max=_DEFM_MAX_C1).log1p_()
-    torch.div(log_d, math.log1p(_DEFM_MAX_C1), out=out[:, 0])
-    torch.div(log_d, math.log1p(_DEFM_MAX_C2), out=out[:, 1]).clamp_(min=0.0, max=1.0)
+    _normalize_(torch.div(log_d, math.log1p(_DEFM_MAX_C1), out=out[:, 0]), 0, mean_std)
+    _normalize_(torch.div(log_d, math.log1p(_DEFM_MAX_C2), out=out[:, 1]).clamp_(min=0.0, max=1.0), 1, mean_std)
     if t.device.type != "cpu":  # the release's batched form; masks are cheap off the CPU
         flat = log_d.reshape(n, -1)
         lo, hi = flat.min(dim=1)[0].view(n, 1, 1), flat.max(dim=1)[0].view(n, 1, 1)
@@ -153,6 +163,7 @@ def _defm_channels(t: torch.Tensor) -> torch.Tensor:
         ok = span > 0.0
         log_d.copy_(torch.where(ok, (log_d - lo) / torch.where(ok, span, torch.ones_like(span)),
                                 torch.zeros_like(log_d)))
+        _normalize_(log_d, 2, mean_std)
         return out
     lo, hi = _image_min_max(log_d)
     span = hi - lo
@@ -160,6 +171,7 @@ def _defm_channels(t: torch.Tensor) -> torch.Tensor:
     log_d.sub_(lo.view(n, 1, 1)).div_(torch.where(flat, torch.ones_like(span), span).view(n, 1, 1))
     for i in torch.nonzero(flat).view(-1).tolist():
         log_d[i].zero_()
+    _normalize_(log_d, 2, mean_std)
     return out
 
 
@@ -179,7 +191,7 @@ def _image_min_max(log_d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.from_numpy(lo), torch.from_numpy(hi)
 
 
-def _paper_channels(t: torch.Tensor) -> torch.Tensor:
+def _paper_channels(t: torch.Tensor, mean_std: MeanStd | None) -> torch.Tensor:
     """(N,H,W) → (N,3,H,W): [C1 min-max over valid, C2 /log1p(10), C3 /log1p(100)], holes 0 everywhere.
 
     On the CPU, holes (0, negative, NaN, ±inf) become exactly +0.0 before ``log1p``, so C2 and C3 are already 0
@@ -188,7 +200,7 @@ def _paper_channels(t: torch.Tensor) -> torch.Tensor:
     devices and for subnormal depths), without its full-image masks, which cost more than the arithmetic on a CPU.
     """
     if t.device.type != "cpu":
-        return _paper_channels_masked(t)
+        return _paper_channels_masked(t, mean_std)
     n, h, w = t.shape
     out = torch.empty((n, 3, h, w), dtype=torch.float32)
     log_d = out[:, 0]  # C1's slot holds L until C1 overwrites it
@@ -197,10 +209,10 @@ def _paper_channels(t: torch.Tensor) -> torch.Tensor:
     flat = log_d.numpy().reshape(n, -1)
     d_min = _min_positive(flat)
     if (d_min < _SMALLEST_SAFE_DEPTH).any():
-        return _paper_channels_masked(t)
+        return _paper_channels_masked(t, mean_std)
     log_d.log1p_()  # now every valid pixel is > 0 and every hole +0.0
-    torch.div(log_d, math.log1p(10.0), out=out[:, 1])
-    torch.div(log_d, math.log1p(100.0), out=out[:, 2])
+    _normalize_(torch.div(log_d, math.log1p(10.0), out=out[:, 1]), 1, mean_std)
+    _normalize_(torch.div(log_d, math.log1p(100.0), out=out[:, 2]), 2, mean_std)
     lo, hi = _min_positive(flat), flat.max(axis=1)
     ok = np.isfinite(lo) & (hi > lo)  # else no valid pixel or a flat image: C1 = 0
     lo_t = torch.from_numpy(np.where(ok, lo, np.float32(0))).view(n, 1, 1)
@@ -208,10 +220,11 @@ def _paper_channels(t: torch.Tensor) -> torch.Tensor:
     torch.maximum(log_d, lo_t, out=log_d).sub_(lo_t).div_(span_t)
     for i in np.flatnonzero(~ok):
         log_d[i].zero_()
+    _normalize_(log_d, 0, mean_std)
     return out
 
 
-def _paper_channels_masked(t: torch.Tensor) -> torch.Tensor:
+def _paper_channels_masked(t: torch.Tensor, mean_std: MeanStd | None) -> torch.Tensor:
     """The paper preset with explicit masks: the definition, used off the CPU and for subnormal depths."""
     n = t.shape[0]
     valid = torch.isfinite(t) & (t > 0)
@@ -227,7 +240,10 @@ def _paper_channels_masked(t: torch.Tensor) -> torch.Tensor:
     base = torch.where(ok, lo, torch.zeros_like(lo))
     c1 = torch.where(ok, (log_d - base) / span, torch.zeros_like(log_d))
     x = torch.cat([c1, log_d / math.log1p(10.0), log_d / math.log1p(100.0)], dim=1)
-    return torch.where(v, x, torch.zeros_like(x))
+    x = torch.where(v, x, torch.zeros_like(x))
+    for c in range(3):
+        _normalize_(x[:, c], c, mean_std)
+    return x
 
 
 def log1p3(
@@ -260,11 +276,9 @@ def log1p3(
     else:
         raise TypeError(f"log1p3: expected numpy array or torch tensor, got {type(depth).__name__}")
     t, lead = _as_batch(src)
-    x = _defm_channels(t) if preset == "defm" else _paper_channels(t)
-    if norm is not None:
-        m = torch.as_tensor(norm[0], dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
-        s = torch.as_tensor(norm[1], dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
-        x.sub_(m).div_(s)  # torchvision Normalize's order of operations, in place on the fresh output
+    mean_std = None if norm is None else (torch.as_tensor(norm[0], dtype=torch.float32, device=t.device),
+                                          torch.as_tensor(norm[1], dtype=torch.float32, device=t.device))
+    x = _defm_channels(t, mean_std) if preset == "defm" else _paper_channels(t, mean_std)
     x = x.reshape(*lead, 3, *x.shape[-2:]) if lead else x[0]
     return x.numpy() if is_numpy else x
 
