@@ -178,7 +178,20 @@ def float_dtype_for(name: str) -> np.dtype:
 
 def depth_from_storage(payload: bytes, storage: dict[str, Any]) -> np.ndarray:
     """Decode a depth member to float32 metres, invalid = 0."""
+    return stored_to_metres(stored_depth(payload, storage), storage)
+
+
+def stored_depth(payload: bytes, storage: dict[str, Any]) -> np.ndarray:
+    """Decode a depth member to the stored array (integer codes or floats), checked against its record."""
     arr = decode_array(payload, storage)
+    if arr.dtype.kind == "u":
+        check_divisor(storage.get("divisor"))
+    return arr
+
+
+def stored_to_metres(arr: np.ndarray, storage: dict[str, Any]) -> np.ndarray:
+    """The one decode of stored depth values to float32 metres (invalid = 0), for a whole frame or for any array
+    of values in the frame's stored dtype."""
     if arr.dtype.kind == "u":
         return codes_to_metres(arr, check_divisor(storage.get("divisor")))
     out = arr.astype(np.float32)

@@ -96,25 +96,28 @@ def index_rows_for(shard_path: str | os.PathLike) -> list[IndexRow] | None:
     return None
 
 
-def _decode(ts: TarSample, where: str, errors: ReadErrors, with_seg: bool) -> dict[str, Any] | None:
+def _decode(ts: TarSample, where: str, errors: ReadErrors, with_seg: bool,
+            stored: bool = False) -> dict[str, Any] | None:
     if ts.problem is not None:
         errors.add("corrupt_sample", f"{where}: {ts.key}: {ts.problem}")
         return None
     try:
-        return decode_members(ts.key, ts.members, with_seg=with_seg)
+        return decode_members(ts.key, ts.members, with_seg=with_seg, stored=stored)
     except SampleError as e:
         errors.add(e.reason, f"{where}@{ts.offset}: {e}")
         return None
 
 
 def scan_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True,
-               rows: list[IndexRow] | None = None, decode: bool = True) -> Iterator[ShardSample]:
+               rows: list[IndexRow] | None = None, decode: bool = True,
+               stored: bool = False) -> Iterator[ShardSample]:
     """Every sample group of one shard with its byte range, decoded; problems are counted in ``errors``.
 
     After a broken tar structure the scan resumes at the first index row (``rows``, else the set's index)
     beyond the damage; the sample being read when it broke is kept only if the index says it was complete (with
     no index, if it decodes).
-    ``decode=False`` only walks the tar (``sample`` is then always None).
+    ``decode=False`` only walks the tar (``sample`` is then always None); ``stored=True`` decodes the stored
+    array as ``"stored"`` instead of metres (see :func:`defm_data.format.record.decode_members`).
     """
     errors = errors if errors is not None else ReadErrors()
     where = storage.display(path)
@@ -134,7 +137,7 @@ def scan_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, wit
         while True:
             try:
                 for ts in scan_tar(f, _KEEP, where, start=start, file_size=size):
-                    yield ShardSample(ts, _decode(ts, where, errors, with_seg) if decode else None)
+                    yield ShardSample(ts, _decode(ts, where, errors, with_seg, stored) if decode else None)
                 return
             except (OSError, storage.StorageError) as e:  # a read that failed past its retries
                 errors.add("unreadable_shard", f"{where}: read failed ({e})")
@@ -144,7 +147,7 @@ def scan_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, wit
                     rows = index_rows_for(path) or []
                 pending = e.pending  # complete if the index says so; with no index, decoding decides
                 if pending is not None and (not rows or IndexRow(pending.key, pending.offset, pending.size) in rows):
-                    yield ShardSample(pending, _decode(pending, where, errors, with_seg) if decode else None)
+                    yield ShardSample(pending, _decode(pending, where, errors, with_seg, stored) if decode else None)
                 nxt = next((r.offset for r in rows if r.offset > e.offset), None)
                 lost = sum(1 for r in rows if r.offset + r.size > size)
                 note = (f"; resuming at byte {nxt} from the index" if nxt is not None and nxt < size else
@@ -171,12 +174,13 @@ def _open_shard(path: str | os.PathLike) -> tuple[BinaryIO, int]:
 
 
 def iter_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True,
-               skip: int = 0) -> Iterator[dict[str, Any]]:
+               skip: int = 0, stored: bool = False) -> Iterator[dict[str, Any]]:
     """Decoded samples of one shard; corrupt samples and damaged tar structure are skipped and counted.
 
-    ``skip`` sample groups at the start are passed over (they are still parsed and counted if corrupt).
+    ``skip`` sample groups at the start are passed over (they are still parsed and counted if corrupt);
+    ``stored`` as in :func:`scan_shard`.
     """
-    for i, s in enumerate(scan_shard(path, errors=errors, with_seg=with_seg)):
+    for i, s in enumerate(scan_shard(path, errors=errors, with_seg=with_seg, stored=stored)):
         if i >= skip and s.sample is not None:
             yield s.sample
 
