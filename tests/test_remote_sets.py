@@ -124,6 +124,19 @@ def test_verify_inspect_stats_preview_and_iter_samples_read_s3(sets, tmp_path):
     assert got == want and len(got) == 40
 
 
+def test_stats_workers_forked_after_s3_reads_equal_one_process(sets, tmp_path, monkeypatch):
+    """Forked workers inherit this process's S3 clients and event loop; each must open its own."""
+    from defm_data.sets import stats
+
+    local, url = sets
+    one = stats.compute_stats(url, tmp_path / "one.json", plot=False, progress=False, resume=False)
+    monkeypatch.setattr(stats, "MIN_FRAMES_PER_PROCESS", 1)  # five shards of 8 frames: two processes anyway
+    assert stats.processes_for(2, 40, 5) == min(2, stats.usable_cpus())
+    two = stats.compute_stats(url, tmp_path / "two.json", workers=2, plot=False, progress=False, resume=False)
+    assert two["mean"] == one["mean"] and two["std"] == one["std"] and two["num_samples"] == 40
+    assert two["shards"]["computed"] == 5
+
+
 def test_verify_catches_a_changed_object_on_s3(s3, sets):
     local, url = sets
     bad = s3.url("synth-bad")
