@@ -9,7 +9,8 @@ report progress and commit results as they come.
 Workers are forked where the platform allows it (Linux): they start in milliseconds, with the caller's imports,
 which is what makes parallelism pay off on jobs of a few seconds. A freshly spawned interpreter has to import
 numpy, OpenCV and torch again, which costs seconds. Elsewhere they are spawned. While tasks run, every process
-uses one thread for torch and the BLAS libraries (one process per core is the parallelism).
+uses one thread for torch and the BLAS libraries (one process per core is the parallelism). A worker ends with
+its caller, also when the caller is killed with ``kill -9`` (Linux), so no orphan keeps writing.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ import multiprocessing as mp
 import os
 import pickle
 import queue
+import signal
 import sys
 import traceback
 from typing import Any, Callable, Iterator, Sequence, TypeVar
@@ -80,7 +82,21 @@ def torch_threads(n: int) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-def _worker(fn: Callable[[Any], Any], tasks: Sequence[Any], counter: Any, results: Any) -> None:
+def _die_with(parent: int) -> None:
+    """In a worker: end when the caller ends, even by ``kill -9``, so no orphan keeps writing its task's files
+    beside the caller's next run (Linux; elsewhere a worker stops at its next result)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent:  # the caller died before the line above
+        os._exit(1)
+
+
+def _worker(fn: Callable[[Any], Any], tasks: Sequence[Any], counter: Any, results: Any, parent: int) -> None:
+    _die_with(parent)
     _one_thread_per_process()
     while (i := _claim(counter, len(tasks))) is not None:
         try:
@@ -111,7 +127,7 @@ def run_tasks(fn: Callable[[T], R], tasks: Sequence[T], *, processes: int,
     ctx = mp.get_context(start_method())
     counter = ctx.Value("l", 0)
     results = ctx.Queue()
-    workers = [ctx.Process(target=_worker, args=(fn, tasks, counter, results), daemon=True)
+    workers = [ctx.Process(target=_worker, args=(fn, tasks, counter, results, os.getpid()), daemon=True)
                for _ in range(processes - 1)]
     for w in workers:
         w.start()

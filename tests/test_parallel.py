@@ -51,3 +51,47 @@ def test_a_task_error_is_raised_in_the_caller():
 def test_a_dead_worker_is_reported():
     with pytest.raises(WorkerError, match="died"):
         run_tasks(_die_in_workers, [(i, os.getpid()) for i in range(6)], processes=2, on_result=lambda i, r: None)
+
+
+_CALLER = """
+import os, sys, time
+from defm_data.parallel import run_tasks
+
+def task(x):
+    open(os.path.join(sys.argv[1], f"{os.getpid()}.pid"), "w").close()
+    time.sleep(60)
+    return x
+
+if __name__ == "__main__":
+    run_tasks(task, list(range(3)), processes=3, on_result=lambda i, r: None)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ")[1][0] != "Z"  # a zombie has ended
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/stat"), reason="needs Linux /proc")
+def test_workers_end_when_the_caller_is_killed(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    script = tmp_path / "caller.py"
+    script.write_text(_CALLER)
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path)])
+    deadline = time.time() + 60
+    while len(list(tmp_path.glob("*.pid"))) < 3 and time.time() < deadline:
+        time.sleep(0.05)
+    workers = [int(p.stem) for p in tmp_path.glob("*.pid") if int(p.stem) != proc.pid]
+    assert len(workers) == 2
+    os.kill(proc.pid, signal.SIGKILL)  # the caller alone, not its process group
+    proc.wait()
+    deadline = time.time() + 10
+    while any(_alive(w) for w in workers) and time.time() < deadline:
+        time.sleep(0.05)
+    assert not any(_alive(w) for w in workers)
