@@ -62,7 +62,8 @@ def _thumb(depth: np.ndarray, size: int = 32) -> np.ndarray:
 
 
 class Curator:
-    """Stateful per work unit; call :meth:`decide` for each sample in input order."""
+    """Stateful per work unit; call :meth:`decide` for each sample in input order (or :meth:`screen` anywhere and
+    then :meth:`decide_screened` in input order)."""
 
     def __init__(self, options: CurationOptions, seq_offsets: dict[str, int] | None = None):
         """``seq_offsets``: how many frames of each sequence came before this unit in the plan, so that
@@ -78,12 +79,7 @@ class Curator:
 
     def decide(self, key: str, sequence: str, depth_m: np.ndarray, summary: dict[str, float]) -> str | None:
         """None to keep, else the reason for dropping."""
-        if self._stride_drops(sequence):
-            return "stride"
-        reason = self._screen_reason(key, depth_m, summary)
-        if reason is not None:
-            return reason
-        return self._near_duplicate(sequence, _thumb(depth_m)) if self.o.dedup_threshold > 0 else None
+        return self.decide_screened(sequence, *self.screen(key, depth_m, summary))
 
     def screen(self, key: str, depth_m: np.ndarray, summary: dict[str, float]) -> tuple[str | None, np.ndarray | None]:
         """The checks that look at one sample alone, for a sample decided later by :meth:`decide_screened`: the
