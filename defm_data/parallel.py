@@ -132,6 +132,7 @@ def run_tasks(fn: Callable[[T], R], tasks: Sequence[T], *, processes: int,
     for w in workers:
         w.start()
     done: set[int] = set()
+    finished = False
 
     def take(block: bool) -> bool:
         try:
@@ -159,13 +160,13 @@ def run_tasks(fn: Callable[[T], R], tasks: Sequence[T], *, processes: int,
                 if len(done) < n:
                     codes = sorted({w.exitcode for w in workers})
                     raise WorkerError(f"a worker process died (exit codes {codes}) before finishing its task")
+        finished = True
     finally:
         with counter.get_lock():
-            stopped = counter.value < n
             counter.value = n  # on an error: no task starts any more
         for w in workers:
             # after an error (Ctrl-C reaches every worker too) a worker gets a moment to clean up its task's files
-            w.join(timeout=_GRACE_S if stopped else 0)
+            w.join(timeout=0 if finished else _GRACE_S)
             if w.is_alive():
                 w.kill()
             w.join()
