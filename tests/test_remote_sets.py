@@ -207,15 +207,22 @@ def test_injected_503s_are_retried_and_counted_in_stream_errors(sets, s3):
     local, url = sets
     want, _ = _stream_pairs(str(local))
     st = MixtureStream(url, seed=5, index_cache=False)  # index fetched before the faults start
-    n = {"i": 0}
+    seen: dict[tuple[str, str], int] = {}
+    lock = threading.Lock()
 
-    def every_third_ranged_get(method, path, headers):
+    def first_try_of_every_third_ranged_get(method, path, headers):
+        # per distinct request, not per attempt: concurrent readers in lock-step could otherwise meet the failing
+        # turn on every retry of one request, whatever the retry budget
         if method == "GET" and path.split("?")[0].endswith(".tar") and "Range" in headers:
-            n["i"] += 1
-            return n["i"] % 3 == 0
+            with lock:
+                key = (path.split("?")[0], headers["Range"])
+                if key in seen:
+                    return False
+                seen[key] = len(seen)
+                return seen[key] % 3 == 0
         return False
 
-    s3.proxy.fail = every_third_ranged_get
+    s3.proxy.fail = first_try_of_every_third_ranged_get
     before = s3.proxy.injected
     try:
         got = [(s["key"], s["depth"].tobytes()) for s in st]
