@@ -2,19 +2,17 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
 import subprocess
-import sys
 import tarfile
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import scipy.io
+
+from _procs import CLI, kill_when
 
 from defm_data import iter_samples
 from defm_data.convert.converter import ConversionError
@@ -156,20 +154,12 @@ def test_kill_minus_9_then_rerun_gives_identical_set(tmp_path):
     ref, victim = tmp_path / "ref", tmp_path / "victim"
     args = ["convert", "synthetic", "--count", "160", "--seed", "5", "--width", "64", "--height", "48",
             "--samples-per-shard", "8", "--no-progress"]
-    cli = [sys.executable, "-m", "defm_data.cli"]
-    subprocess.run(cli + args + ["--out", str(ref)], check=True, capture_output=True)
-    proc = subprocess.Popen(cli + args + ["--out", str(victim)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 60
-    while _count_unit_records(victim) < 4 and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.01)
-    if proc.poll() is not None:
-        pytest.fail("conversion finished before it could be killed; make it longer")
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    subprocess.run(CLI + args + ["--out", str(ref)], check=True, capture_output=True)
+    kill_when(args + ["--out", str(victim)], lambda: _count_unit_records(victim) >= 4)
     assert not (victim / "manifest.json").exists()
     done_before = _count_unit_records(victim)
     assert 0 < done_before < 20
-    r = subprocess.run(cli + args + ["--out", str(victim)], check=True, capture_output=True, text=True)
+    r = subprocess.run(CLI + args + ["--out", str(victim)], check=True, capture_output=True, text=True)
     assert "already done" in r.stdout
     assert _shard_bytes(ref) == _shard_bytes(victim)
     assert not list(victim.glob(".*.tmp"))

@@ -3,17 +3,15 @@ skips and every curation decision, including the ones that depend on earlier sam
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
-import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 import pytest
+
+from _procs import CLI, kill_when
 
 from defm_data.convert.converter import Converter, ConverterOptions, Skipped, SkipInput, option, register
 from defm_data.convert.engine import ConvertSpec, convert
@@ -109,20 +107,11 @@ def test_kill_minus_9_with_fragments_then_rerun_gives_identical_set(tmp_path):
     ref, victim = tmp_path / "ref", tmp_path / "victim"
     args = ["convert", "synthetic", "--count", "400", "--seed", "5", "--width", "64", "--height", "48",
             "--no-progress", "--workers", "2"]
-    cli = [sys.executable, "-m", "defm_data.cli"]
-    subprocess.run(cli + args[:-2] + ["--out", str(ref)], check=True, capture_output=True)  # one worker
-    proc = subprocess.Popen(cli + args + ["--out", str(victim)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    subprocess.run(CLI + args[:-2] + ["--out", str(ref)], check=True, capture_output=True)  # one worker
     frags = victim / "units" / "fragments"
-    deadline = time.time() + 120
-    while not list(frags.glob("*.part")) and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.01)
-    if proc.poll() is not None:
-        pytest.fail("conversion finished before it could be killed; make it longer")
-    os.killpg(proc.pid, signal.SIGKILL)  # the driver and its workers
-    proc.wait()
+    kill_when(args + ["--out", str(victim)], lambda: bool(list(frags.glob("*.part"))), group=True, timeout=120)
     assert not (victim / "manifest.json").exists() and list(frags.glob("*.part"))
-    subprocess.run(cli + args + ["--out", str(victim)], check=True, capture_output=True)
+    subprocess.run(CLI + args + ["--out", str(victim)], check=True, capture_output=True)
     assert {p.name: p.read_bytes() for p in ref.glob("*.tar")} == {p.name: p.read_bytes() for p in victim.glob("*.tar")}
     assert load_manifest(ref)["shards"] == load_manifest(victim)["shards"]
     assert read_index(ref / "index.parquet").equals(read_index(victim / "index.parquet"))
