@@ -129,8 +129,7 @@ def count_values(arr: np.ndarray, guess: tuple[int, int] | None = None) -> tuple
             lo, hi = (int(v) for v in cv2.minMaxLoc(bits)[:2])  # one pass for both
             # a third of np.bincount's time (no cast to intp), over the used range only
             hist = cv2.calcHist([bits], [0], None, [hi - lo + 1], [lo, hi + 1]).reshape(-1)
-        present = np.flatnonzero(hist)
-        return (present + lo).astype(view).view(arr.dtype), hist[present].astype(np.int64)
+        hist = hist.astype(np.int64)  # float32 counts, exact below 2**24
     else:  # in pieces
         pieces = [bits[:, i:i + _CV2_MAX_PIXELS] for i in range(0, bits.size, _CV2_MAX_PIXELS)]
         extremes = [cv2.minMaxLoc(p)[:2] for p in pieces]

@@ -42,6 +42,7 @@ import numpy as np
 
 from .. import storage
 from ..errors import DefmError
+from ..format.codec import stored_to_metres
 from ..format.manifest import atomic_write_json, load_manifest
 from ..format.sample import COUNTABLE, count_values
 from ..parallel import run_tasks, torch_threads, usable_cpus
@@ -193,8 +194,6 @@ class PartialBuilder:
 
     def add_stored(self, arr: np.ndarray, meta: dict[str, Any]) -> None:
         """One frame as stored (``iter_shard(..., stored=True)``) and its record."""
-        from ..format.codec import stored_to_metres
-
         storage = meta["storage"]
         counted = count_values(arr, _stored_range(arr.dtype, meta))
         if counted is None:
@@ -221,8 +220,6 @@ class PartialBuilder:
         self._add(Moments.of(self._transform(d)), [nv], [d.size], h, below, above)
 
     def finish(self) -> Partial:
-        from ..format.codec import stored_to_metres
-
         self._flush()
         for values, counts, storage, dtype in self._value_counts.values():
             total = np.bincount(np.concatenate(values).view(COUNTABLE[dtype]), weights=np.concatenate(counts),
