@@ -4,7 +4,9 @@ The floor is the work no implementation of either preset can avoid: torch's ``lo
 transcendental, and the one whose bits the release fixes) written into the third output channel, plus one
 division into each of the other two. ``masked`` is the paper preset written with full-image masks (its definition,
 and how it ran before), for scale. Variants are interleaved round by round, so a busy machine slows them alike;
-the figure is the median round. Frames: the real Redwood / TUM / SUN / GraspNet depth of bench_loader, cropped and
+the figure is the median round's CPU time (steal time on a shared VM is not counted), run twice: with
+glibc's default malloc, where freed output buffers return to the OS and fresh ones fault in page by page, and
+with malloc told to keep freed memory, the cost of the computation alone. Frames: the real Redwood / TUM / SUN / GraspNet depth of bench_loader, cropped and
 rescaled, in metres.
 
 Run: ``python benchmarks/bench_transforms.py [--frames 24] [--rounds 15]``.
@@ -12,8 +14,10 @@ Run: ``python benchmarks/bench_transforms.py [--frames 24] [--rounds 15]``.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import math
 import os
+import resource
 import sys
 import time
 from pathlib import Path
@@ -27,6 +31,9 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 from bench_loader import base_frames, make_frame  # noqa: E402
 
 from defm_data.data.transforms import _paper_channels_masked, log1p3  # noqa: E402
+
+
+FLOOR = "floor (log1p + 3 channel writes)"
 
 
 def floor(depth: torch.Tensor) -> torch.Tensor:
@@ -48,30 +55,52 @@ def main() -> None:
     frames = [make_frame(bases, i).astype(np.float32) / np.float32(1000.0) for i in range(args.frames)]
     tensors = [torch.from_numpy(f) for f in frames]
     variants = {
-        "floor (log1p + 3 channel writes)": lambda: [floor(t) for t in tensors],
+        FLOOR: lambda: [floor(t) for t in tensors],
         "paper, numpy in": lambda: [log1p3(f, "paper") for f in frames],
         "paper, torch in": lambda: [log1p3(t, "paper") for t in tensors],
         "defm, numpy in": lambda: [log1p3(f, "defm") for f in frames],
         "defm, torch in": lambda: [log1p3(t, "defm") for t in tensors],
         "paper, masked definition": lambda: [_paper_channels_masked(t[None], None) for t in tensors],
     }
-    times: dict[str, list[float]] = {k: [] for k in variants}
     for fn in variants.values():
         fn()  # warm-up
-    for _ in range(args.rounds):
-        for name, fn in variants.items():
-            t0 = time.perf_counter()
-            fn()
-            times[name].append((time.perf_counter() - t0) / len(frames))
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"log1p3 on {len(frames)} real-derived 640x480 frames, 1 thread, median of {args.rounds} interleaved rounds "
-          f"(load average {load:.2f}, {os.cpu_count()} cores)")
-    fl = float(np.median(times["floor (log1p + 3 channel writes)"]))
-    print(f"{'variant':34s} {'ms/frame':>9s} {'x floor':>8s}")
+    print(f"log1p3 on {len(frames)} real-derived 640x480 frames, 1 thread, CPU time of this process, median of "
+          f"{args.rounds} interleaved rounds (load average {load:.2f}, {os.cpu_count()} cores)")
+    print("\n* glibc malloc as configured by default: freed output buffers go back to the OS, fresh ones fault in")
+    report(variants, args.rounds)
+    keep_freed_memory()
+    print("\n* malloc told to keep freed memory (M_MMAP_THRESHOLD 64 MiB, M_TRIM_THRESHOLD 1 GiB): the cost of the "
+          "computation alone")
+    report(variants, args.rounds)
+
+
+def keep_freed_memory() -> None:
+    """glibc: serve large buffers from the heap and never trim it, so a freed output buffer is reused unfaulted."""
+    libc = ctypes.CDLL("libc.so.6")
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    libc.mallopt(m_mmap_threshold, 64 << 20)
+    libc.mallopt(m_trim_threshold, 1 << 30)
+
+
+def report(variants: dict, rounds: int) -> None:
+    """Per variant: median CPU ms per frame over interleaved rounds (each round keeps its outputs, as a batch does),
+    beside the floor, with the minor page faults per frame."""
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    faults: dict[str, list[float]] = {k: [] for k in variants}
+    for _ in range(rounds):
+        for name, fn in variants.items():
+            f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+            t0 = time.process_time()
+            outputs = fn()
+            times[name].append((time.process_time() - t0) / len(outputs))
+            faults[name].append((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / len(outputs))
+            del outputs
+    fl = float(np.median(times[FLOOR]))
+    print(f"{'variant':34s} {'ms/frame':>9s} {'x floor':>8s} {'page faults/frame':>18s}")
     for name, ts in times.items():
         ms = float(np.median(ts))
-        print(f"{name:34s} {ms * 1e3:9.2f} {ms / fl:8.2f}")
-
+        print(f"{name:34s} {ms * 1e3:9.2f} {ms / fl:8.2f} {np.median(faults[name]):18.0f}")
 
 if __name__ == "__main__":
     main()

@@ -298,6 +298,21 @@ def test_fast_kernels_give_the_op_sequences_bits(d):
     assert _same_bits(log1p3(t[:, None], "defm"), release_op_sequence(t))
 
 
+@settings(max_examples=100, deadline=None)
+@given(depth_batches(), st.sampled_from([64, 128, 192]))
+def test_fast_kernels_in_small_pieces_give_the_op_sequences_bits(d, piece):
+    """Images cut into many pieces: the min and max carried across pieces, and every piece boundary."""
+    from defm_data.data import log1p3_cpu
+
+    t = torch.from_numpy(d)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(log1p3_cpu, "PIECE", piece)
+        assert _same_bits(log1p3(d, "defm"), release_op_sequence(t))
+        assert _same_bits(log1p3(d, "defm", normalize=False), release_op_sequence(t, normalize=False))
+        assert _same_bits(log1p3(t, "paper"), paper_op_sequence(t))
+        assert _same_bits(log1p3(t, "paper", normalize=False), paper_op_sequence(t))
+
+
 def test_fast_kernels_on_a_real_frame_bitwise():
     import cv2
 

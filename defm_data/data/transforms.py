@@ -27,11 +27,10 @@ The defm preset computes every element with the float32 torch operation the rele
 ``sub(mean).div(std)`` with float32 mean/std), so at native resolution it reproduces ``preprocess_depth_batch`` bit
 for bit.
 
-How it is fast without changing a bit: each preset writes into one output buffer (the log depth lives in a channel
-slot until that channel is computed), the per-image reductions run on numpy views of CPU memory, and the
-full-image masks (``where``), which cost more than the arithmetic on a CPU, are replaced by arithmetic that gives
-the same bits (see :func:`_paper_channels`). ``log1p`` is always torch's own, whose bits numpy's does not share.
-numpy input goes through the same kernels, so numpy and torch results are identical.
+On the CPU both presets run the kernels of :mod:`defm_data.data.log1p3_cpu`, which give the same bits in a
+fraction of the time (cache-sized pieces, numpy arithmetic, no full-image masks). ``log1p`` is always torch's own,
+whose bits numpy's does not share. numpy input goes through the same kernels, so numpy and torch results are
+identical.
 
 **Depth → model input** (:func:`prepare_input`, the one path every consumer uses: ``embed``, the evaluation probes,
 the kNN monitors, :meth:`defm_data.models.encoder.Encoder.prepare`), in one of two orders:
@@ -56,6 +55,8 @@ from typing import Any, Sequence
 
 import numpy as np
 import torch
+
+from . import log1p3_cpu
 
 PRESETS = ("paper", "defm")
 
@@ -131,110 +132,59 @@ def _as_batch(depth: torch.Tensor) -> tuple[torch.Tensor, tuple[int, ...]]:
     return t.to(torch.float32), lead
 
 
-def _min_positive(flat: np.ndarray) -> np.ndarray:
-    """Per-row minimum over the positive entries of an (N, P) float32 array whose other entries are +0.0.
-
-    Seen as uint32, ``bits - 1`` maps +0.0 to the largest uint32 and keeps the order of every positive float, so a
-    plain min skips the zeros without a mask. A row without a positive entry gives +inf.
-    """
-    lo = (np.subtract(flat.view(np.uint32), np.uint32(1)).min(axis=1) + np.uint32(1)).view(np.float32)
-    return np.where(lo > 0, lo, np.float32(np.inf))
-
-
-#: below this depth log1p could round to 0 and a valid pixel would look like a hole to :func:`_min_positive`
-_SMALLEST_SAFE_DEPTH = np.float32(2.0 ** -60)
-
-
 MeanStd = tuple[torch.Tensor, torch.Tensor]  # float32 (3,) mean and std on the output's device
 
 
 def _normalize_(x: torch.Tensor, c: int, mean_std: MeanStd | None) -> torch.Tensor:
-    """Channel ``c`` of the output, ``x`` (N,H,W), normalised in place (while it is still in cache)."""
+    """Channel ``c`` of the output, ``x`` (N,H,W), normalised in place."""
     if mean_std is not None:
         x.sub_(mean_std[0][c]).div_(mean_std[1][c])  # torchvision Normalize's order of operations
     return x
 
 
-def _defm_channels(t: torch.Tensor, mean_std: MeanStd | None) -> torch.Tensor:
-    """(N,H,W) → (N,3,H,W), the release's op sequence (see module docstring), written into one output buffer.
+def _numpy_mean_std(mean_std: MeanStd | None) -> log1p3_cpu.NumpyMeanStd:
+    if mean_std is None:
+        return None
+    m, s = (tuple(np.float32(v) for v in x.tolist()) for x in mean_std)
+    return m, s  # type: ignore[return-value]
 
-    Every element comes from the same float32 operation as in the release (``nan_to_num``, ``clamp``, ``log1p``,
-    division by the Python-float constant, ``clamp``, ``(L - min) / span``, then ``(x - mean) / std``), so the
-    bits are the same; only the temporaries and the full-image ``where`` are gone.
+
+def _defm_channels(t: torch.Tensor, mean_std: MeanStd | None) -> torch.Tensor:
+    """(N,H,W) → (N,3,H,W), the release's op sequence (see module docstring).
+
+    On the CPU the kernel of :mod:`~defm_data.data.log1p3_cpu`; elsewhere the release's batched form (masks are cheap
+    off the CPU). Both compute every element with the same float32 operations as the release.
     """
+    if t.device.type == "cpu":
+        return log1p3_cpu.defm_channels(t, _numpy_mean_std(mean_std))
     n, h, w = t.shape
     out = torch.empty((n, 3, h, w), dtype=torch.float32, device=t.device)
-    log_d = out[:, 2]  # the min-max channel's slot holds L until that channel overwrites it
+    log_d = out[:, 2]
     torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0, out=log_d)
     log_d.clamp_(min=0.0, max=_DEFM_MAX_C1).log1p_()
     _normalize_(torch.div(log_d, math.log1p(_DEFM_MAX_C1), out=out[:, 0]), 0, mean_std)
     _normalize_(torch.div(log_d, math.log1p(_DEFM_MAX_C2), out=out[:, 1]).clamp_(min=0.0, max=1.0), 1, mean_std)
-    if t.device.type != "cpu":  # the release's batched form; masks are cheap off the CPU
-        flat = log_d.reshape(n, -1)
-        lo, hi = flat.min(dim=1)[0].view(n, 1, 1), flat.max(dim=1)[0].view(n, 1, 1)
-        span = hi - lo
-        ok = span > 0.0
-        log_d.copy_(torch.where(ok, (log_d - lo) / torch.where(ok, span, torch.ones_like(span)),
-                                torch.zeros_like(log_d)))
-        _normalize_(log_d, 2, mean_std)
-        return out
-    lo, hi = _image_min_max(log_d)
+    flat = log_d.reshape(n, -1)
+    lo, hi = flat.min(dim=1)[0].view(n, 1, 1), flat.max(dim=1)[0].view(n, 1, 1)
     span = hi - lo
-    flat = span <= 0.0  # the release gives a flat image zeros
-    log_d.sub_(lo.view(n, 1, 1)).div_(torch.where(flat, torch.ones_like(span), span).view(n, 1, 1))
-    for i in torch.nonzero(flat).view(-1).tolist():
-        log_d[i].zero_()
+    ok = span > 0.0
+    log_d.copy_(torch.where(ok, (log_d - lo) / torch.where(ok, span, torch.ones_like(span)), torch.zeros_like(log_d)))
     _normalize_(log_d, 2, mean_std)
     return out
-
-
-def _image_min_max(log_d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-image min and max of (N,H,W) CPU log depth (>= 0 or -0.0), as the release's ``min(dim=1)`` gives them.
-
-    numpy's reductions are several times faster. They differ from torch's only in which zero is the minimum when
-    +0.0 and -0.0 both occur, and that sign reaches ``L - min``; so where an image holds a -0.0 (an int32 minimum of
-    INT_MIN) and its minimum is zero, torch's own ``min`` decides.
-    """
-    n = log_d.shape[0]
-    flat = log_d.numpy().reshape(n, -1)  # a view: each image's slot is contiguous
-    lo, hi = flat.min(axis=1), flat.max(axis=1)
-    for i in np.flatnonzero(lo == 0):
-        if flat[i].view(np.int32).min() == np.iinfo(np.int32).min:
-            lo[i] = log_d[i].reshape(1, -1).min(dim=1)[0].item()
-    return torch.from_numpy(lo), torch.from_numpy(hi)
 
 
 def _paper_channels(t: torch.Tensor, mean_std: MeanStd | None) -> torch.Tensor:
     """(N,H,W) → (N,3,H,W): [C1 min-max over valid, C2 /log1p(10), C3 /log1p(100)], holes 0 everywhere.
 
-    On the CPU, holes (0, negative, NaN, ±inf) become exactly +0.0 before ``log1p``, so C2 and C3 are already 0
-    there, and C1 is computed as ``(max(L, L_min) - L_min) / span``: ``(L - L_min) / span`` on valid pixels and
-    +0.0 on holes. Every element gets the bits of :func:`_paper_channels_masked` (the definition, used on other
-    devices and for subnormal depths), without its full-image masks, which cost more than the arithmetic on a CPU.
+    On the CPU the kernel of :mod:`~defm_data.data.log1p3_cpu`, which gives every element the bits of
+    :func:`_paper_channels_masked` without its full-image masks; the definition itself on other devices and for
+    depths so small that log1p could round a valid pixel to 0.
     """
-    if t.device.type != "cpu":
-        return _paper_channels_masked(t, mean_std)
-    n, h, w = t.shape
-    out = torch.empty((n, 3, h, w), dtype=torch.float32)
-    log_d = out[:, 0]  # C1's slot holds L until C1 overwrites it
-    torch.nan_to_num(t, nan=0.0, posinf=0.0, neginf=0.0, out=log_d)
-    log_d.clamp_(min=0.0).abs_()  # abs: a -0.0 input becomes +0.0 like every other hole
-    flat = log_d.numpy().reshape(n, -1)
-    d_min = _min_positive(flat)
-    if (d_min < _SMALLEST_SAFE_DEPTH).any():
-        return _paper_channels_masked(t, mean_std)
-    log_d.log1p_()  # now every valid pixel is > 0 and every hole +0.0
-    _normalize_(torch.div(log_d, math.log1p(10.0), out=out[:, 1]), 1, mean_std)
-    _normalize_(torch.div(log_d, math.log1p(100.0), out=out[:, 2]), 2, mean_std)
-    lo, hi = _min_positive(flat), flat.max(axis=1)
-    ok = np.isfinite(lo) & (hi > lo)  # else no valid pixel or a flat image: C1 = 0
-    lo_t = torch.from_numpy(np.where(ok, lo, np.float32(0))).view(n, 1, 1)
-    span_t = torch.from_numpy(np.where(ok, hi - lo, np.float32(1))).view(n, 1, 1)
-    torch.maximum(log_d, lo_t, out=log_d).sub_(lo_t).div_(span_t)
-    for i in np.flatnonzero(~ok):
-        log_d[i].zero_()
-    _normalize_(log_d, 0, mean_std)
-    return out
+    if t.device.type == "cpu":
+        x = log1p3_cpu.paper_channels(t, _numpy_mean_std(mean_std))
+        if x is not None:
+            return x
+    return _paper_channels_masked(t, mean_std)
 
 
 def _paper_channels_masked(t: torch.Tensor, mean_std: MeanStd | None) -> torch.Tensor:
