@@ -5,7 +5,8 @@ format (zstd at the set's level over the raw uint16 codes). Inputs: noisy 640×4
 Redwood / TUM / SUN / GraspNet frames of bench_loader (cropped, flipped, rescaled) plus per-pixel sensor noise, so
 neither PNG nor zstd sees repeated frames. Each row converts the same folder into a fresh set; ``--shard-sizes``
 covers a set cut into many shards and the default of 1000 samples per shard (1200 frames = one full and one
-partial shard). Rows run in turn, round by round; the figure is the median round.
+partial shard). The floor's work is also run split over N processes at once, which says how far this machine's
+cores scale at all. Rows run in turn, round by round; the figure is the median round.
 
 Run: ``python benchmarks/bench_convert.py [--frames 1200] [--shard-sizes 100 1000] [--rounds 1]``.
 """
@@ -29,6 +30,7 @@ from bench_loader import base_frames, make_frame  # noqa: E402
 
 from defm_data.convert.engine import ConvertSpec, convert  # noqa: E402
 from defm_data.format import codec  # noqa: E402
+from defm_data.parallel import run_tasks  # noqa: E402
 
 
 def make_inputs(root: Path, frames: int, realdata: Path) -> list[Path]:
@@ -47,8 +49,23 @@ def make_inputs(root: Path, frames: int, realdata: Path) -> list[Path]:
 
 def floor_seconds(paths: list[Path], level: int) -> float:
     t0 = time.perf_counter()
+    _floor_part((paths, level))
+    return time.perf_counter() - t0
+
+
+def _floor_part(task: tuple[list[Path], int]) -> int:
+    paths, level = task
     for p in paths:
         codec.encode_array(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), level=level)
+    return len(paths)
+
+
+def floor_parallel_seconds(paths: list[Path], level: int, processes: int) -> float:
+    """The floor's work split over ``processes`` at once, with the executor convert uses: how far the cores scale."""
+    step = -(-len(paths) // (4 * processes))
+    tasks = [(paths[i:i + step], level) for i in range(0, len(paths), step)]
+    t0 = time.perf_counter()
+    run_tasks(_floor_part, tasks, processes=processes, on_result=lambda i, r: None)
     return time.perf_counter() - t0
 
 
@@ -77,7 +94,8 @@ def main() -> None:
         paths = make_inputs(root, args.frames, args.realdata)
         mb = sum(p.stat().st_size for p in paths) / 1e6
         w = args.workers
-        runs = {"floor (PNG decode + zstd encode, 1 process)": lambda: floor_seconds(paths, args.level)}
+        runs = {"floor (PNG decode + zstd encode, 1 process)": lambda: floor_seconds(paths, args.level),
+                f"floor, {w} processes at once": lambda: floor_parallel_seconds(paths, args.level, w)}
         for k in args.shard_sizes:
             runs[f"convert, {k}/shard, 1 worker"] = lambda k=k: convert_seconds(root, Path(td) / "out", 1, k,
                                                                                 args.level)
@@ -97,6 +115,8 @@ def main() -> None:
             one = next((rate[n] for n in rate if n.endswith("1 worker") and n.split(",")[1] == name.split(",")[1]),
                        None) if name.startswith("convert") else None
             speed = f"{r / one:11.2f}" if one and not name.endswith("1 worker") else ""
+            if name.startswith("floor,"):
+                speed = f"{r / floor:11.2f}"  # the machine's own scaling ceiling
             print(f"{name:46s} {r:9.1f} {r / floor:8.2f} {speed}")
 
 

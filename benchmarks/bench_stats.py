@@ -2,7 +2,8 @@
 
 Rows, interleaved round by round so a busy machine slows them alike (the figure is the median round):
 
-* ``decode``: ``iter_samples`` over the set, the floor;
+* ``decode``: ``iter_samples`` over the set, the floor, and the same decode of its shards in N processes at once
+  (with the executor stats uses), which says how far this machine's cores scale at all;
 * ``stats <preset>, cold, 1 worker``: every shard computed, both presets;
 * ``stats paper, cold, N workers`` on the same set (``--shards`` ≥ 8 shards) and on a small set;
 * ``warm``: every partial reused.
@@ -38,7 +39,8 @@ from defm_data.format import manifest as mf  # noqa: E402
 from defm_data.format.record import encode_sample  # noqa: E402
 from defm_data.format.sample import DepthSample  # noqa: E402
 from defm_data.format.shards import ShardSink  # noqa: E402
-from defm_data.sets.reader import iter_samples  # noqa: E402
+from defm_data.parallel import run_tasks  # noqa: E402
+from defm_data.sets.reader import iter_samples, iter_shard  # noqa: E402
 from defm_data.sets.stats import compute_stats  # noqa: E402
 
 
@@ -58,6 +60,11 @@ def write_set(encoded: list[tuple[dict[str, bytes], dict]], d: Path, shards: int
         source="bench", options={}, curation_options=None, shards=[s.to_json() for s in done], skipped={},
         curation={"kept": shards * per_shard, "dropped": {}}))
     return d
+
+
+def decode_shard(shard: str) -> int:
+    """Decode one shard as ``iter_samples`` does: the floor's work, for the machine's own scaling ceiling."""
+    return sum(1 for _ in iter_shard(shard))
 
 
 def two_pass(set_dir: Path, preset: str, limit: int) -> tuple[np.ndarray, np.ndarray]:
@@ -108,9 +115,15 @@ def main() -> None:
             for _ in iter_samples(big):
                 pass
 
+        shards = sorted(str(p) for p in big.glob("*.tar"))
+
+        def decode_parallel(processes: int) -> None:
+            run_tasks(decode_shard, shards, processes=processes, on_result=lambda i, r: None)
+
         w = args.workers
         runs = {
             "decode (iter_samples), the floor": (n_big, decode),
+            f"decode, {args.workers} processes": (n_big, lambda: decode_parallel(args.workers)),
             "stats paper, cold, 1 worker": (n_big, lambda: stats(big, preset="paper", resume=False)),
             "stats defm, cold, 1 worker": (n_big, lambda: stats(big, preset="defm", resume=False)),
             f"stats paper, cold, {w} workers": (n_big, lambda: stats(big, preset="paper", resume=False, workers=w)),
@@ -137,7 +150,9 @@ def main() -> None:
                 print(f"{name:40s} {rate[name]:9.1f} {rate[name] / floor:9.2f}")
         one, many = rate["stats paper, cold, 1 worker"], rate[f"stats paper, cold, {w} workers"]
         s1, sn = rate["small set: stats paper, 1 worker"], rate[f"small set: stats paper, {w} workers"]
-        print(f"{w} workers vs 1: {many / one:.2f}x on {args.shards} shards (target >= {0.9 * w:.1f}x on idle cores); "
+        ceiling = rate[f"decode, {w} processes"] / floor
+        print(f"{w} workers vs 1: {many / one:.2f}x on {args.shards} shards (target >= {0.9 * w:.1f}x on idle cores; "
+              f"this machine's ceiling, the decode alone in {w} processes: {ceiling:.2f}x); "
               f"small set {sn / s1:.2f}x ({s1:.0f} vs {sn:.0f} frames/s; target >= 1)")
         for preset in ("paper", "defm"):
             sub = write_set(encoded, root / f"exact_{preset}", 1, args.exact_frames)

@@ -37,8 +37,13 @@ _ZERO, _ONE = np.float32(0.0), np.float32(1.0)
 NumpyMeanStd = tuple[tuple[np.float32, np.float32, np.float32], tuple[np.float32, np.float32, np.float32]] | None
 
 
-def _pieces(p: int) -> list[slice]:
-    return [slice(a, min(a + PIECE, p)) for a in range(0, p, PIECE)]
+def _blocks(n: int, p: int) -> list[tuple[slice, slice]]:
+    """(images, pixels) of each block of about :data:`PIECE` elements: pieces of an image when images are large,
+    several whole images when they are small (so that small images do not pay the per-call cost one by one)."""
+    if p >= PIECE:
+        return [(slice(i, i + 1), slice(a, min(a + PIECE, p))) for i in range(n) for a in range(0, p, PIECE)]
+    group = PIECE // p
+    return [(slice(i, min(i + group, n)), slice(0, p)) for i in range(0, n, group)]
 
 
 def _normalize(x: np.ndarray, c: int, mean_std: NumpyMeanStd) -> None:
@@ -48,16 +53,15 @@ def _normalize(x: np.ndarray, c: int, mean_std: NumpyMeanStd) -> None:
         np.divide(x, mean_std[1][c], out=x)
 
 
-def min_positive(a: np.ndarray, scratch: np.ndarray) -> np.float32:
-    """Minimum over the positive entries of 1-D float32 ``a`` whose other entries are +0.0; +inf if none.
+def min_positive(a: np.ndarray, scratch: np.ndarray) -> np.ndarray:
+    """Per-row minimum over the positive entries of 2-D float32 ``a`` whose other entries are +0.0; +inf if none.
 
     Seen as uint32, ``bits - 1`` maps +0.0 to the largest uint32 and keeps the order of every positive float, so a
-    plain min skips the zeros without a mask. ``scratch`` is a uint32 buffer at least as long as ``a``.
+    plain min skips the zeros without a mask. ``scratch`` is a uint32 buffer at least ``a.size`` long.
     """
-    below = int(np.subtract(a.view(np.uint32), np.uint32(1), out=scratch[:a.size]).min())
-    if below == 0xFFFFFFFF:  # every entry +0.0
-        return np.float32(np.inf)
-    return np.array(below + 1, np.uint32).view(np.float32)[()]
+    below = np.subtract(a.view(np.uint32), np.uint32(1), out=scratch[:a.size].reshape(a.shape)).min(axis=1)
+    lo = (below + np.uint32(1)).view(np.float32)  # an all-zero row wraps round to +0.0
+    return np.where(lo > 0, lo, np.float32(np.inf))
 
 
 def defm_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor:
@@ -71,31 +75,31 @@ def defm_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor:
     out = torch.empty((n, 3, p), dtype=torch.float32)
     out_np = out.numpy()
     src = t.reshape(n, p)
-    pieces = _pieces(p)
-    for i in range(n):
-        log_t = out[i, 2]  # the min-max channel's slot holds L until its second pass
-        log_np, c0, c1 = out_np[i, 2], out_np[i, 0], out_np[i, 1]
-        lo, hi = np.float32(np.inf), np.float32(-np.inf)
-        for s in pieces:
-            torch.nan_to_num(src[i, s], nan=0.0, posinf=0.0, neginf=0.0, out=log_t[s])
-            log_t[s].clamp_(min=0.0, max=_DEFM_MAX_DEPTH).log1p_()
-            lg = log_np[s]
-            _normalize(np.divide(lg, _LOG1P_100, out=c0[s]), 0, mean_std)
-            x1 = np.divide(lg, _LOG1P_9, out=c1[s])
-            _normalize(np.clip(x1, _ZERO, _ONE, out=x1), 1, mean_std)
-            lo, hi = min(lo, lg.min()), max(hi, lg.max())
-        if lo == 0 and log_np.view(np.int32).min() == np.iinfo(np.int32).min:
+    blocks = _blocks(n, p)
+    lo = np.full(n, np.inf, np.float32)
+    hi = np.full(n, -np.inf, np.float32)
+    for im, px in blocks:
+        log_t = out[im, 2, px]  # the min-max channel's slot holds L until its second pass
+        torch.nan_to_num(src[im, px], nan=0.0, posinf=0.0, neginf=0.0, out=log_t)
+        log_t.clamp_(min=0.0, max=_DEFM_MAX_DEPTH).log1p_()
+        lg, c0, c1 = out_np[im, 2, px], out_np[im, 0, px], out_np[im, 1, px]
+        _normalize(np.divide(lg, _LOG1P_100, out=c0), 0, mean_std)
+        _normalize(np.clip(np.divide(lg, _LOG1P_9, out=c1), _ZERO, _ONE, out=c1), 1, mean_std)
+        np.minimum(lo[im], lg.min(axis=1), out=lo[im])
+        np.maximum(hi[im], lg.max(axis=1), out=hi[im])
+    for i in np.flatnonzero(lo == 0):
+        if out_np[i, 2].view(np.int32).min() == np.iinfo(np.int32).min:
             # numpy and torch may disagree on which zero is the minimum when +0.0 and -0.0 both occur, and the sign
-            # reaches L - min: torch's own min decides, as in the release
-            lo = np.float32(log_t.view(1, -1).min(dim=1)[0].item())  # the release's reduction
-        span = np.float32(hi - lo)
-        for s in pieces:
-            x2 = log_np[s]
-            if span > 0:
-                np.divide(np.subtract(x2, lo, out=x2), span, out=x2)
-            else:
-                x2.fill(0.0)  # the release gives a flat image zeros
-            _normalize(x2, 2, mean_std)
+            # reaches L - min: the release's own reduction decides
+            lo[i] = out[i, 2].view(1, -1).min(dim=1)[0].item()
+    span = hi - lo
+    flat = ~(span > 0)  # the release gives a flat image zeros
+    lo[flat], span[flat] = 0.0, 1.0
+    for im, px in blocks:
+        x2 = out_np[im, 2, px]
+        np.divide(np.subtract(x2, lo[im, None], out=x2), span[im, None], out=x2)
+        x2[flat[im]] = 0.0
+        _normalize(x2, 2, mean_std)
     return out.view(n, 3, h, w)
 
 
@@ -112,29 +116,28 @@ def paper_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor | No
     out = torch.empty((n, 3, p), dtype=torch.float32)
     out_np = out.numpy()
     src = t.reshape(n, p)
-    pieces = _pieces(p)
-    scratch = np.empty(min(p, PIECE), np.uint32)
-    for i in range(n):
-        log_t = out[i, 0]  # C1's slot holds L until C1's second pass
-        log_np, c2, c3 = out_np[i, 0], out_np[i, 1], out_np[i, 2]
-        lo, hi = np.float32(np.inf), np.float32(-np.inf)
-        for s in pieces:
-            torch.nan_to_num(src[i, s], nan=0.0, posinf=0.0, neginf=0.0, out=log_t[s])
-            log_t[s].clamp_(min=0.0).abs_()  # abs: a -0.0 input becomes +0.0 like every other hole
-            lg = log_np[s]
-            if min_positive(lg, scratch) < SMALLEST_SAFE_DEPTH:
-                return None
-            log_t[s].log1p_()  # now every valid pixel is > 0 and every hole +0.0
-            _normalize(np.divide(lg, _LOG1P_10, out=c2[s]), 1, mean_std)
-            _normalize(np.divide(lg, _LOG1P_100, out=c3[s]), 2, mean_std)
-            lo, hi = min(lo, min_positive(lg, scratch)), max(hi, lg.max())
-        ok = bool(np.isfinite(lo) and hi > lo)  # else no valid pixel or a flat image: C1 = 0
-        span = np.float32(hi - lo) if ok else _ONE
-        for s in pieces:
-            x1 = log_np[s]
-            if ok:
-                np.divide(np.subtract(np.maximum(x1, lo, out=x1), lo, out=x1), span, out=x1)
-            else:
-                x1.fill(0.0)
-            _normalize(x1, 0, mean_std)
+    blocks = _blocks(n, p)
+    scratch = np.empty(max((im.stop - im.start) * (px.stop - px.start) for im, px in blocks), np.uint32)
+    lo = np.full(n, np.inf, np.float32)
+    hi = np.full(n, -np.inf, np.float32)
+    for im, px in blocks:
+        log_t = out[im, 0, px]  # C1's slot holds L until C1's second pass
+        torch.nan_to_num(src[im, px], nan=0.0, posinf=0.0, neginf=0.0, out=log_t)
+        log_t.clamp_(min=0.0).abs_()  # abs: a -0.0 input becomes +0.0 like every other hole
+        lg, c2, c3 = out_np[im, 0, px], out_np[im, 1, px], out_np[im, 2, px]
+        if (min_positive(lg, scratch) < SMALLEST_SAFE_DEPTH).any():
+            return None
+        log_t.log1p_()  # now every valid pixel is > 0 and every hole +0.0
+        _normalize(np.divide(lg, _LOG1P_10, out=c2), 1, mean_std)
+        _normalize(np.divide(lg, _LOG1P_100, out=c3), 2, mean_std)
+        np.minimum(lo[im], min_positive(lg, scratch), out=lo[im])
+        np.maximum(hi[im], lg.max(axis=1), out=hi[im])
+    ok = np.isfinite(lo) & (hi > lo)  # else no valid pixel or a flat image: C1 = 0
+    span = np.where(ok, hi - lo, _ONE)
+    lo[~ok] = 0.0
+    for im, px in blocks:
+        x1 = out_np[im, 0, px]
+        np.divide(np.subtract(np.maximum(x1, lo[im, None], out=x1), lo[im, None], out=x1), span[im, None], out=x1)
+        x1[~ok[im]] = 0.0
+        _normalize(x1, 0, mean_std)
     return out.view(n, 3, h, w)

@@ -118,27 +118,38 @@ def count_values(arr: np.ndarray, guess: tuple[int, int] | None = None) -> tuple
     import cv2
 
     bits = np.ascontiguousarray(arr).view(view).reshape(1, -1)
-    if bits.size <= _CV2_MAX_PIXELS:
-        hist = None
-        if guess is not None and 0 <= guess[0] <= guess[1] < (1 << (8 * bits.itemsize)):
-            lo, hi = guess
-            hist = cv2.calcHist([bits], [0], None, [hi - lo + 1], [lo, hi + 1]).reshape(-1)
-            if int(hist.sum(dtype=np.float64)) != bits.size:
-                hist = None  # pixels outside the guessed range
-        if hist is None:
-            lo, hi = (int(v) for v in cv2.minMaxLoc(bits)[:2])  # one pass for both
-            # a third of np.bincount's time (no cast to intp), over the used range only
-            hist = cv2.calcHist([bits], [0], None, [hi - lo + 1], [lo, hi + 1]).reshape(-1)
-        hist = hist.astype(np.int64)  # float32 counts, exact below 2**24
-    else:  # in pieces
-        pieces = [bits[:, i:i + _CV2_MAX_PIXELS] for i in range(0, bits.size, _CV2_MAX_PIXELS)]
-        extremes = [cv2.minMaxLoc(p)[:2] for p in pieces]
-        lo, hi = int(min(e[0] for e in extremes)), int(max(e[1] for e in extremes))
-        hist = np.zeros(hi - lo + 1, np.int64)
-        for p in pieces:
-            hist += cv2.calcHist([p], [0], None, [hi - lo + 1], [lo, hi + 1]).reshape(-1).astype(np.int64)
+    if bits.size > _CV2_MAX_PIXELS:
+        return _count_in_pieces(bits, arr.dtype)
+    if guess is not None and 0 <= guess[0] <= guess[1] < (1 << (8 * bits.itemsize)):
+        counted = _count_in_range(bits, *guess)
+        if int(counted[1].sum()) == bits.size:  # else pixels outside the guessed range
+            return counted[0].astype(view).view(arr.dtype), counted[1]
+    lo, hi = (int(v) for v in cv2.minMaxLoc(bits)[:2])  # one pass for both
+    values, counts = _count_in_range(bits, lo, hi)
+    return values.astype(view).view(arr.dtype), counts
+
+
+def _count_in_range(bits: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+    """The present values of ``bits`` in ``[lo, hi]`` and their int64 counts (pixels outside are not counted)."""
+    import cv2
+
+    # a third of np.bincount's time (no cast to intp), over the used range only; float32 counts, exact below 2**24
+    hist = cv2.calcHist([bits], [0], None, [hi - lo + 1], [lo, hi + 1]).reshape(-1)
+    present = np.flatnonzero(hist != 0)  # a tenth of the time of flatnonzero on the float32 counts themselves
+    return present + lo, hist[present].astype(np.int64)
+
+
+def _count_in_pieces(bits: np.ndarray, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
+    import cv2
+
+    pieces = [bits[:, i:i + _CV2_MAX_PIXELS] for i in range(0, bits.size, _CV2_MAX_PIXELS)]
+    extremes = [cv2.minMaxLoc(p)[:2] for p in pieces]
+    lo, hi = int(min(e[0] for e in extremes)), int(max(e[1] for e in extremes))
+    hist = np.zeros(hi - lo + 1, np.int64)
+    for p in pieces:
+        hist += cv2.calcHist([p], [0], None, [hi - lo + 1], [lo, hi + 1]).reshape(-1).astype(np.int64)
     present = np.flatnonzero(hist)
-    return (present + lo).astype(view).view(arr.dtype), hist[present]
+    return (present + lo).astype(bits.dtype).view(dtype), hist[present]
 
 
 def summary_of_counts(values_m: np.ndarray, counts: np.ndarray) -> dict[str, float]:
