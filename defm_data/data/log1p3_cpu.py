@@ -2,9 +2,10 @@
 
 Three things make them fast without changing a bit:
 
-* **pieces**: each image is processed in pieces of :data:`PIECE` elements, so a piece's input and its three output
-  channels stay in the core's cache while every operation of the sequence passes over them; only the min-max
-  channel needs a second pass, after the image's min and max are known;
+* **blocks**: the work is done in blocks of about :data:`PIECE` elements (pieces of a large image, or several
+  small images at once), so a block's input and its three output channels stay in the core's cache while every
+  operation of the sequence passes over them; only the min-max channel needs a second pass, after each image's min
+  and max are known;
 * **numpy arithmetic**: the divisions, clips and the ``(x - mean) / std`` normalisation are IEEE float32 operations
   with the same bits in numpy as in torch, and numpy's per-call cost is a fraction of torch's; ``nan_to_num``,
   ``clamp`` and ``log1p`` stay torch's own (numpy's ``log1p`` does not share torch's bits);
@@ -12,7 +13,8 @@ Three things make them fast without changing a bit:
   skip them by bit tricks instead of ``where`` (see :func:`min_positive`).
 
 A piece boundary is a multiple of 64 elements from the image's start, so every piece but an image's last fills whole
-SIMD vectors and the bits cannot depend on where a piece ends.
+SIMD vectors and the bits cannot depend on where a piece ends (the tests cut images into pieces of 64 to 192
+elements and compare every bit with the op sequences).
 """
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ import math
 import numpy as np
 import torch
 
-#: elements per piece: input + 3 output channels of one piece (1 MiB) fit in a core's L2 cache
+#: elements per block: input + 3 output channels of one block (1 MiB) fit in a core's L2 cache; a multiple of 64
 PIECE = 1 << 16
 
 #: below this depth log1p could round to 0 and a valid pixel would look like a hole to :func:`min_positive`
