@@ -1,6 +1,6 @@
 """The CPU kernels of :func:`defm_data.data.transforms.log1p3`: the presets' op sequences, the same bits, less time.
 
-Three things make them fast without changing a bit:
+Four things make them fast without changing a bit:
 
 * **blocks**: the work is done in blocks of about :data:`PIECE` elements (pieces of a large image, or several
   small images at once), so a block's input and its three output channels stay in the core's cache while every
@@ -9,6 +9,8 @@ Three things make them fast without changing a bit:
 * **numpy arithmetic**: the divisions, clips and the ``(x - mean) / std`` normalisation are IEEE float32 operations
   with the same bits in numpy as in torch, and numpy's per-call cost is a fraction of torch's; ``nan_to_num``,
   ``clamp`` and ``log1p`` stay torch's own (numpy's ``log1p`` does not share torch's bits);
+* **no needless passes**: ``nan_to_num`` runs only on blocks that hold a NaN or an infinity (it is the identity on
+  the others);
 * **no full-image masks**: holes are made exactly +0.0 before ``log1p`` where the preset allows it, and reductions
   skip them by bit tricks instead of ``where`` (see :func:`min_positive`).
 
@@ -48,6 +50,12 @@ def _blocks(n: int, p: int) -> list[tuple[slice, slice]]:
     return [(slice(i, min(i + group, n)), slice(0, p)) for i in range(0, n, group)]
 
 
+def _all_finite(a: np.ndarray) -> bool:
+    """Whether a block holds no NaN and no ±inf: two SIMD reductions (NaN propagates through both), much cheaper
+    than the ``nan_to_num`` pass that such a block can skip, since ``nan_to_num`` is the identity on it."""
+    return bool(np.isfinite(a.min()) and np.isfinite(a.max()))
+
+
 def _normalize(x: np.ndarray, c: int, mean_std: NumpyMeanStd) -> None:
     """Channel ``c`` in place, in torchvision Normalize's order of operations (subtract, then divide)."""
     if mean_std is not None:
@@ -77,13 +85,18 @@ def defm_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor:
     out = torch.empty((n, 3, p), dtype=torch.float32)
     out_np = out.numpy()
     src = t.reshape(n, p)
+    src_np = src.numpy()
     blocks = _blocks(n, p)
     lo = np.full(n, np.inf, np.float32)
     hi = np.full(n, -np.inf, np.float32)
     for im, px in blocks:
         log_t = out[im, 2, px]  # the min-max channel's slot holds L until its second pass
-        torch.nan_to_num(src[im, px], nan=0.0, posinf=0.0, neginf=0.0, out=log_t)
-        log_t.clamp_(min=0.0, max=_DEFM_MAX_DEPTH).log1p_()
+        if _all_finite(src_np[im, px]):
+            torch.clamp(src[im, px], min=0.0, max=_DEFM_MAX_DEPTH, out=log_t)
+        else:
+            torch.nan_to_num(src[im, px], nan=0.0, posinf=0.0, neginf=0.0, out=log_t).clamp_(min=0.0,
+                                                                                            max=_DEFM_MAX_DEPTH)
+        log_t.log1p_()
         lg, c0, c1 = out_np[im, 2, px], out_np[im, 0, px], out_np[im, 1, px]
         _normalize(np.divide(lg, _LOG1P_100, out=c0), 0, mean_std)
         _normalize(np.clip(np.divide(lg, _LOG1P_9, out=c1), _ZERO, _ONE, out=c1), 1, mean_std)
@@ -118,14 +131,18 @@ def paper_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor | No
     out = torch.empty((n, 3, p), dtype=torch.float32)
     out_np = out.numpy()
     src = t.reshape(n, p)
+    src_np = src.numpy()
     blocks = _blocks(n, p)
     scratch = np.empty(max((im.stop - im.start) * (px.stop - px.start) for im, px in blocks), np.uint32)
     lo = np.full(n, np.inf, np.float32)
     hi = np.full(n, -np.inf, np.float32)
     for im, px in blocks:
         log_t = out[im, 0, px]  # C1's slot holds L until C1's second pass
-        torch.nan_to_num(src[im, px], nan=0.0, posinf=0.0, neginf=0.0, out=log_t)
-        log_t.clamp_(min=0.0).abs_()  # abs: a -0.0 input becomes +0.0 like every other hole
+        if _all_finite(src_np[im, px]):
+            torch.clamp(src[im, px], min=0.0, out=log_t)
+        else:
+            torch.nan_to_num(src[im, px], nan=0.0, posinf=0.0, neginf=0.0, out=log_t).clamp_(min=0.0)
+        log_t.abs_()  # a -0.0 input becomes +0.0 like every other hole
         lg, c2, c3 = out_np[im, 0, px], out_np[im, 1, px], out_np[im, 2, px]
         if (min_positive(lg, scratch) < SMALLEST_SAFE_DEPTH).any():
             return None
