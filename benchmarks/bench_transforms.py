@@ -3,7 +3,7 @@
 The floor is the work no implementation of either preset can avoid: torch's ``log1p`` over the frame (the one
 transcendental, and the one whose bits the release fixes) written into the third output channel, plus one
 division into each of the other two. ``masked`` is the paper preset written with full-image masks (its definition,
-and how it ran before), for scale. Variants are interleaved round by round, so a busy machine slows them alike;
+and how it ran before), for scale. Variants are interleaved round by round, in an order that rotates, so a busy machine slows them alike;
 the figure is the median round's CPU time (steal time on a shared VM is not counted), run twice: with
 glibc's default malloc, where freed output buffers return to the OS and fresh ones fault in page by page, and
 with malloc told to keep freed memory, the cost of the computation alone. Frames: the real Redwood / TUM / SUN / GraspNet depth of bench_loader, cropped and
@@ -88,8 +88,10 @@ def report(variants: dict, rounds: int) -> None:
     beside the floor, with the minor page faults per frame."""
     times: dict[str, list[float]] = {k: [] for k in variants}
     faults: dict[str, list[float]] = {k: [] for k in variants}
-    for _ in range(rounds):
-        for name, fn in variants.items():
+    names = list(variants)
+    for r in range(rounds):
+        for name in names[r % len(names):] + names[:r % len(names)]:  # no variant always runs after the same one
+            fn = variants[name]
             f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             t0 = time.process_time()
             outputs = fn()
