@@ -67,7 +67,11 @@ def main() -> None:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"log1p3 on {len(frames)} real-derived 640x480 frames, 1 thread, CPU time of this process, median of "
           f"{args.rounds} interleaved rounds (load average {load:.2f}, {os.cpu_count()} cores)")
-    print("\n* glibc malloc as configured by default: freed output buffers go back to the OS, fresh ones fault in")
+    tuned = [k for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES", "LD_PRELOAD")
+             if k in os.environ]
+    print("\n* malloc as this process's environment configures it: "
+          + (f"tuned by {', '.join(tuned)}" if tuned else
+             "glibc's default, where freed output buffers go back to the OS and fresh ones fault in"))
     report(variants, args.rounds)
     keep_freed_memory()
     print("\n* malloc told to keep freed memory (M_MMAP_THRESHOLD 64 MiB, M_TRIM_THRESHOLD 1 GiB): the cost of the "
