@@ -119,14 +119,18 @@ def count_values(arr: np.ndarray, guess: tuple[int, int] | None = None) -> tuple
 
     bits = np.ascontiguousarray(arr).view(view).reshape(1, -1)
     if bits.size > _CV2_MAX_PIXELS:
-        return _count_in_pieces(bits, arr.dtype)
-    if guess is not None and 0 <= guess[0] <= guess[1] < (1 << (8 * bits.itemsize)):
-        counted = _count_in_range(bits, *guess)
-        if int(counted[1].sum()) == bits.size:  # else pixels outside the guessed range
-            return counted[0].astype(view).view(arr.dtype), counted[1]
-    lo, hi = (int(v) for v in cv2.minMaxLoc(bits)[:2])  # one pass for both
-    values, counts = _count_in_range(bits, lo, hi)
-    return values.astype(view).view(arr.dtype), counts
+        present, counts = _count_in_pieces(bits)
+    else:
+        counted = None
+        if guess is not None and 0 <= guess[0] <= guess[1] < (1 << (8 * bits.itemsize)):
+            counted = _count_in_range(bits, *guess)
+            if int(counted[1].sum()) != bits.size:
+                counted = None  # pixels outside the guessed range
+        if counted is None:
+            lo, hi = (int(v) for v in cv2.minMaxLoc(bits)[:2])  # one pass for both
+            counted = _count_in_range(bits, lo, hi)
+        present, counts = counted
+    return present.astype(view).view(arr.dtype), counts
 
 
 def _count_in_range(bits: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
@@ -139,7 +143,8 @@ def _count_in_range(bits: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.
     return present + lo, hist[present].astype(np.int64)
 
 
-def _count_in_pieces(bits: np.ndarray, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
+def _count_in_pieces(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_count_in_range` over the whole range of a frame too large for one float32 ``calcHist``."""
     import cv2
 
     pieces = [bits[:, i:i + _CV2_MAX_PIXELS] for i in range(0, bits.size, _CV2_MAX_PIXELS)]
@@ -149,7 +154,7 @@ def _count_in_pieces(bits: np.ndarray, dtype: np.dtype) -> tuple[np.ndarray, np.
     for p in pieces:
         hist += cv2.calcHist([p], [0], None, [hi - lo + 1], [lo, hi + 1]).reshape(-1).astype(np.int64)
     present = np.flatnonzero(hist)
-    return (present + lo).astype(bits.dtype).view(dtype), hist[present]
+    return present + lo, hist[present]
 
 
 def summary_of_counts(values_m: np.ndarray, counts: np.ndarray) -> dict[str, float]:
