@@ -313,6 +313,20 @@ def test_fast_kernels_in_small_pieces_give_the_op_sequences_bits(d, piece):
         assert _same_bits(log1p3(t, "paper", normalize=False), paper_op_sequence(t))
 
 
+def test_read_only_input_is_read_without_a_warning():
+    import warnings
+
+    d = np.random.default_rng(0).random((2, 9, 11)).astype(np.float32) * 5
+    ro = d.copy()
+    ro.flags.writeable = False
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # torch's "not writable" warning would fail the test
+        got = {p: log1p3(ro, p) for p in ("paper", "defm")}
+    for p in ("paper", "defm"):
+        assert _same_bits(got[p], log1p3(d, p))
+    assert np.array_equal(ro, d)
+
+
 def test_fast_kernels_on_a_real_frame_bitwise():
     import cv2
 
