@@ -313,6 +313,12 @@ def test_fast_kernels_in_small_pieces_give_the_op_sequences_bits(d, piece):
         assert _same_bits(log1p3(t, "paper", normalize=False), paper_op_sequence(t))
 
 
+@pytest.mark.parametrize("preset", ["paper", "defm"])
+def test_an_empty_batch_gives_an_empty_result(preset):
+    assert log1p3(np.zeros((0, 4, 5), np.float32), preset).shape == (0, 3, 4, 5)
+    assert log1p3(torch.zeros((0, 1, 4, 5)), preset).shape == (0, 3, 4, 5)
+
+
 def test_read_only_input_is_read_without_a_warning():
     import warnings
 

@@ -133,7 +133,7 @@ def paper_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor | No
     src = t.reshape(n, p)
     src_np = src.numpy()
     blocks = _blocks(n, p)
-    scratch = np.empty(max((im.stop - im.start) * (px.stop - px.start) for im, px in blocks), np.uint32)
+    scratch = np.empty(max(((im.stop - im.start) * (px.stop - px.start) for im, px in blocks), default=0), np.uint32)
     lo = np.full(n, np.inf, np.float32)
     hi = np.full(n, -np.inf, np.float32)
     for im, px in blocks:
