@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import json
 import math
-import warnings
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -210,16 +209,6 @@ def _paper_channels_masked(t: torch.Tensor, mean_std: MeanStd | None) -> torch.T
     return x
 
 
-def _read_only_tensor(a: np.ndarray) -> torch.Tensor:
-    """A tensor over ``a``'s memory, which the kernels only read: a read-only array (a memory map, ``np.frombuffer``)
-    is fine, so torch's warning about writing to it does not apply."""
-    if a.flags.writeable:
-        return torch.from_numpy(a)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="The given NumPy array is not writable", category=UserWarning)
-        return torch.from_numpy(a)
-
-
 def log1p3(
     depth: np.ndarray | torch.Tensor,
     preset: str = "paper",
@@ -244,7 +233,10 @@ def log1p3(
                             "with defm_data.format.sample.codes_to_metres first)")
         if depth.ndim not in (2, 3):
             raise ValueError(f"log1p3: numpy depth must be (H,W) or (B,H,W), got shape {depth.shape}")
-        src = _read_only_tensor(np.ascontiguousarray(depth, dtype=np.float32))
+        arr = np.ascontiguousarray(depth, dtype=np.float32)
+        if not arr.flags.writeable:  # a memory map, np.frombuffer: torch refuses to wrap it without a warning
+            arr = arr.copy()
+        src = torch.from_numpy(arr)
     elif isinstance(depth, torch.Tensor):
         src = depth.detach()
     else:
