@@ -74,29 +74,35 @@ def min_positive(a: np.ndarray, scratch: np.ndarray) -> np.ndarray:
     return np.where(lo > 0, lo, np.float32(np.inf))
 
 
+def _start(t: torch.Tensor) -> tuple[torch.Tensor, np.ndarray, torch.Tensor, np.ndarray, list[tuple[slice, slice]],
+                                     np.ndarray, np.ndarray]:
+    """A kernel's working set for (N,H,W) ``t``: the (N,3,H·W) output and its numpy view, the (N,H·W) source and
+    its numpy view, the blocks, and each image's running min and max (+inf, -inf)."""
+    n, h, w = t.shape
+    out = torch.empty((n, 3, h * w), dtype=torch.float32)
+    src = t.reshape(n, h * w)
+    return (out, out.numpy(), src, src.numpy(), _blocks(n, h * w), np.full(n, np.inf, np.float32),
+            np.full(n, -np.inf, np.float32))
+
+
+def _clean_into(src: torch.Tensor, src_np: np.ndarray, dst: torch.Tensor, max_depth: float | None) -> torch.Tensor:
+    """``dst = clamp(nan_to_num(src, 0, 0, 0), 0, max_depth)``, the release's first two steps; ``nan_to_num`` runs
+    only on a block that holds a NaN or an infinity, being the identity on the others."""
+    if _all_finite(src_np):
+        return torch.clamp(src, min=0.0, max=max_depth, out=dst)
+    return torch.nan_to_num(src, nan=0.0, posinf=0.0, neginf=0.0, out=dst).clamp_(min=0.0, max=max_depth)
+
+
 def defm_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor:
     """(N,H,W) CPU float32 → (N,3,H,W): the release's op sequence, element for element.
 
     ``nan_to_num`` → ``clamp(0, 100)`` → ``log1p`` → ch0 ``L / log1p(100)``, ch1 ``clip(L / log1p(9), 0, 1)``,
     ch2 ``(L - min) / (max - min)`` over all pixels (zeros when flat), each then ``(x - mean) / std``.
     """
-    n, h, w = t.shape
-    p = h * w
-    out = torch.empty((n, 3, p), dtype=torch.float32)
-    out_np = out.numpy()
-    src = t.reshape(n, p)
-    src_np = src.numpy()
-    blocks = _blocks(n, p)
-    lo = np.full(n, np.inf, np.float32)
-    hi = np.full(n, -np.inf, np.float32)
+    out, out_np, src, src_np, blocks, lo, hi = _start(t)
     for im, px in blocks:
         log_t = out[im, 2, px]  # the min-max channel's slot holds L until its second pass
-        if _all_finite(src_np[im, px]):
-            torch.clamp(src[im, px], min=0.0, max=_DEFM_MAX_DEPTH, out=log_t)
-        else:
-            torch.nan_to_num(src[im, px], nan=0.0, posinf=0.0, neginf=0.0, out=log_t).clamp_(min=0.0,
-                                                                                            max=_DEFM_MAX_DEPTH)
-        log_t.log1p_()
+        _clean_into(src[im, px], src_np[im, px], log_t, _DEFM_MAX_DEPTH).log1p_()
         lg, c0, c1 = out_np[im, 2, px], out_np[im, 0, px], out_np[im, 1, px]
         _normalize(np.divide(lg, _LOG1P_100, out=c0), 0, mean_std)
         _normalize(np.clip(np.divide(lg, _LOG1P_9, out=c1), _ZERO, _ONE, out=c1), 1, mean_std)
@@ -115,7 +121,7 @@ def defm_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor:
         np.divide(np.subtract(x2, lo[im, None], out=x2), span[im, None], out=x2)
         x2[flat[im]] = 0.0
         _normalize(x2, 2, mean_std)
-    return out.view(n, 3, h, w)
+    return out.view(t.shape[0], 3, *t.shape[1:])
 
 
 def paper_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor | None:
@@ -126,23 +132,11 @@ def paper_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor | No
     the bits of the masked definition. Returns None for an input with depths so small that ``log1p`` could round a
     valid pixel to 0; the caller then uses the definition.
     """
-    n, h, w = t.shape
-    p = h * w
-    out = torch.empty((n, 3, p), dtype=torch.float32)
-    out_np = out.numpy()
-    src = t.reshape(n, p)
-    src_np = src.numpy()
-    blocks = _blocks(n, p)
+    out, out_np, src, src_np, blocks, lo, hi = _start(t)
     scratch = np.empty(max(((im.stop - im.start) * (px.stop - px.start) for im, px in blocks), default=0), np.uint32)
-    lo = np.full(n, np.inf, np.float32)
-    hi = np.full(n, -np.inf, np.float32)
     for im, px in blocks:
         log_t = out[im, 0, px]  # C1's slot holds L until C1's second pass
-        if _all_finite(src_np[im, px]):
-            torch.clamp(src[im, px], min=0.0, out=log_t)
-        else:
-            torch.nan_to_num(src[im, px], nan=0.0, posinf=0.0, neginf=0.0, out=log_t).clamp_(min=0.0)
-        log_t.abs_()  # a -0.0 input becomes +0.0 like every other hole
+        _clean_into(src[im, px], src_np[im, px], log_t, None).abs_()  # abs: a -0.0 input becomes +0.0 like every hole
         lg, c2, c3 = out_np[im, 0, px], out_np[im, 1, px], out_np[im, 2, px]
         if (min_positive(lg, scratch) < SMALLEST_SAFE_DEPTH).any():
             return None
@@ -159,4 +153,4 @@ def paper_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor | No
         np.divide(np.subtract(np.maximum(x1, lo[im, None], out=x1), lo[im, None], out=x1), span[im, None], out=x1)
         x1[~ok[im]] = 0.0
         _normalize(x1, 0, mean_std)
-    return out.view(n, 3, h, w)
+    return out.view(t.shape[0], 3, *t.shape[1:])
