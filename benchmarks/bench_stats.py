@@ -1,6 +1,7 @@
 """``compute_stats`` beside its floor, from one run: decoding the same set with ``iter_samples``.
 
-Rows, interleaved round by round so a busy machine slows them alike (the figure is the median round):
+Rows, interleaved round by round in an order that rotates, so a slow spell of a shared machine slows a round's rows
+alike (frames/s: the median round; a ratio: the median of the rounds' own ratios, with their range):
 
 * ``decode``: ``iter_samples`` over the set, the floor, and the same decode of its shards in N processes at once
   (with the executor stats uses), which says how far this machine's cores scale at all;
@@ -14,7 +15,7 @@ Frames: the bench_loader frames (real Redwood / TUM / SUN / GraspNet depth, crop
 uint16 mm) as the project's shards. To keep the set cheap to build, ``--distinct`` frames are encoded once and
 each is stored under several keys; decoding and statistics cost the same per sample either way.
 
-Run: ``python benchmarks/bench_stats.py [--shards 16] [--per-shard 400] [--workers 2] [--rounds 3]``.
+Run: ``python benchmarks/bench_stats.py [--shards 16] [--per-shard 400] [--workers 2] [--rounds 5]``.
 """
 from __future__ import annotations
 
@@ -42,6 +43,10 @@ from defm_data.format.shards import ShardSink  # noqa: E402
 from defm_data.parallel import run_tasks  # noqa: E402
 from defm_data.sets.reader import iter_samples, iter_shard  # noqa: E402
 from defm_data.sets.stats import compute_stats  # noqa: E402
+
+
+#: the small set's stats take a fraction of a second: repeated, so that one timing is not all noise
+SMALL_REPEATS = 5
 
 
 def write_set(encoded: list[tuple[dict[str, bytes], dict]], d: Path, shards: int, per_shard: int) -> Path:
@@ -95,7 +100,7 @@ def main() -> None:
     ap.add_argument("--distinct", type=int, default=64)
     ap.add_argument("--small", type=int, nargs=2, default=[4, 50], metavar=("SHARDS", "PER_SHARD"))
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--exact-frames", type=int, default=24)
     ap.add_argument("--realdata", type=Path, default=REPO.parent / "shared" / "realdata")
     args = ap.parse_args()
@@ -128,32 +133,42 @@ def main() -> None:
             "stats defm, cold, 1 worker": (n_big, lambda: stats(big, preset="defm", resume=False)),
             f"stats paper, cold, {w} workers": (n_big, lambda: stats(big, preset="paper", resume=False, workers=w)),
             "stats paper, warm (partials reused)": (n_big, lambda: stats(big, preset="paper")),
-            "small set: stats paper, 1 worker": (n_small, lambda: stats(small, preset="paper", resume=False)),
-            f"small set: stats paper, {w} workers": (n_small, lambda: stats(small, preset="paper", resume=False,
-                                                                          workers=w)),
+            "small set: stats paper, 1 worker": (n_small * SMALL_REPEATS, lambda: [
+                stats(small, preset="paper", resume=False) for _ in range(SMALL_REPEATS)]),
+            f"small set: stats paper, {w} workers": (n_small * SMALL_REPEATS, lambda: [
+                stats(small, preset="paper", resume=False, workers=w) for _ in range(SMALL_REPEATS)]),
         }
         rates: dict[str, list[float]] = {k: [] for k in runs}
-        for _ in range(args.rounds):
-            for name, (n, fn) in runs.items():
+        for r in range(args.rounds):
+            names = list(runs)
+            for name in names[r % len(names):] + names[:r % len(names)]:  # no row always runs after the same one
+                n, fn = runs[name]
                 t0 = time.perf_counter()
                 fn()
                 rates[name].append(n / (time.perf_counter() - t0))
-        rate = {k: float(np.median(v)) for k, v in rates.items()}
         load = os.getloadavg()[0]
         print(f"compute_stats on {n_big} frames 640x480 in {args.shards} shards ({n_big * 0.3072:.0f} MPix); small set "
-              f"{n_small} frames in {args.small[0]} shards; median of {args.rounds} interleaved rounds; "
-              f"{os.cpu_count()} cores, load average {load:.2f} at the end")
-        floor = rate["decode (iter_samples), the floor"]
-        print(f"{'run':40s} {'frames/s':>9s} {'x decode':>9s}")
+              f"{n_small} frames in {args.small[0]} shards, {SMALL_REPEATS} times a row; {args.rounds} rounds, rows "
+              f"interleaved in a rotating order; {os.cpu_count()} cores, load average {load:.2f} at the end")
+        print("frames/s: the median round; ratios: the median of each round's own ratio (a slow spell of this shared "
+              "machine slows a round's rows alike), with their range")
+
+        def ratio(a: str, b: str) -> tuple[float, float, float]:
+            per_round = [x / y for x, y in zip(rates[a], rates[b])]
+            return float(np.median(per_round)), min(per_round), max(per_round)
+
+        floor_name = "decode (iter_samples), the floor"
+        print(f"{'run':40s} {'frames/s':>9s} {'x decode':>9s} {'range':>12s}")
         for name in runs:
             if not name.startswith("small"):
-                print(f"{name:40s} {rate[name]:9.1f} {rate[name] / floor:9.2f}")
-        one, many = rate["stats paper, cold, 1 worker"], rate[f"stats paper, cold, {w} workers"]
-        s1, sn = rate["small set: stats paper, 1 worker"], rate[f"small set: stats paper, {w} workers"]
-        ceiling = rate[f"decode, {w} processes"] / floor
-        print(f"{w} workers vs 1: {many / one:.2f}x on {args.shards} shards (target >= {0.9 * w:.1f}x on idle cores; "
-              f"this machine's ceiling, the decode alone in {w} processes: {ceiling:.2f}x); "
-              f"small set {sn / s1:.2f}x ({s1:.0f} vs {sn:.0f} frames/s; target >= 1)")
+                m, lo, hi = ratio(name, floor_name)
+                print(f"{name:40s} {np.median(rates[name]):9.1f} {m:9.2f} {lo:6.2f}-{hi:.2f}")
+        many, many_lo, many_hi = ratio(f"stats paper, cold, {w} workers", "stats paper, cold, 1 worker")
+        small, small_lo, small_hi = ratio(f"small set: stats paper, {w} workers", "small set: stats paper, 1 worker")
+        ceiling, _, _ = ratio(f"decode, {w} processes", floor_name)
+        print(f"{w} workers vs 1: {many:.2f}x ({many_lo:.2f}-{many_hi:.2f}) on {args.shards} shards (target >= "
+              f"{0.9 * w:.1f}x on idle cores; this machine's ceiling, the decode alone in {w} processes: "
+              f"{ceiling:.2f}x); small set {small:.2f}x ({small_lo:.2f}-{small_hi:.2f}; target >= 1)")
         for preset in ("paper", "defm"):
             sub = write_set(encoded, root / f"exact_{preset}", 1, args.exact_frames)
             res = compute_stats(sub, root / "exact.json", preset=preset, progress=False, plot=False, resume=False)

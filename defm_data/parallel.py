@@ -9,8 +9,8 @@ report progress and commit results as they come.
 Workers are forked where the platform allows it (Linux): they start in milliseconds, with the caller's imports,
 which is what makes parallelism pay off on jobs of a few seconds. A freshly spawned interpreter has to import
 numpy, OpenCV and torch again, which costs seconds. Elsewhere they are spawned. While tasks run, every process
-uses one thread for torch and the BLAS libraries (one process per core is the parallelism). A worker ends with
-its caller, also when the caller is killed with ``kill -9`` (Linux), so no orphan keeps writing.
+uses one thread for torch, OpenCV and the BLAS libraries (one process per core is the parallelism). A worker ends
+with its caller, also when the caller is killed with ``kill -9`` (Linux), so no orphan keeps writing.
 """
 from __future__ import annotations
 
@@ -61,25 +61,34 @@ def _claim(counter: Any, n: int) -> int | None:
 def _one_thread_per_process() -> None:
     """In a worker: one thread for the numeric libraries, loaded already or later (one process per core is the
     parallelism). torch is configured only when it is loaded: importing it here would cost seconds of CPU."""
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OPENCV_FOR_THREADS_NUM"):
         os.environ[var] = "1"
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
+    if "cv2" in sys.modules:
+        sys.modules["cv2"].setNumThreads(1)
 
 
 @contextlib.contextmanager
-def torch_threads(n: int) -> Iterator[None]:
-    """torch's intra-op threads set to ``n`` in this process for the block (if torch is loaded), then restored."""
+def compute_threads(n: int) -> Iterator[None]:
+    """OpenCV's threads and torch's intra-op threads (if torch is loaded) set to ``n`` in this process for the
+    block, then restored.
+
+    OpenCV's own pool matters even where nothing asks for threads: with two threads ``calcHist`` of a 640×480
+    frame burns twice the CPU time in the same wall time, the second core that a worker process needs."""
+    import cv2
+
     torch = sys.modules.get("torch")
-    if torch is None:
-        yield
-        return
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
+    before = cv2.getNumThreads(), (torch.get_num_threads() if torch is not None else None)
+    cv2.setNumThreads(n)
+    if torch is not None:
+        torch.set_num_threads(n)
     try:
         yield
     finally:
-        torch.set_num_threads(before)
+        cv2.setNumThreads(before[0])
+        if torch is not None:
+            torch.set_num_threads(before[1])
 
 
 def _die_with(parent: int) -> None:
@@ -146,7 +155,7 @@ def run_tasks(fn: Callable[[T], R], tasks: Sequence[T], *, processes: int,
         return True
 
     try:
-        with torch_threads(1):  # this process is one of the workers now
+        with compute_threads(1):  # this process is one of the workers now
             while (i := _claim(counter, n)) is not None:
                 on_result(i, fn(tasks[i]))
                 done.add(i)

@@ -92,3 +92,25 @@ def test_count_values_checks_its_range_guess():
     for guess in ((0, 3999), (0, 65535), (300, 3999), (1, 2), (5000, 6000), (0, 0), (7, 3)):  # right, wide, wrong
         got = count_values(f, guess)
         assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]), guess
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 260), st.integers(1, 700), st.sampled_from([np.uint16, np.uint8]),
+       st.sampled_from([1 << 20, 5000]), st.sampled_from([None, 30000]))
+def test_count_values_in_bands_counts_every_pixel_once(seed, h, w, dtype, band_elements, pieces):
+    """Counting visits the frame across bands, a reordered block at a time, with the rest in row order: every
+    pixel still counts once, whatever the shape, however many blocks and pieces (runs of a value, as in depth)."""
+    import pytest
+
+    from defm_data.format import sample
+
+    rng = np.random.default_rng(seed)
+    runs = rng.integers(1, 12, h * w)
+    f = np.repeat(rng.integers(0, np.iinfo(dtype).max + 1, h * w), runs)[:h * w].astype(dtype).reshape(h, w)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sample, "_BAND_ELEMENTS", band_elements)
+        if pieces:
+            mp.setattr(sample, "_CV2_MAX_PIXELS", pieces)
+        values, counts = count_values(f)
+    want_v, want_c = np.unique(f, return_counts=True)
+    assert np.array_equal(values, want_v) and np.array_equal(counts, want_c)

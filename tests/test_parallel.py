@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from defm_data.parallel import WorkerError, run_tasks
+from defm_data.parallel import WorkerError, compute_threads, run_tasks
 
 
 def _square(x: int) -> tuple[int, int]:
@@ -27,6 +27,14 @@ def _die_in_workers(task: tuple[int, int]) -> int:
         os._exit(3)  # a worker killed mid-task: nothing reported
     time.sleep(0.2)
     return x
+
+
+def _threads_here(x: int) -> tuple[int, int, int]:
+    import cv2
+    import torch
+
+    time.sleep(0.05)
+    return os.getpid(), cv2.getNumThreads(), torch.get_num_threads()
 
 
 def test_every_task_once_in_several_processes():
@@ -95,3 +103,23 @@ def test_workers_end_when_the_caller_is_killed(tmp_path):
     while any(_alive(w) for w in workers) and time.time() < deadline:
         time.sleep(0.05)
     assert not any(_alive(w) for w in workers)
+
+
+def test_every_process_computes_with_one_thread_and_the_caller_gets_its_own_back():
+    import cv2
+    import torch
+
+    cv2.setNumThreads(2)
+    torch.set_num_threads(2)
+    try:
+        got: list[tuple[int, int, int]] = []
+        run_tasks(_threads_here, list(range(12)), processes=2, on_result=lambda i, r: got.append(r))
+        assert {pid for pid, _, _ in got} - {os.getpid()}  # a worker ran some
+        assert {(cv, th) for _, cv, th in got} == {(1, 1)}  # OpenCV's pool too: its idle threads cost CPU time
+        assert (cv2.getNumThreads(), torch.get_num_threads()) == (2, 2)
+        with compute_threads(1):
+            assert (cv2.getNumThreads(), torch.get_num_threads()) == (1, 1)
+        assert (cv2.getNumThreads(), torch.get_num_threads()) == (2, 2)
+    finally:
+        cv2.setNumThreads(-1)
+        torch.set_num_threads(os.cpu_count() or 1)

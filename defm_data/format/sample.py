@@ -103,6 +103,13 @@ COUNTABLE = {np.dtype("<u2"): np.uint16, np.dtype("|u1"): np.uint8, np.dtype("<u
              np.dtype("<f2"): np.uint16}
 #: cv2.calcHist counts in float32, exact up to 2**24 per bin: larger frames are counted in pieces this long
 _CV2_MAX_PIXELS = (1 << 24) - 1
+#: a histogram taken in row order stalls where neighbouring pixels repeat a value some of the time, as real depth
+#: does (the CPU keeps mispredicting whether an increment waits for the last one): 0.45-0.5 ms for a real 640x480
+#: frame against 0.25 ms for noise. Visited across up to this many bands of the frame, a pixel of each in turn,
+#: it costs 0.25-0.27 ms for either, reordering included (the counts do not depend on the order)
+_BANDS = 256
+#: at most this many elements are reordered at a time
+_BAND_ELEMENTS = 1 << 20
 
 
 def count_values(arr: np.ndarray, guess: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray] | None:
@@ -117,33 +124,31 @@ def count_values(arr: np.ndarray, guess: tuple[int, int] | None = None) -> tuple
         return None
     import cv2
 
+    width = int(arr.shape[-1]) if arr.ndim else 1
     bits = np.ascontiguousarray(arr).view(view).reshape(1, -1)
     if bits.size > _CV2_MAX_PIXELS:
-        present, counts = _count_in_pieces(bits)
+        present, counts = _count_in_pieces(bits, width)
     else:
         counted = None
         if guess is not None and 0 <= guess[0] <= guess[1] < (1 << (8 * bits.itemsize)):
-            counted = _count_in_range(bits, *guess)
+            counted = _count_in_range(bits, *guess, width)
             if int(counted[1].sum()) != bits.size:
                 counted = None  # pixels outside the guessed range
         if counted is None:
             lo, hi = (int(v) for v in cv2.minMaxLoc(bits)[:2])  # one pass for both
-            counted = _count_in_range(bits, lo, hi)
+            counted = _count_in_range(bits, lo, hi, width)
         present, counts = counted
     return present.astype(view).view(arr.dtype), counts
 
 
-def _count_in_range(bits: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+def _count_in_range(bits: np.ndarray, lo: int, hi: int, width: int) -> tuple[np.ndarray, np.ndarray]:
     """The present values of ``bits`` in ``[lo, hi]`` and their int64 counts (pixels outside are not counted)."""
-    import cv2
-
-    # a third of np.bincount's time (no cast to intp), over the used range only; float32 counts, exact below 2**24
-    hist = cv2.calcHist([bits], [0], None, [hi - lo + 1], [lo, hi + 1]).reshape(-1)
+    hist = _histogram(bits, lo, hi, width)
     present = np.flatnonzero(hist != 0)  # a tenth of the time of flatnonzero on the float32 counts themselves
     return present + lo, hist[present].astype(np.int64)
 
 
-def _count_in_pieces(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _count_in_pieces(bits: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_count_in_range` over the whole range of a frame too large for one float32 ``calcHist``."""
     import cv2
 
@@ -152,9 +157,35 @@ def _count_in_pieces(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = int(min(e[0] for e in extremes)), int(max(e[1] for e in extremes))
     hist = np.zeros(hi - lo + 1, np.int64)
     for p in pieces:
-        hist += cv2.calcHist([p], [0], None, [hi - lo + 1], [lo, hi + 1]).reshape(-1).astype(np.int64)
+        hist += _histogram(p, lo, hi, width).astype(np.int64)
     present = np.flatnonzero(hist)
     return present + lo, hist[present]
+
+
+def _histogram(bits: np.ndarray, lo: int, hi: int, width: int) -> np.ndarray:
+    """float32 counts of the values ``lo..hi`` of ``bits`` (1, n), a frame with rows ``width`` long, visited
+    across :data:`_BANDS` bands a pixel of each in turn (``calcHist``: a third of ``np.bincount``'s time, with no
+    cast to intp, over the used range only)."""
+    import cv2
+
+    size, value_range = [hi - lo + 1], [lo, hi + 1]
+    n = bits.shape[1]
+    # bands 3.618 rows long: one band's pixel lies rows below the last and, as the golden ratio's fraction of a
+    # row aside, in no column a recent visit was in (whole or half rows line up with what was just counted)
+    band = 3 * width + (width * 618) // 1000 + 1
+    bands = min(_BANDS, n // band, _BAND_ELEMENTS // band)
+    if bands < 2:
+        return cv2.calcHist([bits], [0], None, size, value_range).reshape(-1)
+    span = bands * band
+    reordered = np.empty((band, bands), bits.dtype)
+    hist = None
+    for start in range(0, n - span + 1, span):
+        cv2.transpose(bits[0, start:start + span].reshape(bands, band), dst=reordered)
+        hist = cv2.calcHist([reordered.reshape(1, -1)], [0], None, size, value_range, hist=hist,
+                            accumulate=hist is not None)
+    if n % span:
+        hist = cv2.calcHist([bits[:, n - n % span:]], [0], None, size, value_range, hist=hist, accumulate=True)
+    return hist.reshape(-1)
 
 
 def summary_of_counts(values_m: np.ndarray, counts: np.ndarray) -> dict[str, float]:

@@ -45,7 +45,7 @@ from ..errors import DefmError
 from ..format.codec import stored_to_metres
 from ..format.manifest import atomic_write_json, load_manifest
 from ..format.sample import COUNTABLE, count_values
-from ..parallel import run_tasks, torch_threads, usable_cpus
+from ..parallel import compute_threads, run_tasks, usable_cpus
 
 log = logging.getLogger("defm_data.sets.stats")
 
@@ -437,8 +437,9 @@ def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = 
         bar.update(shards[i].samples)
 
     try:
-        # the transform runs on arrays of a few thousand values: threads only cost here, even in one process
-        with torch_threads(1):
+        # the transform runs on arrays of a few thousand values and the counts gain nothing from OpenCV's threads:
+        # threads only cost here, even in one process
+        with compute_threads(1):
             run_tasks(_shard_task, [(shards[i].path, str(shards[i].cache), shards[i].key, preset) for i in order],
                       processes=processes_for(workers, sum(shards[i].samples for i in todo), len(todo)),
                       on_result=on_result)
