@@ -6,7 +6,8 @@ Redwood / TUM / SUN / GraspNet frames of bench_loader (cropped, flipped, rescale
 neither PNG nor zstd sees repeated frames. Each row converts the same folder into a fresh set; ``--shard-sizes``
 covers a set cut into many shards and the default of 1000 samples per shard (1200 frames = one full and one
 partial shard). The floor's work is also run split over N processes at once, which says how far this machine's
-cores scale at all. Rows run in turn, round by round; the figure is the median round.
+cores scale at all. Rows run round by round in an order that rotates; frames/s is the median round, and a ratio
+the median of the rounds' own ratios, so a slow spell of a shared machine slows both sides of it alike.
 
 Run: ``python benchmarks/bench_convert.py [--frames 1200] [--shard-sizes 100 1000] [--rounds 1]``.
 """
@@ -102,23 +103,29 @@ def main() -> None:
             runs[f"convert, {k}/shard, {w} workers"] = lambda k=k: convert_seconds(root, Path(td) / "out", w, k,
                                                                                  args.level)
         secs: dict[str, list[float]] = {name: [] for name in runs}
-        for _ in range(args.rounds):
-            for name, fn in runs.items():
-                secs[name].append(fn())
-        rate = {name: args.frames / float(np.median(v)) for name, v in secs.items()}
+        for r in range(args.rounds):
+            names = list(runs)
+            for name in names[r % len(names):] + names[:r % len(names)]:  # no row always runs after the same one
+                secs[name].append(runs[name]())
         print(f"{args.frames} noisy 640x480 16-bit PNGs ({mb:.0f} MB), zstd level {args.level}; "
-              f"{os.cpu_count()} cores, "
-              f"load average {os.getloadavg()[0]:.2f} at the end; median of {args.rounds} round(s)")
-        floor = rate["floor (PNG decode + zstd encode, 1 process)"]
-        print(f"{'run':46s} {'frames/s':>9s} {'x floor':>8s} {'x 1 worker':>11s}")
-        for name, r in rate.items():
-            one = next((rate[n] for n in rate if n.endswith("1 worker") and n.split(",")[1] == name.split(",")[1]),
-                       None) if name.startswith("convert") else None
-            speed = f"{r / one:11.2f}" if one and not name.endswith("1 worker") else ""
-            if name.startswith("floor,"):
-                speed = f"{r / floor:11.2f}"  # the machine's own scaling ceiling
-            print(f"{name:46s} {r:9.1f} {r / floor:8.2f} {speed}")
+              f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at the end; {args.rounds} round(s), "
+              "rows in a rotating order; frames/s: the median round; ratios: the median of the rounds' own ratios")
 
+        def ratio(a: str, b: str) -> str:
+            per_round = [y / x for x, y in zip(secs[a], secs[b])]  # a rate ratio is the inverse time ratio
+            m = float(np.median(per_round))
+            return f"{m:.2f}" + (f" ({min(per_round):.2f}-{max(per_round):.2f})" if len(per_round) > 1 else "")
+
+        floor = "floor (PNG decode + zstd encode, 1 process)"
+        print(f"{'run':46s} {'frames/s':>9s} {'x floor':>18s} {'x 1 worker':>18s}")
+        for name, v in secs.items():
+            one = None
+            if name.startswith("convert") and not name.endswith("1 worker"):
+                one = name.rsplit(",", 1)[0] + ", 1 worker"
+            elif name.startswith("floor,"):
+                one = floor  # the machine's own scaling ceiling
+            print(f"{name:46s} {args.frames / float(np.median(v)):9.1f} {ratio(name, floor):>18s} "
+                  f"{ratio(name, one) if one else '':>18s}")
 
 if __name__ == "__main__":
     main()

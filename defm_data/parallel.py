@@ -65,7 +65,7 @@ def _one_thread_per_process() -> None:
         os.environ[var] = "1"
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
-    if "cv2" in sys.modules:
+    if "cv2" in sys.modules and start_method() == "spawn":  # a forked worker inherits one thread (see run_tasks)
         sys.modules["cv2"].setNumThreads(1)
 
 
@@ -138,8 +138,6 @@ def run_tasks(fn: Callable[[T], R], tasks: Sequence[T], *, processes: int,
     results = ctx.Queue()
     workers = [ctx.Process(target=_worker, args=(fn, tasks, counter, results, os.getpid()), daemon=True)
                for _ in range(processes - 1)]
-    for w in workers:
-        w.start()
     done: set[int] = set()
     finished = False
 
@@ -154,29 +152,33 @@ def run_tasks(fn: Callable[[T], R], tasks: Sequence[T], *, processes: int,
         on_result(i, value)
         return True
 
-    try:
-        with compute_threads(1):  # this process is one of the workers now
+    # this process is one of the workers now. Set before they fork, so that they inherit one thread: a forked child
+    # must not reconfigure OpenCV's thread pool, whose threads stayed behind in this process (it can wait forever)
+    with compute_threads(1):
+        for w in workers:
+            w.start()
+        try:
             while (i := _claim(counter, n)) is not None:
                 on_result(i, fn(tasks[i]))
                 done.add(i)
                 while take(block=False):
                     pass
-        # every task is claimed; wait for the workers' last ones
-        while len(done) < n:
-            if not take(block=True) and len(done) < n and not any(w.is_alive() for w in workers):
-                while take(block=False):  # results sent just before the last worker exited
-                    pass
-                if len(done) < n:
-                    codes = sorted({w.exitcode for w in workers})
-                    raise WorkerError(f"a worker process died (exit codes {codes}) before finishing its task")
-        finished = True
-    finally:
-        with counter.get_lock():
-            counter.value = n  # on an error: no task starts any more
-        for w in workers:
-            # after an error (Ctrl-C reaches every worker too) a worker gets a moment to clean up its task's files
-            w.join(timeout=0 if finished else _GRACE_S)
-            if w.is_alive():
-                w.kill()
-            w.join()
-        results.close()
+            # every task is claimed; wait for the workers' last ones
+            while len(done) < n:
+                if not take(block=True) and len(done) < n and not any(w.is_alive() for w in workers):
+                    while take(block=False):  # results sent just before the last worker exited
+                        pass
+                    if len(done) < n:
+                        codes = sorted({w.exitcode for w in workers})
+                        raise WorkerError(f"a worker process died (exit codes {codes}) before finishing its task")
+            finished = True
+        finally:
+            with counter.get_lock():
+                counter.value = n  # on an error: no task starts any more
+            for w in workers:
+                # after an error (Ctrl-C reaches every worker too) a worker gets a moment to clean up its task's files
+                w.join(timeout=0 if finished else _GRACE_S)
+                if w.is_alive():
+                    w.kill()
+                w.join()
+            results.close()

@@ -31,8 +31,10 @@ def _die_in_workers(task: tuple[int, int]) -> int:
 
 def _threads_here(x: int) -> tuple[int, int, int]:
     import cv2
+    import numpy as np
     import torch
 
+    cv2.resize(np.zeros((480, 640), np.float32), (320, 240))  # OpenCV's parallel path, here in one thread
     time.sleep(0.05)
     return os.getpid(), cv2.getNumThreads(), torch.get_num_threads()
 
@@ -106,12 +108,16 @@ def test_workers_end_when_the_caller_is_killed(tmp_path):
 
 
 def test_every_process_computes_with_one_thread_and_the_caller_gets_its_own_back():
+    """Also after this process used OpenCV's thread pool: a forked worker that reconfigured the pool it inherited
+    (without its threads) waited forever, and the caller did all the work alone."""
     import cv2
+    import numpy as np
     import torch
 
     cv2.setNumThreads(2)
     torch.set_num_threads(2)
     try:
+        cv2.resize(np.zeros((480, 640), np.float32), (320, 240))  # the pool's threads now exist, in this process
         got: list[tuple[int, int, int]] = []
         run_tasks(_threads_here, list(range(12)), processes=2, on_result=lambda i, r: got.append(r))
         assert {pid for pid, _, _ in got} - {os.getpid()}  # a worker ran some
