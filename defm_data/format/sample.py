@@ -104,9 +104,9 @@ COUNTABLE = {np.dtype("<u2"): np.uint16, np.dtype("|u1"): np.uint8, np.dtype("<u
 #: cv2.calcHist counts in float32, exact up to 2**24 per bin: larger frames are counted in pieces this long
 _CV2_MAX_PIXELS = (1 << 24) - 1
 #: a histogram taken in row order stalls where neighbouring pixels repeat a value some of the time, as real depth
-#: does (the CPU keeps mispredicting whether an increment waits for the last one): 0.45-0.5 ms for a real 640x480
-#: frame against 0.25 ms for noise. Visited across up to this many bands of the frame, a pixel of each in turn,
-#: it costs 0.25-0.27 ms for either, reordering included (the counts do not depend on the order)
+#: does (the CPU keeps mispredicting whether an increment waits for the last one): counting a real 640x480 frame
+#: took 0.52-0.57 ms, a noisy one 0.29 ms. Visited across up to this many bands of the frame, a pixel of each in
+#: turn, either takes 0.30 ms, the reordering included (the counts do not depend on the order)
 _BANDS = 256
 #: at most this many elements are reordered at a time
 _BAND_ELEMENTS = 1 << 20
