@@ -8,7 +8,8 @@ Four things make them fast without changing a bit:
   and max are known;
 * **numpy arithmetic**: the divisions, clips and the ``(x - mean) / std`` normalisation are IEEE float32 operations
   with the same bits in numpy as in torch, and numpy's per-call cost is a fraction of torch's; ``nan_to_num``,
-  ``clamp`` and ``log1p`` stay torch's own (numpy's ``log1p`` does not share torch's bits);
+  ``clamp`` and ``log1p`` stay torch's own (numpy's ``log1p`` does not share torch's bits), and so does the paper
+  preset's ``max(L, L_min)``, where numpy's ``maximum`` runs six times slower than torch's ``clamp``;
 * **no needless passes**: ``nan_to_num`` runs only on blocks that hold a NaN or an infinity (it is the identity on
   the others);
 * **no full-image masks**: holes are made exactly +0.0 before ``log1p`` where the preset allows it, and reductions
@@ -148,9 +149,10 @@ def paper_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor | No
     ok = np.isfinite(lo) & (hi > lo)  # else no valid pixel or a flat image: C1 = 0
     span = np.where(ok, hi - lo, _ONE)
     lo[~ok] = 0.0
+    lo_t = torch.from_numpy(lo)[:, None]
     for im, px in blocks:
-        x1 = out_np[im, 0, px]
-        np.divide(np.subtract(np.maximum(x1, lo[im, None], out=x1), lo[im, None], out=x1), span[im, None], out=x1)
+        x1 = out[im, 0, px].clamp_(min=lo_t[im]).numpy()  # max(L, L_min)
+        np.divide(np.subtract(x1, lo[im, None], out=x1), span[im, None], out=x1)
         x1[~ok[im]] = 0.0
         _normalize(x1, 0, mean_std)
     return out.view(t.shape[0], 3, *t.shape[1:])
