@@ -3,7 +3,7 @@
 Four things make them fast without changing a bit:
 
 * **blocks**: the work is done in blocks of about :data:`PIECE` elements (pieces of a large image, or several
-  small images at once), so a block's input and its three output channels stay in the core's cache while every
+  small images at once), so a block's input and its three output channels stay in cache while every
   operation of the sequence passes over them; only the min-max channel needs a second pass, after each image's min
   and max are known;
 * **numpy arithmetic**: the divisions, clips and the ``(x - mean) / std`` normalisation are IEEE float32 operations
@@ -26,8 +26,10 @@ import math
 import numpy as np
 import torch
 
-#: elements per block: input + 3 output channels of one block (1 MiB) fit in a core's L2 cache; a multiple of 64
-PIECE = 1 << 16
+#: elements per block, a multiple of 64: the 20-odd calls a block makes cost little beside its arithmetic, and its
+#: input and 3 output channels (4 MiB) stay in cache. 640x480 took 2.16 / 1.75 ms (paper / defm) in blocks of 64 K,
+#: 1.76 / 1.57 ms in blocks of 256 K, 1.62 / 1.48 ms in one block; 1920x1080 was fastest at 256 K
+PIECE = 1 << 18
 
 #: below this depth log1p could round to 0 and a valid pixel would look like a hole to :func:`min_positive`
 SMALLEST_SAFE_DEPTH = np.float32(2.0 ** -60)
