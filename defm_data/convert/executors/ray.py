@@ -1,10 +1,10 @@
 """``--executor ray``: the engine's work units as Ray tasks.
 
-Each task runs :func:`defm_data.convert.units.run_unit` — the very function the local executor runs — so it writes the
-unit's shards, index rows and record (the commit marker) straight into ``--out``; the driver only collects the
-records as tasks finish and hands them to the engine's ``on_done``. Units are deterministic, so a Ray conversion
-gives the same shard bytes as a local one, and an interrupted one resumes like any other (finished units have
-their records on disk).
+Each task runs :func:`defm_data.convert.units.run_unit` — the very function the local executor runs, with one
+OpenCV thread as in a local worker — so it writes the unit's shards, index rows and record (the commit marker)
+straight into ``--out``; the driver only collects the records as tasks finish and hands them to the engine's
+``on_done``. Units are deterministic, so a Ray conversion gives the same shard bytes as a local one, and an
+interrupted one resumes like any other (finished units have their records on disk).
 
 Where Ray runs:
 
@@ -22,6 +22,7 @@ from pathlib import Path
 from dataclasses import dataclass
 from typing import Any
 
+from ...parallel import compute_threads
 from ..converter import ConversionError
 from ..plan import ConvertSpec, Plan
 from ..units import run_unit
@@ -56,6 +57,14 @@ def _connect(ray, address: str | None) -> bool:
     return True
 
 
+def run_unit_in_one_thread(spec: ConvertSpec, unit: int, items: list[str],
+                           offsets: dict[str, int] | None = None) -> dict[str, Any]:
+    """:func:`run_unit` in a Ray task of one CPU: OpenCV's pool of threads would burn the CPU of the tasks beside it
+    (``calcHist`` takes twice the CPU time in the same wall time with two threads)."""
+    with compute_threads(1):
+        return run_unit(spec, unit, items, offsets)
+
+
 def _check_visible(out: Path, rec: dict[str, Any]) -> None:
     for s in rec["shards"]:
         p = out / s["path"]
@@ -81,7 +90,7 @@ def run_units_ray(spec: ConvertSpec, plan: Plan, todo: list[int], on_done: OnDon
     started = _connect(ray, address)
     out = Path(spec.out)
     try:
-        task = ray.remote(num_cpus=1, max_retries=0)(run_unit)
+        task = ray.remote(num_cpus=1, max_retries=0)(run_unit_in_one_thread)
         spec_ref = ray.put(spec)  # one copy in the object store, not one per task
         cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
         window = max(2, IN_FLIGHT_PER_CPU * cpus)
