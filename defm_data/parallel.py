@@ -75,18 +75,22 @@ def compute_threads(n: int) -> Iterator[None]:
     block, then restored.
 
     OpenCV's own pool matters even where nothing asks for threads: with two threads ``calcHist`` of a 640×480
-    frame burns twice the CPU time in the same wall time, the second core that a worker process needs."""
+    frame burns twice the CPU time in the same wall time, the second core that a worker process needs. Its pool is
+    reconfigured only when the count changes: a process forked from one that used the pool must not reconfigure
+    it (see :func:`run_tasks`)."""
     import cv2
 
     torch = sys.modules.get("torch")
     before = cv2.getNumThreads(), (torch.get_num_threads() if torch is not None else None)
-    cv2.setNumThreads(n)
+    if before[0] != n:
+        cv2.setNumThreads(n)
     if torch is not None:
         torch.set_num_threads(n)
     try:
         yield
     finally:
-        cv2.setNumThreads(before[0])
+        if cv2.getNumThreads() != before[0]:
+            cv2.setNumThreads(before[0])
         if torch is not None:
             torch.set_num_threads(before[1])
 
