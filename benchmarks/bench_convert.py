@@ -27,6 +27,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
+from _rounds import per_round_ratio, rotated  # noqa: E402
 from bench_loader import base_frames, make_frame  # noqa: E402
 
 from defm_data.convert.engine import ConvertSpec, convert  # noqa: E402
@@ -104,17 +105,15 @@ def main() -> None:
                                                                                  args.level)
         secs: dict[str, list[float]] = {name: [] for name in runs}
         for r in range(args.rounds):
-            names = list(runs)
-            for name in names[r % len(names):] + names[:r % len(names)]:  # no row always runs after the same one
+            for name in rotated(list(runs), r):
                 secs[name].append(runs[name]())
         print(f"{args.frames} noisy 640x480 16-bit PNGs ({mb:.0f} MB), zstd level {args.level}; "
               f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at the end; {args.rounds} round(s), "
               "rows in a rotating order; frames/s: the median round; ratios: the median of the rounds' own ratios")
 
         def ratio(a: str, b: str) -> str:
-            per_round = [y / x for x, y in zip(secs[a], secs[b])]  # a rate ratio is the inverse time ratio
-            m = float(np.median(per_round))
-            return f"{m:.2f}" + (f" ({min(per_round):.2f}-{max(per_round):.2f})" if len(per_round) > 1 else "")
+            m, lo, hi = per_round_ratio([1 / t for t in secs[a]], [1 / t for t in secs[b]])
+            return f"{m:.2f}" + (f" ({lo:.2f}-{hi:.2f})" if args.rounds > 1 else "")
 
         floor = "floor (PNG decode + zstd encode, 1 process)"
         print(f"{'run':46s} {'frames/s':>9s} {'x floor':>18s} {'x 1 worker':>18s}")

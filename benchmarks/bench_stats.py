@@ -33,6 +33,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
+from _rounds import per_round_ratio, rotated  # noqa: E402
 from bench_loader import base_frames, make_frame  # noqa: E402
 
 from defm_data.data.transforms import log1p3  # noqa: E402
@@ -140,8 +141,7 @@ def main() -> None:
         }
         rates: dict[str, list[float]] = {k: [] for k in runs}
         for r in range(args.rounds):
-            names = list(runs)
-            for name in names[r % len(names):] + names[:r % len(names)]:  # no row always runs after the same one
+            for name in rotated(list(runs), r):
                 n, fn = runs[name]
                 t0 = time.perf_counter()
                 fn()
@@ -153,19 +153,17 @@ def main() -> None:
         print("frames/s: the median round; ratios: the median of each round's own ratio (a slow spell of this shared "
               "machine slows a round's rows alike), with their range")
 
-        def ratio(a: str, b: str) -> tuple[float, float, float]:
-            per_round = [x / y for x, y in zip(rates[a], rates[b])]
-            return float(np.median(per_round)), min(per_round), max(per_round)
-
         floor_name = "decode (iter_samples), the floor"
         print(f"{'run':40s} {'frames/s':>9s} {'x decode':>9s} {'range':>12s}")
         for name in runs:
             if not name.startswith("small"):
-                m, lo, hi = ratio(name, floor_name)
+                m, lo, hi = per_round_ratio(rates[name], rates[floor_name])
                 print(f"{name:40s} {np.median(rates[name]):9.1f} {m:9.2f} {lo:6.2f}-{hi:.2f}")
-        many, many_lo, many_hi = ratio(f"stats paper, cold, {w} workers", "stats paper, cold, 1 worker")
-        small, small_lo, small_hi = ratio(f"small set: stats paper, {w} workers", "small set: stats paper, 1 worker")
-        ceiling, _, _ = ratio(f"decode, {w} processes", floor_name)
+        many, many_lo, many_hi = per_round_ratio(rates[f"stats paper, cold, {w} workers"],
+                                                 rates["stats paper, cold, 1 worker"])
+        small, small_lo, small_hi = per_round_ratio(rates[f"small set: stats paper, {w} workers"],
+                                                    rates["small set: stats paper, 1 worker"])
+        ceiling, _, _ = per_round_ratio(rates[f"decode, {w} processes"], rates[floor_name])
         print(f"{w} workers vs 1: {many:.2f}x ({many_lo:.2f}-{many_hi:.2f}) on {args.shards} shards (target >= "
               f"{0.9 * w:.1f}x on idle cores; this machine's ceiling, the decode alone in {w} processes: "
               f"{ceiling:.2f}x); small set {small:.2f}x ({small_lo:.2f}-{small_hi:.2f}; target >= 1)")

@@ -28,6 +28,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
+from _rounds import rotated  # noqa: E402
 from bench_loader import base_frames, make_frame  # noqa: E402
 
 from defm_data.data.transforms import _paper_channels_masked, log1p3  # noqa: E402
@@ -94,7 +95,7 @@ def report(variants: dict, rounds: int) -> None:
     faults: dict[str, list[float]] = {k: [] for k in variants}
     names = list(variants)
     for r in range(rounds):
-        for name in names[r % len(names):] + names[:r % len(names)]:  # no variant always runs after the same one
+        for name in rotated(names, r):
             fn = variants[name]
             f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             t0 = time.process_time()
