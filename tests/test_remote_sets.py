@@ -245,10 +245,18 @@ def test_cache_limit_is_respected_while_streaming(sets, work):
 
     def watch():
         while not stop.is_set():
+            sizes = {}  # by inode: a scan that meets a rename (.partial → shard) sees one file under both names
             try:
-                used = sum(e.stat().st_size for e in os.scandir(cache_dir) if not e.name.endswith(".lock"))
+                for e in os.scandir(cache_dir):
+                    if not e.name.endswith(".lock"):
+                        try:
+                            st = e.stat()
+                        except FileNotFoundError:
+                            continue
+                        sizes[st.st_ino] = st.st_size
             except FileNotFoundError:
-                used = 0
+                pass
+            used = sum(sizes.values())
             peak["v"] = max(peak["v"], used)
             time.sleep(0.001)
 
@@ -325,9 +333,104 @@ def test_shard_from_s3_to_s3_and_overwrite(sets, s3):
         {k for k, _ in _stream_pairs(str(local))[0]}
     r = runner.invoke(app, ["shard", url, "--out", out])
     assert r.exit_code == 2 and "already holds a finished set" in r.output
-    r = runner.invoke(app, ["shard", url, "--out", out, "--overwrite"])
+    first = object_hashes(out)
+    r = runner.invoke(app, ["shard", url, "--out", out, "--overwrite", "--samples-per-shard", "8"])
     assert r.exit_code == 0, r.output
     assert runner.invoke(app, ["verify", out]).exit_code == 0
+    after = object_hashes(out)
+    assert not any(k.startswith(".defm-staging/") for k in after)
+    assert {k for k in first if k.endswith(".tar")}.isdisjoint(after) or after != first  # the new packing replaced it
+    assert len([k for k in after if k.endswith(".tar")]) == 5  # 40 samples, 8 a shard: no shard of the old set left
+
+
+def _replaced_set(s3, name: str, work) -> tuple[str, dict[str, str]]:
+    """Set A (the ``sets`` spec) at ``name``, beside an object of the user's; returns the URL and its objects."""
+    target = s3.url(name)
+    convert(spec(target), progress=False)
+    rfs.put_bytes(f"{target}/notes.txt", b"the user's own notes")
+    return target, object_hashes(target)
+
+
+def spec_b(out):
+    """Set B: other frames, more units than set A (so some of its names are new)."""
+    return ConvertSpec(source="synthetic", root=None, out=str(out), samples_per_shard=8,
+                       options={"count": 56, "seed": 9, "width": 64, "height": 48})
+
+
+@pytest.fixture(scope="module")
+def set_b(s3, work):
+    url = s3.url("synth-b")
+    convert(spec_b(url), progress=False)
+    return url
+
+
+def test_overwrite_that_fails_leaves_the_old_set_readable_and_a_rerun_finishes(s3, work, set_b):
+    target, before = _replaced_set(s3, "replaced-fails", work)
+    s3.proxy.fail = lambda method, path, headers: method == "PUT" and "/.defm-staging/units/unit-000003" in path
+    try:
+        with pytest.raises(Exception, match="unit-000003"):
+            convert(spec_b(target), overwrite=True, progress=False)
+    finally:
+        s3.proxy.fail = None
+    now = object_hashes(target)
+    assert {k: v for k, v in now.items() if not k.startswith(".defm-staging/")} == before
+    assert "units/unit-000002.json" in {k[len(".defm-staging/"):] for k in now}  # the new set's finished units
+    assert runner.invoke(app, ["verify", target]).exit_code == 0
+    assert len(list(iter_samples(target))) == 40
+
+    summary = convert(spec_b(target), overwrite=True, progress=False)
+    assert summary.finished and summary.units_done_before >= 3 and summary.num_samples == 56  # unit 3 from staging
+    after = object_hashes(target)
+    assert after.pop("notes.txt") == before["notes.txt"]
+    assert comparable(after) == comparable(object_hashes(set_b))  # nothing of set A or of the staging is left
+    assert runner.invoke(app, ["verify", target]).exit_code == 0
+
+
+def test_a_swap_cut_short_is_finished_by_the_next_run(s3, work, set_b):
+    target, before = _replaced_set(s3, "replaced-swap", work)
+    copies = []
+
+    def fail_after_three_copies(method, path, headers):
+        if method == "PUT" and any(k.lower() == "x-amz-copy-source" for k in headers):
+            copies.append(path)
+            return len(set(copies)) > 3
+        return False
+
+    s3.proxy.fail = fail_after_three_copies
+    try:
+        with pytest.raises(Exception, match="rerun the command"):
+            convert(spec_b(target), overwrite=True, progress=False)
+    finally:
+        s3.proxy.fail = None
+    names = rfs.list_objects(target)
+    assert "manifest.json" not in names  # readers find no set, never a mix of the two
+    assert "notes.txt" in names and ".defm-staging/swap.json" in names and ".defm-staging/manifest.json" in names
+    with pytest.raises(Exception, match="manifest"):
+        list(iter_samples(target))
+
+    # any writer to the prefix finishes the swap first; the same command then has nothing left to convert
+    summary = convert(spec_b(target), overwrite=True, progress=False)
+    assert summary.finished and summary.units_run == 0
+    after = object_hashes(target)
+    assert after.pop("notes.txt") == before["notes.txt"]
+    assert comparable(after) == comparable(object_hashes(set_b))
+
+
+def test_overwrite_refuses_to_replace_an_object_that_is_not_the_old_sets(s3, work):
+    target, before = _replaced_set(s3, "replaced-clash", work)
+    rfs.put_bytes(f"{target}/synthetic-000006-0000.tar", b"someone else's file, named like a shard of set B")
+    with pytest.raises(Exception, match="not an object of the old set"):
+        convert(spec_b(target), overwrite=True, progress=False)
+    now = {k: v for k, v in object_hashes(target).items() if not k.startswith(".defm-staging/")}
+    assert now.pop("synthetic-000006-0000.tar") and now == before
+    assert runner.invoke(app, ["verify", target]).exit_code == 0
+
+
+def test_overwrite_with_part_is_refused_on_object_storage(s3, work):
+    target, before = _replaced_set(s3, "replaced-part", work)
+    with pytest.raises(Exception, match="cannot be combined with --part"):
+        convert(spec_b(target), overwrite=True, part="0/2", progress=False)
+    assert object_hashes(target) == before
 
 
 def test_mixture_yaml_with_s3_paths_and_storage_options(sets, s3, tmp_path):

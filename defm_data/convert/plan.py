@@ -157,8 +157,16 @@ def saved_plan_matches(out: Path, plan: Plan) -> bool:
     if not pj.exists():
         return True
     try:
-        return json.loads(pj.read_text()) == _plan_record(plan)[1]
-    except (OSError, ValueError):
+        return plan_record_matches(pj.read_bytes(), plan)
+    except OSError:
+        return False
+
+
+def plan_record_matches(raw: bytes, plan: Plan) -> bool:
+    """True when ``raw`` (a saved ``plan.json``, local or remote) records this plan."""
+    try:
+        return json.loads(raw) == _plan_record(plan)[1]
+    except ValueError:
         return False
 
 

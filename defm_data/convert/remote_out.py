@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -28,19 +29,22 @@ from typing import Any
 
 from .. import storage
 from ..format import manifest as mf
-from ..format import outdir
+from ..format import outdir, remote_outdir
 from ..format.outdir import OutputLock
 from ..storage import fs as rfs
-from ..storage.upload import remove_objects, staging_dir, upload_group, upload_in_order
+from ..storage.upload import staging_dir, upload_group, upload_in_order
 from ..storage.urls import READ_ONLY, scheme_of
 from .converter import ConversionError
 from .dry_run import dry_run as dry_run_units
 from .executors import get_executor
 from .limits import pixel_limit
-from .plan import INPUTS_FILE, PLAN_DIR, ConvertSpec, converter_for, make_plan, parse_part, save_or_check_plan
+from .plan import (INPUTS_FILE, PLAN_DIR, ConvertSpec, converter_for, make_plan, parse_part, plan_record_matches,
+                   save_or_check_plan, saved_plan_matches)
 from .setfiles import write_set_files
 from .summary import ConvertSummary, progress_bar
 from .units import UNITS_DIR, load_unit_record, reset_converter_cache, unit_name
+
+log = logging.getLogger(__name__)
 
 PLAN_MARKER = f"{PLAN_DIR}/plan.json"
 PLAN_FILES = (f"{PLAN_DIR}/items.txt", f"{PLAN_DIR}/{INPUTS_FILE}", PLAN_MARKER)  # the marker last
@@ -63,33 +67,6 @@ def _target(spec: ConvertSpec) -> str:
         raise ConversionError(f"{storage.display(url)}: {scheme_of(url)}:// locations are read-only; convert to a "
                               "local folder or an object store (s3://, gs://, az://)")
     return url
-
-
-def remove_old_set(url: str, listing: dict[str, int]) -> None:
-    """Remove a previous conversion: its manifest first (readers stop trusting it), then only the objects its
-    manifest, unit records and plan name."""
-    names: list[str] = []
-    if mf.MANIFEST_NAME in listing:
-        try:
-            old = json.loads(rfs.read_bytes(str(storage.join(url, mf.MANIFEST_NAME))))
-            names += [s["path"] for s in old.get("shards", []) if isinstance(s, dict) and "path" in s]
-            names.append(str(old.get("index", mf.INDEX_NAME)))
-        except (json.JSONDecodeError, storage.StorageError, AttributeError):
-            pass
-        rfs.remove(str(storage.join(url, mf.MANIFEST_NAME)))
-    for rel in sorted(listing):
-        if rel.startswith(f"{UNITS_DIR}/unit-") and rel.endswith(".json"):
-            try:
-                rec = json.loads(rfs.read_bytes(str(storage.join(url, rel))))
-                names += [s["path"] for s in rec.get("shards", [])]
-            except (json.JSONDecodeError, storage.StorageError, AttributeError, TypeError, KeyError):
-                pass
-            names += [rel, rel[:-len(".json")] + ".parquet"]
-    names += [n for n in PLAN_FILES if n in listing]
-    unsafe = [n for n in names if n.startswith("/") or ".." in n.split("/")]
-    if unsafe:
-        raise ConversionError(f"{storage.display(url)}: the old set names unsafe paths {unsafe[:3]}; not removing")
-    remove_objects(url, [n for n in dict.fromkeys(names) if n in listing])
 
 
 def _fetch_records(url: str, units: list[int], listing: dict[str, int]) -> dict[int, dict[str, Any]]:
@@ -120,18 +97,26 @@ def convert_to_url(spec: ConvertSpec, *, workers: int = 1, part: str | None = No
                    dry_run: bool = False):
     t0 = time.perf_counter()
     url = _target(spec)
-    staging = staging_dir(url)
-    lspec = dataclasses.replace(spec, out=str(staging))
     try:
-        listing = rfs.list_objects(url)
-    except storage.StorageError as e:
+        swapped = not dry_run and remote_outdir.finish_interrupted_swap(url)
+        listing = remote_outdir.set_listing(url)
+    except (storage.StorageError, outdir.OutputError) as e:
         raise ConversionError(str(e)) from e
-    if mf.MANIFEST_NAME in listing and not overwrite:
+    if swapped:
+        log.warning("%s: finished replacing the set there by the one an earlier --overwrite built",
+                    storage.display(url))
+    if mf.MANIFEST_NAME in listing and not overwrite and not dry_run:
         raise ConversionError(f"{storage.display(url)} already holds a finished set (manifest.json); pass "
                               "--overwrite to replace it")
     if spec.max_pixels is not None and spec.max_pixels < 1:
         raise ConversionError(f"--max-pixels must be a positive number of pixels, got {spec.max_pixels}")
+    p = parse_part(part)
+    replacing = overwrite and mf.MANIFEST_NAME in listing
+    if replacing and p is not None and not dry_run:
+        raise ConversionError(f"{storage.display(url)}: --overwrite replaces the whole set and cannot be combined "
+                              "with --part; convert the parts into a new prefix (or remove the old set first)")
     reset_converter_cache()
+    lspec = dataclasses.replace(spec, out=str(staging_dir(url)))
     conv = converter_for(lspec)
     with pixel_limit(spec.max_pixels):
         plan = make_plan(lspec, conv)
@@ -139,8 +124,36 @@ def convert_to_url(spec: ConvertSpec, *, workers: int = 1, part: str | None = No
             summary = dry_run_units(plan, conv, t0)
             summary.out = url  # type: ignore[assignment]
             return summary
+    if replacing and swapped and PLAN_MARKER in listing and \
+            plan_record_matches(rfs.read_bytes(str(storage.join(url, PLAN_MARKER))), plan):
+        replacing = overwrite = False  # the swap just finished was this replacement's: nothing is left to convert
+    if not replacing:
+        return _convert_into(spec, url, conv, plan, p, listing, overwrite, workers, executor, ray_address,
+                             progress, t0)
+    # the new set is built complete beside the old one, which stays readable, then swapped in
+    staged = remote_outdir.staging_url(url)
+    staged_listing = rfs.list_objects(staged)
+    plan_raw = rfs.read_bytes(str(storage.join(staged, PLAN_MARKER))) if PLAN_MARKER in staged_listing else None
+    fresh = plan_raw is None or not plan_record_matches(plan_raw, plan)  # else a replacement of these inputs resumes
+    summary = _convert_into(dataclasses.replace(spec, out=staged), staged, conv, plan, None, staged_listing, fresh,
+                            workers, executor, ray_address, progress, t0)
+    if summary.finished:
+        try:
+            remote_outdir.swap_in(staged, url)
+        except (storage.StorageError, outdir.OutputError) as e:
+            raise ConversionError(f"{e} (the new set is complete in {storage.display(staged)}: rerun the command "
+                                  "to finish replacing the old one)") from e
+        summary.out = url  # type: ignore[assignment]
+    return summary
+
+
+def _convert_into(spec: ConvertSpec, url: str, conv, plan, p: tuple[int, int] | None, listing: dict[str, int],
+                  overwrite: bool, workers: int, executor: str, ray_address: str | None, progress: bool, t0: float):
+    """Run this process's units of ``plan`` into ``url`` (built in its local staging folder); ``overwrite``
+    removes what this tool wrote there first."""
+    staging = staging_dir(url)
+    lspec = dataclasses.replace(spec, out=str(staging))
     units = list(range(plan.num_units))
-    p = parse_part(part)
     if p is not None:
         i, n = p
         units = units[i * len(units) // n:(i + 1) * len(units) // n]
@@ -154,11 +167,11 @@ def convert_to_url(spec: ConvertSpec, *, workers: int = 1, part: str | None = No
 def _convert_units(spec: ConvertSpec, url: str, staging: Path, lspec: ConvertSpec, conv, plan, units: list[int],
                    listing: dict[str, int], overwrite: bool, workers: int, executor: str, ray_address: str | None,
                    progress: bool, t0: float):
-    if overwrite or PLAN_MARKER not in listing:  # nothing remote to continue: staging leftovers are stale
-        outdir.remove_owned(staging)
+    if overwrite or PLAN_MARKER not in listing or not saved_plan_matches(staging, plan):
+        outdir.remove_owned(staging)  # nothing remote to continue, or leftovers of other inputs: stale
     if overwrite and listing:
-        remove_old_set(url, listing)
-        listing = rfs.list_objects(url)
+        remote_outdir.remove_owned_objects(url, listing)
+        listing = remote_outdir.set_listing(url)
     if PLAN_MARKER in listing:  # the remote plan decides: a different one is refused by save_or_check_plan
         (staging / PLAN_DIR).mkdir(parents=True, exist_ok=True)
         for name in PLAN_FILES:

@@ -28,7 +28,7 @@ import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path, PurePath, PurePosixPath
-from typing import Iterable, Iterator
+from typing import Callable, Iterable, Iterator
 
 from .. import storage
 from ..errors import DefmError
@@ -42,7 +42,7 @@ STAGING_SUFFIX = ".defm-staging"
 STAGING_MARKER = ".defm-staging"
 _SINK_SHARD = re.compile(r"[A-Za-z0-9_-]+-\d{4}\.tar")
 PLAN_FILES = ("plan.json", "items.txt", "inputs.json")
-_UNIT_FILE = re.compile(r"unit-(\d{6})\.(json|parquet)")
+UNIT_FILE = re.compile(r"unit-(\d{6})\.(json|parquet)")
 #: names no other program would give a file and that this tool writes and renames: ``.<name>.tmp``
 _TEMP = re.compile(r"\..+\.tmp")
 
@@ -146,12 +146,43 @@ def refuse_foreign(d: Path, state: OutputState) -> None:
 # ---------------------------------------------------------------------------------------------------------
 # what belongs to the set
 
-def _plain_name(name: object) -> str | None:
+def plain_name(name: object) -> str | None:
     """A file name a set may list: relative, inside the folder, no links out (``..``), else None."""
     if not isinstance(name, str) or not name or name.startswith("/") or "\\" in name:
         return None
     parts = name.split("/")
     return None if any(p in ("", ".", "..") for p in parts) else name
+
+
+def named_by(record: object, *, index: bool = False) -> list[str]:
+    """The plain names of the shards a manifest or unit record lists (and a manifest's index, with ``index``)."""
+    if not isinstance(record, dict):
+        return []
+    shards = record.get("shards")
+    names = [s.get("path") for s in shards if isinstance(s, dict)] if isinstance(shards, list) else []
+    if index:
+        names.append(record.get("index", INDEX_NAME))
+    return [n for n in map(plain_name, names) if n]
+
+
+def unit_shard_names(plan: object) -> Callable[[str], bool]:
+    """Whether a name is a shard (or its temporary file) of one of the units of ``plan`` (a loaded ``plan.json``):
+    a unit's shards exist before the record that names them, so a crash can leave some that nothing else names."""
+    spec = plan.get("spec") if isinstance(plan, dict) else None
+    source = str(spec.get("source", "")) if isinstance(spec, dict) else ""
+    try:
+        num_units = int(plan.get("num_units") or 0)  # type: ignore[union-attr]
+    except (TypeError, ValueError, AttributeError):
+        num_units = 0
+    if not source or not re.fullmatch(r"[A-Za-z0-9_-]+", source) or num_units <= 0:
+        return lambda name: False
+    pattern = re.compile(rf"\.?{re.escape(source)}-(\d{{6}})-\d{{4}}\.tar(\.tmp)?")
+
+    def matches(name: str) -> bool:
+        m = pattern.fullmatch(name)
+        return m is not None and int(m.group(1)) < num_units
+
+    return matches
 
 
 def owned_files(d: str | os.PathLike) -> list[str]:
@@ -163,35 +194,17 @@ def owned_files(d: str | os.PathLike) -> list[str]:
     man = _our_manifest(d)
     if man is not None:
         out.add(MANIFEST_NAME)
-        index = _plain_name(man.get("index", INDEX_NAME))
-        if index:
-            out.add(index)
-        for s in man.get("shards") or []:
-            p = _plain_name(s.get("path") if isinstance(s, dict) else None)
-            if p:
-                out.add(p)
+        out.update(named_by(man, index=True))
     out.update(f"{PLAN_DIR}/{n}" for n in PLAN_FILES if (d / PLAN_DIR / n).exists())
-    plan = _load_json(d / PLAN_DIR / "plan.json")
-    if plan is not None:
-        source = str((plan.get("spec") or {}).get("source", ""))
-        num_units = int(plan.get("num_units") or 0)
-        if source and re.fullmatch(r"[A-Za-z0-9_-]+", source):
-            unit_shard = re.compile(rf"\.?{re.escape(source)}-(\d{{6}})-\d{{4}}\.tar(\.tmp)?")
-            for name in os.listdir(d):
-                m = unit_shard.fullmatch(name)
-                if m and int(m.group(1)) < num_units:
-                    out.add(name)
+    is_unit_shard = unit_shard_names(_load_json(d / PLAN_DIR / "plan.json"))
+    out.update(name for name in os.listdir(d) if is_unit_shard(name))
     units = d / UNITS_DIR
     if units.is_dir():
         for name in os.listdir(units):
-            if _UNIT_FILE.fullmatch(name) or _TEMP.fullmatch(name):
+            if UNIT_FILE.fullmatch(name) or _TEMP.fullmatch(name):
                 out.add(f"{UNITS_DIR}/{name}")
-            if name.endswith(".json") and _UNIT_FILE.fullmatch(name):
-                rec = _load_json(units / name) or {}
-                for s in rec.get("shards") or []:
-                    p = _plain_name(s.get("path") if isinstance(s, dict) else None)
-                    if p:
-                        out.add(p)
+            if name.endswith(".json") and UNIT_FILE.fullmatch(name):
+                out.update(named_by(_load_json(units / name)))
     for sub in ("", PLAN_DIR):  # this tool's temporary files: ``.<name>.tmp``, renamed when complete
         folder = d / sub if sub else d
         if folder.is_dir():

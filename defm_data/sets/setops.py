@@ -290,16 +290,18 @@ def _open_remote_input(d: str) -> SetInput:
 
 
 def _remote_listing(url: str, overwrite: bool) -> dict[str, int]:
-    """The objects under an output URL; refuses a read-only scheme, and a non-empty prefix without --overwrite."""
-    from ..storage import fs as rfs
+    """The objects under an output URL (an interrupted replacement finished first); refuses a read-only scheme,
+    and a non-empty prefix without --overwrite."""
+    from ..format import remote_outdir
     from ..storage.urls import READ_ONLY, scheme_of
 
     try:
         url = storage.check_url(url)
         if scheme_of(url) in READ_ONLY:
             raise SetOpError(f"{storage.display(url)}: {scheme_of(url)}:// locations are read-only")
-        listing = rfs.list_objects(url)
-    except storage.StorageError as e:
+        remote_outdir.finish_interrupted_swap(url)
+        listing = remote_outdir.set_listing(url)
+    except (storage.StorageError, outdir.OutputError) as e:
         raise SetOpError(str(e)) from e
     if mf.MANIFEST_NAME in listing and not overwrite:
         raise SetOpError(f"{storage.display(url)} already holds a finished set; pass --overwrite to replace it")
@@ -312,16 +314,27 @@ def _remote_listing(url: str, overwrite: bool) -> dict[str, int]:
 def _write_remote(ins: list[SetInput], url: str, wanted: set[str], src: str, sps: int, msb: int, overwrite: bool,
                   options: dict, corrupt: dict) -> dict:
     """Build the set in a local staging folder, then upload shards, index and manifest, in that order (object
-    stores have no rename: the manifest, last, is what makes the set exist)."""
-    from ..convert.remote_out import remove_old_set
+    stores have no rename: the manifest, last, is what makes the set exist). A finished set it replaces stays
+    readable until the new one is complete beside it (:func:`defm_data.format.remote_outdir.swap_in`)."""
+    from ..format import remote_outdir
     from ..storage.upload import staging_dir, upload_in_order
 
     listing = _remote_listing(url, overwrite)
     staged = staging_dir(url)
     outdir.remove_owned(staged)
     man = _build(ins, staged, wanted, src, sps, msb, options, corrupt)  # the inputs are read in full first
-    if listing:
-        remove_old_set(url, listing)
-    upload_in_order(staged, url, [[s["path"] for s in man["shards"]], [mf.INDEX_NAME], [mf.MANIFEST_NAME]])
+    order = [[s["path"] for s in man["shards"]], [mf.INDEX_NAME], [mf.MANIFEST_NAME]]
+    try:
+        if mf.MANIFEST_NAME in listing:
+            beside = remote_outdir.staging_url(url)
+            remote_outdir.remove_owned_objects(beside)  # what an earlier attempt left there
+            upload_in_order(staged, beside, order)
+            remote_outdir.swap_in(beside, url)
+        else:
+            if listing:
+                remote_outdir.remove_owned_objects(url, listing)
+            upload_in_order(staged, url, order)
+    except (storage.StorageError, outdir.OutputError) as e:
+        raise SetOpError(str(e)) from e
     outdir.remove_owned(staged)
     return man

@@ -177,6 +177,17 @@ def put_bytes(url: str, data: bytes) -> None:
     _run(url, "upload", lambda: fs.pipe_file(_path(fs, url), data))
 
 
+def copy_object(src: str, dst: str) -> None:
+    """Copy an object to another name in the same store, server-side (no bytes pass through this machine); the
+    copy appears under its name only when complete."""
+    _writable(dst)
+    fs = filesystem(dst)
+    _run(dst, "copy", lambda: fs.copy(_path(fs, src), _path(fs, dst)))
+    want, got = info(src)["size"], info(dst)["size"]
+    if want is not None and got != want:
+        raise StorageError(f"{display(dst)}: copied {want} bytes from {display(src)}, the store reports {got}")
+
+
 def remove(url: str) -> None:
     _writable(url)
     fs = filesystem(url)
