@@ -42,7 +42,3 @@ def upload_in_order(local_dir: Path, url: str, groups: Iterable[Sequence[str]]) 
     for g in groups:
         upload_group(local_dir, url, list(g))
 
-
-def remove_objects(url: str, names: Iterable[str]) -> None:
-    for n in names:
-        fs.remove(str(join(url, n)))
