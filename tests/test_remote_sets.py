@@ -426,6 +426,30 @@ def test_overwrite_refuses_to_replace_an_object_that_is_not_the_old_sets(s3, wor
     assert runner.invoke(app, ["verify", target]).exit_code == 0
 
 
+def test_owned_objects_are_what_the_sets_own_records_name(s3):
+    from defm_data.format.remote_outdir import owned_objects, set_listing
+
+    url = s3.url("owned")
+    plan = {"spec": {"source": "synthetic"}, "num_units": 3}
+    objects = {
+        ".plan/plan.json": json.dumps(plan).encode(),
+        "units/unit-000000.json": json.dumps({"shards": [{"path": "synthetic-000000-0000.tar"}]}).encode(),
+        "units/unit-000000.parquet": b"rows",
+        "synthetic-000000-0000.tar": b"a committed shard",
+        "synthetic-000002-0001.tar": b"a shard of a unit that crashed before its record",
+        "synthetic-000003-0000.tar": b"not a unit of this plan",
+        "other-000000-0000.tar": b"another source's name",
+        "units/notes.json": b"{}",
+        "notes.txt": b"the user's",
+        ".defm-staging/manifest.json": b"{}",
+    }
+    for rel, data in objects.items():
+        rfs.put_bytes(f"{url}/{rel}", data)
+    assert owned_objects(url, set_listing(url)) == [
+        ".plan/plan.json", "synthetic-000000-0000.tar", "synthetic-000002-0001.tar", "units/unit-000000.json",
+        "units/unit-000000.parquet"]
+
+
 def test_overwrite_with_part_is_refused_on_object_storage(s3, work):
     target, before = _replaced_set(s3, "replaced-part", work)
     with pytest.raises(Exception, match="cannot be combined with --part"):
