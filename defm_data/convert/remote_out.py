@@ -140,7 +140,9 @@ def convert_to_url(spec: ConvertSpec, *, workers: int = 1, part: str | None = No
     if summary.finished:
         try:
             remote_outdir.swap_in(staged, url)
-        except (storage.StorageError, outdir.OutputError) as e:
+        except outdir.OutputError as e:  # refused before anything was touched
+            raise ConversionError(str(e)) from e
+        except storage.StorageError as e:
             raise ConversionError(f"{e} (the new set is complete in {storage.display(staged)}: rerun the command "
                                   "to finish replacing the old one)") from e
         summary.out = url  # type: ignore[assignment]
