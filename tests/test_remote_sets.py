@@ -426,6 +426,33 @@ def test_overwrite_refuses_to_replace_an_object_that_is_not_the_old_sets(s3, wor
     assert runner.invoke(app, ["verify", target]).exit_code == 0
 
 
+def test_shard_overwrite_whose_swap_is_cut_short_is_finished_by_the_next_shard(sets, s3):
+    local, url = sets
+    out = s3.url("reshard-swap")
+    assert runner.invoke(app, ["shard", url, "--out", out, "--samples-per-shard", "16"]).exit_code == 0
+    copies = []
+
+    def fail_after_two_copies(method, path, headers):
+        if method == "PUT" and any(k.lower() == "x-amz-copy-source" for k in headers):
+            copies.append(path)
+            return len(set(copies)) > 2
+        return False
+
+    s3.proxy.fail = fail_after_two_copies
+    try:
+        r = runner.invoke(app, ["shard", url, "--out", out, "--samples-per-shard", "8", "--overwrite"])
+    finally:
+        s3.proxy.fail = None
+    assert r.exit_code != 0 and "copy failed" in r.output, r.output
+    assert "manifest.json" not in rfs.list_objects(out)
+    r = runner.invoke(app, ["shard", url, "--out", out, "--samples-per-shard", "8", "--overwrite"])
+    assert r.exit_code == 0, r.output
+    names = rfs.list_objects(out)
+    assert not any(k.startswith(".defm-staging/") for k in names)
+    assert len([k for k in names if k.endswith(".tar")]) == 5
+    assert runner.invoke(app, ["verify", out]).exit_code == 0
+
+
 def test_owned_objects_are_what_the_sets_own_records_name(s3):
     from defm_data.format.remote_outdir import owned_objects, set_listing
 
