@@ -6,6 +6,9 @@
   and answer chosen requests with ``503 SlowDown`` (what S3 says when throttling) instead of forwarding them.
 * :class:`RangeHTTPServer` — a static file server with ``Range`` and ``ETag`` support, for read-only
   ``http(s)://`` sets.
+* :class:`EmulatorProcess` — Google Cloud Storage's and Azure Blob Storage's emulators in child processes
+  (``gcp-storage-emulator``, a Python package; Microsoft's Azurite, which ``make install`` puts in
+  ``.venv/azurite`` with npm), for ``gs://`` and ``az://``.
 
 Nothing here mocks defm-data: the code under test speaks real S3 and HTTP over sockets.
 """
@@ -262,6 +265,63 @@ class RangeHTTPServer(_LocalServer):
                 self.wfile.write(data)
 
         self._serve(Handler)
+
+
+REPO = Path(__file__).resolve().parents[1]
+AZURITE = REPO / ".venv" / "azurite" / "node_modules" / ".bin" / "azurite-blob"
+#: Azurite's one development account (its documented, public well-known key)
+AZURITE_ACCOUNT = "devstoreaccount1"
+AZURITE_KEY = "Eby8vdM02xNOcqFlqUwJPLlmEtlCDXJ1OUzFT50uSRZ6IFsuFq2UVErCz4I6tq/K1SZFPTOtr/KBHBeksoGMGw=="
+
+
+class EmulatorProcess:
+    """An object-store emulator in a child process on a free port of 127.0.0.1; ``env`` points clients at it."""
+
+    def __init__(self, kind: str):
+        if kind not in ("gs", "az"):
+            raise ValueError(kind)
+        self.kind = kind
+        self.port = 0
+        self._proc: subprocess.Popen | None = None
+
+    def command(self) -> list[str]:
+        if self.kind == "gs":
+            return [str(Path(sys.executable).with_name("gcp-storage-emulator")), "start", "--host", "127.0.0.1",
+                    "--port", str(self.port), "--in-memory"]
+        return [str(AZURITE), "--blobHost", "127.0.0.1", "--blobPort", str(self.port), "--inMemoryPersistence",
+                "--skipApiVersionCheck", "--silent"]
+
+    def start(self) -> "EmulatorProcess":
+        self.port = free_port()
+        self._proc = subprocess.Popen(self.command(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        _wait_port(self.port)
+        return self
+
+    @property
+    def env(self) -> dict[str, str]:
+        if self.kind == "gs":
+            # the emulator has no control API to tell a bucket's namespace by: gcsfs's probe would wait 60 s
+            return {"STORAGE_EMULATOR_HOST": f"http://127.0.0.1:{self.port}", "GOOGLE_CLOUD_PROJECT": "defm-test",
+                    "GCSFS_EXPERIMENTAL_ZB_HNS_SUPPORT": "false"}
+        return {"AZURE_STORAGE_CONNECTION_STRING": (
+            f"DefaultEndpointsProtocol=http;AccountName={AZURITE_ACCOUNT};AccountKey={AZURITE_KEY};"
+            f"BlobEndpoint=http://127.0.0.1:{self.port}/{AZURITE_ACCOUNT};")}
+
+    def make_bucket(self, name: str) -> None:
+        import fsspec
+
+        opts = {"token": "anon", "project": "defm-test"} if self.kind == "gs" else \
+            {"connection_string": self.env["AZURE_STORAGE_CONNECTION_STRING"]}
+        fsspec.filesystem("gcs" if self.kind == "gs" else "az", skip_instance_cache=True, **opts).mkdir(name)
+
+    def stop(self) -> None:
+        if self._proc is not None:
+            self._proc.terminate()
+            try:
+                self._proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
 
 
 def s3_env(endpoint: str) -> dict[str, str]:
