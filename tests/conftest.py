@@ -14,6 +14,17 @@ REPO = Path(__file__).resolve().parents[1]
 REALDATA = REPO.parent / "shared" / "realdata"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _stream_index_cache_of_the_session(tmp_path_factory):
+    """Streams built with the default index cache write it here, not into the user's ~/.cache."""
+    if "DEFM_STREAM_CACHE" not in os.environ:
+        os.environ["DEFM_STREAM_CACHE"] = str(tmp_path_factory.mktemp("stream-index"))
+        yield
+        os.environ.pop("DEFM_STREAM_CACHE", None)
+    else:
+        yield
+
+
 @pytest.fixture(scope="session")
 def realdata() -> Path:
     if not REALDATA.exists():

@@ -221,11 +221,11 @@ class PartialBuilder:
 
     def finish(self) -> Partial:
         self._flush()
-        for values, counts, storage, dtype in self._value_counts.values():
+        for values, counts, decoding, dtype in self._value_counts.values():
             total = np.bincount(np.concatenate(values).view(COUNTABLE[dtype]), weights=np.concatenate(counts),
                                 minlength=1 << (8 * dtype.itemsize))  # float64 counts: exact below 2**53
             present = np.flatnonzero(total)
-            metres = stored_to_metres(present.astype(COUNTABLE[dtype]).view(dtype), storage)
+            metres = stored_to_metres(present.astype(COUNTABLE[dtype]).view(dtype), decoding)
             valid = metres > 0
             self._add(Moments.empty(), [], [], *_depth_hist(metres[valid].astype(np.float64),
                                                             total[present][valid].astype(np.int64)))

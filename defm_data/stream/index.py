@@ -9,7 +9,8 @@ pointing elsewhere is counted (``index_mismatch``) instead of silently streaming
 24 bytes per sample (int32 file, int64 offset, int32 size, uint64 key digest). So that many DataLoader workers
 and ranks on one node share one copy, the arrays are cached as ``.npy`` files and memory-mapped; the cache is
 keyed by a digest of the sets' shard hashes and by each index file's size and mtime, so an edited index is
-rebuilt. Pickling a cached index (spawn workers) sends only the cache path.
+rebuilt (:mod:`.index_cache`, which also keeps the cache within its byte budget). Pickling a cached index
+(spawn workers) sends only the cache path.
 """
 from __future__ import annotations
 
@@ -25,13 +26,13 @@ import pyarrow.compute as pc
 
 from ..format.limits import max_sample_bytes
 from ..format.manifest import INDEX_NAME, ManifestError, load_manifest, read_index
+from . import index_cache
 from .plan import mix64
 from .. import storage
 
 log = logging.getLogger("defm_data.stream")
 
 CACHE_VERSION = 2
-_FIELDS = ("file", "offset", "size", "keyhash")
 
 
 _P = 0x100000001B3  # the 64-bit FNV prime: odd, so the polynomial below is a bijection per length
@@ -125,11 +126,6 @@ def _int_column(t: pa.Table, name: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(pc.fill_null(col, 0).to_numpy(zero_copy_only=False), np.int64), valid
 
 
-def default_cache_root() -> Path:
-    env = os.environ.get("DEFM_STREAM_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "defm-data" / "stream-index"
-
-
 class StreamIndexError(ManifestError):
     """A set whose index does not agree with its manifest."""
 
@@ -170,7 +166,7 @@ class SourceIndex:
         self._arrays: dict[str, np.ndarray] | None = None
         self._cache_dir: Path | None = None
         if cache_root is not False:
-            root = default_cache_root() if cache_root in (None, True) else Path(cache_root)  # type: ignore[arg-type]
+            root = index_cache.default_root() if cache_root in (None, True) else Path(cache_root)  # type: ignore[arg-type]
             self._cache_dir = root / self._cache_key
 
     # ------------------------------------------------------------------------------------------ loading
@@ -218,28 +214,7 @@ class SourceIndex:
         return {"file": f[order], "offset": o[order], "size": z[order], "keyhash": k[order]}
 
     def _load_cached(self) -> dict[str, np.ndarray] | None:
-        d = self._cache_dir
-        if d is None or not (d / "complete").exists():
-            return None
-        try:
-            arrs = {k: np.load(d / f"{k}.npy", mmap_mode="r") for k in _FIELDS}
-        except (OSError, ValueError):
-            return None
-        return arrs if all(len(a) == self.n for a in arrs.values()) else None
-
-    def _write_cache(self, arrs: dict[str, np.ndarray]) -> None:
-        d = self._cache_dir
-        assert d is not None
-        try:
-            d.mkdir(parents=True, exist_ok=True)
-            for k in _FIELDS:
-                tmp = d / f".{k}.{os.getpid()}.tmp.npy"
-                np.save(tmp, arrs[k])
-                os.replace(tmp, d / f"{k}.npy")
-            (d / "complete").write_text(f"{self.n}\n")
-        except OSError as e:  # a read-only home is not an error: keep the index in memory
-            log.warning("stream index cache %s not writable (%s); keeping the index in memory", d, e)
-            self._cache_dir = None
+        return None if self._cache_dir is None else index_cache.load(self._cache_dir, self.n)
 
     def arrays(self) -> dict[str, np.ndarray]:
         if self._arrays is None:
@@ -247,8 +222,10 @@ class SourceIndex:
             if arrs is None:
                 arrs = self._build()
                 if self._cache_dir is not None:
-                    self._write_cache(arrs)
-                    arrs = self._load_cached() or arrs
+                    if index_cache.write(self._cache_dir, arrs, self.n):
+                        arrs = self._load_cached() or arrs
+                    else:
+                        self._cache_dir = None
             self._arrays = arrs
         return self._arrays
 

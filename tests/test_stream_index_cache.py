@@ -1,0 +1,90 @@
+"""The stream-index cache stays within its byte budget, removing the indexes used the longest ago, and never
+removes what it did not write."""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from _setmaker import make_set
+
+from defm_data.stream import index_cache
+from defm_data.stream.index import SourceIndex
+
+
+@pytest.fixture
+def sets(tmp_path) -> list[Path]:
+    return [make_set(tmp_path / f"set{i}", f"s{i}", [3 + i, 2]) for i in range(4)]
+
+
+def _entries(root: Path) -> set[str]:
+    return {p.name for p in root.iterdir()}
+
+
+def _age(d: Path, seconds: float) -> None:
+    t = time.time() - seconds
+    os.utime(d / index_cache.COMPLETE, (t, t))
+
+
+def test_indexes_used_the_longest_ago_go_first_and_foreign_things_stay(sets, tmp_path, monkeypatch):
+    root = tmp_path / "cache"
+    built = [SourceIndex([d], cache_root=root) for d in sets[:3]]
+    for ix in built:
+        ix.arrays()
+    one = sum(f.stat().st_size for f in built[0]._cache_dir.iterdir())
+    for ix, age in zip(built, (300, 100, 200)):  # set0 used the longest ago, then set2, then set1
+        _age(ix._cache_dir, age)
+    mapped = built[0].arrays()["offset"]  # memory-mapped by this process before its folder goes
+    foreign = root / ("f" * 32)  # named like an entry, but holding a file of someone else's
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    t = time.time() - 10 * index_cache.INCOMPLETE_AFTER_S  # old: only its foreign content protects it
+    os.utime(foreign / "notes.txt", (t, t))
+    (root / "README").write_text("not a folder")
+    (root / "other").mkdir()
+    monkeypatch.setenv("DEFM_STREAM_CACHE_BYTES", str(int(2.5 * one)))
+
+    new = SourceIndex([sets[3]], cache_root=root)
+    new.arrays()
+    names = _entries(root)
+    assert built[0]._cache_dir.name not in names and built[2]._cache_dir.name not in names
+    assert {built[1]._cache_dir.name, new._cache_dir.name, foreign.name, "README", "other"} <= names
+    assert (foreign / "notes.txt").read_text() == "mine"
+    assert np.asarray(mapped).sum() > 0  # a removed index stays readable to whoever has it mapped
+    again = SourceIndex([sets[0]], cache_root=root)  # a removed index is simply built again
+    assert np.array_equal(again.arrays()["offset"], np.asarray(mapped))
+
+
+def test_a_load_counts_as_a_use(sets, tmp_path, monkeypatch):
+    root = tmp_path / "cache"
+    a, b = (SourceIndex([d], cache_root=root) for d in sets[:2])
+    a.arrays(), b.arrays()
+    _age(a._cache_dir, 500)
+    _age(b._cache_dir, 100)
+    SourceIndex([sets[0]], cache_root=root).arrays()  # loads a: now a is the most recent
+    one = sum(f.stat().st_size for f in a._cache_dir.iterdir())
+    monkeypatch.setenv("DEFM_STREAM_CACHE_BYTES", str(int(2.5 * one)))
+    SourceIndex([sets[2]], cache_root=root).arrays()
+    names = _entries(root)
+    assert a._cache_dir.name in names and b._cache_dir.name not in names
+
+
+def test_the_index_being_written_stays_even_over_budget_and_a_write_in_progress_is_left(sets, tmp_path,
+                                                                                          monkeypatch):
+    root = tmp_path / "cache"
+    old = SourceIndex([sets[0]], cache_root=root)
+    old.arrays()
+    in_progress = root / ("a" * 32)  # another process's write: arrays, no marker yet
+    in_progress.mkdir()
+    np.save(in_progress / "file.npy", np.zeros(3, np.int32))
+    monkeypatch.setenv("DEFM_STREAM_CACHE_BYTES", "1")
+    new = SourceIndex([sets[1]], cache_root=root)
+    new.arrays()
+    assert _entries(root) == {new._cache_dir.name, in_progress.name}
+    t = time.time() - 2 * index_cache.INCOMPLETE_AFTER_S  # a crash's leftovers: removed
+    os.utime(in_progress / "file.npy", (t, t))
+    SourceIndex([sets[2]], cache_root=root).arrays()
+    assert in_progress.name not in _entries(root)
