@@ -477,6 +477,15 @@ def test_owned_objects_are_what_the_sets_own_records_name(s3):
         "units/unit-000000.parquet"]
 
 
+def test_a_swap_record_this_tool_did_not_write_is_refused_and_nothing_is_touched(s3, work):
+    target, before = _replaced_set(s3, "replaced-forged", work)
+    rfs.put_bytes(f"{target}/.defm-staging/swap.json", json.dumps({"old": ["../other/x"], "new": []}).encode())
+    with pytest.raises(Exception, match="not a swap record this tool wrote"):
+        convert(spec_b(target), overwrite=True, progress=False)
+    now = {k: v for k, v in object_hashes(target).items() if not k.startswith(".defm-staging/")}
+    assert now == before
+
+
 def test_overwrite_with_part_is_refused_on_object_storage(s3, work):
     target, before = _replaced_set(s3, "replaced-part", work)
     with pytest.raises(Exception, match="cannot be combined with --part"):

@@ -21,7 +21,8 @@ from typing import Any, Iterable
 from .. import storage
 from ..storage import fs as rfs
 from .manifest import MANIFEST_NAME
-from .outdir import PLAN_DIR, PLAN_FILES, UNITS_DIR, UNIT_FILE, OutputError, named_by, unit_shard_names
+from .outdir import (PLAN_DIR, PLAN_FILES, UNIT_FILE, UNITS_DIR, OutputError, named_by, plain_name,
+                     unit_shard_names)
 
 #: the folder, inside the set's prefix, where a replacement is built
 STAGING_PREFIX = ".defm-staging"
@@ -117,7 +118,7 @@ def finish_interrupted_swap(url: str) -> bool:
     if record is None:
         return False
     old, new = (record.get(k) if isinstance(record, dict) else None for k in ("old", "new"))
-    if not (isinstance(old, list) and isinstance(new, list) and all(isinstance(n, str) for n in old + new)):
+    if not (isinstance(old, list) and isinstance(new, list) and all(plain_name(n) for n in old + new)):
         raise OutputError(f"{storage.display(staged)}/{SWAP_RECORD}: not a swap record this tool wrote; remove it "
                           "to go on")
     _swap(staged, url, old, new)
