@@ -2,7 +2,10 @@
 record, payload and metres of the direct computation: depth_summary over every decoded pixel."""
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -67,7 +70,53 @@ def test_from_raw_unsigned_equals_the_general_integer_path(seed, dtype, invalid)
     assert np.array_equal(raw, before)
 
 
-def test_count_values_of_every_countable_dtype(monkeypatch):
+@pytest.fixture(params=["c", "opencv"])
+def counting(request, monkeypatch):
+    """Both ways of counting 16-bit values: the C count (when built) and OpenCV's, which serves without it."""
+    from defm_data.format import sample
+
+    if request.param == "c" and sample._count_u16 is None:
+        pytest.skip("the C count is not built here")
+    if request.param == "opencv":
+        monkeypatch.setattr(sample, "_count_u16", None)
+    return request.param
+
+
+def test_the_c_count_is_built_wherever_a_compiler_is():
+    from defm_data.format import sample
+
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no C compiler: the package counts with OpenCV")
+    assert sample._count_u16 is not None, "make install should have built defm_data/format/_counts.c"
+
+
+def test_the_c_count_counts_the_range_and_what_lies_outside():
+    from defm_data.format import sample
+
+    if sample._count_u16 is None:
+        pytest.skip("the C count is not built here")
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 3, 4, 5, 1001):
+        px = rng.integers(0, 65536, n).astype(np.uint16)
+        px[: n // 3] = 65535
+        for lo, hi in ((0, 65535), (100, 40000), (65535, 65535), (0, 0), (7, 9)):
+            out = np.full(hi - lo + 1, 99, np.uint32)
+            outside = sample._count_u16(px, lo, hi, out)
+            inside = px[(px >= lo) & (px <= hi)]
+            assert np.array_equal(out, np.bincount(inside - lo, minlength=hi - lo + 1)), (n, lo, hi)
+            assert outside == n - len(inside)
+    px = np.arange(10, dtype=np.uint16)
+    for lo, hi, out in ((5, 4, np.empty(0, np.uint32)), (-1, 3, np.empty(5, np.uint32)),
+                        (0, 65536, np.empty(65537, np.uint32)), (0, 3, np.empty(3, np.uint32))):
+        with pytest.raises(ValueError):
+            sample._count_u16(px, lo, hi, out)
+    with pytest.raises((BufferError, ValueError)):
+        sample._count_u16(np.arange(20, dtype=np.uint16)[::2], 0, 19, np.empty(20, np.uint32))  # not contiguous
+    with pytest.raises(TypeError):
+        sample._count_u16(px, 0, 9, np.empty(10, np.uint32).tobytes())  # read-only output
+
+
+def test_count_values_of_every_countable_dtype(monkeypatch, counting):
     from defm_data.format import sample
 
     rng = np.random.default_rng(0)
@@ -84,7 +133,7 @@ def test_count_values_of_every_countable_dtype(monkeypatch):
     assert count_values(np.zeros((2, 2), np.float32)) is None
 
 
-def test_count_values_checks_its_range_guess():
+def test_count_values_checks_its_range_guess(counting):
     rng = np.random.default_rng(1)
     f = rng.integers(300, 4000, (30, 40)).astype(np.uint16)
     f[0, :5] = 0
@@ -96,18 +145,19 @@ def test_count_values_checks_its_range_guess():
 
 @settings(max_examples=150, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.integers(1, 260), st.integers(1, 700), st.sampled_from([np.uint16, np.uint8]),
-       st.sampled_from([1 << 20, 5000]), st.sampled_from([None, 30000]))
-def test_count_values_in_bands_counts_every_pixel_once(seed, h, w, dtype, band_elements, pieces):
-    """Counting visits the frame across bands, a reordered block at a time, with the rest in row order: every
-    pixel still counts once, whatever the shape, however many blocks and pieces (runs of a value, as in depth)."""
-    import pytest
-
+       st.sampled_from([1 << 20, 5000]), st.sampled_from([None, 30000]), st.booleans())
+def test_count_values_in_bands_counts_every_pixel_once(seed, h, w, dtype, band_elements, pieces, opencv):
+    """Counting visits the frame in groups of four (C) or across bands, a reordered block at a time, with the rest
+    in row order (OpenCV): every pixel still counts once, whatever the shape, however many blocks and pieces (runs
+    of a value, as in depth)."""
     from defm_data.format import sample
 
     rng = np.random.default_rng(seed)
     runs = rng.integers(1, 12, h * w)
     f = np.repeat(rng.integers(0, np.iinfo(dtype).max + 1, h * w), runs)[:h * w].astype(dtype).reshape(h, w)
     with pytest.MonkeyPatch.context() as mp:
+        if opencv:
+            mp.setattr(sample, "_count_u16", None)
         mp.setattr(sample, "_BAND_ELEMENTS", band_elements)
         if pieces:
             mp.setattr(sample, "_CV2_MAX_PIXELS", pieces)

@@ -111,6 +111,11 @@ _BANDS = 256
 #: at most this many elements are reordered at a time
 _BAND_ELEMENTS = 1 << 20
 
+try:  # four interleaved histograms in C: 0.16 ms a real 640x480 frame, against 0.25 for the banded calcHist
+    from ._counts import count_u16 as _count_u16
+except ImportError:  # installed without a C compiler: OpenCV counts
+    _count_u16 = None
+
 
 def count_values(arr: np.ndarray, guess: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """The distinct bit patterns of a uint8 / uint16 / float16 frame (ascending, in the frame's dtype) and how often
@@ -163,9 +168,13 @@ def _count_in_pieces(bits: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarr
 
 
 def _histogram(bits: np.ndarray, lo: int, hi: int, width: int) -> np.ndarray:
-    """float32 counts of the values ``lo..hi`` of ``bits`` (1, n), a frame with rows ``width`` long, visited
-    across :data:`_BANDS` bands a pixel of each in turn (``calcHist``: a third of ``np.bincount``'s time, with no
-    cast to intp, over the used range only)."""
+    """Counts of the values ``lo..hi`` of ``bits`` (1, n), a frame with rows ``width`` long: uint32 from the C
+    count for 16-bit values, else float32 from ``calcHist`` (a third of ``np.bincount``'s time, with no cast to
+    intp, over the used range only), visiting the frame across :data:`_BANDS` bands a pixel of each in turn."""
+    if _count_u16 is not None and bits.dtype == np.uint16:
+        counts = np.empty(hi - lo + 1, np.uint32)
+        _count_u16(bits, lo, hi, counts)
+        return counts
     import cv2
 
     size, value_range = [hi - lo + 1], [lo, hi + 1]
