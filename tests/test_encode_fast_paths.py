@@ -100,20 +100,25 @@ def test_the_c_count_counts_the_range_and_what_lies_outside():
         px = rng.integers(0, 65536, n).astype(np.uint16)
         px[: n // 3] = 65535
         for lo, hi in ((0, 65535), (100, 40000), (65535, 65535), (0, 0), (7, 9)):
-            out = np.full(hi - lo + 1, 99, np.uint32)
-            outside = sample._count_u16(px, lo, hi, out)
+            values, counts = np.full(hi - lo + 1, 7, np.uint16), np.full(hi - lo + 1, 99, np.int64)
+            distinct, outside = sample._count_u16(px, lo, hi, values, counts)
             inside = px[(px >= lo) & (px <= hi)]
-            assert np.array_equal(out, np.bincount(inside - lo, minlength=hi - lo + 1)), (n, lo, hi)
+            want_v, want_c = np.unique(inside, return_counts=True)
+            assert np.array_equal(values[:distinct], want_v) and np.array_equal(counts[:distinct], want_c), (n, lo, hi)
             assert outside == n - len(inside)
     px = np.arange(10, dtype=np.uint16)
-    for lo, hi, out in ((5, 4, np.empty(0, np.uint32)), (-1, 3, np.empty(5, np.uint32)),
-                        (0, 65536, np.empty(65537, np.uint32)), (0, 3, np.empty(3, np.uint32))):
+
+    def bufs(k):
+        return np.empty(k, np.uint16), np.empty(k, np.int64)
+
+    for lo, hi, (v, c) in ((5, 4, bufs(0)), (-1, 3, bufs(5)), (0, 65536, bufs(65537)), (0, 3, bufs(3)),
+                           (0, 3, (np.empty(4, np.uint16), np.empty(4, np.int32)))):
         with pytest.raises(ValueError):
-            sample._count_u16(px, lo, hi, out)
+            sample._count_u16(px, lo, hi, v, c)
     with pytest.raises((BufferError, ValueError)):
-        sample._count_u16(np.arange(20, dtype=np.uint16)[::2], 0, 19, np.empty(20, np.uint32))  # not contiguous
+        sample._count_u16(np.arange(20, dtype=np.uint16)[::2], 0, 19, *bufs(20))  # not contiguous
     with pytest.raises(TypeError):
-        sample._count_u16(px, 0, 9, np.empty(10, np.uint32).tobytes())  # read-only output
+        sample._count_u16(px, 0, 9, bufs(10)[0].tobytes(), bufs(10)[1])  # read-only output
 
 
 def test_count_values_of_every_countable_dtype(monkeypatch, counting):

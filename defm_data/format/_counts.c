@@ -1,9 +1,10 @@
 /* How often each 16-bit value occurs in a frame: the count behind every frame summary and every exact `stats`.
  *
- * count_u16(pixels, lo, hi, out) -> outside
+ * count_u16(pixels, lo, hi, values, counts) -> (distinct, outside)
  *   pixels: a C-contiguous buffer of uint16 (codes, or float16 bit patterns);
- *   out:    a writable C-contiguous buffer of hi - lo + 1 uint32, overwritten with the counts of lo..hi;
- *   returns how many pixels lie outside lo..hi (not counted).
+ *   values, counts: writable C-contiguous buffers of hi - lo + 1 uint16 and int64: their first `distinct`
+ *   elements become the values of lo..hi that occur, ascending, and how often each does;
+ *   outside: how many pixels lie outside lo..hi (not counted).
  *
  * Real depth repeats a value over neighbouring pixels, so one histogram would wait on its own last increment
  * pixel after pixel; four histograms, one for each pixel of a group of four, are summed at the end. Optional:
@@ -32,18 +33,18 @@ static uint32_t *histograms(size_t len) {
 }
 
 static PyObject *count_u16(PyObject *self, PyObject *args) {
-    Py_buffer in, out;
+    Py_buffer in, vals, cnts;
     int lo, hi;
-    if (!PyArg_ParseTuple(args, "y*iiw*", &in, &lo, &hi, &out))
+    if (!PyArg_ParseTuple(args, "y*iiw*w*", &in, &lo, &hi, &vals, &cnts))
         return NULL;
     PyObject *result = NULL;
     const int64_t w = (int64_t)hi - lo + 1;
     const int64_t n = in.len / 2;
     if (lo < 0 || hi > 0xFFFF || w < 1) {
         PyErr_Format(PyExc_ValueError, "range %d..%d is not within 0..65535", lo, hi);
-    } else if (in.len % 2 || out.len != w * 4) {
-        PyErr_Format(PyExc_ValueError, "%zd pixel bytes and %zd count bytes for %lld values", in.len, out.len,
-                     (long long)w);
+    } else if (in.len % 2 || vals.len != w * 2 || cnts.len != w * 8) {
+        PyErr_Format(PyExc_ValueError, "%zd pixel bytes, %zd value bytes and %zd count bytes for %lld values",
+                     in.len, vals.len, cnts.len, (long long)w);
     } else if (n > 0xFFFFFFFFLL) {
         PyErr_SetString(PyExc_ValueError, "more than 2**32 - 1 pixels in one call");
     } else {
@@ -55,7 +56,7 @@ static PyObject *count_u16(PyObject *self, PyObject *args) {
             uint32_t *h0 = h, *h1 = h + w, *h2 = h + 2 * w, *h3 = h + 3 * w;
             const uint32_t span = (uint32_t)w;
             uint64_t outside = 0;
-            int64_t i = 0;
+            int64_t i = 0, distinct = 0;
             Py_BEGIN_ALLOW_THREADS
             for (; i + 4 <= n; i += 4) {
                 /* a value below lo wraps around to a large slot: one comparison per pixel tests both ends */
@@ -77,21 +78,29 @@ static PyObject *count_u16(PyObject *self, PyObject *args) {
                 const uint32_t a = (uint32_t)((int)p[i] - lo);
                 if (a < span) h0[a]++; else outside++;
             }
-            uint32_t *o = (uint32_t *)out.buf;
-            for (int64_t k = 0; k < w; k++)
-                o[k] = h0[k] + h1[k] + h2[k] + h3[k];
+            uint16_t *v = (uint16_t *)vals.buf;
+            int64_t *c = (int64_t *)cnts.buf;
+            for (int64_t k = 0; k < w; k++) {
+                const uint32_t total = h0[k] + h1[k] + h2[k] + h3[k];
+                if (total) {
+                    v[distinct] = (uint16_t)(lo + k);
+                    c[distinct++] = total;
+                }
+            }
             Py_END_ALLOW_THREADS
-            result = PyLong_FromUnsignedLongLong(outside);
+            result = Py_BuildValue("LK", (long long)distinct, (unsigned long long)outside);
         }
     }
     PyBuffer_Release(&in);
-    PyBuffer_Release(&out);
+    PyBuffer_Release(&vals);
+    PyBuffer_Release(&cnts);
     return result;
 }
 
 static PyMethodDef methods[] = {
     {"count_u16", count_u16, METH_VARARGS,
-     "count_u16(pixels, lo, hi, out) -> outside: counts of the uint16 values lo..hi into out (uint32)."},
+     "count_u16(pixels, lo, hi, values, counts) -> (distinct, outside): the uint16 values of lo..hi that occur "
+     "and how often, into values (uint16) and counts (int64)."},
     {NULL, NULL, 0, NULL},
 };
 

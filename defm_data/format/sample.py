@@ -111,10 +111,12 @@ _BANDS = 256
 #: at most this many elements are reordered at a time
 _BAND_ELEMENTS = 1 << 20
 
-try:  # four interleaved histograms in C: 0.16 ms a real 640x480 frame, against 0.25 for the banded calcHist
+try:  # four interleaved histograms in C: 0.17 ms a real 640x480 frame, against 0.25 for the banded calcHist
     from ._counts import count_u16 as _count_u16
 except ImportError:  # installed without a C compiler: OpenCV counts
     _count_u16 = None
+#: the C count's limit per call (its per-value counters are uint32)
+_C_MAX_PIXELS = (1 << 32) - 1
 
 
 def count_values(arr: np.ndarray, guess: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray] | None:
@@ -131,6 +133,9 @@ def count_values(arr: np.ndarray, guess: tuple[int, int] | None = None) -> tuple
 
     width = int(arr.shape[-1]) if arr.ndim else 1
     bits = np.ascontiguousarray(arr).view(view).reshape(1, -1)
+    if _count_u16 is not None and view is np.uint16 and bits.size <= _C_MAX_PIXELS:
+        values, counts = _count_in_c(bits, guess)
+        return values.view(arr.dtype), counts
     if bits.size > _CV2_MAX_PIXELS:
         present, counts = _count_in_pieces(bits, width)
     else:
@@ -144,6 +149,21 @@ def count_values(arr: np.ndarray, guess: tuple[int, int] | None = None) -> tuple
             counted = _count_in_range(bits, lo, hi, width)
         present, counts = counted
     return present.astype(view).view(arr.dtype), counts
+
+
+def _count_in_c(bits: np.ndarray, guess: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`count_values` of uint16 ``bits`` with the C count: over the guessed range, else the measured one."""
+    import cv2
+
+    ranges: list[tuple[int, int] | None] = [guess] if guess is not None and 0 <= guess[0] <= guess[1] <= 0xFFFF \
+        else []
+    for r in ranges + [None]:
+        lo, hi = r if r is not None else (int(v) for v in cv2.minMaxLoc(bits)[:2])
+        values, counts = np.empty(hi - lo + 1, np.uint16), np.empty(hi - lo + 1, np.int64)
+        distinct, outside = _count_u16(bits, lo, hi, values, counts)
+        if not outside:
+            return values[:distinct].copy(), counts[:distinct].copy()  # not views of the whole range's buffers
+    raise AssertionError("the measured range holds every pixel")
 
 
 def _count_in_range(bits: np.ndarray, lo: int, hi: int, width: int) -> tuple[np.ndarray, np.ndarray]:
@@ -168,13 +188,9 @@ def _count_in_pieces(bits: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarr
 
 
 def _histogram(bits: np.ndarray, lo: int, hi: int, width: int) -> np.ndarray:
-    """Counts of the values ``lo..hi`` of ``bits`` (1, n), a frame with rows ``width`` long: uint32 from the C
-    count for 16-bit values, else float32 from ``calcHist`` (a third of ``np.bincount``'s time, with no cast to
-    intp, over the used range only), visiting the frame across :data:`_BANDS` bands a pixel of each in turn."""
-    if _count_u16 is not None and bits.dtype == np.uint16:
-        counts = np.empty(hi - lo + 1, np.uint32)
-        _count_u16(bits, lo, hi, counts)
-        return counts
+    """float32 counts of the values ``lo..hi`` of ``bits`` (1, n), a frame with rows ``width`` long, visited
+    across :data:`_BANDS` bands a pixel of each in turn (``calcHist``: a third of ``np.bincount``'s time, with no
+    cast to intp, over the used range only)."""
     import cv2
 
     size, value_range = [hi - lo + 1], [lo, hi + 1]
