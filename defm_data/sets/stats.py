@@ -250,7 +250,8 @@ class PartialBuilder:
         mean = np.einsum("bck,bk->c", x, weights) / n
         dev = x - mean[None, :, None]
         m2 = np.einsum("bck,bck,bk->c", dev, dev, weights)
-        valid = [size - int(c[v <= 0].sum()) for v, c, size in batch]  # the reader's holes decode to 0
+        holes = np.einsum("bk,bk->b", weights, values[:, 0, :] <= 0)  # the reader's holes decode to 0 (exact)
+        valid = [size - int(h) for size, h in zip(sizes, holes)]
         self._add(Moments(n, mean, m2), valid, sizes, np.zeros(HIST_BINS, np.int64), 0, 0)
 
     def _add(self, m: Moments, valid: list[int], sizes: list[int], hist: np.ndarray, below: int, above: int) -> None:
