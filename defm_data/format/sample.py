@@ -103,10 +103,11 @@ COUNTABLE = {np.dtype("<u2"): np.uint16, np.dtype("|u1"): np.uint8, np.dtype("<u
              np.dtype("<f2"): np.uint16}
 #: cv2.calcHist counts in float32, exact up to 2**24 per bin: larger frames are counted in pieces this long
 _CV2_MAX_PIXELS = (1 << 24) - 1
-#: a histogram taken in row order stalls where neighbouring pixels repeat a value some of the time, as real depth
-#: does (the CPU keeps mispredicting whether an increment waits for the last one): counting a real 640x480 frame
-#: took 0.52-0.57 ms, a noisy one 0.29 ms. Visited across up to this many bands of the frame, a pixel of each in
-#: turn, either takes 0.30 ms, the reordering included (the counts do not depend on the order)
+#: where OpenCV counts (uint8 frames, or no C count built): a histogram taken in row order stalls where
+#: neighbouring pixels repeat a value some of the time, as real depth does (the CPU keeps mispredicting whether an
+#: increment waits for the last one): counting a real 640x480 frame took 0.52-0.57 ms, a noisy one 0.29 ms.
+#: Visited across up to this many bands of the frame, a pixel of each in turn, either takes 0.25-0.30 ms, the
+#: reordering included (the counts do not depend on the order)
 _BANDS = 256
 #: at most this many elements are reordered at a time
 _BAND_ELEMENTS = 1 << 20
@@ -129,41 +130,35 @@ def count_values(arr: np.ndarray, guess: tuple[int, int] | None = None) -> tuple
     view = COUNTABLE.get(arr.dtype)
     if view is None:
         return None
-    import cv2
-
     width = int(arr.shape[-1]) if arr.ndim else 1
     bits = np.ascontiguousarray(arr).view(view).reshape(1, -1)
-    if _count_u16 is not None and view is np.uint16 and bits.size <= _C_MAX_PIXELS:
-        values, counts = _count_in_c(bits, guess)
-        return values.view(arr.dtype), counts
-    if bits.size > _CV2_MAX_PIXELS:
+    in_c = _count_u16 is not None and view is np.uint16 and bits.size <= _C_MAX_PIXELS
+    if not in_c and bits.size > _CV2_MAX_PIXELS:
         present, counts = _count_in_pieces(bits, width)
     else:
-        counted = None
-        if guess is not None and 0 <= guess[0] <= guess[1] < (1 << (8 * bits.itemsize)):
-            counted = _count_in_range(bits, *guess, width)
-            if int(counted[1].sum()) != bits.size:
-                counted = None  # pixels outside the guessed range
-        if counted is None:
-            lo, hi = (int(v) for v in cv2.minMaxLoc(bits)[:2])  # one pass for both
-            counted = _count_in_range(bits, lo, hi, width)
-        present, counts = counted
-    return present.astype(view).view(arr.dtype), counts
+        count = _count_in_c if in_c else _count_in_range
+        full = (1 << (8 * bits.itemsize)) - 1
+        for r in ([guess] if guess is not None and 0 <= guess[0] <= guess[1] <= full else []) + [None]:
+            lo, hi = r if r is not None else _value_range(bits)
+            present, counts = count(bits, lo, hi, width)
+            if int(counts.sum()) == bits.size:
+                break  # else pixels lie outside the guessed range: measure it
+    return present.astype(view, copy=False).view(arr.dtype), counts
 
 
-def _count_in_c(bits: np.ndarray, guess: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`count_values` of uint16 ``bits`` with the C count: over the guessed range, else the measured one."""
+def _value_range(bits: np.ndarray) -> tuple[int, int]:
+    """The smallest and largest value of ``bits``, in one pass."""
     import cv2
 
-    ranges: list[tuple[int, int] | None] = [guess] if guess is not None and 0 <= guess[0] <= guess[1] <= 0xFFFF \
-        else []
-    for r in ranges + [None]:
-        lo, hi = r if r is not None else (int(v) for v in cv2.minMaxLoc(bits)[:2])
-        values, counts = np.empty(hi - lo + 1, np.uint16), np.empty(hi - lo + 1, np.int64)
-        distinct, outside = _count_u16(bits, lo, hi, values, counts)
-        if not outside:
-            return values[:distinct].copy(), counts[:distinct].copy()  # not views of the whole range's buffers
-    raise AssertionError("the measured range holds every pixel")
+    lo, hi = cv2.minMaxLoc(bits)[:2]
+    return int(lo), int(hi)
+
+
+def _count_in_c(bits: np.ndarray, lo: int, hi: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_count_in_range` by the C count, which needs no reordering (``width`` is not used)."""
+    values, counts = np.empty(hi - lo + 1, np.uint16), np.empty(hi - lo + 1, np.int64)
+    distinct, _ = _count_u16(bits, lo, hi, values, counts)
+    return values[:distinct].copy(), counts[:distinct].copy()  # not views of the whole range's buffers
 
 
 def _count_in_range(bits: np.ndarray, lo: int, hi: int, width: int) -> tuple[np.ndarray, np.ndarray]:
@@ -175,11 +170,9 @@ def _count_in_range(bits: np.ndarray, lo: int, hi: int, width: int) -> tuple[np.
 
 def _count_in_pieces(bits: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_count_in_range` over the whole range of a frame too large for one float32 ``calcHist``."""
-    import cv2
-
     pieces = [bits[:, i:i + _CV2_MAX_PIXELS] for i in range(0, bits.size, _CV2_MAX_PIXELS)]
-    extremes = [cv2.minMaxLoc(p)[:2] for p in pieces]
-    lo, hi = int(min(e[0] for e in extremes)), int(max(e[1] for e in extremes))
+    extremes = [_value_range(p) for p in pieces]
+    lo, hi = min(e[0] for e in extremes), max(e[1] for e in extremes)
     hist = np.zeros(hi - lo + 1, np.int64)
     for p in pieces:
         hist += _histogram(p, lo, hi, width).astype(np.int64)
