@@ -23,9 +23,10 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 TEST_KEY_ID = "AKIDTESTKEY7Q2W9E4R"
 TEST_SECRET = "s3cr3t-Do-Not-Leak-9f8e7d6c5b4a"
@@ -337,6 +338,32 @@ def make_bucket(endpoint: str, name: str) -> None:
                  region_name="us-east-1").create_bucket(Bucket=name)
 
 
+@contextmanager
+def environment(env: dict[str, str]) -> Iterator[None]:
+    """``env`` set in ``os.environ`` for the duration, then every variable back as it was (or unset)."""
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def copy_with_a_flipped_byte(url: str, dest: str, member: str, at: int = 1000) -> None:
+    """Copy every object of ``url`` to ``dest``, one bit of ``member`` flipped at byte ``at``."""
+    from defm_data.storage import fs as rfs
+
+    for rel in rfs.list_objects(url):
+        data = rfs.read_bytes(f"{url}/{rel}")
+        if rel == member:
+            data = data[:at] + bytes([data[at] ^ 1]) + data[at + 1:]
+        rfs.put_bytes(f"{dest}/{rel}", data)
+
+
 def files_containing(root: Path, needles: list[str]) -> list[str]:
     """Every file under ``root`` whose bytes contain one of ``needles``."""
     hits = []
@@ -371,15 +398,9 @@ def s3_fixture():
     moto = start_moto()
     proxy = FaultProxy(moto.port).start()
     make_bucket(moto.url, "sets")
-    saved = {k: os.environ.get(k) for k in s3_env(proxy.url)}
-    os.environ.update(s3_env(proxy.url))
     try:
-        yield S3Fixture(moto, proxy, "sets")
+        with environment(s3_env(proxy.url)):
+            yield S3Fixture(moto, proxy, "sets")
     finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
         proxy.stop()
         moto.stop()

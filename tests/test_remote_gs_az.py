@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 import sys
 from pathlib import Path
@@ -14,7 +13,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from _remote_servers import AZURITE, EmulatorProcess
+from _remote_servers import AZURITE, EmulatorProcess, copy_with_a_flipped_byte, environment
 
 from defm_data.cli import app
 from defm_data.convert.engine import ConvertSpec, convert
@@ -65,17 +64,11 @@ def store(request, tmp_path_factory):
     work = tmp_path_factory.mktemp(f"{request.param}-work")
     env = {**emulator.env, "DEFM_STAGING": str(work / "staging"), "DEFM_SHARD_CACHE": str(work / "shard-cache"),
            "DEFM_STREAM_CACHE": str(work / "stream-index"), "DEFM_REMOTE_CACHE": str(work / "remote-cache")}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
     try:
-        emulator.make_bucket(BUCKET)
-        yield Store(request.param, emulator)
+        with environment(env):
+            emulator.make_bucket(BUCKET)
+            yield Store(request.param, emulator)
     finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
         emulator.stop()
 
 
@@ -141,11 +134,7 @@ def test_samples_stats_and_both_stream_modes_equal_the_local_set(store, sets, tm
 def test_verify_catches_a_changed_object(store, sets):
     local, url = sets
     bad = store.url("synth-bad")
-    for rel in rfs.list_objects(url):
-        data = rfs.read_bytes(f"{url}/{rel}")
-        if rel == "synthetic-000001-0000.tar":
-            data = data[:1000] + bytes([data[1000] ^ 1]) + data[1001:]
-        rfs.put_bytes(f"{bad}/{rel}", data)
+    copy_with_a_flipped_byte(url, bad, "synthetic-000001-0000.tar")
     r = runner.invoke(app, ["verify", bad])
     assert r.exit_code == 1 and "synthetic-000001-0000.tar: sha256" in r.output, r.output
 

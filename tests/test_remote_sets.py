@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from _remote_servers import TEST_KEY_ID, TEST_SECRET, RangeHTTPServer, files_containing, s3_fixture
+from _remote_servers import (TEST_KEY_ID, TEST_SECRET, RangeHTTPServer, copy_with_a_flipped_byte, environment,
+                             files_containing, s3_fixture)
 
 from defm_data.cli import app
 from defm_data.convert.engine import ConvertSpec, convert
@@ -39,14 +40,8 @@ def work(tmp_path_factory):
     root = tmp_path_factory.mktemp("remote-work")
     env = {"DEFM_STAGING": str(root / "staging"), "DEFM_REMOTE_CACHE": str(root / "remote-cache"),
            "DEFM_SHARD_CACHE": str(root / "shard-cache"), "DEFM_STREAM_CACHE": str(root / "stream-index")}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    yield root
-    for k, v in saved.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
+    with environment(env):
+        yield root
 
 
 @pytest.fixture(autouse=True)
@@ -140,11 +135,7 @@ def test_stats_workers_forked_after_s3_reads_equal_one_process(sets, tmp_path, m
 def test_verify_catches_a_changed_object_on_s3(s3, sets):
     local, url = sets
     bad = s3.url("synth-bad")
-    for rel in rfs.list_objects(url):
-        data = rfs.read_bytes(f"{url}/{rel}")
-        if rel == "synthetic-000001-0000.tar":
-            data = data[:1000] + bytes([data[1000] ^ 1]) + data[1001:]
-        rfs.put_bytes(f"{bad}/{rel}", data)
+    copy_with_a_flipped_byte(url, bad, "synthetic-000001-0000.tar")
     r = runner.invoke(app, ["verify", bad])
     assert r.exit_code == 1 and "synthetic-000001-0000.tar: sha256" in r.output, r.output
 
@@ -386,17 +377,23 @@ def test_overwrite_that_fails_leaves_the_old_set_readable_and_a_rerun_finishes(s
     assert runner.invoke(app, ["verify", target]).exit_code == 0
 
 
-def test_a_swap_cut_short_is_finished_by_the_next_run(s3, work, set_b):
-    target, before = _replaced_set(s3, "replaced-swap", work)
-    copies = []
+def copies_failing_after(n: int):
+    """A FaultProxy rule: server-side copies (S3 PUTs with ``x-amz-copy-source``) fail for good after ``n``
+    distinct objects were copied, as a store that stops answering in the middle of a swap."""
+    copies: set[str] = set()
 
-    def fail_after_three_copies(method, path, headers):
+    def fail(method, path, headers):
         if method == "PUT" and any(k.lower() == "x-amz-copy-source" for k in headers):
-            copies.append(path)
-            return len(set(copies)) > 3
+            copies.add(path)
+            return len(copies) > n
         return False
 
-    s3.proxy.fail = fail_after_three_copies
+    return fail
+
+
+def test_a_swap_cut_short_is_finished_by_the_next_run(s3, work, set_b):
+    target, before = _replaced_set(s3, "replaced-swap", work)
+    s3.proxy.fail = copies_failing_after(3)
     try:
         with pytest.raises(Exception, match="rerun the command"):
             convert(spec_b(target), overwrite=True, progress=False)
@@ -430,15 +427,7 @@ def test_shard_overwrite_whose_swap_is_cut_short_is_finished_by_the_next_shard(s
     local, url = sets
     out = s3.url("reshard-swap")
     assert runner.invoke(app, ["shard", url, "--out", out, "--samples-per-shard", "16"]).exit_code == 0
-    copies = []
-
-    def fail_after_two_copies(method, path, headers):
-        if method == "PUT" and any(k.lower() == "x-amz-copy-source" for k in headers):
-            copies.append(path)
-            return len(set(copies)) > 2
-        return False
-
-    s3.proxy.fail = fail_after_two_copies
+    s3.proxy.fail = copies_failing_after(2)
     try:
         r = runner.invoke(app, ["shard", url, "--out", out, "--samples-per-shard", "8", "--overwrite"])
     finally:
