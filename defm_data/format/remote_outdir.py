@@ -95,7 +95,8 @@ def swap_in(staged: str, url: str) -> None:
 
     Objects under ``url`` that are not the old set's stay; one that a new object would replace is refused before
     anything is touched."""
-    new = owned_objects(staged, rfs.list_objects(staged))
+    staged_listing = rfs.list_objects(staged)
+    new = owned_objects(staged, staged_listing)
     if MANIFEST_NAME not in new:
         raise OutputError(f"{storage.display(staged)}: the new set has no manifest; {storage.display(url)} was left "
                           "as it was")
@@ -108,7 +109,7 @@ def swap_in(staged: str, url: str) -> None:
                           f"{storage.display(staged)})")
     rfs.put_bytes(str(storage.join(staged, SWAP_RECORD)),
                   json.dumps({"old": old, "new": new}, indent=1).encode())
-    _swap(staged, url, old, new)
+    _swap(staged, url, old, new, staged_listing, listing)
 
 
 def finish_interrupted_swap(url: str) -> bool:
@@ -121,16 +122,16 @@ def finish_interrupted_swap(url: str) -> bool:
     if not (isinstance(old, list) and isinstance(new, list) and all(plain_name(n) for n in old + new)):
         raise OutputError(f"{storage.display(staged)}/{SWAP_RECORD}: not a swap record this tool wrote; remove it "
                           "to go on")
-    _swap(staged, url, old, new)
+    _swap(staged, url, old, new, rfs.list_objects(staged), set_listing(url))
     return True
 
 
-def _swap(staged: str, url: str, old: list[str], new: list[str]) -> None:
+def _swap(staged: str, url: str, old: list[str], new: list[str], staged_now: dict[str, int],
+          present: dict[str, int]) -> None:
     """Remove the old set's objects that the new set does not replace, copy the new ones over, manifest last,
-    then remove the staged set and the swap record. Every step can be redone after a crash."""
-    staged_now = rfs.list_objects(staged)
+    then remove the staged set and the swap record (``staged_now``, ``present``: the two listings as the swap
+    starts). Every step can be redone after a crash."""
     if MANIFEST_NAME in staged_now:  # else the new manifest was copied and the staged set already half removed
-        present = set_listing(url)
         for n in _removal_order([n for n in old if n not in new or n == MANIFEST_NAME]):
             if n in present:
                 rfs.remove(str(storage.join(url, n)))
@@ -140,7 +141,7 @@ def _swap(staged: str, url: str, old: list[str], new: list[str]) -> None:
                       for n in copies]:
                 f.result()
         rfs.copy_object(str(storage.join(staged, MANIFEST_NAME)), str(storage.join(url, MANIFEST_NAME)))
-    elif MANIFEST_NAME not in set_listing(url):
+    elif MANIFEST_NAME not in present:
         raise OutputError(f"neither {storage.display(staged)} nor {storage.display(url)} has a manifest: the swap "
                           "record names a set that is no longer there; nothing was removed")
     for n in _removal_order(new):
