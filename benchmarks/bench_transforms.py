@@ -5,8 +5,9 @@ transcendental, and the one whose bits the release fixes) written into the third
 division into each of the other two. ``masked`` is the paper preset written with full-image masks (its definition,
 and how it ran before), for scale. Variants are interleaved round by round, in an order that rotates, so a busy machine slows them alike;
 the figure is the median round's CPU time (steal time on a shared VM is not counted), run twice: with
-glibc's default malloc, where freed output buffers return to the OS and fresh ones fault in page by page, and
-with malloc told to keep freed memory, the cost of the computation alone. Frames: the real Redwood / TUM / SUN / GraspNet depth of bench_loader, cropped and
+glibc's default malloc, where freed output buffers return to the OS and fresh ones fault in page by page (a
+process of your own that has not called ``defm_data.keep_freed_memory()``), and then as every ``defm-data``
+command and loader worker runs it, with malloc told to keep freed memory (:mod:`defm_data.malloc`). Frames: the real Redwood / TUM / SUN / GraspNet depth of bench_loader, cropped and
 rescaled, in metres.
 
 Run: ``python benchmarks/bench_transforms.py [--frames 24] [--rounds 15]``.
@@ -14,7 +15,6 @@ Run: ``python benchmarks/bench_transforms.py [--frames 24] [--rounds 15]``.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import math
 import os
 import resource
@@ -31,7 +31,9 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 from _rounds import rotated  # noqa: E402
 from bench_loader import base_frames, make_frame  # noqa: E402
 
+from defm_data import malloc  # noqa: E402
 from defm_data.data.transforms import _paper_channels_masked, log1p3  # noqa: E402
+from defm_data.malloc import keep_freed_memory  # noqa: E402
 
 
 FLOOR = "floor (log1p + 3 channel writes)"
@@ -74,18 +76,11 @@ def main() -> None:
           + (f"tuned by {', '.join(tuned)}" if tuned else
              "glibc's default, where freed output buffers go back to the OS and fresh ones fault in"))
     report(variants, args.rounds)
-    keep_freed_memory()
-    print("\n* malloc told to keep freed memory (M_MMAP_THRESHOLD 64 MiB, M_TRIM_THRESHOLD 1 GiB): the cost of the "
-          "computation alone")
+    kept = keep_freed_memory()
+    print(f"\n* as defm-data's commands and loader workers run it, malloc keeping freed memory (defm_data.malloc: "
+          f"M_MMAP_THRESHOLD {malloc.MMAP_THRESHOLD >> 20} MiB, M_TRIM_THRESHOLD {malloc.TRIM_THRESHOLD >> 20} MiB)"
+          + ("" if kept else ": NOT APPLIED here (not glibc, tuned by the environment, or opted out)"))
     report(variants, args.rounds)
-
-
-def keep_freed_memory() -> None:
-    """glibc: serve large buffers from the heap and never trim it, so a freed output buffer is reused unfaulted."""
-    libc = ctypes.CDLL("libc.so.6")
-    m_trim_threshold, m_mmap_threshold = -1, -3
-    libc.mallopt(m_mmap_threshold, 64 << 20)
-    libc.mallopt(m_trim_threshold, 1 << 30)
 
 
 def report(variants: dict, rounds: int) -> None:

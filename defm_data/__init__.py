@@ -18,6 +18,7 @@ _LAZY = {
     "MixtureStream": ("defm_data.stream", "MixtureStream"),
     "log1p3": ("defm_data.data.transforms", "log1p3"),
     "load_encoder": ("defm_data.models.loading", "load_encoder"),
+    "keep_freed_memory": ("defm_data.malloc", "keep_freed_memory"),
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -17,6 +17,7 @@ import typer
 from typer.core import TyperGroup
 
 from ..errors import DefmError
+from ..malloc import keep_freed_memory
 from . import model_cmds, train_cmd
 from .convert_cmd import convert_app, register_converters
 
@@ -61,6 +62,7 @@ def _root(debug: bool = typer.Option(False, "--debug", envvar="DEFM_DEBUG",
               help="fsspec option for every s3:// gs:// az:// https:// location (repeatable; dotted keys nest, e.g. "
                    "config_kwargs.read_timeout=30); the standard environment (AWS_ENDPOINT_URL, AWS_PROFILE, "
                    "AWS_ACCESS_KEY_ID/SECRET, GOOGLE_APPLICATION_CREDENTIALS, AZURE_STORAGE_*) needs no flag")) -> None:
+    keep_freed_memory()  # every command: large buffers freed and allocated again fault in no pages (malloc.py)
     if storage_option:
         from .. import storage
 

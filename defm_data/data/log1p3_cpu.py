@@ -70,9 +70,9 @@ def min_positive(a: np.ndarray, scratch: np.ndarray) -> np.ndarray:
     """Per-row minimum over the positive entries of 2-D float32 ``a`` whose other entries are +0.0; +inf if none.
 
     Seen as uint32, ``bits - 1`` maps +0.0 to the largest uint32 and keeps the order of every positive float, so a
-    plain min skips the zeros without a mask. ``scratch`` is a uint32 buffer at least ``a.size`` long.
+    plain min skips the zeros without a mask. ``scratch``: a uint32 array of ``a``'s shape that does not overlap it.
     """
-    below = np.subtract(a.view(np.uint32), np.uint32(1), out=scratch[:a.size].reshape(a.shape)).min(axis=1)
+    below = np.subtract(a.view(np.uint32), np.uint32(1), out=scratch).min(axis=1)
     lo = (below + np.uint32(1)).view(np.float32)  # an all-zero row wraps round to +0.0
     return np.where(lo > 0, lo, np.float32(np.inf))
 
@@ -136,18 +136,20 @@ def paper_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor | No
     valid pixel to 0; the caller then uses the definition.
     """
     out, out_np, src, src_np, blocks, lo, hi = _start(t)
-    scratch = np.empty(max(((im.stop - im.start) * (px.stop - px.start) for im, px in blocks), default=0), np.uint32)
     for im, px in blocks:
         log_t = out[im, 0, px]  # C1's slot holds L until C1's second pass
         _clean_into(src[im, px], src_np[im, px], log_t, None).abs_()  # abs: a -0.0 input becomes +0.0 like every hole
         lg, c2, c3 = out_np[im, 0, px], out_np[im, 1, px], out_np[im, 2, px]
+        # C3's slot is free until C3 is written: min_positive's scratch, so that no call allocates a block's worth
+        # (a fresh buffer of that size can come from the OS and fault in page by page on every call)
+        scratch = c3.view(np.uint32)
         if (min_positive(lg, scratch) < SMALLEST_SAFE_DEPTH).any():
             return None
         log_t.log1p_()  # now every valid pixel is > 0 and every hole +0.0
-        _normalize(np.divide(lg, _LOG1P_10, out=c2), 1, mean_std)
-        _normalize(np.divide(lg, _LOG1P_100, out=c3), 2, mean_std)
         np.minimum(lo[im], min_positive(lg, scratch), out=lo[im])
         np.maximum(hi[im], lg.max(axis=1), out=hi[im])
+        _normalize(np.divide(lg, _LOG1P_10, out=c2), 1, mean_std)
+        _normalize(np.divide(lg, _LOG1P_100, out=c3), 2, mean_std)
     ok = np.isfinite(lo) & (hi > lo)  # else no valid pixel or a flat image: C1 = 0
     span = np.where(ok, hi - lo, _ONE)
     lo[~ok] = 0.0

@@ -28,6 +28,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from ..format.codec import DEPTH_MEMBER, SEG_MEMBER
 from ..format.record import SampleError, decode_members
 from .. import storage
+from ..malloc import keep_freed_memory
 from ..storage.retry import STATS as RETRY_STATS
 from .index import SourceIndex, key_digest
 from .mixture import MixtureConfig, compute_quotas, fingerprint, load_mixture
@@ -404,6 +405,7 @@ class StreamLoader(DataLoader):
         if kwargs.get("sampler") is not None or kwargs.get("batch_sampler") is not None or kwargs.get("shuffle"):
             raise ValueError("StreamLoader: the stream orders itself; do not pass sampler, batch_sampler or shuffle")
         stream.batch_size = int(batch_size)
+        kwargs["worker_init_fn"] = _WorkerStart(kwargs.get("worker_init_fn"))
         super().__init__(stream, batch_size=batch_size, **kwargs)
         self.stream = stream
 
@@ -430,3 +432,17 @@ class StreamLoader(DataLoader):
         n = self.stream.remaining
         b = self.stream.batch_size
         return n // b if self.drop_last else math.ceil(n / b)
+
+
+class _WorkerStart:
+    """A loader worker's ``worker_init_fn``: keep freed memory (:mod:`defm_data.malloc`: a worker allocates the
+    same large buffers sample after sample), then the caller's own ``worker_init_fn``, if any. Picklable, for
+    workers that are spawned rather than forked."""
+
+    def __init__(self, then: Callable[[int], None] | None) -> None:
+        self.then = then
+
+    def __call__(self, worker_id: int) -> None:
+        keep_freed_memory()
+        if self.then is not None:
+            self.then(worker_id)
