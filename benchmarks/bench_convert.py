@@ -9,17 +9,25 @@ partial shard). The floor's work is also run split over N processes at once, whi
 cores scale at all. Rows run round by round in an order that rotates; frames/s is the median round, and a ratio
 the median of the rounds' own ratios, so a slow spell of a shared machine slows both sides of it alike.
 
+The floor's own speed swings by ±15 % between runs on a shared VM (zstd at level 12 lives in the last-level cache,
+which the machine's other tenants share), and so does each conversion with it. So one more conversion per shard
+size times the floor's two calls inside it: the rest is conversion's own work (reading, summaries, records, tar
+members, hashes, index, manifest), and ``decode+encode / total`` is the ratio a conversion has against a floor
+running at the same speed as its own decode and encode.
+
 Run: ``python benchmarks/bench_convert.py [--frames 1200] [--shard-sizes 100 1000] [--rounds 1]``.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -32,6 +40,7 @@ from bench_loader import base_frames, make_frame  # noqa: E402
 
 from defm_data.convert.engine import ConvertSpec, convert  # noqa: E402
 from defm_data.format import codec  # noqa: E402
+from defm_data.malloc import keep_freed_memory  # noqa: E402
 from defm_data.parallel import run_tasks  # noqa: E402
 
 
@@ -82,6 +91,37 @@ def convert_seconds(root: Path, out: Path, workers: int, per_shard: int, level: 
     return dt
 
 
+@contextlib.contextmanager
+def timing_the_floor_work() -> Iterator[list[float]]:
+    """Seconds spent in the floor's two calls (``cv2.imdecode`` of a PNG, ``codec.encode_array``) while inside."""
+    spent = [0.0]
+    originals = {(cv2, "imdecode"): cv2.imdecode, (codec, "encode_array"): codec.encode_array}
+
+    def timed(fn):
+        def call(*a, **kw):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                spent[0] += time.perf_counter() - t0
+        return call
+
+    for (mod, name), fn in originals.items():
+        setattr(mod, name, timed(fn))
+    try:
+        yield spent
+    finally:
+        for (mod, name), fn in originals.items():
+            setattr(mod, name, fn)
+
+
+def own_work(root: Path, out: Path, per_shard: int, level: int, frames: int) -> tuple[float, float]:
+    """(ms a frame in all, ms a frame in the floor's two calls) of one conversion with one worker."""
+    with timing_the_floor_work() as spent:
+        total = convert_seconds(root, out, 1, per_shard, level)
+    return total / frames * 1e3, spent[0] / frames * 1e3
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=1200)
@@ -91,6 +131,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--realdata", type=Path, default=REPO.parent / "shared" / "realdata")
     args = ap.parse_args()
+    keep_freed_memory()  # as every defm-data command runs: floor and ours alike
     with tempfile.TemporaryDirectory(prefix="bench_convert_") as td:
         root = Path(td) / "in"
         paths = make_inputs(root, args.frames, args.realdata)
@@ -125,6 +166,12 @@ def main() -> None:
                 one = floor  # the machine's own scaling ceiling
             print(f"{name:46s} {args.frames / float(np.median(v)):9.1f} {ratio(name, floor):>18s} "
                   f"{ratio(name, one) if one else '':>18s}")
+        print("one worker, the floor's two calls timed inside the conversion:")
+        for k in args.shard_sizes:
+            total, work = own_work(root, Path(td) / "out", k, args.level, args.frames)
+            print(f"  {k}/shard: {total:.2f} ms a frame, of which PNG decode + zstd encode {work:.2f}: conversion's "
+                  f"own work {total - work:.2f} ms ({(total - work) / total:.1%}); x a floor at its own speed "
+                  f"{work / total:.2f}")
 
 if __name__ == "__main__":
     main()

@@ -41,6 +41,7 @@ from defm_data.format import manifest as mf  # noqa: E402
 from defm_data.format.record import encode_sample  # noqa: E402
 from defm_data.format.sample import DepthSample  # noqa: E402
 from defm_data.format.shards import ShardSink  # noqa: E402
+from defm_data.malloc import keep_freed_memory  # noqa: E402
 from defm_data.parallel import run_tasks  # noqa: E402
 from defm_data.sets.reader import iter_samples, iter_shard  # noqa: E402
 from defm_data.sets.stats import compute_stats  # noqa: E402
@@ -105,6 +106,7 @@ def main() -> None:
     ap.add_argument("--exact-frames", type=int, default=24)
     ap.add_argument("--realdata", type=Path, default=REPO.parent / "shared" / "realdata")
     args = ap.parse_args()
+    keep_freed_memory()  # as every defm-data command runs: floor and ours alike
     bases = base_frames(args.realdata)
     encoded = [encode_sample(DepthSample(origin={"path": str(i)}, codes=make_frame(bases, i), divisor=1000.0),
                              source="bench", key=f"bench_{i:07d}") for i in range(args.distinct)]
