@@ -15,7 +15,7 @@ $(BIN)/python:
 # Reinstall when the project's dependency list or its C source changes (the install builds it in place). A plain
 # pip install (no uv/poetry) so torch comes from the machine's wheel cache where there is one.
 # Azurite (Azure Blob Storage's emulator, for the az:// tests) comes from npm; without it those tests are skipped.
-$(STAMP): pyproject.toml defm_data/format/_counts.c | $(BIN)/python
+$(STAMP): pyproject.toml defm_data/format/_counts.c defm_data/data/_log1p3.c | $(BIN)/python
 	$(BIN)/python -m pip install -q -e ".[all]"
 	@if command -v npm >/dev/null 2>&1; then \
 		npm install --prefix $(VENV)/azurite --no-audit --no-fund --silent azurite@3 \

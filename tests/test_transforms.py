@@ -1,9 +1,11 @@
 """log1p3 presets against plain per-pixel float64 implementations of their formulas."""
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import pytest
@@ -283,29 +285,58 @@ def depth_batches(draw) -> np.ndarray:
     return d
 
 
+#: the ways of doing the element-wise steps after log1p: the fused C module 8 elements at a time (AVX2 CPUs) and one
+#: at a time (every other CPU), where it was built, and numpy's, which serves without it
+STEPS = ("wide", "narrow", "numpy")
+
+
+@contextlib.contextmanager
+def _steps(way: str) -> Iterator[pytest.MonkeyPatch]:
+    from defm_data.data import log1p3_cpu
+
+    fused = log1p3_cpu._fused
+    with pytest.MonkeyPatch.context() as mp:
+        if way == "numpy":
+            mp.setattr(log1p3_cpu, "_fused", None)
+        elif fused is not None:
+            fused.use_wide(way == "wide")  # where the CPU has no AVX2 both run one element at a time
+        try:
+            yield mp
+        finally:
+            if fused is not None:
+                fused.use_wide(True)
+
+
 @settings(max_examples=300, deadline=None)
-@given(depth_batches())
-@example(np.array([[[0.0, -0.0, 2.0]]], np.float32))  # +0.0 and -0.0: which zero is the minimum reaches L - min
-@example(np.array([[[2.0, -0.0, 0.0]], [[-0.0, -0.0, -0.0]]], np.float32))
-@example(np.array([[[1e-45, 3.0]], [[0.0, 2.0 ** -61]]], np.float32))  # subnormal and tiny depths
-def test_fast_kernels_give_the_op_sequences_bits(d):
-    """Holes of every kind, -0.0, subnormals, flat and all-hole images, batches: the same float32 bits."""
+@given(depth_batches(), st.sampled_from(STEPS))
+@example(np.array([[[0.0, -0.0, 2.0]]], np.float32), "numpy")  # +0.0 and -0.0: which zero is the minimum reaches L - min
+@example(np.array([[[2.0, -0.0, 0.0]], [[-0.0, -0.0, -0.0]]], np.float32), "numpy")
+@example(np.array([[[1e-45, 3.0]], [[0.0, 2.0 ** -61]]], np.float32), "numpy")  # subnormal and tiny depths
+@example(np.array([[[0.0, -0.0, 2.0] * 5]], np.float32), "wide")
+@example(np.array([[[2.0, -0.0, 0.0] * 4], [[-0.0] * 12]], np.float32), "wide")
+@example(np.array([[[1e-45, 3.0] * 6], [[0.0, 2.0 ** -61] * 6]], np.float32), "wide")
+@example(np.array([[[0.0, -0.0, 2.0]]], np.float32), "narrow")
+@example(np.array([[[2.0, -0.0, 0.0]], [[-0.0, -0.0, -0.0]]], np.float32), "narrow")
+def test_fast_kernels_give_the_op_sequences_bits(d, way):
+    """Holes of every kind, -0.0, subnormals, flat and all-hole images, batches: the same float32 bits, with the
+    fused C steps (both loops) and with numpy's."""
     t = torch.from_numpy(d)
-    assert _same_bits(log1p3(d, "defm"), release_op_sequence(t))
-    assert _same_bits(log1p3(d, "defm", normalize=False), release_op_sequence(t, normalize=False))  # signed zeros
-    assert _same_bits(log1p3(t, "paper"), paper_op_sequence(t))
-    assert _same_bits(log1p3(d[0], "paper", normalize=False), paper_op_sequence(t[:1])[0])
-    assert _same_bits(log1p3(t[:, None], "defm"), release_op_sequence(t))
+    with _steps(way):
+        assert _same_bits(log1p3(d, "defm"), release_op_sequence(t))
+        assert _same_bits(log1p3(d, "defm", normalize=False), release_op_sequence(t, normalize=False))  # signed zeros
+        assert _same_bits(log1p3(t, "paper"), paper_op_sequence(t))
+        assert _same_bits(log1p3(d[0], "paper", normalize=False), paper_op_sequence(t[:1])[0])
+        assert _same_bits(log1p3(t[:, None], "defm"), release_op_sequence(t))
 
 
 @settings(max_examples=100, deadline=None)
-@given(depth_batches(), st.sampled_from([64, 128, 192]))
-def test_fast_kernels_in_small_pieces_give_the_op_sequences_bits(d, piece):
+@given(depth_batches(), st.sampled_from([64, 128, 192]), st.sampled_from(STEPS))
+def test_fast_kernels_in_small_pieces_give_the_op_sequences_bits(d, piece, way):
     """Images cut into many pieces: the min and max carried across pieces, and every piece boundary."""
     from defm_data.data import log1p3_cpu
 
     t = torch.from_numpy(d)
-    with pytest.MonkeyPatch.context() as mp:
+    with _steps(way) as mp:
         mp.setattr(log1p3_cpu, "PIECE", piece)
         assert _same_bits(log1p3(d, "defm"), release_op_sequence(t))
         assert _same_bits(log1p3(d, "defm", normalize=False), release_op_sequence(t, normalize=False))
@@ -343,3 +374,29 @@ def test_fast_kernels_on_a_real_frame_bitwise():
     batch = torch.stack([d, d * 7.5, torch.flip(d, (1,))])
     assert _same_bits(log1p3(batch, "defm"), release_op_sequence(batch))
     assert _same_bits(log1p3(batch, "paper"), paper_op_sequence(batch))
+
+
+def test_the_fused_steps_are_built_wherever_a_compiler_is():
+    import shutil
+
+    from defm_data.data import log1p3_cpu
+
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no C compiler: the kernels run their numpy steps")
+    assert log1p3_cpu._fused is not None, "make install should have built defm_data/data/_log1p3.c"
+
+
+def test_the_fused_steps_refuse_buffers_of_other_lengths():
+    from defm_data.data import log1p3_cpu
+
+    if log1p3_cpu._fused is None:
+        pytest.skip("the fused steps are not built here")
+    a, b = np.zeros(8, np.float32), np.zeros(7, np.float32)
+    with pytest.raises(ValueError, match="one length"):
+        log1p3_cpu._fused.defm_logs(a, a.copy(), b, 1.0, 1.0, 0.0, 1.0, 0.0, 1.0, False)
+    with pytest.raises(ValueError, match="one length"):
+        log1p3_cpu._fused.positive_min(np.zeros(3, np.uint8))
+    with pytest.raises(TypeError):  # read-only output
+        ro = np.zeros(8, np.float32)
+        ro.flags.writeable = False
+        log1p3_cpu._fused.min_max_channel(ro, 0.0, 1.0, False, False, 0.0, 1.0, False)

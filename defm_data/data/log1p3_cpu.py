@@ -1,6 +1,6 @@
 """The CPU kernels of :func:`defm_data.data.transforms.log1p3`: the presets' op sequences, the same bits, less time.
 
-Four things make them fast without changing a bit:
+Five things make them fast without changing a bit:
 
 * **blocks**: the work is done in blocks of about :data:`PIECE` elements (pieces of a large image, or several
   small images at once), so a block's input and its three output channels stay in cache while every
@@ -13,7 +13,11 @@ Four things make them fast without changing a bit:
 * **no needless passes**: ``nan_to_num`` runs only on blocks that hold a NaN or an infinity (it is the identity on
   the others);
 * **no full-image masks**: holes are made exactly +0.0 before ``log1p`` where the preset allows it, and reductions
-  skip them by bit tricks instead of ``where`` (see :func:`min_positive`).
+  skip them by bit tricks instead of ``where`` (see :func:`min_positive`);
+* **fused steps**: where the install found a C compiler, every step after ``log1p`` runs in one C loop per
+  channel pair (``_log1p3.c``, 8 elements at a time on AVX2 CPUs) with the same float32 operations in the same order
+  as the numpy steps, which remain for installs without it; a frame then reads its log values twice instead of
+  a dozen times.
 
 A piece boundary is a multiple of 64 elements from the image's start, so every piece but an image's last fills whole
 SIMD vectors and the bits cannot depend on where a piece ends (the tests cut images into pieces of 64 to 192
@@ -33,6 +37,11 @@ PIECE = 1 << 18
 
 #: below this depth log1p could round to 0 and a valid pixel would look like a hole to :func:`min_positive`
 SMALLEST_SAFE_DEPTH = np.float32(2.0 ** -60)
+
+try:  # the element-wise steps after log1p, fused in C (_log1p3.c); built where a C compiler was found at install
+    from . import _log1p3 as _fused
+except ImportError:
+    _fused = None
 
 _DEFM_MAX_DEPTH = 100.0  # metres: the release's clip and far-range scale
 _LOG1P_100 = np.float32(math.log1p(100.0))
@@ -64,6 +73,13 @@ def _normalize(x: np.ndarray, c: int, mean_std: NumpyMeanStd) -> None:
     if mean_std is not None:
         np.subtract(x, mean_std[0][c], out=x)
         np.divide(x, mean_std[1][c], out=x)
+
+
+def _fused_norm(mean_std: NumpyMeanStd) -> tuple[tuple[np.float32, ...], tuple[np.float32, ...], bool]:
+    """(means, stds, normalize) as the fused C steps take them."""
+    if mean_std is None:
+        return (_ZERO,) * 3, (_ONE,) * 3, False
+    return mean_std[0], mean_std[1], True
 
 
 def min_positive(a: np.ndarray, scratch: np.ndarray) -> np.ndarray:
@@ -103,9 +119,16 @@ def defm_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor:
     ch2 ``(L - min) / (max - min)`` over all pixels (zeros when flat), each then ``(x - mean) / std``.
     """
     out, out_np, src, src_np, blocks, lo, hi = _start(t)
+    m, s, norm = _fused_norm(mean_std)
     for im, px in blocks:
         log_t = out[im, 2, px]  # the min-max channel's slot holds L until its second pass
         _clean_into(src[im, px], src_np[im, px], log_t, _DEFM_MAX_DEPTH).log1p_()
+        if _fused is not None:
+            for i in range(im.start, im.stop):
+                a, b = _fused.defm_logs(out_np[i, 2, px], out_np[i, 0, px], out_np[i, 1, px], _LOG1P_100, _LOG1P_9,
+                                        m[0], s[0], m[1], s[1], norm)
+                lo[i], hi[i] = min(lo[i], a), max(hi[i], b)
+            continue
         lg, c0, c1 = out_np[im, 2, px], out_np[im, 0, px], out_np[im, 1, px]
         _normalize(np.divide(lg, _LOG1P_100, out=c0), 0, mean_std)
         _normalize(np.clip(np.divide(lg, _LOG1P_9, out=c1), _ZERO, _ONE, out=c1), 1, mean_std)
@@ -120,6 +143,10 @@ def defm_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor:
     flat = ~(span > 0)  # the release gives a flat image zeros
     lo[flat], span[flat] = 0.0, 1.0
     for im, px in blocks:
+        if _fused is not None:
+            for i in range(im.start, im.stop):
+                _fused.min_max_channel(out_np[i, 2, px], lo[i], span[i], False, flat[i], m[2], s[2], norm)
+            continue
         x2 = out_np[im, 2, px]
         np.divide(np.subtract(x2, lo[im, None], out=x2), span[im, None], out=x2)
         x2[flat[im]] = 0.0
@@ -136,9 +163,19 @@ def paper_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor | No
     valid pixel to 0; the caller then uses the definition.
     """
     out, out_np, src, src_np, blocks, lo, hi = _start(t)
+    m, s, norm = _fused_norm(mean_std)
     for im, px in blocks:
         log_t = out[im, 0, px]  # C1's slot holds L until C1's second pass
         _clean_into(src[im, px], src_np[im, px], log_t, None).abs_()  # abs: a -0.0 input becomes +0.0 like every hole
+        if _fused is not None:
+            if any(_fused.positive_min(out_np[i, 0, px]) < SMALLEST_SAFE_DEPTH for i in range(im.start, im.stop)):
+                return None
+            log_t.log1p_()
+            for i in range(im.start, im.stop):
+                a, b = _fused.paper_logs(out_np[i, 0, px], out_np[i, 1, px], out_np[i, 2, px], _LOG1P_10, _LOG1P_100,
+                                         m[1], s[1], m[2], s[2], norm)
+                lo[i], hi[i] = min(lo[i], a), max(hi[i], b)
+            continue
         lg, c2, c3 = out_np[im, 0, px], out_np[im, 1, px], out_np[im, 2, px]
         # C3's slot is free until C3 is written: min_positive's scratch, so that no call allocates a block's worth
         # (a fresh buffer of that size can come from the OS and fault in page by page on every call)
@@ -155,6 +192,10 @@ def paper_channels(t: torch.Tensor, mean_std: NumpyMeanStd) -> torch.Tensor | No
     lo[~ok] = 0.0
     lo_t = torch.from_numpy(lo)[:, None]
     for im, px in blocks:
+        if _fused is not None:
+            for i in range(im.start, im.stop):
+                _fused.min_max_channel(out_np[i, 0, px], lo[i], span[i], True, not ok[i], m[0], s[0], norm)
+            continue
         x1 = out[im, 0, px].clamp_(min=lo_t[im]).numpy()  # max(L, L_min)
         np.divide(np.subtract(x1, lo[im, None], out=x1), span[im, None], out=x1)
         x1[~ok[im]] = 0.0
