@@ -2,8 +2,9 @@
 
 The floor is the work no implementation of either preset can avoid: torch's ``log1p`` over the frame (the one
 transcendental, and the one whose bits the release fixes) written into the third output channel, plus one
-division into each of the other two. ``masked`` is the paper preset written with full-image masks (its definition,
-and how it ran before), for scale. Variants are interleaved round by round, in an order that rotates, so a busy machine slows them alike;
+division into each of the other two. ``numpy steps`` run the kernels without their fused C steps, as an install
+without a C compiler does; ``masked`` is the paper preset written with full-image masks (its definition), for scale.
+Variants are interleaved round by round, in an order that rotates, so a busy machine slows them alike;
 the figure is the median round's CPU time (steal time on a shared VM is not counted), run twice: with
 glibc's default malloc, where freed output buffers return to the OS and fresh ones fault in page by page (a
 process of your own that has not called ``defm_data.keep_freed_memory()``), and then as every ``defm-data``
@@ -32,6 +33,7 @@ from _rounds import rotated  # noqa: E402
 from bench_loader import base_frames, make_frame  # noqa: E402
 
 from defm_data import malloc  # noqa: E402
+from defm_data.data import log1p3_cpu  # noqa: E402
 from defm_data.data.transforms import _paper_channels_masked, log1p3  # noqa: E402
 from defm_data.malloc import keep_freed_memory  # noqa: E402
 
@@ -63,6 +65,8 @@ def main() -> None:
         "paper, torch in": lambda: [log1p3(t, "paper") for t in tensors],
         "defm, numpy in": lambda: [log1p3(f, "defm") for f in frames],
         "defm, torch in": lambda: [log1p3(t, "defm") for t in tensors],
+        "paper, torch in, numpy steps": lambda: numpy_steps(lambda: [log1p3(t, "paper") for t in tensors]),
+        "defm, torch in, numpy steps": lambda: numpy_steps(lambda: [log1p3(t, "defm") for t in tensors]),
         "paper, masked definition": lambda: [_paper_channels_masked(t[None], None) for t in tensors],
     }
     for fn in variants.values():
@@ -81,6 +85,15 @@ def main() -> None:
           f"M_MMAP_THRESHOLD {malloc.MMAP_THRESHOLD >> 20} MiB, M_TRIM_THRESHOLD {malloc.TRIM_THRESHOLD >> 20} MiB)"
           + ("" if kept else ": NOT APPLIED here (not glibc, tuned by the environment, or opted out)"))
     report(variants, args.rounds)
+
+
+def numpy_steps(run):
+    """``run()`` with the kernels' numpy steps instead of the fused C ones, as an install without a C compiler."""
+    fused, log1p3_cpu._fused = log1p3_cpu._fused, None
+    try:
+        return run()
+    finally:
+        log1p3_cpu._fused = fused
 
 
 def report(variants: dict, rounds: int) -> None:
