@@ -12,6 +12,8 @@ from pathlib import Path
 from typing import Any
 
 from .convert.engine import ConvertSpec, convert
+from .errors import DefmError
+from .malloc import keep_freed_memory
 from .sets.preview import preview_grid
 from .sets.reader import iter_samples
 from .sets.stats import compute_stats
@@ -54,20 +56,51 @@ def demo_mixture(out: Path) -> dict:
     return mix
 
 
+#: what the demo writes at the top of its output folder; a folder that holds anything else is not the demo's own
+DEMO_NAMES = frozenset({"sets", "pretrain", "distill", "features", "preview.png", "stats.json", "stats.png",
+                        "pca.png"})
+
+
+class DemoOutputError(DefmError):
+    """An output folder that holds files the demo did not write: the demo overwrites and deletes in its folder."""
+
+
+def claim_output(out: Path, fresh: bool) -> None:
+    """Make ``out`` the demo's folder: new, or holding nothing but what the demo writes (:data:`DEMO_NAMES`).
+
+    The demo replaces its sets and runs in there, and ``fresh`` empties it first, so a folder with anything else in
+    it is refused untouched rather than have files the demo did not write overwritten or deleted.
+    """
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise DemoOutputError(f"{out}: is not a folder of the demo's own (a link or a file); choose another --out")
+    if out.exists():
+        foreign = sorted(p.name for p in out.iterdir() if p.name not in DEMO_NAMES)
+        if foreign:
+            shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+            raise DemoOutputError(f"{out}: holds {shown}, which the demo does not write; choose another --out")
+        if fresh:
+            for p in out.iterdir():
+                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", type=Path, default=Path("demo_out"))
     ap.add_argument("--per-regime", type=int, default=600)
     ap.add_argument("--val", type=int, default=450)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--fresh", action="store_true", help="delete --out first")
+    ap.add_argument("--fresh", action="store_true",
+                    help="empty --out first (a folder holding anything the demo does not write is refused)")
     ap.add_argument("--train-iters", type=int, default=200)
     ap.add_argument("--distill-iters", type=int, default=80)
     ap.add_argument("--data-only", action="store_true", help="stop after the data steps")
     args = ap.parse_args(argv)
-    if args.fresh and args.out.exists():
-        shutil.rmtree(args.out)
-    args.out.mkdir(parents=True, exist_ok=True)
+    keep_freed_memory()  # as every defm-data command does (malloc.py)
+    try:
+        claim_output(args.out, args.fresh)
+    except DemoOutputError as e:
+        raise SystemExit(f"error: {e}") from None
     t_all = time.perf_counter()
 
     t = step("1. generate + convert the synthetic sets (tabletop 0.2-1.5 m, rooms 1-10 m, outdoor 5-100 m)")
