@@ -72,7 +72,7 @@ def claim_output(out: Path, fresh: bool) -> None:
     it is refused untouched rather than have files the demo did not write overwritten or deleted.
     """
     if out.is_symlink() or (out.exists() and not out.is_dir()):
-        raise DemoOutputError(f"{out}: is not a folder of the demo's own (a link or a file); choose another --out")
+        raise DemoOutputError(f"{out}: is a link or a file, not a folder of the demo's own; choose another --out")
     if out.exists():
         foreign = sorted(p.name for p in out.iterdir() if p.name not in DEMO_NAMES)
         if foreign:
@@ -80,7 +80,10 @@ def claim_output(out: Path, fresh: bool) -> None:
             raise DemoOutputError(f"{out}: holds {shown}, which the demo does not write; choose another --out")
         if fresh:
             for p in out.iterdir():
-                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p)
+                else:
+                    p.unlink()  # a link is removed, never followed
     out.mkdir(parents=True, exist_ok=True)
 
 

@@ -45,11 +45,11 @@ def test_a_link_or_a_file_is_refused(tmp_path):
     (tmp_path / "target").mkdir()
     (tmp_path / "target" / "keep.txt").write_text("keep")
     os.symlink(tmp_path / "target", tmp_path / "link")
-    with pytest.raises(DemoOutputError, match="a link or a file"):
+    with pytest.raises(DemoOutputError, match="is a link or a file"):
         claim_output(tmp_path / "link", fresh=True)
     assert (tmp_path / "target" / "keep.txt").read_text() == "keep"
     (tmp_path / "f").write_text("x")
-    with pytest.raises(DemoOutputError, match="a link or a file"):
+    with pytest.raises(DemoOutputError, match="is a link or a file"):
         claim_output(tmp_path / "f", fresh=True)
 
 
