@@ -12,8 +12,8 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 
-# Reinstall when the project's dependency list or one of its C sources changes (the install builds them in place). A plain
-# pip install (no uv/poetry) so torch comes from the machine's wheel cache where there is one.
+# Reinstall when the project's dependency list or one of its C sources changes (the install builds them in
+# place). A plain pip install (no uv/poetry) so torch comes from the machine's wheel cache where there is one.
 # Azurite (Azure Blob Storage's emulator, for the az:// tests) comes from npm; without it those tests are skipped.
 $(STAMP): pyproject.toml defm_data/format/_counts.c defm_data/data/_log1p3.c | $(BIN)/python
 	$(BIN)/python -m pip install -q -e ".[all]"
