@@ -196,21 +196,23 @@ AVX2 static Py_ssize_t min_max_wide(float *x, Py_ssize_t n, const MinMax *p) {
 
 /* ------------------------------------------------------------------------------------------------ Python */
 
+static void release(Py_buffer *b, int n) {
+    for (int i = 0; i < n; i++)
+        PyBuffer_Release(&b[i]);
+}
+
+/* The element count of n float32 buffers of one length; else 0 with a ValueError set and the buffers released. */
 static int float_buffers(Py_buffer *b, int n, Py_ssize_t *len) {
     for (int i = 0; i < n; i++) {
         if (b[i].len % 4 || b[i].len != b[0].len) {
             PyErr_Format(PyExc_ValueError, "buffers of %zd and %zd bytes: expected float32 buffers of one length",
                          b[0].len, b[i].len);
+            release(b, n);
             return 0;
         }
     }
     *len = b[0].len / 4;
     return 1;
-}
-
-static void release(Py_buffer *b, int n) {
-    for (int i = 0; i < n; i++)
-        PyBuffer_Release(&b[i]);
 }
 
 /* defm_logs and paper_logs: one signature, one of the two element steps */
@@ -221,10 +223,8 @@ static PyObject *logs(PyObject *args, int defm) {
                           &p.normalize))
         return NULL;
     Py_ssize_t n;
-    if (!float_buffers(b, 3, &n)) {
-        release(b, 3);
+    if (!float_buffers(b, 3, &n))
         return NULL;
-    }
     const float *L = (const float *)b[0].buf;
     float *x = (float *)b[1].buf, *y = (float *)b[2].buf;
     float lo = INFINITY, hi = -INFINITY, lo_rest = INFINITY, hi_rest = -INFINITY;
@@ -254,10 +254,8 @@ static PyObject *positive_min(PyObject *self, PyObject *args) {
     if (!PyArg_ParseTuple(args, "y*", &b[0]))
         return NULL;
     Py_ssize_t n;
-    if (!float_buffers(b, 1, &n)) {
-        release(b, 1);
+    if (!float_buffers(b, 1, &n))
         return NULL;
-    }
     const float *x = (const float *)b[0].buf;
     float lo = INFINITY;
     Py_ssize_t i = 0;
@@ -279,10 +277,8 @@ static PyObject *min_max_channel(PyObject *self, PyObject *args) {
     if (!PyArg_ParseTuple(args, "w*ffppffp", &b[0], &p.lo, &p.span, &p.floor, &p.zero, &p.m, &p.s, &p.normalize))
         return NULL;
     Py_ssize_t n;
-    if (!float_buffers(b, 1, &n)) {
-        release(b, 1);
+    if (!float_buffers(b, 1, &n))
         return NULL;
-    }
     float *x = (float *)b[0].buf;
     Py_ssize_t done = 0;
     Py_BEGIN_ALLOW_THREADS
