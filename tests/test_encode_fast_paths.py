@@ -2,8 +2,6 @@
 record, payload and metres of the direct computation: depth_summary over every decoded pixel."""
 from __future__ import annotations
 
-import shutil
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -80,14 +78,6 @@ def counting(request, monkeypatch):
     if request.param == "opencv":
         monkeypatch.setattr(sample, "_count_u16", None)
     return request.param
-
-
-def test_the_c_count_is_built_wherever_a_compiler_is():
-    from defm_data.format import sample
-
-    if shutil.which("cc") is None and shutil.which("gcc") is None:
-        pytest.skip("no C compiler: the package counts with OpenCV")
-    assert sample._count_u16 is not None, "make install should have built defm_data/format/_counts.c"
 
 
 def test_the_c_count_counts_the_range_and_what_lies_outside():

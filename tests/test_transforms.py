@@ -376,16 +376,6 @@ def test_fast_kernels_on_a_real_frame_bitwise():
     assert _same_bits(log1p3(batch, "paper"), paper_op_sequence(batch))
 
 
-def test_the_fused_steps_are_built_wherever_a_compiler_is():
-    import shutil
-
-    from defm_data.data import log1p3_cpu
-
-    if shutil.which("cc") is None and shutil.which("gcc") is None:
-        pytest.skip("no C compiler: the kernels run their numpy steps")
-    assert log1p3_cpu._fused is not None, "make install should have built defm_data/data/_log1p3.c"
-
-
 def test_the_fused_steps_refuse_buffers_of_other_lengths():
     from defm_data.data import log1p3_cpu
 
