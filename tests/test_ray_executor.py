@@ -58,17 +58,15 @@ def test_driver_refuses_shards_it_cannot_see(tmp_path):
         _check_visible(tmp_path, {"unit": 3, "shards": [{"path": "b.tar", "bytes": 10}]})
 
 
-def test_a_ray_task_computes_with_one_opencv_thread(monkeypatch):
+def test_a_ray_task_computes_with_one_opencv_thread():
     """A task has one CPU: OpenCV's pool would burn the CPU of the tasks beside it. The setting ends with the task."""
     import cv2
 
-    from defm_data.convert.executors import ray as ray_executor
+    from defm_data.convert.executors.ray import _in_one_thread
 
-    seen = []
-    monkeypatch.setattr(ray_executor, "run_unit", lambda *a: seen.append((a, cv2.getNumThreads())) or {"unit": a[1]})
     cv2.setNumThreads(2)
     try:
-        assert ray_executor.run_unit_in_one_thread("spec", 3, ["a"], {"s": 0}) == {"unit": 3}
-        assert seen == [(("spec", 3, ["a"], {"s": 0}), 1)] and cv2.getNumThreads() == 2
+        assert _in_one_thread(lambda shared, task: (shared, task, cv2.getNumThreads()), "spec", 3) == ("spec", 3, 1)
+        assert cv2.getNumThreads() == 2
     finally:
         cv2.setNumThreads(-1)

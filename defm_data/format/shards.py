@@ -13,6 +13,7 @@ import os
 import tarfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 from .. import storage
 
@@ -60,6 +61,64 @@ def sha256_file(path: str | os.PathLike, bufsize: int = 1 << 20) -> str:
         while chunk := f.read(bufsize):
             h.update(chunk)
     return h.hexdigest()
+
+
+class HashingReader:
+    """A file read by a parser that seeks (the strict tar scan), hashed front to back as it goes: the sha256 of
+    the whole file from the one read the parse makes.
+
+    Bytes the parser skips (members it does not keep, a jump to the next index row after damage) are read and
+    hashed as it passes them; a backward seek re-reads without hashing again. :meth:`hexdigest` hashes what is left
+    up to ``size``. So ``verify`` and ``shard`` read a shard (a remote object too) once, not once to hash and
+    again to decode.
+    """
+
+    def __init__(self, f: BinaryIO, size: int, bufsize: int = 1 << 20):
+        self._f, self.size, self._bufsize = f, size, bufsize
+        self._hash = hashlib.sha256()
+        self._hashed = 0  # the bytes [0, _hashed) are in the hash
+        self._pos = 0
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, pos: int, whence: int = os.SEEK_SET) -> int:
+        if whence != os.SEEK_SET:
+            raise ValueError("HashingReader seeks only from the start")
+        self._pos = pos
+        return pos
+
+    def _hash_up_to(self, pos: int) -> None:
+        """Read and hash the bytes [_hashed, pos) that the parser skipped."""
+        if self._f.tell() != self._hashed:
+            self._f.seek(self._hashed)
+        while self._hashed < pos:
+            chunk = self._f.read(min(self._bufsize, pos - self._hashed))
+            if not chunk:
+                break
+            self._hash.update(chunk)
+            self._hashed += len(chunk)
+
+    def read(self, n: int = -1) -> bytes:
+        if self._pos > self._hashed:
+            self._hash_up_to(self._pos)
+        if self._f.tell() != self._pos:
+            self._f.seek(self._pos)
+        data = self._f.read(n)
+        end = self._pos + len(data)
+        if end > self._hashed:
+            self._hash.update(memoryview(data)[self._hashed - self._pos:])
+            self._hashed = end
+        self._pos = end
+        return data
+
+    def hexdigest(self) -> str:
+        """The sha256 of the file's first ``size`` bytes (the rest is read now if the parse stopped early)."""
+        self._hash_up_to(self.size)
+        return self._hash.hexdigest()
+
+    def close(self) -> None:
+        self._f.close()
 
 
 def member_bytes(key: str, members: dict[str, bytes]) -> bytes:

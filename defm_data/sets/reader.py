@@ -8,6 +8,7 @@ shard is recovered from ``index.parquet``: reading resumes at the first index ro
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import stat
 from collections import Counter
@@ -22,6 +23,7 @@ from ..format.codec import DEPTH_MEMBER, SEG_MEMBER
 from ..format.manifest import (INDEX_NAME, MANIFEST_NAME, ManifestError, load_manifest, read_index,
                                resolve_set_dir)
 from ..format.record import SampleError, decode_members
+from ..format.shards import HashingReader
 from ..format.tarscan import TarFormatError, TarSample, scan_tar
 from .. import storage
 
@@ -108,16 +110,27 @@ def _decode(ts: TarSample, where: str, errors: ReadErrors, with_seg: bool,
         return None
 
 
+@dataclass
+class ShardRead:
+    """What one read of a shard saw besides its samples: its size, and the sha256 of all of its bytes (both None
+    when it could not be opened; the digest also None when a read failed)."""
+
+    size: int | None = None
+    sha256: str | None = None
+
+
 def scan_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True,
                rows: list[IndexRow] | None = None, decode: bool = True,
-               stored: bool = False) -> Iterator[ShardSample]:
+               stored: bool = False, read: ShardRead | None = None) -> Iterator[ShardSample]:
     """Every sample group of one shard with its byte range, decoded; problems are counted in ``errors``.
 
     After a broken tar structure the scan resumes at the first index row (``rows``, else the set's index)
     beyond the damage; the sample being read when it broke is kept only if the index says it was complete (with
     no index, if it decodes).
     ``decode=False`` only walks the tar (``sample`` is then always None); ``stored=True`` decodes the stored
-    array as ``"stored"`` instead of metres (see :func:`defm_data.format.record.decode_members`).
+    array as ``"stored"`` instead of metres (see :func:`defm_data.format.record.decode_members`). With ``read``,
+    the same pass hashes the whole file (:class:`~defm_data.format.shards.HashingReader`) and fills in its size
+    and sha256 once the scan has run to its end.
     """
     errors = errors if errors is not None else ReadErrors()
     where = storage.display(path)
@@ -132,30 +145,41 @@ def scan_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, wit
     except (OSError, storage.StorageError) as e:
         errors.add("unreadable_shard", f"{where}: cannot open ({e})")
         return
-    with f:
+    hashing = None
+    if read is not None:
+        read.size = size
+        f = hashing = HashingReader(f, size)  # type: ignore[assignment]
+    with contextlib.closing(f):
         start = 0
         while True:
             try:
-                for ts in scan_tar(f, _KEEP, where, start=start, file_size=size):
-                    yield ShardSample(ts, _decode(ts, where, errors, with_seg, stored) if decode else None)
-                return
+                try:
+                    for ts in scan_tar(f, _KEEP, where, start=start, file_size=size):
+                        yield ShardSample(ts, _decode(ts, where, errors, with_seg, stored) if decode else None)
+                    done = True
+                except TarFormatError as e:
+                    done = False
+                    if rows is None:
+                        rows = index_rows_for(path) or []
+                    pending = e.pending  # complete if the index says so; with no index, decoding decides
+                    if pending is not None and (not rows or IndexRow(pending.key, pending.offset, pending.size) in rows):
+                        yield ShardSample(pending, _decode(pending, where, errors, with_seg, stored) if decode else None)
+                    nxt = next((r.offset for r in rows if r.offset > e.offset), None)
+                    lost = sum(1 for r in rows if r.offset + r.size > size)
+                    note = (f"; resuming at byte {nxt} from the index" if nxt is not None and nxt < size else
+                            "; no index row after it" if rows else "; no index to recover the rest from")
+                    errors.add(e.reason, f"{e}{note}" + (f" ({lost} indexed samples lie past the end)" if lost else ""))
+                    if nxt is None or nxt >= size:
+                        done = True
+                    else:
+                        start = nxt
+                if done:
+                    if hashing is not None:
+                        read.sha256 = hashing.hexdigest()  # type: ignore[union-attr]
+                    return
             except (OSError, storage.StorageError) as e:  # a read that failed past its retries
                 errors.add("unreadable_shard", f"{where}: read failed ({e})")
                 return
-            except TarFormatError as e:
-                if rows is None:
-                    rows = index_rows_for(path) or []
-                pending = e.pending  # complete if the index says so; with no index, decoding decides
-                if pending is not None and (not rows or IndexRow(pending.key, pending.offset, pending.size) in rows):
-                    yield ShardSample(pending, _decode(pending, where, errors, with_seg, stored) if decode else None)
-                nxt = next((r.offset for r in rows if r.offset > e.offset), None)
-                lost = sum(1 for r in rows if r.offset + r.size > size)
-                note = (f"; resuming at byte {nxt} from the index" if nxt is not None and nxt < size else
-                        "; no index row after it" if rows else "; no index to recover the rest from")
-                errors.add(e.reason, f"{e}{note}" + (f" ({lost} indexed samples lie past the end)" if lost else ""))
-                if nxt is None or nxt >= size:
-                    return
-                start = nxt
 
 
 class _NotAFile(OSError):

@@ -20,7 +20,7 @@ import os
 from collections import deque
 from pathlib import Path
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable, Sequence
 
 from ...parallel import compute_threads
 from ..converter import ConversionError
@@ -57,12 +57,15 @@ def _connect(ray, address: str | None) -> bool:
     return True
 
 
-def run_unit_in_one_thread(spec: ConvertSpec, unit: int, items: list[str],
-                           offsets: dict[str, int] | None = None) -> dict[str, Any]:
-    """:func:`run_unit` in a Ray task of one CPU: OpenCV's pool of threads would burn the CPU of the tasks beside it
-    (``calcHist`` takes twice the CPU time in the same wall time with two threads)."""
+def _in_one_thread(fn: Callable[[Any, Any], Any], shared: Any, task: Any) -> Any:
+    """``fn(shared, task)`` in a Ray task of one CPU: OpenCV's pool of threads would burn the CPU of the tasks
+    beside it (``calcHist`` takes twice the CPU time in the same wall time with two threads)."""
     with compute_threads(1):
-        return run_unit(spec, unit, items, offsets)
+        return fn(shared, task)
+
+
+def _run_unit_job(spec: ConvertSpec, job: tuple[int, list[str], dict[str, int]]) -> dict[str, Any]:
+    return run_unit(spec, *job)
 
 
 def _check_visible(out: Path, rec: dict[str, Any]) -> None:
@@ -82,37 +85,66 @@ class RayExecutor:
         run_units_ray(spec, plan, todo, on_done, address=self.address)
 
 
-def run_units_ray(spec: ConvertSpec, plan: Plan, todo: list[int], on_done: OnDone, address: str | None = None) -> None:
-    """Run the units ``todo`` of ``plan`` as Ray tasks; ``on_done(record)`` for each, in completion order."""
-    if not todo:
+def run_tasks_ray(fn: Callable[[Any, Any], Any], shared: Any, tasks: Sequence[Any], *,
+                  on_result: Callable[[int, Any], None], address: str | None = None,
+                  describe: Callable[[int], str] = lambda i: f"task {i}") -> None:
+    """``fn(shared, task)`` for every task as Ray tasks of one CPU; ``on_result(i, result)`` in the driver, in
+    completion order. ``shared`` goes into the object store once, not once per task; ``fn`` must be a module-level
+    function. The conversion's units and the whole-set passes (``verify``, ``shard``, ``stats``) run through here."""
+    if not tasks:
         return
     ray = _import_ray()
     started = _connect(ray, address)
-    out = Path(spec.out)
     try:
-        task = ray.remote(num_cpus=1, max_retries=0)(run_unit_in_one_thread)
-        spec_ref = ray.put(spec)  # one copy in the object store, not one per task
+        remote = ray.remote(num_cpus=1, max_retries=0)(_in_one_thread)
+        shared_ref = ray.put(shared)
         cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
         window = max(2, IN_FLIGHT_PER_CPU * cpus)
-        queue = deque(todo)
+        queue = deque(range(len(tasks)))
         running: dict[Any, int] = {}
         try:
             while queue or running:
                 while queue and len(running) < window:
-                    u = queue.popleft()
-                    running[task.remote(spec_ref, u, plan.unit_items(u), plan.unit_offsets(u))] = u
+                    i = queue.popleft()
+                    running[remote.remote(fn, shared_ref, tasks[i])] = i
                 ready, _ = ray.wait(list(running), num_returns=1)
                 for ref in ready:
-                    u = running.pop(ref)
+                    i = running.pop(ref)
                     try:
-                        rec = ray.get(ref)
+                        result = ray.get(ref)
                     except ray.exceptions.RayError as e:
-                        raise ConversionError(f"--executor ray: unit {u} failed: {e}") from e
-                    _check_visible(out, rec)
-                    on_done(rec)
+                        raise ConversionError(f"--executor ray: {describe(i)} failed: {e}") from e
+                    on_result(i, result)
         finally:
-            for ref in running:  # an error or Ctrl-C: do not leave orphan tasks writing into --out
+            for ref in running:  # an error or Ctrl-C: do not leave orphan tasks writing into the output
                 ray.cancel(ref, force=True)
     finally:
         if started:
             ray.shutdown()
+
+
+def run_units_ray(spec: ConvertSpec, plan: Plan, todo: list[int], on_done: OnDone, address: str | None = None) -> None:
+    """Run the units ``todo`` of ``plan`` as Ray tasks; ``on_done(record)`` for each, in completion order."""
+    out = Path(spec.out)
+
+    def on_result(i: int, rec: dict[str, Any]) -> None:
+        _check_visible(out, rec)
+        on_done(rec)
+
+    run_tasks_ray(_run_unit_job, spec, _UnitJobs(plan, todo), on_result=on_result, address=address,
+                  describe=lambda i: f"unit {todo[i]}")
+
+
+@dataclass
+class _UnitJobs(Sequence):
+    """Each unit's inputs, made as its task is submitted (not every unit's at once)."""
+
+    plan: Plan
+    todo: list[int]
+
+    def __len__(self) -> int:
+        return len(self.todo)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        u = self.todo[i]
+        return u, self.plan.unit_items(u), self.plan.unit_offsets(u)
