@@ -137,7 +137,9 @@ def _finalize_if_complete(out: Path, plan: Plan, spec: ConvertSpec, conv: Conver
         if rec is None:
             return False
         records.append(rec)
-    write_set_files(out, plan, spec, conv, records)
+    with outdir.finalizing(out):
+        if outdir.inspect_output(out).kind != "finished":  # else another --part wrote them while this one ran
+            write_set_files(out, plan, spec, conv, records)
     return True
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..format import manifest as mf
@@ -20,21 +19,21 @@ def write_set_files(out: Path, plan: Plan, spec: ConvertSpec, conv: Converter, r
     shards: list[dict] = []
     skipped, ignored = load_input_report(out)
     curation: dict = {"kept": 0, "dropped": {"target_count": plan.dropped_by_target} if plan.dropped_by_target else {}}
-    tables = []
-    for u, rec in enumerate(records):
+    for rec in records:
         shards.extend(rec["shards"])
         mf.merge_skips(skipped, rec["skipped"])
         mf.merge_curation(curation, rec["curation"])
-        tables.append(pq.read_table(out / UNITS_DIR / f"{unit_name(u)}.parquet"))
-    index = pa.concat_tables(tables) if tables else mf.INDEX_SCHEMA.empty_table()
-    # the last two --part processes may finish together: each writes through a temporary name of its own
-    tmp = out / f".{mf.INDEX_NAME}.{os.getpid()}.tmp"
-    pq.write_table(index, tmp)
-    os.replace(tmp, out / mf.INDEX_NAME)
+    # one unit's rows in memory at a time; the last two --part processes may finish together: each writes through
+    # a temporary name of its own
+    index_sha256 = mf.write_index_tables(out / mf.INDEX_NAME,
+                                         (pq.read_table(out / UNITS_DIR / f"{unit_name(u)}.parquet")
+                                          for u in range(len(records))),
+                                         tmp_name=f".{mf.INDEX_NAME}.{os.getpid()}.tmp")
     man = mf.new_manifest(source=spec.source, options=spec.options,
                           curation_options=curation_for(type(conv), spec.curation).to_json(),
                           shards=shards, skipped=skipped, curation=curation,
                           extra={"input": spec.root, "converter_kind": conv.kind, "num_inputs": len(plan.items),
                                  "ignored": ignored,
-                                 "storage": {"float": spec.float_storage, "zstd_level": spec.zstd_level}})
+                                 "storage": {"float": spec.float_storage, "zstd_level": spec.zstd_level}},
+                          index_sha256=index_sha256)
     outdir.shared_write_json(out / mf.MANIFEST_NAME, man)

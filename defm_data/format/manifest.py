@@ -7,7 +7,7 @@ manifest.json::
      "shards": [{"path", "num_samples", "bytes", "sha256", "first_key", "last_key"}, ...],
      "skipped": {"reason": {"count": n, "examples": ["file: why", ...]}},
      "curation": {"kept": n, "dropped": {"reason": n}},
-     "index": "index.parquet", "record_version": 1}
+     "index": "index.parquet", "index_sha256": "...", "record_version": 1}
 """
 from __future__ import annotations
 
@@ -58,15 +58,58 @@ def atomic_write_json(path: Path, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
 
 
-def write_index(path: Path, rows: Iterable[dict]) -> None:
+#: rows per Parquet row group of an index: readers that stream an index (``verify``, ``inspect``, the stream's
+#: index build) hold one group at a time
+ROW_GROUP_ROWS = 1 << 16
+
+
+def write_index(path: Path, rows: Iterable[dict] | pa.Table) -> None:
+    """Write an index (rows as dicts, or a table of :data:`INDEX_SCHEMA`) atomically."""
+    write_index_tables(path, [rows if isinstance(rows, pa.Table) else _table_of_rows(rows)])
+
+
+def _table_of_rows(rows: Iterable[dict]) -> pa.Table:
     cols: dict[str, list] = {name: [] for name in INDEX_SCHEMA.names}
     for r in rows:
         for name in INDEX_SCHEMA.names:
             cols[name].append(r.get(name))
-    table = pa.table(cols, schema=INDEX_SCHEMA)
-    tmp = path.with_name(f".{path.name}.tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    return pa.table(cols, schema=INDEX_SCHEMA)
+
+
+def write_index_tables(path: Path, tables: Iterable[pa.Table], *, tmp_name: str | None = None) -> str:
+    """Write the concatenation of ``tables`` (each :data:`INDEX_SCHEMA`, in order) as one index, streamed: one
+    row group of :data:`ROW_GROUP_ROWS` rows at a time is in memory, whatever the index's length. The row groups
+    depend only on the rows, not on how they were cut into tables. Atomic; returns the file's sha256."""
+    import hashlib
+
+    path = Path(path)
+    tmp = path.with_name(tmp_name or f".{path.name}.tmp")
+    pending: list[pa.Table] = []
+    held, groups = 0, 0
+    try:
+        with pq.ParquetWriter(tmp, INDEX_SCHEMA) as w:
+            for t in tables:
+                t = t.select(INDEX_SCHEMA.names).cast(INDEX_SCHEMA)
+                while t.num_rows:
+                    take = min(t.num_rows, ROW_GROUP_ROWS - held)
+                    pending.append(t.slice(0, take))
+                    held += take
+                    t = t.slice(take)
+                    if held == ROW_GROUP_ROWS:
+                        w.write_table(pa.concat_tables(pending), row_group_size=ROW_GROUP_ROWS)
+                        pending, held, groups = [], 0, groups + 1
+            if pending or not groups:  # an empty index still has its schema
+                w.write_table(pa.concat_tables(pending) if pending else INDEX_SCHEMA.empty_table(),
+                              row_group_size=ROW_GROUP_ROWS)
+        h = hashlib.sha256()
+        with open(tmp, "rb") as f:
+            while chunk := f.read(1 << 20):
+                h.update(chunk)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return h.hexdigest()
 
 
 def read_index(path: Path | str, columns: list[str] | None = None, *, max_rows: int | None = None) -> pa.Table:
@@ -130,6 +173,10 @@ def _is_count(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
+def _is_sha256(v: Any) -> bool:
+    return isinstance(v, str) and len(v) == 64 and all(c in "0123456789abcdef" for c in v)
+
+
 def safe_relative_path(p: Any) -> bool:
     """A non-empty relative path string without ``..`` or NUL: it cannot leave the folder it is joined to."""
     if not isinstance(p, str) or not p or "\0" in p:
@@ -154,11 +201,13 @@ def _check_fields(m: dict[str, Any], mp: str) -> None:
             if not _is_count(s.get(f)):
                 raise ManifestError(f"{mp}: shards[{i}].{f} = {s.get(f)!r} is not a count")
         sha = s.get("sha256")
-        if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
+        if not _is_sha256(sha):
             raise ManifestError(f"{mp}: shards[{i}].sha256 = {sha!r} is not a sha256 hex digest")
     if not _is_count(m.get("num_samples")):
         raise ManifestError(f"{mp}: num_samples = {m.get('num_samples')!r} is not a count")
     index = m.get("index", INDEX_NAME)
+    if "index_sha256" in m and not _is_sha256(m["index_sha256"]):
+        raise ManifestError(f"{mp}: index_sha256 = {m['index_sha256']!r} is not a sha256 hex digest")
     if not safe_relative_path(index):
         raise ManifestError(f"{mp}: unsafe index path {index!r}")
     if not isinstance(m.get("source", ""), str):
@@ -166,7 +215,10 @@ def _check_fields(m: dict[str, Any], mp: str) -> None:
 
 
 def new_manifest(*, source: str, options: dict, curation_options: dict | None, shards: list[dict],
-                 skipped: dict, curation: dict, extra: dict | None = None) -> dict[str, Any]:
+                 skipped: dict, curation: dict, extra: dict | None = None,
+                 index_sha256: str | None = None) -> dict[str, Any]:
+    """A manifest; ``index_sha256``, the sha256 of the index file's bytes, is recorded when given (every writer
+    of this tool gives it; ``verify`` checks it; sets written before it was recorded have none)."""
     return {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
@@ -182,6 +234,7 @@ def new_manifest(*, source: str, options: dict, curation_options: dict | None, s
         "skipped": skipped,
         "curation": curation,
         "index": INDEX_NAME,
+        **({"index_sha256": index_sha256} if index_sha256 is not None else {}),
         **(extra or {}),
     }
 

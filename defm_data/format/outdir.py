@@ -370,6 +370,27 @@ class OutputLock:
             self._fd = None
 
 
+#: the byte of ``.defm-lock`` that the one process writing a set's final files holds (beyond any unit's byte)
+FINALIZE_BYTE = 1 << 40
+
+
+@contextmanager
+def finalizing(folder: str | os.PathLike) -> Iterator[None]:
+    """Held while a set's index and manifest are written from its finished units: two ``--part`` runs that
+    finish together take turns (the second finds the manifest written and leaves it). Waits; it does not refuse."""
+    path = Path(folder) / LOCK_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.lockf(fd, fcntl.LOCK_EX, 1, FINALIZE_BYTE)
+        except OSError as e:
+            if e.errno not in _NO_LOCKS:
+                raise
+        yield
+    finally:
+        os.close(fd)
+
+
 def _holder(fd: int, start: int, length: int) -> int | None:
     """The pid holding a conflicting lock (``F_GETLK``), where the platform's ``struct flock`` layout is known."""
     layout = {"linux": "hhqqi4x"}.get(sys.platform) or ("qqihh" if sys.platform == "darwin" else None)

@@ -70,11 +70,12 @@ class HashingReader:
     Bytes the parser skips (members it does not keep, a jump to the next index row after damage) are read and
     hashed as it passes them; a backward seek re-reads without hashing again. :meth:`hexdigest` hashes what is left
     up to ``size``. So ``verify`` and ``shard`` read a shard (a remote object too) once, not once to hash and
-    again to decode.
+    again to decode. ``copy_to`` (an open file) receives every byte as it is hashed: a local copy from that one
+    read.
     """
 
-    def __init__(self, f: BinaryIO, size: int, bufsize: int = 1 << 20):
-        self._f, self.size, self._bufsize = f, size, bufsize
+    def __init__(self, f: BinaryIO, size: int, bufsize: int = 1 << 20, copy_to: BinaryIO | None = None):
+        self._f, self.size, self._bufsize, self._copy = f, size, bufsize, copy_to
         self._hash = hashlib.sha256()
         self._hashed = 0  # the bytes [0, _hashed) are in the hash
         self._pos = 0
@@ -96,8 +97,7 @@ class HashingReader:
             chunk = self._f.read(min(self._bufsize, pos - self._hashed))
             if not chunk:
                 break
-            self._hash.update(chunk)
-            self._hashed += len(chunk)
+            self._take(chunk)
 
     def read(self, n: int = -1) -> bytes:
         if self._pos > self._hashed:
@@ -107,10 +107,15 @@ class HashingReader:
         data = self._f.read(n)
         end = self._pos + len(data)
         if end > self._hashed:
-            self._hash.update(memoryview(data)[self._hashed - self._pos:])
-            self._hashed = end
+            self._take(memoryview(data)[self._hashed - self._pos:])
         self._pos = end
         return data
+
+    def _take(self, b: bytes | memoryview) -> None:
+        self._hash.update(b)
+        if self._copy is not None:
+            self._copy.write(b)
+        self._hashed += len(b)
 
     def hexdigest(self) -> str:
         """The sha256 of the file's first ``size`` bytes (the rest is read now if the parse stopped early)."""
@@ -130,11 +135,33 @@ def member_bytes(key: str, members: dict[str, bytes]) -> bytes:
     parts = []
     for ext in sorted(members, key=lambda e: (MEMBER_ORDER.index(e) if e in MEMBER_ORDER else 99, e)):
         data = members[ext]
-        # exactly what TarFile.addfile writes for this header in GNU format
-        parts.append(_tarinfo(f"{key}.{ext}", len(data)).tobuf(tarfile.GNU_FORMAT, tarfile.ENCODING, "surrogateescape"))
+        parts.append(member_header(f"{key}.{ext}", len(data)))
         parts.append(data)
         parts.append(tarfile.NUL * (-len(data) % tarfile.BLOCKSIZE))
     return b"".join(parts)
+
+
+def _gnu_header(name: str, size: int) -> bytes:
+    return _tarinfo(name, size).tobuf(tarfile.GNU_FORMAT, tarfile.ENCODING, "surrogateescape")
+
+
+_TEMPLATE = _gnu_header("", 0)
+#: the header checksum of the template without its name and size fields (tarfile: 8 spaces for the checksum field)
+_TEMPLATE_SUM = 256 + sum(_TEMPLATE[:124]) + sum(_TEMPLATE[136:148]) + sum(_TEMPLATE[156:])
+_MAX_OCTAL_SIZE = 8 ** 11
+
+
+def member_header(name: str, size: int) -> bytes:
+    """Exactly the header ``TarFile.addfile`` writes for a member of ours in GNU format (fixed metadata), built
+    from a template: :mod:`tarfile`'s ``tobuf`` costs ~50 µs a header, a third of a small sample's whole write.
+    Names over 100 bytes (a GNU long-name header first) and sizes beyond 11 octal digits take ``tobuf`` itself."""
+    raw = name.encode(tarfile.ENCODING, "surrogateescape")
+    if len(raw) > 100 or not 0 <= size < _MAX_OCTAL_SIZE:
+        return _gnu_header(name, size)
+    size_field = b"%011o\x00" % size
+    checksum = _TEMPLATE_SUM + sum(raw) + sum(size_field)
+    return b"".join((raw, bytes(100 - len(raw)), _TEMPLATE[100:124], size_field, _TEMPLATE[136:148],
+                     b"%06o\x00 " % checksum, _TEMPLATE[156:]))
 
 
 def end_of_archive(size: int) -> bytes:

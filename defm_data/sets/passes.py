@@ -31,6 +31,8 @@ from ..storage.locks import file_lock
 
 PASS_FILE = "pass.json"
 MERGE_LOCK = ".merge-lock"
+#: a pass shows its progress bar once it has run this long (a short one prints nothing but its result)
+BAR_DELAY_S = 1.0
 _RESULT = re.compile(r"t-(\d{6,})\.json")
 
 
@@ -170,7 +172,7 @@ def run_pass(fn: Callable[[Any, Any], dict[str, Any]], shared: Any, tasks: Seque
         reused = len(mine) - len(todo)
         todo_set = set(todo)
         bar = tqdm(total=sum(weights[i] for i in mine), initial=sum(weights[i] for i in mine if i not in todo_set),
-                   unit=unit, desc=desc, disable=not opts.progress)
+                   unit=unit, desc=desc, disable=not opts.progress, delay=BAR_DELAY_S)
 
         def saved(j: int, result: dict[str, Any]) -> None:
             i = todo[j]

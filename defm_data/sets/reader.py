@@ -117,6 +117,7 @@ class ShardRead:
 
     size: int | None = None
     sha256: str | None = None
+    copy_to: BinaryIO | None = None  # given: receives every byte of the shard, in order, from the same read
 
 
 def scan_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True,
@@ -148,7 +149,7 @@ def scan_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, wit
     hashing = None
     if read is not None:
         read.size = size
-        f = hashing = HashingReader(f, size)  # type: ignore[assignment]
+        f = hashing = HashingReader(f, size, copy_to=read.copy_to)  # type: ignore[assignment]
     with contextlib.closing(f):
         start = 0
         while True:

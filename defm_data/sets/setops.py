@@ -6,28 +6,46 @@ the result decodes bit-identically; the new set gets a fresh manifest and index.
 the key, so it does not depend on input order or shard layout.
 
 Inputs are checked before anything is built: every input shard's size and sha256 against its manifest (or unit
-record), then every sample through the readers' validator and decoder. A damaged shard refuses the operation
+record), and every sample through the readers' validator and decoder. A damaged shard refuses the operation
 unless ``skip_corrupt``; then its readable samples are kept. A sample that fails to read or validate is never
 copied: it is counted in the new manifest's ``skipped`` (reason ``corrupt_input``, with examples).
+
+Two passes, each a task per shard (:mod:`.passes`: here, in workers, on Ray; resumable after ``kill -9``):
+the first reads every input shard once, hashing and decoding it (:mod:`.shard_scan`; ``--part i/N`` runs a slice
+of it), the decisions are made on columns (:mod:`.shard_layout`), and the second writes every new shard from
+the byte ranges the first recorded (:mod:`.shard_write`). The passes keep their results in a work folder beside
+the output, ``.<out>.defm-work``, removed once the new set is in place.
 """
 from __future__ import annotations
 
+import hashlib
 import json
-from dataclasses import dataclass, field
+import os
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Any, Callable, Iterable
+
+import numpy as np
+import pyarrow as pa
 
 from ..format import manifest as mf
 from ..format import outdir
-from ..format.outdir import OutputLock
-from ..convert.units import UNITS_DIR, index_row
-from .reader import ReadErrors, scan_shard
-from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT, ShardSink, sha256_file
+from ..format.outdir import LOCK_NAME, OutputLock
+from ..convert.units import UNITS_DIR
+from .passes import MERGE_LOCK, PASS_FILE, Journal, PassOptions, digest_of, file_identity, run_pass
+from .reader import ReadErrors
+from .shard_layout import SelectionError, cut_shards, repeated_keys, select
+from .shard_scan import SCAN_DIR, SPOOL_DIR, ScanJob, column, merged_errors, read_scan, scan_input, spool_path
+from .shard_write import FRAGMENTS_DIR, LAYOUT_DIR, BuildJob, finish_set, save_layout, write_shard
+from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT
 from ..errors import DefmError
-from ..util import seeded_hash64
 from .. import storage
 
 CORRUPT_INPUT = "corrupt_input"
+SHARD_VERSION = 1
+WORK_SUFFIX = ".defm-work"
+BUILD_PREFIX = "build-"
+WORK_SUBFOLDERS = (SCAN_DIR, SPOOL_DIR, LAYOUT_DIR)
 
 
 class SetOpError(DefmError):
@@ -75,32 +93,21 @@ def open_input(path: str | Path) -> SetInput:
     return SetInput(d, shards, source, None, recorded)
 
 
-def damaged_shards(inp: SetInput) -> list[str]:
-    """Why each damaged input shard fails: missing, or its size or sha256 differs from what its writer recorded."""
-    out = []
-    for sp, rec in zip(inp.shards, inp.recorded):
-        if not storage.exists(sp):
-            out.append(f"{sp}: missing")
-        elif not storage.is_remote(sp) and not Path(sp).is_file():
-            out.append(f"{sp}: not a regular file")
-        elif (size := storage.size_of(sp)) != rec.get("bytes"):
-            out.append(f"{sp}: {size} bytes, its manifest says {rec.get('bytes')}")
-        elif sha256_file(sp) != rec.get("sha256"):
-            out.append(f"{sp}: sha256 differs from its manifest's")
-    return out
+def _damage(sp: str | Path, rec: dict, result: dict[str, Any]) -> str | None:
+    """Why an input shard is damaged (missing, not a file, its size or sha256 not what its writer recorded)."""
+    if result["state"] != "ok":
+        return f"{sp}: {result['state']}"
+    if result["size"] != rec.get("bytes"):
+        return f"{sp}: {result['size']} bytes, its manifest says {rec.get('bytes')}"
+    if result["sha256"] != rec.get("sha256"):
+        return f"{sp}: sha256 differs from its manifest's"
+    return None
 
 
-def _checked_inputs(ins: list[SetInput], skip_corrupt: bool) -> list[str]:
-    problems = [p for inp in ins for p in damaged_shards(inp)]
-    if problems and not skip_corrupt:
-        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
-        raise SetOpError(f"{problems[0]}{more}; run `defm-data verify` on the input, or pass --skip-corrupt to "
-                         f"keep the samples that still read")
-    return problems
-
-
-def _h(key: str, seed: int) -> int:
-    return seeded_hash64(seed, key)
+def _refuse_damaged(problems: list[str]) -> SetOpError:
+    more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+    return SetOpError(f"{problems[0]}{more}; run `defm-data verify` on the input, or pass --skip-corrupt to keep "
+                      "the samples that still read")
 
 
 def _corrupt_skips(damaged: list[str], errors: ReadErrors) -> dict:
@@ -112,21 +119,23 @@ def _corrupt_skips(damaged: list[str], errors: ReadErrors) -> dict:
     return {CORRUPT_INPUT: {"count": errors.total, "examples": examples[:mf.MAX_EXAMPLES]}}
 
 
-def _valid_keys(ins: list[SetInput], errors: ReadErrors, progress: bool) -> list[str]:
-    """Keys of the inputs' samples that pass the validator and decode; every other one is counted in ``errors``."""
-    from tqdm import tqdm
-
-    shards = [sp for inp in ins for sp in inp.shards]
-    return [ss.tar.key for sp in tqdm(shards, desc="check inputs", unit="shard", disable=not progress)
-            for ss in scan_shard(sp, errors=errors) if ss.sample is not None]
+#: a selection over the inputs' samples: given the first pass's table of one input shard (its samples that read,
+#: in order: key, origin, index columns), which of them the new sets may take
+RowFilter = Callable[[pa.Table], np.ndarray]
 
 
 def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shard: int = DEFAULT_MAX_COUNT,
               max_shard_bytes: int = DEFAULT_MAX_BYTES, target_count: int | None = None,
               val_fraction: float = 0.0, val_out: str | Path | None = None, seed: int = 0,
               overwrite: bool = False, name: str | None = None, skip_corrupt: bool = False,
-              progress: bool = False) -> dict[str, dict]:
-    """Returns the manifests written ({"out": ..., "val": ...})."""
+              progress: bool = False, workers: int = 1, part: str | None = None, executor: str = "local",
+              ray_address: str | None = None, keep: RowFilter | None = None) -> dict[str, dict]:
+    """Returns the manifests written ({"out": ..., "val": ...}); empty for a ``part`` whose slice is done while
+    other parts' are not (the part that finishes last, or a run without ``part``, builds the sets).
+
+    ``workers``, ``part``, ``executor``, ``ray_address``: where the passes run (:class:`.passes.PassOptions`);
+    ``keep``: a :data:`RowFilter` narrowing the samples the split and the subsample choose from."""
+    opts = PassOptions(workers=workers, part=part, executor=executor, ray_address=ray_address, progress=progress)
     ins = [open_input(p) for p in inputs]
     if not ins:
         raise SetOpError("no inputs")
@@ -134,35 +143,179 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
         raise SetOpError("--val-fraction needs --val-out")
     if not 0 <= val_fraction < 1:
         raise SetOpError("--val-fraction must be in [0, 1)")
+    if target_count is not None and target_count < 0:
+        raise SetOpError("--target-count must be >= 0")
     # the outputs are checked before any input is read: a refusal costs nothing and touches nothing
     if val_fraction:
         outdir.check_separate(val_out, [out], flag="--val-out")
     for od, flag in [(_location(out), "--out")] + ([(_location(val_out), "--val-out")] if val_fraction else []):
         _check_target(od, ins, overwrite, flag=flag)
-    damaged = _checked_inputs(ins, skip_corrupt)
-    errors = ReadErrors()
-    all_keys = _valid_keys(ins, errors, progress)
-    corrupt = _corrupt_skips(damaged, errors)
-    if len(set(all_keys)) != len(all_keys):
+    work = _work_dir(_location(out))
+    if not storage.is_remote(out):
+        outdir.check_separate(work, [i.directory for i in ins])
+    shards = [(sp, rec) for inp in ins for sp, rec in zip(inp.shards, inp.recorded)]
+    jr = Journal(work, {"pass": "shard", "version": SHARD_VERSION, "seed": seed,
+                        "inputs": [[str(i.directory), digest_of(i.recorded)] for i in ins]},
+                 subfolders=WORK_SUBFOLDERS).open()
+
+    def refuse_at_once(i: int, result: dict[str, Any]) -> None:
+        why = _damage(shards[i][0], shards[i][1], result)
+        if why is not None and not skip_corrupt:
+            raise _refuse_damaged([why])
+
+    try:
+        done = run_pass(scan_input, ScanJob(str(work), seed), [(i, str(sp)) for i, (sp, _) in enumerate(shards)], jr,
+                        opts=opts, weights=[int(rec.get("num_samples") or 0) for _, rec in shards],
+                        desc="check inputs", unit="sample", on_result=refuse_at_once,
+                        reusable=lambda i, r: r.get("identity") == file_identity(shards[i][0]), what="shard")
+    except SetOpError:
+        if part is None:
+            _remove_work(jr)
+        raise
+    if not done.complete:
+        return {}
+    with jr.merging():
+        results = [jr.load(i) for i in range(len(shards))]
+        if any(r is None for r in results):  # another part built the sets meanwhile (and removed its work)
+            return {}
+        try:
+            written = _decide_and_write(ins, out, val_out, jr, shards, results, opts, samples_per_shard,
+                                        max_shard_bytes, target_count, val_fraction, seed, overwrite, name,
+                                        skip_corrupt, keep)
+        except SetOpError:
+            _remove_work(jr)
+            raise
+        _remove_work(jr)
+    return written
+
+
+def _decide_and_write(ins: list[SetInput], out: str | Path, val_out: str | Path | None, jr: Journal,
+                      shards: list[tuple[str | Path, dict]], results: list[dict[str, Any]], opts: PassOptions,
+                      sps: int, msb: int, target_count: int | None, val_fraction: float, seed: int, overwrite: bool,
+                      name: str | None, skip_corrupt: bool, keep: RowFilter | None) -> dict[str, dict]:
+    work = jr.folder
+    damaged = [why for (sp, rec), r in zip(shards, results) if (why := _damage(sp, rec, r)) is not None]
+    if damaged and not skip_corrupt:
+        raise _refuse_damaged(damaged)
+    corrupt = _corrupt_skips(damaged, merged_errors(results))
+    n_in = len(shards)
+    starts = np.zeros(n_in + 1, np.int64)
+    np.cumsum([r["rows"] for r in results], out=starts[1:])
+
+    def keys_of(rows: np.ndarray) -> list[str]:
+        """The keys of some rows (in the order given), each input shard's key column read once."""
+        inp = np.searchsorted(starts, rows, side="right") - 1
+        out: list[str] = [""] * len(rows)
+        for i in np.unique(inp):
+            at = np.flatnonzero(inp == i)
+            keys = read_scan(work, int(i), ["key"]).column(0).take(pa.array(rows[at] - starts[i])).to_pylist()
+            for j, k in zip(at, keys):
+                out[j] = k
+        return out
+
+    hashes = column(work, n_in, "hash", np.uint64)
+    if repeated_keys(hashes, keys_of):
         raise SetOpError("the inputs share sample keys; merging them would duplicate samples")
-    ranked = sorted(all_keys, key=lambda k: (_h(k, seed), k))
-    n_val = int(round(len(ranked) * val_fraction))
-    val_keys = set(ranked[:n_val])
-    train_ranked = ranked[n_val:]
-    keep = set(train_ranked if target_count is None else train_ranked[:target_count])
-    if target_count is not None and target_count > len(train_ranked):
-        raise SetOpError(f"--target-count {target_count} but only {len(train_ranked)} samples available")
+    mask = np.ones(len(hashes), bool)
+    if keep is not None:
+        mask = np.concatenate([np.asarray(keep(read_scan(work, i)), bool) for i in range(n_in)] or [mask])
+    try:
+        sel = select(hashes, mask, val_fraction=val_fraction, target_count=target_count, keys_of=keys_of)
+    except SelectionError as e:
+        raise SetOpError(str(e)) from None
     sources = sorted({i.source for i in ins})
     src = name or (sources[0] if len(sources) == 1 else "+".join(sources))
-    outs = {"out": (_location(out), keep)}
-    if n_val:
-        outs["val"] = (_location(val_out), val_keys)
+    skipped: dict = {}
+    for inp in ins:
+        if inp.manifest:
+            mf.merge_skips(skipped, inp.manifest.get("skipped", {}))
+    mf.merge_skips(skipped, corrupt)
+    roles = {"out": (_location(out), sel.out)}
+    if val_fraction and sel.val.any():
+        roles["val"] = (_location(val_out), sel.val)
+    out_size, estimate = column(work, n_in, "out_size", np.int64), column(work, n_in, "estimate", np.int64)
+    sources_local = tuple(str(spool_path(work, i)) if storage.is_remote(sp) else str(sp)
+                          for i, (sp, _) in enumerate(shards))
     written = {}
-    for role, (od, wanted) in outs.items():
-        written[role] = _write(ins, od, wanted, src, samples_per_shard, max_shard_bytes, overwrite,
-                               {"inputs": [str(i.directory) for i in ins], "seed": seed, "role": role,
-                                "target_count": target_count, "val_fraction": val_fraction}, corrupt)
+    for role, (od, wanted) in roles.items():
+        rows = np.flatnonzero(wanted)
+        cuts = cut_shards(out_size[rows], estimate[rows], max_count=sps, max_bytes=msb)
+        save_layout(work, role, rows, cuts, starts)
+        plan = _RolePlan(role, src.replace("+", "_"), cuts, digest_of([jr.fingerprint, role, sps, msb,
+                                                                        _array_digest(rows)]),
+                         sources_local, opts)
+        options = {"inputs": [str(i.directory) for i in ins], "seed": seed, "role": role,
+                   "target_count": target_count, "val_fraction": val_fraction}
+        written[role] = _write(ins, od, plan, work, src, options, skipped, overwrite)
     return written
+
+
+def _array_digest(a: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+
+@dataclass(frozen=True)
+class _RolePlan:
+    """One new set to write: its shards' cut of the chosen rows, and where the passes run."""
+
+    role: str
+    prefix: str
+    cuts: np.ndarray
+    digest: str
+    sources: tuple[str, ...]
+    opts: PassOptions
+
+
+def _build(work: Path, plan: _RolePlan, od: Path, src: str, options: dict, skipped: dict) -> dict:
+    """Write the role's shards into ``od`` (a staging folder) as tasks, then its index and manifest."""
+    build_dir = work / f"{BUILD_PREFIX}{plan.role}"
+    jr = Journal(build_dir, {"pass": "shard-build", "layout": plan.digest, "into": str(od)},
+                 subfolders=(FRAGMENTS_DIR,)).open()
+    job = BuildJob(str(work), plan.role, str(od), plan.prefix, plan.sources, str(build_dir / FRAGMENTS_DIR))
+    n = len(plan.cuts) - 1
+    counts = np.diff(plan.cuts).tolist()
+    whole = replace(plan.opts, part=None)  # one process writes the new sets: every part's first pass is in
+    run_pass(write_shard, job, list(range(n)), jr, opts=whole, weights=counts, desc=f"write {plan.role}",
+             reusable=lambda j, r: _has(od / r["path"], r["bytes"]), what="shard")
+    infos = [jr.load(j) for j in range(n)]
+    names = {i["path"] for i in infos}  # type: ignore[index]
+    for p in od.glob(f"{plan.prefix}-*.tar"):  # shards of an earlier layout left by an interrupted attempt
+        if p.name not in names:
+            p.unlink()
+    return finish_set(od, build_dir / FRAGMENTS_DIR, infos, source=src, options=options, skipped=skipped,  # type: ignore[arg-type]
+                      extra={"built_by": "defm-data shard"})
+
+
+def _has(p: Path, size: int) -> bool:
+    try:
+        return p.stat().st_size == size
+    except OSError:
+        return False
+
+
+def _work_dir(od: str | Path) -> Path:
+    """Where the passes keep their results: ``.<out>.defm-work`` beside a local output, beside the local staging
+    folder of a remote one."""
+    if storage.is_remote(od):
+        from ..storage.upload import staging_dir
+
+        staged = staging_dir(str(od))
+        return staged.with_name(f"{staged.name}{WORK_SUFFIX}")
+    od = Path(od)
+    return od.parent / f".{od.name}{WORK_SUFFIX}"
+
+
+def _remove_work(jr: Journal) -> None:
+    for sub in [d for d in os.listdir(jr.folder) if d.startswith(BUILD_PREFIX)] if jr.folder.is_dir() else []:
+        b = Journal(jr.folder / sub, {}, subfolders=(FRAGMENTS_DIR,))
+        b.clear()
+        for n in (LOCK_NAME, MERGE_LOCK):
+            (b.folder / n).unlink(missing_ok=True)
+        _rmdir_quietly(b.folder)
+    jr.clear()
+    for n in (LOCK_NAME, MERGE_LOCK):
+        (jr.folder / n).unlink(missing_ok=True)
+    _rmdir_quietly(jr.folder)
 
 
 def _location(p: str | Path) -> str | Path:
@@ -186,22 +339,23 @@ def _check_target(od: Path, ins: list[SetInput], overwrite: bool, *, flag: str) 
                          "--overwrite to replace it")
 
 
-def _write(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, msb: int, overwrite: bool,
-           options: dict, corrupt: dict) -> dict:
+def _write(ins: list[SetInput], od: Path, plan: _RolePlan, work: Path, src: str, options: dict,
+           skipped: dict, overwrite: bool) -> dict:
     """Build the set in a staging folder beside ``od`` and move it in once complete: a failure leaves ``od`` as
     it was (an old set stays intact), and only the old set's own files are ever removed."""
     if storage.is_remote(od):
-        return _write_remote(ins, str(od), wanted, src, sps, msb, overwrite, options, corrupt)
+        return _write_remote(ins, str(od), lambda staged: _build(work, plan, staged, src, options, skipped),
+                             overwrite)
     staging = outdir.staging_dir(od)
     outdir.check_separate(staging, [i.directory for i in ins])
     created = not od.exists()
     try:
         with OutputLock(od, what="shard"), OutputLock(staging, what="shard"):
-            outdir.prepare_staging(staging, keep_unfinished=False)
+            outdir.prepare_staging(staging, keep_unfinished=_same_build(work, plan, staging))
             try:
                 with outdir.writing(staging):
-                    man = _build(ins, staging, wanted, src, sps, msb, options, corrupt)
-            except BaseException:
+                    man = _build(work, plan, staging, src, options, skipped)
+            except SetOpError:
                 outdir.remove_owned(staging, keep_lock=False)
                 _rmdir_quietly(staging)
                 raise
@@ -215,44 +369,20 @@ def _write(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, 
     return man
 
 
+def _same_build(work: Path, plan: _RolePlan, staging: Path) -> bool:
+    """True when the staging folder holds shards of an interrupted attempt at this very build (kept: resumed)."""
+    try:
+        rec = json.loads((work / f"{BUILD_PREFIX}{plan.role}" / PASS_FILE).read_text())
+    except (OSError, ValueError):
+        return False
+    return rec == {"pass": "shard-build", "layout": plan.digest, "into": str(staging)}
+
+
 def _rmdir_quietly(d: Path) -> None:
     try:
         d.rmdir()
     except OSError:
         pass
-
-
-def _build(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, msb: int, options: dict,
-           corrupt: dict) -> dict:
-    sink = ShardSink(od, f"{src.replace('+', '_')}", max_count=sps, max_bytes=msb)
-    try:
-        for key, members in _wanted_members(ins, wanted):
-            sink.add(key, members, index_row(json.loads(members["json"])))
-        shards, rows = sink.close()
-    except BaseException:
-        sink.abort()
-        raise
-    mf.write_index(od / mf.INDEX_NAME, rows)
-    skipped: dict = {}
-    curation: dict = {"kept": 0, "dropped": {}}
-    for inp in ins:
-        if inp.manifest:
-            mf.merge_skips(skipped, inp.manifest.get("skipped", {}))
-    mf.merge_skips(skipped, corrupt)
-    curation["kept"] = len(rows)
-    man = mf.new_manifest(source=src, options=options, curation_options=None, shards=[s.to_json() for s in shards],
-                          skipped=skipped, curation=curation, extra={"built_by": "defm-data shard"})
-    mf.atomic_write_json(od / mf.MANIFEST_NAME, man)
-    return man
-
-
-def _wanted_members(ins: list[SetInput], wanted: set[str]) -> Iterator[tuple[str, dict[str, bytes]]]:
-    """The members of the ``wanted`` samples, in input order (all validated by :func:`_valid_keys` first)."""
-    for inp in ins:
-        for sp in inp.shards:
-            for ss in scan_shard(sp, decode=False):
-                if ss.tar.key in wanted and ss.tar.problem is None:
-                    yield ss.tar.key, ss.tar.members
 
 
 def _open_remote_input(d: str) -> SetInput:
@@ -311,8 +441,7 @@ def _remote_listing(url: str, overwrite: bool) -> dict[str, int]:
     return listing
 
 
-def _write_remote(ins: list[SetInput], url: str, wanted: set[str], src: str, sps: int, msb: int, overwrite: bool,
-                  options: dict, corrupt: dict) -> dict:
+def _write_remote(ins: list[SetInput], url: str, build: Callable[[Path], dict], overwrite: bool) -> dict:
     """Build the set in a local staging folder, then upload shards, index and manifest, in that order (object
     stores have no rename: the manifest, last, is what makes the set exist). A finished set it replaces stays
     readable until the new one is complete beside it (:func:`defm_data.format.remote_outdir.swap_in`)."""
@@ -322,7 +451,7 @@ def _write_remote(ins: list[SetInput], url: str, wanted: set[str], src: str, sps
     listing = _remote_listing(url, overwrite)
     staged = staging_dir(url)
     outdir.remove_owned(staged)
-    man = _build(ins, staged, wanted, src, sps, msb, options, corrupt)  # the inputs are read in full first
+    man = build(staged)  # the inputs are read in full first
     order = [[s["path"] for s in man["shards"]], [mf.INDEX_NAME], [mf.MANIFEST_NAME]]
     try:
         if mf.MANIFEST_NAME in listing:

@@ -1,0 +1,120 @@
+"""``shard``'s decisions between its two passes, on columns: which samples go where, and where the shards are cut.
+
+Everything here works on numpy columns over every input sample that passed the first pass, in input order (8
+bytes a column a sample; never a Python object per sample):
+
+* :func:`repeated_keys`: keys that appear more than once (by their seeded 64-bit hash, then compared as strings);
+* :func:`smallest`: the ``n`` samples of a mask that rank first by ``(hash, key)`` — the rule of the split and
+  the subsample, exactly as sorting every key would decide;
+* :func:`cut_shards`: where :class:`~defm_data.format.shards.ShardSink` would close each shard for a sequence of
+  samples, so the second pass can write every shard on its own, in parallel, to the bytes one sink writes.
+
+A mask over the input rows (``keep``) is where a selection plugs in: it narrows what the split and the
+subsample choose from.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+#: how far :func:`cut_shards` looks ahead at a time for a shard's end
+_LOOKAHEAD = 4096
+
+
+def repeated_keys(hashes: np.ndarray, keys_of: Callable[[np.ndarray], list[str]]) -> list[str]:
+    """Keys of more than one row; ``keys_of(rows)`` gives the keys of some rows (only those whose hash repeats
+    are ever asked for)."""
+    order = np.argsort(hashes, kind="stable")
+    s = hashes[order]
+    same = np.flatnonzero(s[1:] == s[:-1])
+    if not len(same):
+        return []
+    rows = np.unique(np.concatenate([order[same], order[same + 1]]))
+    keys = keys_of(rows)
+    seen: set[str] = set()
+    dup: list[str] = []
+    for k in keys:
+        if k in seen and k not in dup:
+            dup.append(k)
+        seen.add(k)
+    return dup
+
+
+def smallest(hashes: np.ndarray, mask: np.ndarray, n: int, keys_of: Callable[[np.ndarray], list[str]]) -> np.ndarray:
+    """The rows of ``mask`` that are the ``n`` first by ``(hash, key)``, as a mask. Ties of the hash at the cut
+    (another key of the same 64-bit hash) are decided by the keys, read only for those rows."""
+    out = np.zeros(len(hashes), bool)
+    rows = np.flatnonzero(mask)
+    if n <= 0 or not len(rows):
+        return out
+    if n >= len(rows):
+        out[rows] = True
+        return out
+    h = hashes[rows]
+    cut = np.partition(h, n - 1)[n - 1]
+    below = rows[h < cut]
+    out[below] = True
+    tied = rows[h == cut]
+    need = n - len(below)
+    if need == len(tied):
+        out[tied] = True
+    else:
+        keys = keys_of(tied)
+        out[tied[sorted(range(len(tied)), key=lambda j: keys[j])[:need]]] = True
+    return out
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Masks over the input rows: the new set's samples, and the validation set's."""
+
+    out: np.ndarray
+    val: np.ndarray
+
+
+class SelectionError(ValueError):
+    pass
+
+
+def select(hashes: np.ndarray, keep: np.ndarray, *, val_fraction: float, target_count: int | None,
+           keys_of: Callable[[np.ndarray], list[str]]) -> Selection:
+    """The split and the subsample among the rows of ``keep``: the ``round(n · val_fraction)`` first by
+    ``(hash, key)`` are the validation set, and of the rest the ``target_count`` first (all without one)."""
+    n = int(np.count_nonzero(keep))
+    n_val = int(round(n * val_fraction))
+    val = smallest(hashes, keep, n_val, keys_of)
+    train = keep & ~val
+    if target_count is None:
+        return Selection(train, val)
+    if target_count > n - n_val:
+        raise SelectionError(f"--target-count {target_count} but only {n - n_val} samples available")
+    return Selection(smallest(hashes, train, target_count, keys_of), val)
+
+
+def cut_shards(out_size: np.ndarray, estimate: np.ndarray, *, max_count: int, max_bytes: int) -> np.ndarray:
+    """The first sample of every shard (and, last, the number of samples) for samples written in this order:
+    a shard closes before the sample that would make it hold more than ``max_count`` samples, or take it past
+    ``max_bytes`` (its bytes so far plus the sample's ``estimate``; a shard always takes its first sample).
+    ``out_size[j]``: the bytes sample ``j`` adds. The same cut as :class:`~defm_data.format.shards.ShardSink`."""
+    n = len(out_size)
+    before = np.zeros(n + 1, np.int64)
+    np.cumsum(out_size, out=before[1:])  # bytes before sample j: before[j]
+    starts = [0] if n else []
+    s = 0
+    while s < n:
+        end = min(n, s + max_count)
+        j = s + 1
+        stop = end
+        while j < end:  # the first sample after s that no longer fits
+            hi = min(end, j + _LOOKAHEAD)
+            over = np.flatnonzero(before[j:hi] - before[s] + estimate[j:hi] > max_bytes)
+            if len(over):
+                stop = j + int(over[0])
+                break
+            j = hi
+        if stop < n:
+            starts.append(stop)
+        s = stop
+    return np.asarray(starts + [n], np.int64)
