@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from _setmaker import make_set
-from defm_data.parallel import run_tasks
 from defm_data.sets.reader import iter_samples
 from defm_data.sets import stats as stats_mod
 from defm_data.sets.stats import HIST_BINS, Moments, compute_stats, processes_for, transform_fingerprint
@@ -182,7 +181,8 @@ def test_workers_give_the_same_bytes_and_small_jobs_stay_in_one_process(two_sets
     monkeypatch.setattr(stats_mod, "MIN_FRAMES_PER_PROCESS", 1)
     monkeypatch.setattr(stats_mod, "usable_cpus", lambda: 4)
     used = []
-    monkeypatch.setattr(stats_mod, "run_tasks", lambda *a, **kw: used.append(kw["processes"]) or run_tasks(*a, **kw))
+    run_pass = stats_mod.run_pass
+    monkeypatch.setattr(stats_mod, "run_pass", lambda *a, **kw: used.append(kw["opts"].workers) or run_pass(*a, **kw))
     parallel = compute_stats(_mixture(two_sets), tmp_path / "b.json", progress=False, plot=False, resume=False,
                              workers=3)
     assert parallel["shards"]["computed"] == 5 and used == [3]

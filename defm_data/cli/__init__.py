@@ -75,6 +75,39 @@ model_cmds.register(app)
 app.command()(train_cmd.train)
 
 
+_PASS_HELP = {
+    "workers": "local processes (this one included) that share the shards",
+    "part": "run only slice i of N (e.g. 0/4) of the shards, for job arrays on a shared file system; the part that "
+            "finishes last completes the result (so does a run without --part)",
+    "executor": "local (processes) or ray",
+    "ray_address": "Ray cluster address (default: RAY_ADDRESS, else a local Ray)",
+}
+
+
+def _workers_option() -> Any:
+    return typer.Option(1, "--workers", help=_PASS_HELP["workers"])
+
+
+def _part_option() -> Any:
+    return typer.Option(None, "--part", help=_PASS_HELP["part"])
+
+
+def _executor_option() -> Any:
+    return typer.Option("local", "--executor", help=_PASS_HELP["executor"], callback=_one_of("local", "ray"))
+
+
+def _ray_address_option() -> Any:
+    return typer.Option(None, "--ray-address", envvar="RAY_ADDRESS", help=_PASS_HELP["ray_address"])
+
+
+def _one_of(*choices: str):
+    def check(value: str) -> str:
+        if value not in choices:
+            raise typer.BadParameter(f"{value!r} is not one of {', '.join(choices)}")
+        return value
+    return check
+
+
 @app.command()
 def shard(inputs: List[str] = typer.Argument(..., help="set directories (or conversion part folders), or URLs"),
           out: str = typer.Option(..., "--out", help="new set directory or URL"),
@@ -88,13 +121,24 @@ def shard(inputs: List[str] = typer.Argument(..., help="set directories (or conv
           overwrite: bool = typer.Option(False, help="replace finished sets at --out / --val-out"),
           skip_corrupt: bool = typer.Option(False, help="build from inputs whose shards fail their sha256, keeping "
                                                         "the samples that still read (the rest are counted)"),
+          workers: int = _workers_option(), part: Optional[str] = _part_option(),
+          executor: str = _executor_option(), ray_address: Optional[str] = _ray_address_option(),
           progress: bool = typer.Option(True, help="show a progress bar")) -> None:
     """Build a new set from existing sets or parts: merge, split off validation, subsample, re-pack."""
     from ..sets.setops import build_set
 
+    def resumed(name: str, done: Any) -> None:
+        if done.reused:
+            typer.echo(f"{name}: {done.reused} of {done.in_slice} shards done by an interrupted run, kept")
+
     written = build_set(inputs, out, samples_per_shard=samples_per_shard, max_shard_bytes=max_shard_bytes,
                         target_count=target_count, val_fraction=val_fraction, val_out=val_out, seed=seed,
-                        overwrite=overwrite, name=name, skip_corrupt=skip_corrupt, progress=progress)
+                        overwrite=overwrite, name=name, skip_corrupt=skip_corrupt, progress=progress,
+                        workers=workers, part=part, executor=executor, ray_address=ray_address, on_pass=resumed)
+    if not written:
+        typer.echo(f"part {part}: its input shards are checked; the new set is built by the part that finishes "
+                   "last (or a run without --part)")
+        return
     for role, m in written.items():
         typer.echo(f"{role}: {m['num_samples']} samples in {len(m['shards'])} shards")
     corrupt = next(iter(written.values()))["skipped"].get("corrupt_input")
@@ -105,15 +149,26 @@ def shard(inputs: List[str] = typer.Argument(..., help="set directories (or conv
 @app.command()
 def verify(set_dir: str = typer.Argument(..., help="set directory or its manifest.json (or a URL)"),
            no_decode: bool = typer.Option(False, "--no-decode", help="only recount and rehash, do not decode"),
+           workers: int = _workers_option(), part: Optional[str] = _part_option(),
+           executor: str = _executor_option(), ray_address: Optional[str] = _ray_address_option(),
+           journal: Optional[Path] = typer.Option(
+               None, help="folder for each checked shard's result, so an interrupted run resumes and --part runs "
+                          "add up (default: <set>/.defm-verify, or under ~/.cache/defm-data for a remote or "
+                          "read-only set)"),
            progress: bool = typer.Option(True, help="show a progress bar")) -> None:
     """Recount, rehash and decode every sample; exit 1 on any mismatch."""
     from ..sets.verify import verify_set
 
-    rep = verify_set(set_dir, decode=not no_decode, progress=progress)
+    rep = verify_set(set_dir, decode=not no_decode, progress=progress, workers=workers, part=part,
+                     executor=executor, ray_address=ray_address, journal=journal)
     for p in rep.problems:
         typer.echo(f"FAIL {p}")
-    typer.echo(f"{'OK' if rep.ok else 'FAILED'}: {rep.shards_checked} shards, {rep.samples_checked} samples checked, "
-               f"{len(rep.problems)} problem(s)")
+    reused = f" ({rep.shards_reused} from an interrupted run)" if rep.shards_reused else ""
+    scope = "" if rep.complete else f"part {part}, {rep.shards_checked} of {rep.shards_total} shards; "
+    typer.echo(f"{'OK' if rep.ok else 'FAILED'}: {scope}{rep.shards_checked} shards{reused}, {rep.samples_checked} "
+               f"samples checked, {len(rep.problems)} problem(s)")
+    if not rep.complete:
+        typer.echo("the whole set's report comes from the part that finishes last (or a run without --part)")
     if not rep.ok:
         raise typer.Exit(1)
 
@@ -140,14 +195,6 @@ def preview(set_dir: str = typer.Argument(..., help="set directory or its manife
     typer.echo(f"wrote {path}")
 
 
-def _one_of(*choices: str):
-    def check(value: str) -> str:
-        if value not in choices:
-            raise typer.BadParameter(f"{value!r} is not one of {', '.join(choices)}")
-        return value
-    return check
-
-
 @app.command()
 def stats(mixture_or_set: str = typer.Argument(..., help="a mixture YAML, a set directory or its manifest.json "
                                                       "(or a URL)"),
@@ -158,7 +205,8 @@ def stats(mixture_or_set: str = typer.Argument(..., help="a mixture YAML, a set 
                                    help="which mean/std goes to the top-level mean/std: pixels (over "
                                         "every pixel of every sample) or weighted (mixture-weighted); "
                                         "both are always in the file"),
-          workers: int = typer.Option(1, help="parallel processes (per-shard partials)"),
+          workers: int = _workers_option(), part: Optional[str] = _part_option(),
+          executor: str = _executor_option(), ray_address: Optional[str] = _ray_address_option(),
           resume: bool = typer.Option(True, help="reuse cached per-shard partials"),
           plot: bool = typer.Option(True, help="write the histogram / valid-fraction plot"),
           progress: bool = typer.Option(True, help="show a progress bar")) -> None:
@@ -166,7 +214,11 @@ def stats(mixture_or_set: str = typer.Argument(..., help="a mixture YAML, a set 
     from ..sets.stats import compute_stats
 
     st = compute_stats(mixture_or_set, out, preset=preset, mode=mode, workers=workers, resume=resume,
-                       plot=plot, progress=progress)
+                       plot=plot, progress=progress, part=part, executor=executor, ray_address=ray_address)
+    if not st.get("complete", True):
+        typer.echo(f"part {part}: partials of {st['shards']['done']} of {st['shards']['total']} shards computed; "
+                   f"{out} is written by the part that completes them (or a run without --part)")
+        return
     fmt = lambda v: "[" + ", ".join(f"{x:.6f}" for x in v) + "]"  # noqa: E731
     typer.echo(f"preset {preset}, mode {mode}: mean {fmt(st['mean'])} std {fmt(st['std'])} "
                f"over {st.get('num_pixels', 0):,} pixels")

@@ -16,10 +16,10 @@ import hashlib
 import json
 import os
 import re
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Protocol, Sequence
 
 from .. import storage
 from ..convert.executors import check_executor, run_jobs
@@ -153,30 +153,45 @@ class Journal:
             yield
 
 
-def run_pass(fn: Callable[[Any, Any], dict[str, Any]], shared: Any, tasks: Sequence[Any], journal: Journal, *,
+class ResultStore(Protocol):
+    """Where a pass keeps its tasks' results (a :class:`Journal`, or ``stats``' cache of per-shard partials)."""
+
+    def done(self) -> set[int]: ...
+
+    def load(self, i: int) -> dict[str, Any] | None: ...
+
+    def save(self, i: int, result: dict[str, Any]) -> None: ...
+
+
+def run_pass(fn: Callable[[Any, Any], dict[str, Any]], shared: Any, tasks: Sequence[Any], store: ResultStore, *,
              opts: PassOptions, weights: Sequence[int], desc: str, unit: str = "sample",
              reusable: Callable[[int, dict[str, Any]], bool] = lambda i, r: True,
              on_result: Callable[[int, dict[str, Any]], None] | None = None,
-             what: str = "pass") -> "PassProgress":
-    """Run ``fn(shared, tasks[i])`` for the tasks of this slice that the journal does not hold (or holds a result
-    of that ``reusable`` refuses), saving each result as it arrives. ``weights[i]``: task ``i``'s share of the
-    progress bar (its samples). Two runs over overlapping slices of one journal are refused (an ``fcntl`` lock on
-    the slice's range of ``<journal>/.defm-lock``; the kernel drops it if a run dies)."""
+             what: str = "pass", lock: Path | None | bool = True, longest_first: bool = False) -> "PassProgress":
+    """Run ``fn(shared, tasks[i])`` for the tasks of this slice that ``store`` does not hold (or holds a result of
+    that ``reusable`` refuses), saving each result as it arrives. ``weights[i]``: task ``i``'s share of the
+    progress bar (its samples). Two runs over overlapping slices are refused: an ``fcntl`` lock on the slice's
+    range of ``<lock>/.defm-lock`` (default: the journal's folder; ``False``: none); the kernel drops it if a run
+    dies. ``longest_first``: the heaviest tasks start first, so the last to finish is a short one."""
     from tqdm import tqdm
 
     mine = opts.task_range(len(tasks))
-    lock = OutputLock(journal.folder, mine.start, mine.stop if opts.part else None, what=f"a second {what}")
-    with lock:
-        finished = journal.done()
-        todo = [i for i in mine if not (i in finished and (r := journal.load(i)) is not None and reusable(i, r))]
+    folder = getattr(store, "folder", None) if lock is True else lock or None
+    guard = OutputLock(folder, mine.start, mine.stop if opts.part else None, what=f"a second {what}") \
+        if folder is not None else nullcontext()
+    with guard:
+        finished = store.done()
+        todo = [i for i in mine if not (i in finished and (r := store.load(i)) is not None and reusable(i, r))]
         reused = len(mine) - len(todo)
+        if longest_first:
+            todo.sort(key=lambda i: -weights[i])
         todo_set = set(todo)
         bar = tqdm(total=sum(weights[i] for i in mine), initial=sum(weights[i] for i in mine if i not in todo_set),
                    unit=unit, desc=desc, disable=not opts.progress, delay=BAR_DELAY_S)
 
         def saved(j: int, result: dict[str, Any]) -> None:
             i = todo[j]
-            journal.save(i, result)
+            store.save(i, result)
             if on_result is not None:
                 on_result(i, result)
             bar.update(weights[i])
@@ -187,7 +202,7 @@ def run_pass(fn: Callable[[Any, Any], dict[str, Any]], shared: Any, tasks: Seque
                      describe=lambda j: f"{what} task {todo[j]}")
         finally:
             bar.close()
-    return PassProgress(len(tasks), len(mine), len(todo), reused, len(journal.done() & set(range(len(tasks)))))
+    return PassProgress(len(tasks), len(mine), len(todo), reused, len(store.done() & set(range(len(tasks)))))
 
 
 @dataclass(frozen=True)

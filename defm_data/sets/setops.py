@@ -32,7 +32,8 @@ from ..format import manifest as mf
 from ..format import outdir
 from ..format.outdir import LOCK_NAME, OutputLock
 from ..convert.units import UNITS_DIR
-from .passes import MERGE_LOCK, PASS_FILE, Journal, PassOptions, digest_of, file_identity, run_pass
+from .passes import (MERGE_LOCK, PASS_FILE, Journal, PassOptions, PassProgress, digest_of, file_identity,
+                     run_pass)
 from .reader import ReadErrors
 from .shard_layout import SelectionError, cut_shards, repeated_keys, select
 from .shard_scan import SCAN_DIR, SPOOL_DIR, ScanJob, column, merged_errors, read_scan, scan_input, spool_path
@@ -129,12 +130,14 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
               val_fraction: float = 0.0, val_out: str | Path | None = None, seed: int = 0,
               overwrite: bool = False, name: str | None = None, skip_corrupt: bool = False,
               progress: bool = False, workers: int = 1, part: str | None = None, executor: str = "local",
-              ray_address: str | None = None, keep: RowFilter | None = None) -> dict[str, dict]:
+              ray_address: str | None = None, keep: RowFilter | None = None,
+              on_pass: Callable[[str, PassProgress], None] | None = None) -> dict[str, dict]:
     """Returns the manifests written ({"out": ..., "val": ...}); empty for a ``part`` whose slice is done while
     other parts' are not (the part that finishes last, or a run without ``part``, builds the sets).
 
     ``workers``, ``part``, ``executor``, ``ray_address``: where the passes run (:class:`.passes.PassOptions`);
-    ``keep``: a :data:`RowFilter` narrowing the samples the split and the subsample choose from."""
+    ``keep``: a :data:`RowFilter` narrowing the samples the split and the subsample choose from; ``on_pass(name,
+    progress)`` hears how far each pass got (how many of its tasks an interrupted run had finished)."""
     opts = PassOptions(workers=workers, part=part, executor=executor, ray_address=ray_address, progress=progress)
     ins = [open_input(p) for p in inputs]
     if not ins:
@@ -172,6 +175,8 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
         if part is None:
             _remove_work(jr)
         raise
+    if on_pass is not None:
+        on_pass("check inputs", done)
     if not done.complete:
         return {}
     with jr.merging():
@@ -181,7 +186,7 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
         try:
             written = _decide_and_write(ins, out, val_out, jr, shards, results, opts, samples_per_shard,
                                         max_shard_bytes, target_count, val_fraction, seed, overwrite, name,
-                                        skip_corrupt, keep)
+                                        skip_corrupt, keep, on_pass)
         except SetOpError:
             _remove_work(jr)
             raise
@@ -192,7 +197,8 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
 def _decide_and_write(ins: list[SetInput], out: str | Path, val_out: str | Path | None, jr: Journal,
                       shards: list[tuple[str | Path, dict]], results: list[dict[str, Any]], opts: PassOptions,
                       sps: int, msb: int, target_count: int | None, val_fraction: float, seed: int, overwrite: bool,
-                      name: str | None, skip_corrupt: bool, keep: RowFilter | None) -> dict[str, dict]:
+                      name: str | None, skip_corrupt: bool, keep: RowFilter | None,
+                      on_pass: Callable[[str, PassProgress], None] | None) -> dict[str, dict]:
     work = jr.folder
     damaged = [why for (sp, rec), r in zip(shards, results) if (why := _damage(sp, rec, r)) is not None]
     if damaged and not skip_corrupt:
@@ -246,7 +252,7 @@ def _decide_and_write(ins: list[SetInput], out: str | Path, val_out: str | Path 
                          sources_local, opts)
         options = {"inputs": [str(i.directory) for i in ins], "seed": seed, "role": role,
                    "target_count": target_count, "val_fraction": val_fraction}
-        written[role] = _write(ins, od, plan, work, src, options, skipped, overwrite)
+        written[role] = _write(ins, od, plan, work, src, options, skipped, overwrite, on_pass)
     return written
 
 
@@ -266,7 +272,8 @@ class _RolePlan:
     opts: PassOptions
 
 
-def _build(work: Path, plan: _RolePlan, od: Path, src: str, options: dict, skipped: dict) -> dict:
+def _build(work: Path, plan: _RolePlan, od: Path, src: str, options: dict, skipped: dict,
+           on_pass: Callable[[str, PassProgress], None] | None) -> dict:
     """Write the role's shards into ``od`` (a staging folder) as tasks, then its index and manifest."""
     build_dir = work / f"{BUILD_PREFIX}{plan.role}"
     jr = Journal(build_dir, {"pass": "shard-build", "layout": plan.digest, "into": str(od)},
@@ -275,8 +282,10 @@ def _build(work: Path, plan: _RolePlan, od: Path, src: str, options: dict, skipp
     n = len(plan.cuts) - 1
     counts = np.diff(plan.cuts).tolist()
     whole = replace(plan.opts, part=None)  # one process writes the new sets: every part's first pass is in
-    run_pass(write_shard, job, list(range(n)), jr, opts=whole, weights=counts, desc=f"write {plan.role}",
-             reusable=lambda j, r: _has(od / r["path"], r["bytes"]), what="shard")
+    done = run_pass(write_shard, job, list(range(n)), jr, opts=whole, weights=counts, desc=f"write {plan.role}",
+                    reusable=lambda j, r: _has(od / r["path"], r["bytes"]), what="shard")
+    if on_pass is not None:
+        on_pass(f"write {plan.role}", done)
     infos = [jr.load(j) for j in range(n)]
     names = {i["path"] for i in infos}  # type: ignore[index]
     for p in od.glob(f"{plan.prefix}-*.tar"):  # shards of an earlier layout left by an interrupted attempt
@@ -340,11 +349,11 @@ def _check_target(od: Path, ins: list[SetInput], overwrite: bool, *, flag: str) 
 
 
 def _write(ins: list[SetInput], od: Path, plan: _RolePlan, work: Path, src: str, options: dict,
-           skipped: dict, overwrite: bool) -> dict:
+           skipped: dict, overwrite: bool, on_pass: Callable[[str, PassProgress], None] | None) -> dict:
     """Build the set in a staging folder beside ``od`` and move it in once complete: a failure leaves ``od`` as
     it was (an old set stays intact), and only the old set's own files are ever removed."""
     if storage.is_remote(od):
-        return _write_remote(ins, str(od), lambda staged: _build(work, plan, staged, src, options, skipped),
+        return _write_remote(ins, str(od), lambda staged: _build(work, plan, staged, src, options, skipped, on_pass),
                              overwrite)
     staging = outdir.staging_dir(od)
     outdir.check_separate(staging, [i.directory for i in ins])
@@ -354,7 +363,7 @@ def _write(ins: list[SetInput], od: Path, plan: _RolePlan, work: Path, src: str,
             outdir.prepare_staging(staging, keep_unfinished=_same_build(work, plan, staging))
             try:
                 with outdir.writing(staging):
-                    man = _build(work, plan, staging, src, options, skipped)
+                    man = _build(work, plan, staging, src, options, skipped, on_pass)
             except SetOpError:
                 outdir.remove_owned(staging, keep_lock=False)
                 _rmdir_quietly(staging)

@@ -20,12 +20,14 @@ Two ways to combine sources (both written to stats.json; ``mode`` picks the top-
   ``mean = Σ π_s μ_s``, ``var = Σ π_s (σ_s² + (μ_s − mean)²)``. Sources are weighted per sample, not per pixel,
   because multi-crop resizes every sample to the same crop sizes.
 
-Parallel and resumable: the unit of work is one shard. Its partial (n, mean, M2, histograms, error counts) is
-written to ``<set>/.stats/<preset>/<shard>.json`` keyed by the shard's sha256 and a fingerprint of the transform's
-output on a probe image, so a rerun — or another mixture using the same sets — reuses it, and an interrupted run
-redoes only unfinished shards. Where a set folder is read-only, partials go under ``<out folder>/.stats-cache``.
-``workers=N`` runs shards in this process and up to N − 1 workers (:mod:`defm_data.parallel`), fewer when there is
-too little work for them to pay off (:func:`processes_for`).
+Parallel and resumable: the unit of work is one shard, a task of a pass (:mod:`.passes`). Its partial (n, mean,
+M2, histograms, error counts) is written to ``<set>/.stats/<preset>/<shard>.json`` as it comes in, keyed by the
+shard's sha256 and a fingerprint of the transform's output on a probe image, so a rerun — or another mixture using
+the same sets — reuses it, and an interrupted run redoes only unfinished shards. Where a set folder is read-only,
+partials go under ``<out folder>/.stats-cache``. ``workers=N`` runs shards in this process and up to N − 1 workers
+(:mod:`defm_data.parallel`), fewer when there is too little work for them to pay off (:func:`processes_for`);
+``executor="ray"`` runs them as Ray tasks; ``part="i/N"`` computes one slice, and the part that completes the
+partials writes stats.json.
 """
 from __future__ import annotations
 
@@ -45,7 +47,8 @@ from ..errors import DefmError
 from ..format.codec import stored_to_metres
 from ..format.manifest import atomic_write_json, load_manifest
 from ..format.sample import COUNTABLE, count_values
-from ..parallel import compute_threads, run_tasks, usable_cpus
+from ..parallel import compute_threads, usable_cpus
+from .passes import PassOptions, run_pass
 
 log = logging.getLogger("defm_data.sets.stats")
 
@@ -313,15 +316,9 @@ def shard_partial(shard: str, preset: str) -> Partial:
     return p
 
 
-def _shard_task(task: tuple[str, str, dict[str, Any], str]) -> dict[str, Any]:
-    """One shard's partial, written to its cache file; runs in this process or in a worker."""
-    shard, cache_file, key, preset = task
-    part = shard_partial(shard, preset).to_json()
-    try:
-        atomic_write_json(Path(cache_file), {"key": key, "partial": part})
-    except OSError as e:
-        log.warning("cannot cache stats partial %s (%s)", cache_file, e)
-    return part
+def _shard_task(preset: str, shard: str) -> dict[str, Any]:
+    """One shard's partial; runs in this process, a worker or a Ray task (the driver caches it)."""
+    return shard_partial(shard, preset).to_json()
 
 
 #: a worker process must have at least this many frames of work to pay for its start and its last, unshared shard
@@ -364,17 +361,40 @@ def _cache_dir_for(set_dir: Path | str, preset: str, out: Path) -> Path:
         return alt
 
 
-def _load_cached(path: Path, key: dict[str, Any]) -> Partial | None:
-    try:
-        rec = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-    if rec.get("key") != key:
-        return None
-    try:
-        return Partial.from_json(rec["partial"])
-    except (KeyError, TypeError, ValueError):
-        return None
+class _PartialCache:
+    """The per-shard partials on disk (each keyed by its shard's sha256 and the transform), as a pass's result
+    store: a partial is saved by the driver as its task reports it."""
+
+    def __init__(self, shards: list[_Shard]):
+        self.shards = shards
+        self._held: dict[int, dict[str, Any]] = {}
+
+    def load(self, i: int) -> dict[str, Any] | None:
+        if i not in self._held:
+            s = self.shards[i]
+            try:
+                rec = json.loads(s.cache.read_text())
+            except (OSError, json.JSONDecodeError):
+                return None
+            if not isinstance(rec, dict) or rec.get("key") != s.key:
+                return None
+            try:
+                Partial.from_json(rec["partial"])
+            except (KeyError, TypeError, ValueError):
+                return None
+            self._held[i] = rec["partial"]
+        return self._held[i]
+
+    def done(self) -> set[int]:
+        return {i for i in range(len(self.shards)) if self.load(i) is not None}
+
+    def save(self, i: int, partial: dict[str, Any]) -> None:
+        self._held[i] = partial
+        s = self.shards[i]
+        try:
+            atomic_write_json(s.cache, {"key": s.key, "partial": partial})
+        except OSError as e:
+            log.warning("cannot cache stats partial %s (%s)", s.cache, e)
 
 
 class StatsError(DefmError, ValueError):
@@ -383,11 +403,15 @@ class StatsError(DefmError, ValueError):
 
 def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = "paper", mode: str = "pixels",
                   workers: int = 1, resume: bool = True, plot: bool | str | os.PathLike = True,
-                  progress: bool = True, base_dir: Any = None) -> dict[str, Any]:
+                  progress: bool = True, base_dir: Any = None, part: str | None = None, executor: str = "local",
+                  ray_address: str | None = None) -> dict[str, Any]:
     """Compute and write stats.json (and a PNG plot); returns the stats dict. See the module docstring.
 
     ``mixture_or_set``: a set directory or manifest.json, a mixture YAML, dict or MixtureConfig.
     ``plot``: True writes ``<out without .json>.png``; a path writes there; False skips it.
+    ``part="i/N"``: compute only slice ``i`` of the shards' partials; the part that finds every partial in place
+    (or a run without ``part``) writes stats.json. Before that it returns ``{"complete": False, ...}``.
+    ``executor="ray"``: the shards' partials as Ray tasks (at ``ray_address``, ``RAY_ADDRESS`` or a local Ray).
     """
     from ..stream.mixture import MixtureError, compute_quotas, load_mixture
 
@@ -422,30 +446,23 @@ def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = 
         log.warning("mixture quotas unavailable (%s); weighted stats skipped", e)
         quotas = None
 
-    partials: list[Partial | None] = [_load_cached(s.cache, s.key) if resume else None for s in shards]
-    todo = [i for i, p in enumerate(partials) if p is None]
-    from tqdm import tqdm
-
-    todo_set = set(todo)
-    bar = tqdm(total=sum(s.samples for s in shards), unit="frame", desc=f"stats {preset}", disable=not progress,
-               initial=sum(s.samples for i, s in enumerate(shards) if i not in todo_set))
-    # longest first, so the last shard to finish is a short one
-    order = sorted(todo, key=lambda i: -shards[i].samples)
-
-    def on_result(j: int, part: dict[str, Any]) -> None:
-        i = order[j]
-        partials[i] = Partial.from_json(part)
-        bar.update(shards[i].samples)
-
-    try:
-        # the transform runs on arrays of a few thousand values and the counts gain nothing from OpenCV's threads:
-        # threads only cost here, even in one process
-        with compute_threads(1):
-            run_tasks(_shard_task, [(shards[i].path, str(shards[i].cache), shards[i].key, preset) for i in order],
-                      processes=processes_for(workers, sum(shards[i].samples for i in todo), len(todo)),
-                      on_result=on_result)
-    finally:
-        bar.close()
+    cache = _PartialCache(shards)
+    # this slice's tasks without a reusable partial: how many processes they are worth
+    mine = PassOptions(part=part).task_range(len(shards))
+    todo = [i for i in mine if not resume or cache.load(i) is None]
+    if executor == "local":
+        workers = processes_for(workers, sum(shards[i].samples for i in todo), len(todo))
+    opts = PassOptions(workers=workers, part=part, executor=executor, ray_address=ray_address, progress=progress)
+    # the transform runs on arrays of a few thousand values and the counts gain nothing from OpenCV's threads:
+    # threads only cost here, even in one process
+    with compute_threads(1):
+        done = run_pass(_shard_task, preset, [s.path for s in shards], cache, opts=opts,
+                        weights=[s.samples for s in shards], desc=f"stats {preset}", unit="frame",
+                        reusable=lambda i, r: resume, what="stats", lock=False, longest_first=True)
+    if not done.complete:
+        return {"complete": False, "part": part, "shards": {"total": len(shards), "done": done.finished,
+                                                             "computed": done.run}}
+    partials = [Partial.from_json(cache.load(i)) for i in range(len(shards))]  # type: ignore[arg-type]
 
     per_source = [Partial.empty() for _ in mixture.sources]
     for s, p in zip(shards, partials):
@@ -454,7 +471,7 @@ def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = 
     total = Partial.empty()
     for p in per_source:
         total = total.merge(p)
-    result = _assemble(mixture, per_source, total, quotas, preset, mode, len(shards), len(todo))
+    result = _assemble(mixture, per_source, total, quotas, preset, mode, len(shards), done.run)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out, result)
     if plot:
