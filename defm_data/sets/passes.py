@@ -28,6 +28,7 @@ from ..errors import DefmError
 from ..format.manifest import atomic_write_json
 from ..format.outdir import OutputLock, make_dir
 from ..storage.locks import file_lock
+from ..util import atomic_write_bytes
 
 PASS_FILE = "pass.json"
 MERGE_LOCK = ".merge-lock"
@@ -118,7 +119,8 @@ class Journal:
         return rec if isinstance(rec, dict) else None
 
     def save(self, i: int, result: dict[str, Any]) -> None:
-        atomic_write_json(self.path(i), result)
+        # no fsync: a result lost with the machine's power is a task done again (an empty or cut file is no result)
+        atomic_write_bytes(self.path(i), json.dumps(result, sort_keys=True).encode(), tmp_name=f".{self.path(i).name}.tmp")
 
     def done(self) -> set[int]:
         try:
