@@ -88,3 +88,33 @@ def test_the_index_being_written_stays_even_over_budget_and_a_write_in_progress_
     os.utime(in_progress / "file.npy", (t, t))
     SourceIndex([sets[2]], cache_root=root).arrays()
     assert in_progress.name not in _entries(root)
+
+
+def _build_logged(log: Path, original):
+    def build(self):
+        with open(log, "a") as f:
+            f.write(f"{os.getpid()}\n")
+        time.sleep(0.3)  # long enough for the others to find the cache empty
+        return original(self)
+    return build
+
+
+def _arrays_in_a_process(args: tuple[str, str]) -> list[int]:
+    d, root = args
+    return SourceIndex([d], cache_root=Path(root)).arrays()["offset"].tolist()
+
+
+def test_ranks_that_find_the_cache_empty_build_the_index_once(sets, tmp_path, monkeypatch):
+    """Three processes ask for one source's index at once: the first builds it under the cache's lock, the others
+    wait and map what it wrote."""
+    import multiprocessing as mp
+
+    log = tmp_path / "builds.txt"
+    monkeypatch.setattr(SourceIndex, "_build", _build_logged(log, SourceIndex._build))
+    root = tmp_path / "cache"
+    with mp.get_context("fork").Pool(3) as pool:
+        got = pool.map(_arrays_in_a_process, [(str(sets[0]), str(root))] * 3)
+    assert len(log.read_text().split()) == 1
+    assert got[0] == got[1] == got[2] == SourceIndex([sets[0]], cache_root=False).arrays()["offset"].tolist()
+    folder, = [p for p in root.iterdir() if p.is_dir()]
+    assert (folder / index_cache.COMPLETE).exists() and (folder / index_cache.LOCK).exists()

@@ -19,7 +19,7 @@ Per-source defaults live on each converter (``Converter.curation_defaults``); co
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, Callable, Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -131,7 +131,34 @@ class Curator:
         return None
 
 
-def sequence_offsets(unit_items: list[list[str]], sequence_of) -> list[dict[str, int]]:
+def first_by_hash(hashes: np.ndarray, mask: np.ndarray, n: int,
+                  names_of: Callable[[np.ndarray], list[str]]) -> np.ndarray:
+    """The rows of ``mask`` that are the ``n`` first by ``(hash, name)``, as a mask: the rule of ``--target-count``
+    and of ``shard``'s split and subsample, exactly as sorting every ``(hash, name)`` pair would decide, on a numpy
+    column of hashes. Ties of the hash at the cut are decided by the names, read (``names_of(rows)``) only for
+    those rows."""
+    out = np.zeros(len(hashes), bool)
+    rows = np.flatnonzero(mask)
+    if n <= 0 or not len(rows):
+        return out
+    if n >= len(rows):
+        out[rows] = True
+        return out
+    h = hashes[rows]
+    cut = np.partition(h, n - 1)[n - 1]
+    below = rows[h < cut]
+    out[below] = True
+    tied = rows[h == cut]
+    need = n - len(below)
+    if need == len(tied):
+        out[tied] = True
+    else:
+        names = names_of(tied)
+        out[tied[sorted(range(len(tied)), key=lambda j: names[j])[:need]]] = True
+    return out
+
+
+def sequence_offsets(unit_items: Iterable[Sequence[str]], sequence_of) -> list[dict[str, int]]:
     """For each unit, the number of earlier frames of each of its sequences (the ``seq_offsets`` of its Curator)."""
     seen: dict[str, int] = {}
     out = []

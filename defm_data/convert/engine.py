@@ -103,7 +103,7 @@ def _run(spec: ConvertSpec, plan: Plan, conv: Converter, units: list[int], worke
     done = {u: r for u in units if (r := load_unit_record(out, u)) is not None}
     todo = [u for u in units if u not in done]
     summary = ConvertSummary(out=out, units_total=plan.num_units, units_done_before=len(done))
-    bar = progress_bar(total=sum(len(plan.unit_items(u)) for u in units), initial=sum(len(plan.unit_items(u)) for u in done),
+    bar = progress_bar(total=sum(plan.unit_size(u) for u in units), initial=sum(plan.unit_size(u) for u in done),
                     enabled=progress, desc=f"convert {spec.source}")
     counted = {"samples": 0}
 

@@ -13,14 +13,16 @@ import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Sequence
+
+import numpy as np
 
 from ..format import manifest as mf
 from ..format.outdir import PLAN_DIR, shared_write, shared_write_json
 from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT
 from ..util import seeded_hash64
 from .converter import ConversionError, Converter, NothingToConvert, get_converter
-from .curation import CurationOptions, sequence_offsets
+from .curation import CurationOptions, first_by_hash, sequence_offsets
 from .inputs import InputPolicy, Tally, bad_name_reason, printable
 
 INPUTS_FILE = "inputs.json"
@@ -68,10 +70,49 @@ def curation_for(cls: type[Converter], overrides: dict[str, Any]) -> CurationOpt
     return CurationOptions.from_json({**cls.curation_defaults, **overrides})
 
 
+class ItemList(Sequence[str]):
+    """A plan's inputs in one buffer: their UTF-8 names joined by newlines (the bytes of ``.plan/items.txt``) and
+    where each one starts. About 9 bytes an input beyond its name, where a list of Python strings costs ~60 more;
+    and one object, so forked workers share its pages instead of copying them as they touch each string."""
+
+    def __init__(self, body: bytes, count: int):
+        self.body = body
+        breaks = np.flatnonzero(np.frombuffer(body, np.uint8) == 10) if count else np.zeros(0, np.int64)
+        if count and len(breaks) != count - 1:
+            raise ValueError(f"{count} names expected, the buffer holds {len(breaks) + 1}")
+        self._starts = np.concatenate([[0], breaks + 1]).astype(np.int64) if count else breaks
+        self._ends = np.concatenate([breaks, [len(body)]]).astype(np.int64) if count else breaks
+
+    @classmethod
+    def of(cls, items: Sequence[str]) -> "ItemList":
+        """From names without line breaks (the plan drops those as ``bad_name``)."""
+        return cls("\n".join(items).encode("utf-8", "surrogateescape"), len(items))
+
+    def __len__(self) -> int:
+        return len(self._starts)
+
+    def _one(self, i: int) -> str:
+        return self.body[self._starts[i]:self._ends[i]].decode("utf-8", "surrogateescape")
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self._one(j) for j in range(*i.indices(len(self)))]
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        return self._one(i)
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, ItemList):
+            return self.body == other.body
+        return isinstance(other, Sequence) and list(self) == list(other)
+
+
 @dataclass
 class Plan:
     spec: ConvertSpec
-    items: list[str]
+    items: ItemList
     items_per_unit: int
     dropped_by_target: int = 0
     #: per unit, frames of each sequence in earlier units (so --stride ignores unit boundaries)
@@ -85,13 +126,18 @@ class Plan:
 
     @property
     def num_units(self) -> int:
-        return max(1, -(-len(self.items) // self.items_per_unit)) if self.items else 0
+        return max(1, -(-len(self.items) // self.items_per_unit)) if len(self.items) else 0
 
     def unit_items(self, u: int) -> list[str]:
         return self.items[u * self.items_per_unit:(u + 1) * self.items_per_unit]
 
+    def unit_size(self, u: int) -> int:
+        return max(0, min(len(self.items), (u + 1) * self.items_per_unit) - u * self.items_per_unit)
+
 
 def make_plan(spec: ConvertSpec, conv: Converter) -> Plan:
+    """The sorted, checked and subsampled inputs, frozen as an :class:`ItemList`; the converter's own list of
+    names is the only per-input Python object, and it is dropped once the plan is made."""
     items = list(conv.items())
     skipped, ignored = conv.input_report()
     bad = Tally()
@@ -104,22 +150,35 @@ def make_plan(spec: ConvertSpec, conv: Converter) -> Plan:
         mf.merge_skips(skipped, bad.as_counts())
     if not items:
         raise NothingToConvert(nothing_found_message(spec, conv, skipped, ignored))
-    if items != sorted(items) and not getattr(conv, "ordered_items", False):
-        items = sorted(items)
-    if len(set(items)) != len(items):
+    ordered = getattr(conv, "ordered_items", False)
+    if not ordered:
+        items.sort()
+    if _has_repeats(items, ordered):
         raise ConversionError(f"{spec.source}: duplicate inputs in enumeration")
     dropped = 0
     if spec.target_count is not None and spec.target_count < len(items):
         if spec.target_count < 0:
             raise ConversionError("--target-count must be >= 0")
-        ranked = sorted(items, key=lambda it: (_hash_item(it, spec.target_seed), it))
-        keep = set(ranked[:spec.target_count])
-        dropped = len(items) - len(keep)
-        items = [it for it in items if it in keep]
+        dropped = len(items) - spec.target_count
+        items = _first_by_hash(items, spec.target_count, spec.target_seed)
     k = max(1, int(spec.items_per_unit or conv.items_per_unit or spec.samples_per_shard))
-    plan = Plan(spec, items, k, dropped_by_target=dropped, skipped=skipped, ignored=ignored)
-    plan.seq_offsets = sequence_offsets([plan.unit_items(u) for u in range(plan.num_units)], conv.sequence_of)
+    plan = Plan(spec, ItemList.of(items), k, dropped_by_target=dropped, skipped=skipped, ignored=ignored)
+    del items
+    plan.seq_offsets = sequence_offsets((plan.unit_items(u) for u in range(plan.num_units)), conv.sequence_of)
     return plan
+
+
+def _first_by_hash(items: list[str], n: int, seed: int) -> list[str]:
+    """The ``n`` inputs first by ``(seeded hash, name)``, in their plan order."""
+    hashes = np.fromiter((_hash_item(it, seed) for it in items), np.uint64, len(items))
+    keep = first_by_hash(hashes, np.ones(len(items), bool), n, lambda rows: [items[int(r)] for r in rows])
+    return [it for it, k in zip(items, keep) if k]
+
+
+def _has_repeats(items: list[str], ordered: bool) -> bool:
+    if not ordered:  # sorted: a repeat is its neighbour
+        return any(a == b for a, b in zip(items, items[1:]))
+    return len(set(items)) != len(items)
 
 
 def nothing_found_message(spec: ConvertSpec, conv: Converter, skipped: dict, ignored: dict) -> str:
@@ -145,7 +204,7 @@ def _plan_paths(out: Path) -> tuple[Path, Path]:
 
 
 def _plan_record(plan: Plan) -> tuple[bytes, dict[str, Any]]:
-    body = "\n".join(plan.items).encode()
+    body = plan.items.body
     digest = hashlib.sha256(body).hexdigest()
     return body, {"spec": plan.spec.fingerprint(), "num_items": len(plan.items), "items_sha256": digest,
                   "items_per_unit": plan.items_per_unit, "num_units": plan.num_units}
@@ -249,11 +308,11 @@ def plan_tasks(plan: Plan, todo: list[int], processes: int, *, splittable: bool)
     process about :data:`TASKS_PER_PROCESS` tasks; ``splittable=False`` (a converter that reads across the inputs
     of a unit, e.g. batched model inference) keeps units whole, as does a unit of a single input.
     """
-    total = sum(len(plan.unit_items(u)) for u in todo)
+    total = sum(plan.unit_size(u) for u in todo)
     size = max(MIN_FRAGMENT_ITEMS, -(-total // max(1, processes * TASKS_PER_PROCESS)))
     tasks: list[UnitTask | FragmentTask] = []
     for u in todo:
-        n = len(plan.unit_items(u))
+        n = plan.unit_size(u)
         count = -(-n // size) if splittable else 1
         if count <= 1:
             tasks.append(UnitTask(u))

@@ -15,7 +15,7 @@ import datetime as _dt
 import json
 import os
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -127,6 +127,22 @@ def read_index(path: Path | str, columns: list[str] | None = None, *, max_rows: 
         raise ValueError(f"{storage.display(path)}: {pf.metadata.num_rows} rows, more than the {max_rows} samples "
                          "of its set")
     return pf.read(columns=columns)
+
+
+def iter_index(path: Path | str, columns: list[str], *, max_rows: int | None = None,
+               batch_rows: int = ROW_GROUP_ROWS) -> Iterator[pa.Table]:
+    """A set's index (a URL's from the node's cached copy) in tables of at most ``batch_rows`` rows, in order:
+    what a reader of a whole index holds at once, whatever its length. The same refusals as :func:`read_index`,
+    before any column is read."""
+    local = storage.local_copy(path)
+    if not local.is_file():
+        raise OSError(f"{storage.display(path)}: {'not a regular file' if local.exists() else 'missing'}")
+    pf = pq.ParquetFile(local)
+    if max_rows is not None and pf.metadata.num_rows > max_rows:
+        raise ValueError(f"{storage.display(path)}: {pf.metadata.num_rows} rows, more than the {max_rows} samples "
+                         "of its set")
+    for batch in pf.iter_batches(batch_size=batch_rows, columns=columns):
+        yield pa.Table.from_batches([batch])
 
 
 def resolve_set_dir(path: str | os.PathLike) -> Path | str:

@@ -4,8 +4,8 @@ Everything here works on numpy columns over every input sample that passed the f
 bytes a column a sample; never a Python object per sample):
 
 * :func:`repeated_keys`: keys that appear more than once (by their seeded 64-bit hash, then compared as strings);
-* :func:`smallest`: the ``n`` samples of a mask that rank first by ``(hash, key)`` — the rule of the split and
-  the subsample, exactly as sorting every key would decide;
+* :func:`~defm_data.convert.curation.first_by_hash`: the ``n`` samples of a mask that rank first by
+  ``(hash, key)`` — the rule of the split and the subsample, exactly as sorting every key would decide;
 * :func:`cut_shards`: where :class:`~defm_data.format.shards.ShardSink` would close each shard for a sequence of
   samples, so the second pass can write every shard on its own, in parallel, to the bytes one sink writes.
 
@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+
+from ..convert.curation import first_by_hash
 
 #: how far :func:`cut_shards` looks ahead at a time for a shard's end
 _LOOKAHEAD = 4096
@@ -42,30 +44,6 @@ def repeated_keys(hashes: np.ndarray, keys_of: Callable[[np.ndarray], list[str]]
     return dup
 
 
-def smallest(hashes: np.ndarray, mask: np.ndarray, n: int, keys_of: Callable[[np.ndarray], list[str]]) -> np.ndarray:
-    """The rows of ``mask`` that are the ``n`` first by ``(hash, key)``, as a mask. Ties of the hash at the cut
-    (another key of the same 64-bit hash) are decided by the keys, read only for those rows."""
-    out = np.zeros(len(hashes), bool)
-    rows = np.flatnonzero(mask)
-    if n <= 0 or not len(rows):
-        return out
-    if n >= len(rows):
-        out[rows] = True
-        return out
-    h = hashes[rows]
-    cut = np.partition(h, n - 1)[n - 1]
-    below = rows[h < cut]
-    out[below] = True
-    tied = rows[h == cut]
-    need = n - len(below)
-    if need == len(tied):
-        out[tied] = True
-    else:
-        keys = keys_of(tied)
-        out[tied[sorted(range(len(tied)), key=lambda j: keys[j])[:need]]] = True
-    return out
-
-
 @dataclass(frozen=True)
 class Selection:
     """Masks over the input rows: the new set's samples, and the validation set's."""
@@ -84,13 +62,13 @@ def select(hashes: np.ndarray, keep: np.ndarray, *, val_fraction: float, target_
     ``(hash, key)`` are the validation set, and of the rest the ``target_count`` first (all without one)."""
     n = int(np.count_nonzero(keep))
     n_val = int(round(n * val_fraction))
-    val = smallest(hashes, keep, n_val, keys_of)
+    val = first_by_hash(hashes, keep, n_val, keys_of)
     train = keep & ~val
     if target_count is None:
         return Selection(train, val)
     if target_count > n - n_val:
         raise SelectionError(f"--target-count {target_count} but only {n - n_val} samples available")
-    return Selection(smallest(hashes, train, target_count, keys_of), val)
+    return Selection(first_by_hash(hashes, train, target_count, keys_of), val)
 
 
 def cut_shards(out_size: np.ndarray, estimate: np.ndarray, *, max_count: int, max_bytes: int) -> np.ndarray:

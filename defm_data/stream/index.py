@@ -25,7 +25,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from ..format.limits import max_sample_bytes
-from ..format.manifest import INDEX_NAME, ManifestError, load_manifest, read_index
+from ..format.manifest import INDEX_NAME, ManifestError, iter_index, load_manifest
 from . import index_cache
 from .plan import mix64
 from .. import storage
@@ -130,6 +130,44 @@ class StreamIndexError(ManifestError):
     """A set whose index does not agree with its manifest."""
 
 
+def _set_rows(d: Path | str, m: dict[str, Any], base: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(file, offset, size, key digest) of every index row of one set, in index order, read a row group at a
+    time (what a build holds beyond these 24 bytes a row is one group's columns); file ``-1``: an unusable row."""
+    names = pa.array([s["path"] for s in m["shards"]], pa.string())
+    shard_bytes = np.asarray([s["bytes"] for s in m["shards"]] + [0], np.int64)  # [-1]: no shard, 0 bytes
+    max_size = min(max_sample_bytes(), np.iinfo(np.int32).max)
+    ip = storage.join(d, m.get("index", INDEX_NAME))
+    files, offsets, sizes, digests = [], [], [], []
+    try:
+        for t in iter_index(ip, ["key", "shard", "offset", "size"],
+                            max_rows=sum(int(s["num_samples"]) for s in m["shards"])):
+            shard = pc.index_in(t.column("shard").cast(pa.string()), value_set=names)
+            fidx = np.asarray(pc.fill_null(shard, -1).to_numpy(zero_copy_only=False), np.int64)
+            off, off_ok = _int_column(t, "offset")
+            size, size_ok = _int_column(t, "size")
+            digest, key_ok = key_digests(t.column("key"))
+            ok = (fidx >= 0) & off_ok & size_ok & key_ok & (off >= 0) & (off % 512 == 0) & (size >= 1024)
+            ok &= (size <= max_size) & (off <= shard_bytes[fidx] - size)
+            files.append(np.where(ok, fidx, -1).astype(np.int32))
+            offsets.append(np.where(ok, off, 0))
+            sizes.append(np.where(ok, size, 0).astype(np.int32))
+            digests.append(digest)
+    except (OSError, ValueError, KeyError, pa.ArrowException) as e:
+        raise StreamIndexError(f"{ip}: cannot read the per-sample index ({e})") from e
+    f = np.concatenate(files) if files else np.zeros(0, np.int32)
+    bad = int((f < 0).sum())
+    if bad:
+        log.warning("%s: %d index rows are unusable (unknown shard, null key, or an offset/size outside the shard); "
+                    "they will be counted as index_mismatch when drawn", ip, bad)
+    got = np.bincount(f[f >= 0], minlength=len(names))
+    for i, s in enumerate(m["shards"]):
+        if got[i] != int(s["num_samples"]):
+            log.warning("%s: %d index rows for shard %s, manifest says %s", ip, got[i], s["path"], s["num_samples"])
+    return (np.where(f >= 0, f + base, -1).astype(np.int32), np.concatenate(offsets) if offsets else np.zeros(0, np.int64),
+            np.concatenate(sizes) if sizes else np.zeros(0, np.int32),
+            np.concatenate(digests) if digests else np.zeros(0, np.uint64))
+
+
 class SourceIndex:
     """The samples of one mixture source (one or several sets), addressable by id."""
 
@@ -149,6 +187,7 @@ class SourceIndex:
             h.update(b"|")
         self.digest = h.hexdigest()[:32]
         for d, m in zip(self.set_dirs, self._manifests):  # the cache also follows edits of the index files
+            h.update(f"{m.get('index_sha256', '')}|".encode())  # what the index's bytes are, where recorded
             ip = storage.join(d, m.get("index", INDEX_NAME))
             try:
                 if storage.is_remote(ip):
@@ -173,36 +212,13 @@ class SourceIndex:
     def _build(self) -> dict[str, np.ndarray]:
         files, offsets, sizes, digests = [], [], [], []
         base = 0
-        max_size = min(max_sample_bytes(), np.iinfo(np.int32).max)
         for d, m in zip(self.set_dirs, self._manifests):
-            names = [s["path"] for s in m["shards"]]
-            ip = storage.join(d, m.get("index", INDEX_NAME))
-            try:
-                t = read_index(ip, ["key", "shard", "offset", "size"],
-                               max_rows=sum(int(s["num_samples"]) for s in m["shards"]))
-                shard = pc.index_in(t.column("shard").cast(pa.string()), value_set=pa.array(names, pa.string()))
-            except (OSError, ValueError, KeyError, pa.ArrowException) as e:
-                raise StreamIndexError(f"{ip}: cannot read the per-sample index ({e})") from e
-            fidx = np.asarray(pc.fill_null(shard, -1).to_numpy(zero_copy_only=False), np.int64)
-            off, off_ok = _int_column(t, "offset")
-            size, size_ok = _int_column(t, "size")
-            digest, key_ok = key_digests(t.column("key"))
-            shard_bytes = np.asarray([s["bytes"] for s in m["shards"]] + [0], np.int64)[fidx]  # fidx -1: 0 bytes
-            ok = (fidx >= 0) & off_ok & size_ok & key_ok & (off >= 0) & (off % 512 == 0) & (size >= 1024)
-            ok &= (size <= max_size) & (off <= shard_bytes - size)
-            if not ok.all():
-                log.warning("%s: %d index rows are unusable (unknown shard, null key, or an offset/size outside "
-                            "the shard); they will be counted as index_mismatch when drawn", ip, int((~ok).sum()))
-            got = np.bincount(fidx[fidx >= 0], minlength=len(names))
-            for i, s in enumerate(m["shards"]):
-                if got[i] != int(s["num_samples"]):
-                    log.warning("%s: %d index rows for shard %s, manifest says %s", ip, got[i], s["path"],
-                                s["num_samples"])
-            files.append(np.where(ok, fidx + base, -1).astype(np.int32))
-            offsets.append(np.where(ok, off, 0))
-            sizes.append(np.where(ok, size, 0).astype(np.int32))
-            digests.append(digest)
-            base += len(names)
+            f, o, z, k = _set_rows(d, m, base)
+            files.append(f)
+            offsets.append(o)
+            sizes.append(z)
+            digests.append(k)
+            base += len(m["shards"])
         f = np.concatenate(files) if files else np.zeros(0, np.int32)
         if len(f) != self.n:
             raise StreamIndexError(f"{', '.join(str(d) for d in self.set_dirs)}: the index has {len(f)} rows, "
@@ -210,22 +226,31 @@ class SourceIndex:
         o = np.concatenate(offsets) if offsets else np.zeros(0, np.int64)
         z = np.concatenate(sizes) if sizes else np.zeros(0, np.int32)
         k = np.concatenate(digests) if digests else np.zeros(0, np.uint64)
-        order = np.lexsort((o, f))
-        return {"file": f[order], "offset": o[order], "size": z[order], "keyhash": k[order]}
+        if len(f) > 1 and not np.all((f[1:] > f[:-1]) | ((f[1:] == f[:-1]) & (o[1:] >= o[:-1]))):
+            order = np.lexsort((o, f))  # an index not in shard and offset order (sets of this tool are)
+            f, o, z, k = f[order], o[order], z[order], k[order]
+        return {"file": f, "offset": o, "size": z, "keyhash": k}
 
     def _load_cached(self) -> dict[str, np.ndarray] | None:
         return None if self._cache_dir is None else index_cache.load(self._cache_dir, self.n)
 
     def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays, memory-mapped from the node's cache when it has them. The first process of a node to
+        need them builds them under the cache's lock; every other rank and worker waits for it and maps its
+        files, so a source is built once per node."""
         if self._arrays is None:
             arrs = self._load_cached()
-            if arrs is None:
+            if arrs is None and self._cache_dir is not None:
+                with index_cache.building(self._cache_dir) as writable:
+                    arrs = self._load_cached()  # built by another process while this one waited
+                    if arrs is None:
+                        arrs = self._build()
+                        if writable and index_cache.write(self._cache_dir, arrs, self.n):
+                            arrs = self._load_cached() or arrs
+                        else:
+                            self._cache_dir = None
+            elif arrs is None:
                 arrs = self._build()
-                if self._cache_dir is not None:
-                    if index_cache.write(self._cache_dir, arrs, self.n):
-                        arrs = self._load_cached() or arrs
-                    else:
-                        self._cache_dir = None
             self._arrays = arrs
         return self._arrays
 

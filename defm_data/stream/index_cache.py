@@ -16,11 +16,14 @@ import logging
 import os
 import re
 import time
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
 from ..storage.cache import parse_bytes
+from ..storage.locks import file_lock
 
 log = logging.getLogger("defm_data.stream")
 
@@ -30,7 +33,8 @@ DEFAULT_CACHE_BYTES = 16 << 30
 #: a folder without its marker may be another process's write in progress; after this long it is a crash's
 INCOMPLETE_AFTER_S = 3600.0
 _ENTRY = re.compile(r"[0-9a-f]{32}")
-_OURS = re.compile(rf"{COMPLETE}|({'|'.join(FIELDS)})\.npy|\.({'|'.join(FIELDS)})\.\d+\.tmp\.npy")
+LOCK = ".lock"
+_OURS = re.compile(rf"{COMPLETE}|\{LOCK}|({'|'.join(FIELDS)})\.npy|\.({'|'.join(FIELDS)})\.\d+\.tmp\.npy")
 
 
 def default_root() -> Path:
@@ -59,6 +63,22 @@ def load(d: Path, n: int) -> dict[str, np.ndarray] | None:
     except OSError:
         pass  # a read-only cache is still a cache
     return arrs
+
+
+@contextmanager
+def building(d: Path) -> Iterator[bool]:
+    """Held by the one process of a node that builds the folder ``d``: every other rank and DataLoader worker
+    that finds it empty waits here, then maps what the first one wrote. Yields False where ``d`` cannot be
+    created (a read-only cache: each process keeps its own index in memory)."""
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        (d / LOCK).touch()
+    except OSError as e:
+        log.warning("stream index cache %s not writable (%s); keeping the index in memory", d, e)
+        yield False
+        return
+    with file_lock(d / LOCK):
+        yield True
 
 
 def write(d: Path, arrs: dict[str, np.ndarray], n: int) -> bool:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import contextlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 from ...parallel import run_tasks
 from ..converter import Converter, get_converter
@@ -31,6 +31,25 @@ def _run(job: tuple[ConvertSpec, UnitTask | FragmentTask, list[str], dict[str, i
 
 
 @dataclass
+class _Jobs(Sequence):
+    """Each task's job, made when a process claims it: its inputs are cut from the plan then, not all at once."""
+
+    spec: ConvertSpec
+    plan: Plan
+    tasks: list[UnitTask | FragmentTask]
+
+    def __len__(self) -> int:
+        return len(self.tasks)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        t = self.tasks[i]
+        items = self.plan.unit_items(t.unit)
+        if isinstance(t, FragmentTask):
+            items = items[t.start:t.stop]
+        return self.spec, t, items, self.plan.unit_offsets(t.unit)
+
+
+@dataclass
 class LocalExecutor:
     workers: int = 1
 
@@ -42,14 +61,10 @@ class LocalExecutor:
         # a converter that reads across a unit's inputs (batched inference) must see the whole unit
         splittable = get_converter(spec.source).read_unit is Converter.read_unit
         tasks = plan_tasks(plan, todo, self.workers, splittable=splittable)
-        jobs = []
         for t in tasks:
-            items = plan.unit_items(t.unit)
-            if isinstance(t, FragmentTask):
-                items = items[t.start:t.stop]
-                if t.index == 0:
-                    remove_fragments(Path(spec.out), t.unit)  # from an interrupted attempt
-            jobs.append((spec, t, items, plan.unit_offsets(t.unit)))
+            if isinstance(t, FragmentTask) and t.index == 0:
+                remove_fragments(Path(spec.out), t.unit)  # from an interrupted attempt
+        jobs = _Jobs(spec, plan, tasks)
         pending: dict[int, dict[int, dict[str, Any]]] = {}
 
         def on_result(i: int, result: dict[str, Any]) -> None:
@@ -61,7 +76,7 @@ class LocalExecutor:
             got[task.index] = result
             if len(got) == task.count:
                 del pending[task.unit]
-                on_done(assemble_unit(spec, task.unit, len(plan.unit_items(task.unit)), plan.unit_offsets(task.unit),
+                on_done(assemble_unit(spec, task.unit, plan.unit_size(task.unit), plan.unit_offsets(task.unit),
                                       [got[f] for f in range(task.count)]))
 
         run_tasks(_run, jobs, processes=self.workers, on_result=on_result)
