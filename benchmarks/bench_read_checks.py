@@ -8,6 +8,10 @@ depth, 640×480). ``--before REV`` runs the same measurement with the ``defm_dat
 checks reads off one table. The versions' processes alternate, ``--repeat`` rounds, and each figure is the best
 round (a loaded machine slows rounds, not versions).
 
+The last row times the checks alone on the same samples — the key's characters, the record validator, the key
+digest the stream compares with the index row, the zstd frame header — less the ``json.loads`` of the record
+that every reader pays, as a share of a streamed sample's time.
+
 Run: ``python benchmarks/bench_read_checks.py [--samples 600] [--before REV]``.
 """
 from __future__ import annotations
@@ -58,10 +62,38 @@ def best(fn):
         out.append(n / (time.process_time() - t0))
     return max(out)
 
+# the checks alone, on every sample: the key's characters, the record validator, the key digest the stream compares
+# with its index row, and the zstd frame header read before decoding
+from defm_data.format.keys import check_key
+from defm_data.format.validate import check_record
+from defm_data.stream.index import key_digest
+records = []
+for p in shards:
+    with tarfile.open(p) as tf:
+        for ti in tf:
+            if ti.name.endswith(".json"):
+                raw = tf.extractfile(ti).read()
+            elif ti.name.endswith(".depth.zst"):
+                records.append((ti.name.split(".", 1)[0], raw, tf.extractfile(ti).read()))
+
+def checks():
+    for key, raw, payload in records:
+        check_key(key)
+        check_record(json.loads(raw), key)
+        key_digest(key)
+        zstandard.get_frame_parameters(payload)
+    return len(records)
+
+def loads_only():
+    for key, raw, payload in records:
+        json.loads(raw)
+    return len(records)
+
 res = {"floor": best(floor),
        "iter_samples": best(lambda: sum(1 for _ in iter_samples(d, with_seg=False))),
        "MixtureStream": best(lambda: sum(1 for _ in MixtureStream(d, index_cache=False, with_seg=False))),
-       "verify": best(lambda: verify_set(d).samples_checked)}
+       "verify": best(lambda: verify_set(d).samples_checked),
+       "checks": best(checks), "loads": best(loads_only)}
 print(json.dumps(res))
 """
 
@@ -126,6 +158,11 @@ def main() -> None:
         for k in ("floor", "iter_samples", "MixtureStream", "verify"):
             cells = "".join(f"{v[k]:15.0f} ({v[k] / v['floor']:.2f}×)" for v in cols.values())
             print(f"{k:16s}{cells}")
+        # what the checks take of one streamed sample: their time (less the record's json.loads, which every
+        # reader pays, the floor too) ÷ the stream's time, a sample each
+        cells = "".join(f"{100 * (1 / v['checks'] - 1 / v['loads']) * v['MixtureStream']:20.1f} %  "
+                        for v in cols.values())
+        print(f"{'checks':16s}{cells}  (record validator, key digest, zstd frame header: share of a stream sample)")
 
 
 if __name__ == "__main__":

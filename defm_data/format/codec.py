@@ -80,6 +80,9 @@ MIN_DIVISOR, MAX_DIVISOR = 1e-3, 1e7
 _MIN_STREAM_WINDOW, _MAX_STREAM_WINDOW = 1 << 23, 1 << 27
 
 
+_DTYPES = {d: np.dtype(d) for d in ARRAY_DTYPES}
+
+
 def array_layout(storage: Any, *, dtypes: tuple[str, ...] = ARRAY_DTYPES) -> tuple[np.dtype, tuple[int, int], str, int]:
     """``(dtype, shape, filter, decoded bytes)`` of a storage record; CodecError unless every field is sound.
 
@@ -94,13 +97,14 @@ def array_layout(storage: Any, *, dtypes: tuple[str, ...] = ARRAY_DTYPES) -> tup
     if not isinstance(dt, str) or dt not in dtypes:
         raise CodecError(f"dtype {dt!r} is not one of {list(dtypes)}")
     shape = storage.get("shape")
-    if (not isinstance(shape, (list, tuple)) or len(shape) != 2
-            or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in shape)):
+    # every sample read comes here: plain comparisons, no generator (``type(v) is int`` also refuses a bool)
+    if (not isinstance(shape, (list, tuple)) or len(shape) != 2 or type(shape[0]) is not int
+            or type(shape[1]) is not int or shape[0] < 1 or shape[1] < 1):
         raise CodecError(f"shape {shape!r} is not [height, width] of positive integers")
     filt = storage.get("filter", "none")
     if not isinstance(filt, str) or filt not in FILTERS:
         raise CodecError(f"unknown filter {filt!r}")
-    dtype = np.dtype(dt)
+    dtype = _DTYPES.get(dt) or np.dtype(dt)
     expected = shape[0] * shape[1] * dtype.itemsize  # Python ints: no overflow
     limit = max_decoded_bytes()
     if expected > limit:

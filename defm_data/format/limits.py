@@ -21,15 +21,22 @@ _ENV = "DEFM_MAX_DECODED_BYTES"
 def max_decoded_bytes() -> int:
     """The decoded-array limit in bytes (the environment may raise or lower it)."""
     raw = os.environ.get(_ENV)
+    if raw == _parsed[0]:  # every sample read asks: the value is parsed once per setting
+        return _parsed[1]
     if not raw:
-        return DEFAULT_MAX_DECODED_BYTES
-    try:
-        value = int(raw)
-    except ValueError:
-        raise ValueError(f"{_ENV}={raw!r}: expected a number of bytes") from None
-    if value < 1:
-        raise ValueError(f"{_ENV}={raw!r}: must be positive")
+        value = DEFAULT_MAX_DECODED_BYTES
+    else:
+        try:
+            value = int(raw)
+        except ValueError:
+            raise ValueError(f"{_ENV}={raw!r}: expected a number of bytes") from None
+        if value < 1:
+            raise ValueError(f"{_ENV}={raw!r}: must be positive")
+    _parsed[:] = [raw, value]
     return value
+
+
+_parsed: list = [None, DEFAULT_MAX_DECODED_BYTES]
 
 
 def max_compressed_bytes() -> int:

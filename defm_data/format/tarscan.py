@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import tarfile
+import zlib
 from dataclasses import dataclass, field
 from typing import BinaryIO, Iterator
 
@@ -77,6 +78,14 @@ def _pax_records(data: bytes, where: str, pos: int) -> dict[bytes, bytes]:
     return out
 
 
+def _unsigned_checksum(hdr: bytes) -> int:
+    """tarfile's unsigned checksum of a 512-byte header (the bytes summed, the checksum field as 8 spaces), in C: adler32's
+    low half is 1 + the sum of its bytes modulo 65521, which is the sum itself for at most 256 bytes
+    (256 · 255 < 65521), so the header goes in three pieces."""
+    a = zlib.adler32
+    return (a(hdr[:148]) & 0xFFFF) + (a(hdr[156:412]) & 0xFFFF) + (a(hdr[412:512]) & 0xFFFF) - 3 + 256
+
+
 def parse_header(hdr: bytes, where: str, pos: int) -> tuple[str, int, bytes]:
     """``(name, size, type)`` of one 512-byte header; a fast path for plain octal headers, else ``frombuf``.
 
@@ -86,7 +95,7 @@ def parse_header(hdr: bytes, where: str, pos: int) -> tuple[str, int, bytes]:
     try:
         chk = int(hdr[148:156].split(b"\0", 1)[0].strip() or b"-1", 8)
         size_field = hdr[124:136]
-        if chk == sum(hdr[:148]) + 256 + sum(hdr[156:]) and not size_field[0] & 0x80:
+        if chk == _unsigned_checksum(hdr) and not size_field[0] & 0x80:
             size = int(size_field.split(b"\0", 1)[0].strip() or b"0", 8)
             name = hdr[:100].split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
             if hdr[257:263] == _USTAR and hdr[345] != 0:
@@ -102,18 +111,22 @@ def parse_header(hdr: bytes, where: str, pos: int) -> tuple[str, int, bytes]:
 
 
 class _Source:
-    """Random reads from an open shard (``BinaryIO``) or from one sample's bytes."""
+    """Random reads from an open shard (``BinaryIO``) or from one sample's bytes (a view: reads copy nothing)."""
 
-    def __init__(self, data: bytes | None = None, f: BinaryIO | None = None):
+    def __init__(self, data: memoryview | None = None, f: BinaryIO | None = None):
         self._data, self._f = data, f
 
-    def read(self, pos: int, n: int) -> bytes:
+    def read(self, pos: int, n: int) -> bytes | memoryview:
         if self._data is not None:
             return self._data[pos:pos + n]
         assert self._f is not None
         if self._f.tell() != pos:
             self._f.seek(pos)
         return self._f.read(n)
+
+    def read_bytes(self, pos: int, n: int) -> bytes:
+        data = self.read(pos, n)
+        return data if isinstance(data, bytes) else bytes(data)
 
 
 def _walk(src: _Source, pos: int, end: int, keep: frozenset[str], where: str, past_end: str) -> Iterator[_Member]:
@@ -127,7 +140,7 @@ def _walk(src: _Source, pos: int, end: int, keep: frozenset[str], where: str, pa
     while pos < end:
         if pos + BLOCK > end:
             raise TarFormatError(past_end, f"{where}: tar header at byte {pos} cut short", pos)
-        hdr = src.read(pos, BLOCK)
+        hdr = src.read_bytes(pos, BLOCK)
         if len(hdr) < BLOCK:
             raise TarFormatError(past_end, f"{where}: tar header at byte {pos} cut short", pos)
         if not any(hdr):
@@ -144,7 +157,7 @@ def _walk(src: _Source, pos: int, end: int, keep: frozenset[str], where: str, pa
         if typ == tarfile.GNUTYPE_LONGNAME or typ in (tarfile.XHDTYPE, tarfile.SOLARIS_XHDTYPE):
             if size > 1 << 20:
                 raise TarFormatError("corrupt_tar", f"{where}: {size}-byte name header at byte {pos}", pos)
-            data = src.read(start, size)
+            data = src.read_bytes(start, size)
             if typ == tarfile.GNUTYPE_LONGNAME:
                 long_name = data.rstrip(b"\0").decode("utf-8", "surrogateescape")
             else:
@@ -228,11 +241,56 @@ def scan_tar(f: BinaryIO, keep: frozenset[str], where: str, *, start: int = 0,
                          size, cur)
 
 
-def parse_sample(blob: bytes, keep: frozenset[str], where: str) -> tuple[str, dict[str, bytes]]:
-    """``(key, {ext: bytes})`` from one sample's byte range; raises TarFormatError on any inconsistency."""
+_ZERO_BLOCK = bytes(BLOCK)
+
+
+def _plain_sample(blob: memoryview, keep: frozenset[str], where: str) -> tuple[str, dict] | None:
+    """The members of a sample range that holds nothing but plain regular members of one key (what this tool
+    writes), checked as :func:`_walk` checks them (every header's checksum, every size against the range and the
+    limits); None for anything else — a long name, a pax header, a prefix, another type, a bad size — which the
+    general walk then reads or refuses with its own message. The stream reads every sample through here."""
+    n = len(blob)
+    pos = 0
     key: str | None = None
-    members: dict[str, bytes] = {}
-    for m in _walk(_Source(data=blob), 0, len(blob), keep, where, "corrupt_tar"):
+    members: dict[str, bytes | memoryview] = {}
+    while pos < n:
+        if pos + BLOCK > n:
+            return None
+        hdr = bytes(blob[pos:pos + BLOCK])
+        if hdr == _ZERO_BLOCK:
+            break
+        if hdr[156] not in _PLAIN_TYPES or (hdr[257:263] == _USTAR and hdr[345] != 0):
+            return None
+        name, size, _ = parse_header(hdr, where, pos)
+        start = pos + BLOCK
+        if size < 0 or start + size > n or "/" in name or name.startswith("__") or "." not in name:
+            return None
+        k, ext = name.split(".", 1)
+        if key is None:
+            key = k
+        elif k != key:
+            return None
+        if ext in keep:
+            if size > max_member_bytes(ext):
+                return None
+            members[ext] = bytes(blob[start:start + size]) if ext == "json" else blob[start:start + size]
+        pos = start + -(-size // BLOCK) * BLOCK
+    return None if key is None else (key, members)
+
+
+_PLAIN_TYPES = (tarfile.REGTYPE[0], tarfile.AREGTYPE[0])
+
+
+def parse_sample(blob: bytes, keep: frozenset[str], where: str) -> tuple[str, dict[str, bytes | memoryview]]:
+    """``(key, {ext: data})`` from one sample's byte range; raises TarFormatError on any inconsistency.
+
+    The arrays' members are views into ``blob`` (no copy of a frame's bytes); the JSON record is bytes."""
+    plain = _plain_sample(memoryview(blob), keep, where)
+    if plain is not None:
+        return plain
+    key: str | None = None
+    members: dict[str, bytes | memoryview] = {}
+    for m in _walk(_Source(data=memoryview(blob)), 0, len(blob), keep, where, "corrupt_tar"):
         if m.end == m.pos:
             break  # end-of-archive padding (never inside a sample's range in our shards, but harmless)
         if m.key is None:
@@ -245,7 +303,7 @@ def parse_sample(blob: bytes, keep: frozenset[str], where: str) -> tuple[str, di
         if m.problem is not None:
             raise SampleError(f"{where}: {m.problem}")
         if m.data is not None:
-            members[m.ext] = m.data
+            members[m.ext] = bytes(m.data) if m.ext == "json" else m.data  # json.loads takes no view
     if key is None:
         raise TarFormatError("corrupt_tar", f"{where}: no member in the sample's byte range", 0)
     return key, members

@@ -32,48 +32,65 @@ def _is_number(v: Any) -> bool:
     return (isinstance(v, (int, float)) and not isinstance(v, bool)) and math.isfinite(v)
 
 
+def _fail(field: str, value: Any, rule: str) -> RecordError:
+    text = repr(value)
+    return RecordError(f"{field}: {text[:60] + '…' if len(text) > 60 else text} {rule}")
+
+
 def _need(cond: bool, field: str, value: Any, rule: str) -> None:
     if not cond:
-        text = repr(value)
-        raise RecordError(f"{field}: {text[:60] + '…' if len(text) > 60 else text} {rule}")
+        raise _fail(field, value, rule)
 
 
 def _check_str(meta: dict, field: str, *, nullable: bool = False) -> None:
     v = meta.get(field)
-    _need(isinstance(v, str) or (nullable and v is None), field, v, "is not a string")
+    if not (isinstance(v, str) or (nullable and v is None)):
+        raise _fail(field, v, "is not a string")
 
 
 def _check_array_storage(st: Any, field: str, member: str, dtypes: tuple[str, ...], hw: list[int]) -> None:
-    _need(isinstance(st, dict), field, st, "is not an object")
-    _need(st.get("member", member) == member, f"{field}.member", st.get("member"), f"is not {member!r}")
+    if not isinstance(st, dict):
+        raise _fail(field, st, "is not an object")
+    if st.get("member", member) != member:
+        raise _fail(f"{field}.member", st.get("member"), f"is not {member!r}")
     try:
         codec.array_layout(st, dtypes=dtypes)
     except codec.CodecError as e:
         raise RecordError(f"{field}: {e}") from None
-    _need(list(st["shape"]) == hw, f"{field}.shape", st["shape"], f"disagrees with [height, width] = {hw}")
+    if list(st["shape"]) != hw:
+        raise _fail(f"{field}.shape", st["shape"], f"disagrees with [height, width] = {hw}")
 
 
+# Every sample read is checked here, so a rule's message is only formatted when the rule fails.
 def check_record(meta: Any, key: str) -> dict[str, Any]:
     """Return ``meta`` if it is a valid record of sample ``key``; raise :class:`RecordError` otherwise."""
-    _need(isinstance(meta, dict), "record", meta, "is not a JSON object")
+    if not isinstance(meta, dict):
+        raise _fail("record", meta, "is not a JSON object")
     v = meta.get("record_version")
-    _need(_is_int(v) and 1 <= v <= RECORD_VERSION, "record_version", v,
-          f"is not an integer in [1, {RECORD_VERSION}]")
-    _need(meta.get("key") == key, "key", meta.get("key"), f"is not the member key {key!r}")
+    if not (_is_int(v) and 1 <= v <= RECORD_VERSION):
+        raise _fail("record_version", v, f"is not an integer in [1, {RECORD_VERSION}]")
+    if meta.get("key") != key:
+        raise _fail("key", meta.get("key"), f"is not the member key {key!r}")
     for f in ("source", "split", "source_encoding"):
         _check_str(meta, f)
     _check_str(meta, "sensor", nullable=True)
-    _need(isinstance(meta.get("origin"), dict), "origin", meta.get("origin"), "is not an object")
+    if not isinstance(meta.get("origin"), dict):
+        raise _fail("origin", meta.get("origin"), "is not an object")
     for f in ("width", "height"):
-        _need(_is_int(meta.get(f)) and meta[f] >= 1, f, meta.get(f), "is not a positive integer")
-    _need(meta.get("depth_type") in DEPTH_TYPES, "depth_type", meta.get("depth_type"), f"is not one of {DEPTH_TYPES}")
+        if not (_is_int(meta.get(f)) and meta[f] >= 1):
+            raise _fail(f, meta.get(f), "is not a positive integer")
+    if meta.get("depth_type") not in DEPTH_TYPES:
+        raise _fail("depth_type", meta.get("depth_type"), f"is not one of {DEPTH_TYPES}")
     intr = meta.get("intrinsics")
     if intr is not None:
-        _need(isinstance(intr, dict), "intrinsics", intr, "is neither null nor an object")
+        if not isinstance(intr, dict):
+            raise _fail("intrinsics", intr, "is neither null nor an object")
         for f in ("fx", "fy", "cx", "cy"):
-            _need(_is_number(intr.get(f)), f"intrinsics.{f}", intr.get(f), "is not a finite number")
+            if not _is_number(intr.get(f)):
+                raise _fail(f"intrinsics.{f}", intr.get(f), "is not a finite number")
         for f in ("fx", "fy"):
-            _need(intr[f] > 0, f"intrinsics.{f}", intr[f], "is not positive")
+            if not intr[f] > 0:
+                raise _fail(f"intrinsics.{f}", intr[f], "is not positive")
     hw = [meta["height"], meta["width"]]
     st = meta.get("storage")
     _check_array_storage(st, "storage", codec.DEPTH_MEMBER, DEPTH_DTYPES, hw)
@@ -82,17 +99,21 @@ def check_record(meta: Any, key: str) -> dict[str, Any]:
             codec.check_divisor(st.get("divisor"))
         except codec.CodecError as e:
             raise RecordError(f"storage.divisor: {e}") from None
-    else:
-        _need(st.get("divisor") is None, "storage.divisor", st.get("divisor"), "is set on float storage")
-    _need(st.get("invalid", 0) == 0 and not isinstance(st.get("invalid", 0), bool), "storage.invalid",
-          st.get("invalid"), "is not 0")
-    _need(st.get("unit", "m") == "m", "storage.unit", st.get("unit"), "is not 'm'")
+    elif st.get("divisor") is not None:
+        raise _fail("storage.divisor", st.get("divisor"), "is set on float storage")
+    if not (st.get("invalid", 0) == 0 and not isinstance(st.get("invalid", 0), bool)):
+        raise _fail("storage.invalid", st.get("invalid"), "is not 0")
+    if st.get("unit", "m") != "m":
+        raise _fail("storage.unit", st.get("unit"), "is not 'm'")
     vf = meta.get("valid_fraction")
-    _need(_is_number(vf) and 0 <= vf <= 1, "valid_fraction", vf, "is not a number in [0, 1]")
+    if not (_is_number(vf) and 0 <= vf <= 1):
+        raise _fail("valid_fraction", vf, "is not a number in [0, 1]")
     for f in ("depth_min", "depth_median", "depth_max"):
-        _need(_is_number(meta.get(f)) and meta[f] >= 0, f, meta.get(f), "is not a finite number >= 0")
-    _need(meta["depth_min"] <= meta["depth_median"] <= meta["depth_max"], "depth_min/median/max",
-          [meta["depth_min"], meta["depth_median"], meta["depth_max"]], "are not in increasing order")
+        if not (_is_number(meta.get(f)) and meta[f] >= 0):
+            raise _fail(f, meta.get(f), "is not a finite number >= 0")
+    if not meta["depth_min"] <= meta["depth_median"] <= meta["depth_max"]:
+        raise _fail("depth_min/median/max", [meta["depth_min"], meta["depth_median"], meta["depth_max"]],
+                    "are not in increasing order")
     labels = meta.get("labels", {})
     _need(isinstance(labels, dict), "labels", labels, "is not an object")
     if "class" in labels:

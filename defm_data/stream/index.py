@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import operator
 import os
 from pathlib import Path
 from typing import Any, Sequence
@@ -27,7 +28,7 @@ import pyarrow.compute as pc
 from ..format.limits import max_sample_bytes
 from ..format.manifest import INDEX_NAME, ManifestError, iter_index, load_manifest
 from . import index_cache
-from .plan import mix64
+from .plan import mix64, mix64_int
 from .. import storage
 
 log = logging.getLogger("defm_data.stream")
@@ -43,17 +44,26 @@ _DIGEST_CHUNK_BYTES = 1 << 22  # key bytes hashed per vectorised step (bounded m
 MAX_KEY_BYTES = 4096
 
 
+#: P^k mod 2^64 for every key length the index holds (the polynomial of one key as one sum in C)
+_P_POWERS = [pow(_P, k, 1 << 64) for k in range(MAX_KEY_BYTES)]
+
+
 def key_digest(key: str) -> int:
     """64-bit digest of a sample key, stored per index row and compared with the key found in the shard.
 
     ``mix64(Σ b_i·P^(n−1−i) mod 2^64 ⊕ n)`` over the key's UTF-8 bytes: a polynomial, so :func:`key_digests`
-    computes the same value for millions of index rows at once with numpy.
+    computes the same value for millions of index rows at once with numpy. One key (the stream checks one per
+    sample it reads) is summed with Python integers, about 1 µs.
     """
     raw = key.encode("utf-8", "surrogateescape")
-    h = 0
-    for b in raw:
-        h = (h * _P + b) & _MASK
-    return int(mix64(np.uint64(h ^ len(raw))))
+    n = len(raw)
+    if n <= MAX_KEY_BYTES:
+        h = sum(map(operator.mul, raw, _P_POWERS[n - 1::-1] if n else ())) & _MASK
+    else:
+        h = 0
+        for b in raw:
+            h = (h * _P + b) & _MASK
+    return mix64_int(h ^ n)
 
 
 def key_digests(keys: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:

@@ -31,6 +31,7 @@ from ..util import hash64
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
+_M1_INT, _M2_INT, _MASK64 = int(_M1), int(_M2), (1 << 64) - 1
 _ROUNDS = 6
 
 
@@ -46,6 +47,15 @@ def mix64(x: np.ndarray) -> np.ndarray:
         x = (x ^ (x >> np.uint64(30))) * _M1
         x = (x ^ (x >> np.uint64(27))) * _M2
     return x ^ (x >> np.uint64(31))
+
+
+def mix64_int(x: int) -> int:
+    """:func:`mix64` of one value, in Python integers (no numpy scalar: a few times faster for one)."""
+    x ^= x >> 30
+    x = (x * _M1_INT) & _MASK64
+    x ^= x >> 27
+    x = (x * _M2_INT) & _MASK64
+    return x ^ (x >> 31)
 
 
 def uniform01(seed: int, labels: np.ndarray) -> np.ndarray:

@@ -42,6 +42,7 @@ class ShardFiles:
             remote = ReadOptions.coerce(remote)
         self._remote_options = remote
         self._remote: Any = None
+        self._buf = bytearray()
 
     def _remote_reader(self) -> Any:
         if self._remote is None:
@@ -91,21 +92,28 @@ class ShardFiles:
             os.close(old)
         return fd
 
-    def read(self, path: str, offset: int, size: int) -> bytes:
-        """``size`` bytes at ``offset``; the range is checked against the limits before anything is allocated."""
+    def read(self, path: str, offset: int, size: int) -> bytes | memoryview:
+        """``size`` bytes at ``offset``; the range is checked against the limits before anything is allocated.
+
+        A local read lands in this reader's own buffer and is valid until its next read: a new buffer for every
+        sample would fault its pages in one by one (50 page faults a 640×480 sample with glibc's default malloc,
+        a fifth of the stream's time)."""
         if offset < 0 or not 0 < size <= max_sample_bytes():
             raise SampleReadError("index_mismatch", f"{path}: impossible sample range {size} bytes at {offset}")
         if storage.is_remote(path):
             return self._read_remote(path, offset, size)
         fd = self._fd(path)
+        if len(self._buf) < size:
+            self._buf = bytearray(max(size, 2 * len(self._buf)))
+        view = memoryview(self._buf)[:size]
         try:
-            data = os.pread(fd, size, offset)
+            got = os.preadv(fd, [view], offset)
         except OSError as e:
             raise SampleReadError("unreadable_shard", f"{path}: read at {offset} failed ({e})") from e
-        if len(data) != size:
+        if got != size:
             raise SampleReadError("truncated_shard", f"{path}: sample at byte {offset} needs {size} bytes, "
-                                                     f"file holds {len(data)} (truncated shard)")
-        return data
+                                                     f"file holds {got} (truncated shard)")
+        return view
 
     def close(self) -> None:
         if self._pid == os.getpid():
