@@ -112,13 +112,10 @@ def write_index_tables(path: Path, tables: Iterable[pa.Table], *, tmp_name: str 
     return h.hexdigest()
 
 
-def read_index(path: Path | str, columns: list[str] | None = None, *, max_rows: int | None = None) -> pa.Table:
-    """A set's (or a unit's) Parquet index — a URL's from the node's cached copy — read as one file, without the
-    dataset layer (several times faster).
-
-    Raises OSError for something that is not a regular file (a FIFO would block) and ValueError, before
-    reading any column, for an index of more than ``max_rows`` rows.
-    """
+def open_index(path: Path | str, *, max_rows: int | None = None) -> pq.ParquetFile:
+    """A set's (or a unit's) Parquet index — a URL's from the node's cached copy — opened, nothing read but its
+    footer. Raises OSError for something that is not a regular file (a FIFO would block) and ValueError for an
+    index of more than ``max_rows`` rows."""
     local = storage.local_copy(path)
     if not local.is_file():
         raise OSError(f"{storage.display(path)}: {'not a regular file' if local.exists() else 'missing'}")
@@ -126,22 +123,20 @@ def read_index(path: Path | str, columns: list[str] | None = None, *, max_rows: 
     if max_rows is not None and pf.metadata.num_rows > max_rows:
         raise ValueError(f"{storage.display(path)}: {pf.metadata.num_rows} rows, more than the {max_rows} samples "
                          "of its set")
-    return pf.read(columns=columns)
+    return pf
+
+
+def read_index(path: Path | str, columns: list[str] | None = None, *, max_rows: int | None = None) -> pa.Table:
+    """A whole index (:func:`open_index`'s refusals first), read as one file, without the dataset layer (several
+    times faster)."""
+    return open_index(path, max_rows=max_rows).read(columns=columns)
 
 
 def iter_index(path: Path | str, columns: list[str], *, max_rows: int | None = None,
                batch_rows: int = ROW_GROUP_ROWS) -> Iterator[pa.Table]:
-    """A set's index (a URL's from the node's cached copy) in tables of at most ``batch_rows`` rows, in order:
-    what a reader of a whole index holds at once, whatever its length. The same refusals as :func:`read_index`,
-    before any column is read."""
-    local = storage.local_copy(path)
-    if not local.is_file():
-        raise OSError(f"{storage.display(path)}: {'not a regular file' if local.exists() else 'missing'}")
-    pf = pq.ParquetFile(local)
-    if max_rows is not None and pf.metadata.num_rows > max_rows:
-        raise ValueError(f"{storage.display(path)}: {pf.metadata.num_rows} rows, more than the {max_rows} samples "
-                         "of its set")
-    for batch in pf.iter_batches(batch_size=batch_rows, columns=columns):
+    """An index in tables of at most ``batch_rows`` rows, in order (:func:`open_index`'s refusals first): what a
+    reader of a whole index holds at once, whatever its length."""
+    for batch in open_index(path, max_rows=max_rows).iter_batches(batch_size=batch_rows, columns=columns):
         yield pa.Table.from_batches([batch])
 
 

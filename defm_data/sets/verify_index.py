@@ -26,7 +26,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from .. import storage
-from ..format.manifest import INDEX_SCHEMA, atomic_write_json
+from ..format.manifest import INDEX_SCHEMA, atomic_write_json, open_index
 from ..format.shards import sha256_file
 from ..stream.index import key_digests
 
@@ -78,19 +78,13 @@ def _check(idx_path: str | Path, m: dict[str, Any], rows_dir: Path | None, check
         problems.append(f"{idx_path}: missing")
         raise _Unusable
     try:
-        local = storage.local_copy(idx_path)
-        if not local.is_file():
-            raise OSError(f"{storage.display(idx_path)}: {'not a regular file' if local.exists() else 'missing'}")
-        pf = pq.ParquetFile(local)
-        if pf.metadata.num_rows > m["num_samples"]:
-            raise ValueError(f"{storage.display(idx_path)}: {pf.metadata.num_rows} rows, more than the "
-                             f"{m['num_samples']} samples of its set")
+        pf = open_index(idx_path, max_rows=m["num_samples"])
     except (OSError, ValueError, pa.ArrowException, storage.StorageError) as e:
         problems.append(f"{idx_path}: unreadable ({e})")
         raise _Unusable from None
     recorded = m.get("index_sha256")
     if recorded is not None:
-        digest = sha256_file(local)
+        digest = sha256_file(storage.local_copy(idx_path))
         if digest != recorded:
             problems.append(f"{idx_path}: sha256 {digest[:12]}…, manifest says {recorded[:12]}…")
     missing = [n for n in INDEX_SCHEMA.names if n not in pf.schema_arrow.names]
