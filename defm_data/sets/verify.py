@@ -16,8 +16,10 @@ report whichever way it ran.
 from __future__ import annotations
 
 import hashlib
+import logging
 import math
 import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,10 +32,13 @@ from ..convert.units import index_row
 from ..format.manifest import (INDEX_NAME, MANIFEST_NAME, ManifestError, atomic_write_json, load_manifest,
                                resolve_set_dir)
 from ..format.sample import depth_summary
+from ..format.outdir import OutputError
 from ..format.shards import sha256_file
 from .passes import Journal, PassError, PassOptions, file_identity, run_pass
 from .reader import IndexRow, ReadErrors, ShardRead, scan_shard
 from .verify_index import ROWS_DIR, IndexCheck, check_index
+
+log = logging.getLogger("defm_data.sets.verify")
 
 VERIFY_VERSION = 2
 _MAX_ROW_PROBLEMS = 5  # per shard: the first few index disagreements are listed, then a count
@@ -205,10 +210,20 @@ def verify_set(path: str | Path, *, decode: bool = True, progress: bool = False,
     shards = m["shards"]
     rep.shards_total = len(shards)
     idx_path = storage.join(d, m.get("index", INDEX_NAME))
-    jr = Journal(journal if journal is not None else default_journal(d, "verify"),
-                 {"pass": "verify", "version": VERIFY_VERSION, "decode": decode,
-                  "manifest": hashlib.sha256(manifest_bytes).hexdigest(), "index": file_identity(idx_path)},
-                 subfolders=(ROWS_DIR,)).open()
+    fingerprint = {"pass": "verify", "version": VERIFY_VERSION, "decode": decode,
+                   "manifest": hashlib.sha256(manifest_bytes).hexdigest(), "index": file_identity(idx_path)}
+    try:
+        jr = Journal(journal if journal is not None else default_journal(d, "verify"), fingerprint,
+                     subfolders=(ROWS_DIR,)).open()
+    except OutputError as e:
+        if journal is not None or part is not None:
+            raise PassError(f"{e}; --journal names a folder this run (and every other --part) can write") from None
+        # nowhere to keep results for a later run: this run keeps them in a temporary folder of its own
+        log.warning("%s; the results of this verify are kept in a temporary folder (an interrupted run starts "
+                    "again)", e)
+        scratch = tempfile.TemporaryDirectory(prefix="defm-verify-")
+        jr = Journal(scratch.name, fingerprint, subfolders=(ROWS_DIR,)).open()
+        journal = scratch.name  # removed with ``scratch`` when this function returns
     with jr.merging():
         (jr.folder / REPORT_FILE).unlink(missing_ok=True)  # a finished pass's report: this is a new pass
         index: IndexCheck = check_index(idx_path, m, jr.folder / ROWS_DIR, rows=decode)
