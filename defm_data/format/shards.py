@@ -79,6 +79,7 @@ class HashingReader:
         self._hash = hashlib.sha256()
         self._hashed = 0  # the bytes [0, _hashed) are in the hash
         self._pos = 0
+        self._at = f.tell()  # where the file is: asking it each time (tell) costs more than the read
 
     def tell(self) -> int:
         return self._pos
@@ -89,12 +90,17 @@ class HashingReader:
         self._pos = pos
         return pos
 
+    def _read_at(self, pos: int, n: int) -> bytes:
+        if self._at != pos:
+            self._f.seek(pos)
+        data = self._f.read(n)
+        self._at = pos + len(data)
+        return data
+
     def _hash_up_to(self, pos: int) -> None:
         """Read and hash the bytes [_hashed, pos) that the parser skipped."""
-        if self._f.tell() != self._hashed:
-            self._f.seek(self._hashed)
         while self._hashed < pos:
-            chunk = self._f.read(min(self._bufsize, pos - self._hashed))
+            chunk = self._read_at(self._hashed, min(self._bufsize, pos - self._hashed))
             if not chunk:
                 break
             self._take(chunk)
@@ -102,9 +108,7 @@ class HashingReader:
     def read(self, n: int = -1) -> bytes:
         if self._pos > self._hashed:
             self._hash_up_to(self._pos)
-        if self._f.tell() != self._pos:
-            self._f.seek(self._pos)
-        data = self._f.read(n)
+        data = self._read_at(self._pos, n)
         end = self._pos + len(data)
         if end > self._hashed:
             self._take(memoryview(data)[self._hashed - self._pos:])
