@@ -52,6 +52,7 @@ from defm_data.malloc import keep_freed_memory
 keep_freed_memory()
 if name.startswith("verify"):
     from defm_data.sets.verify import verify_set
+    shutil.rmtree(Path(args["a"]) / ".defm-verify", ignore_errors=True)  # a cold pass, not an interrupted one's
     kw = {"workers": args["workers"]} if args["workers"] > 1 else {}
     run = lambda: verify_set(args["a"], decode=name == "verify", **kw)
 elif name.startswith("shard"):
