@@ -18,7 +18,7 @@ from typer.core import TyperGroup
 
 from ..errors import DefmError
 from ..malloc import keep_freed_memory
-from . import model_cmds, train_cmd
+from . import curate_cmd, model_cmds, train_cmd
 from .convert_cmd import convert_app, register_converters
 
 INTERRUPTED_EXIT = 130
@@ -73,6 +73,7 @@ register_converters()
 app.add_typer(convert_app, name="convert")
 model_cmds.register(app)
 app.command()(train_cmd.train)
+app.command()(curate_cmd.curate)
 
 
 @app.command()
@@ -88,13 +89,17 @@ def shard(inputs: List[str] = typer.Argument(..., help="set directories (or conv
           overwrite: bool = typer.Option(False, help="replace finished sets at --out / --val-out"),
           skip_corrupt: bool = typer.Option(False, help="build from inputs whose shards fail their sha256, keeping "
                                                         "the samples that still read (the rest are counted)"),
+          selection: Optional[str] = typer.Option(None, "--selection", help="only the samples a `defm-data "
+                                                  "curate` selection keeps (the manifest counts the others by "
+                                                  "reason)"),
           progress: bool = typer.Option(True, help="show a progress bar")) -> None:
     """Build a new set from existing sets or parts: merge, split off validation, subsample, re-pack."""
     from ..sets.setops import build_set
 
     written = build_set(inputs, out, samples_per_shard=samples_per_shard, max_shard_bytes=max_shard_bytes,
                         target_count=target_count, val_fraction=val_fraction, val_out=val_out, seed=seed,
-                        overwrite=overwrite, name=name, skip_corrupt=skip_corrupt, progress=progress)
+                        overwrite=overwrite, name=name, skip_corrupt=skip_corrupt, progress=progress,
+                        selection=selection)
     for role, m in written.items():
         typer.echo(f"{role}: {m['num_samples']} samples in {len(m['shards'])} shards")
     corrupt = next(iter(written.values()))["skipped"].get("corrupt_input")
@@ -161,12 +166,15 @@ def stats(mixture_or_set: str = typer.Argument(..., help="a mixture YAML, a set 
           workers: int = typer.Option(1, help="parallel processes (per-shard partials)"),
           resume: bool = typer.Option(True, help="reuse cached per-shard partials"),
           plot: bool = typer.Option(True, help="write the histogram / valid-fraction plot"),
+          selection: Optional[str] = typer.Option(None, "--selection", help="only the samples a `defm-data "
+                                                  "curate` selection keeps (a mixture source's own selection: "
+                                                  "is honoured without it)"),
           progress: bool = typer.Option(True, help="show a progress bar")) -> None:
     """Dataset-wide per-channel mean/std of the transformed input, depth histograms and valid fractions."""
     from ..sets.stats import compute_stats
 
     st = compute_stats(mixture_or_set, out, preset=preset, mode=mode, workers=workers, resume=resume,
-                       plot=plot, progress=progress)
+                       plot=plot, progress=progress, selection=selection)
     fmt = lambda v: "[" + ", ".join(f"{x:.6f}" for x in v) + "]"  # noqa: E731
     typer.echo(f"preset {preset}, mode {mode}: mean {fmt(st['mean'])} std {fmt(st['std'])} "
                f"over {st.get('num_pixels', 0):,} pixels")

@@ -11,10 +11,11 @@ object store once).
 """
 from __future__ import annotations
 
+import contextlib
 import mmap
 from collections import deque
-from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -64,11 +65,27 @@ def _apply_in_worker(job: tuple[Callable[[Any, Any], Any], Any, Any]) -> Any:
 @dataclass
 class Runner:
     """Runs a step's tasks: ``executor`` ``local`` (``workers`` processes, this one included) or ``ray``
-    (``address``, else ``RAY_ADDRESS``, else a small local Ray)."""
+    (``address``, else ``RAY_ADDRESS``, else a small local Ray). Inside :meth:`session` one Ray serves every
+    step and is shut down at its end when the session started it."""
 
     executor: str = "local"
     workers: int = 1
     address: str | None = None
+    _session: int = field(default=0, repr=False, compare=False)
+    _started: bool = field(default=False, repr=False, compare=False)
+
+    @contextlib.contextmanager
+    def session(self) -> Iterator["Runner"]:
+        self._session += 1
+        try:
+            yield self
+        finally:
+            self._session -= 1
+            if not self._session and self._started:
+                import ray
+
+                ray.shutdown()
+                self._started = False
 
     def map(self, fn: Callable[[Any, Any], Any], shared: Any, tasks: Sequence[Any],
             on_result: Callable[[int, Any], None]) -> None:
@@ -76,7 +93,17 @@ class Runner:
         if not tasks:
             return
         if self.executor == "ray":
-            _map_ray(fn, shared, tasks, on_result, self.address)
+            from ..convert.executors.ray import _connect, _import_ray
+
+            ray = _import_ray()
+            started = _connect(ray, self.address)
+            self._started |= started
+            try:
+                _map_ray(ray, fn, shared, tasks, on_result)
+            finally:
+                if started and not self._session:
+                    ray.shutdown()
+                    self._started = False
         elif self.workers <= 1 or len(tasks) == 1:
             for i, t in enumerate(tasks):
                 on_result(i, fn(shared, t))
@@ -91,36 +118,29 @@ class Runner:
 _IN_FLIGHT_PER_CPU = 2
 
 
-def _map_ray(fn: Callable[[Any, Any], Any], shared: Any, tasks: Sequence[Any],
-             on_result: Callable[[int, Any], None], address: str | None) -> None:
+def _map_ray(ray: Any, fn: Callable[[Any, Any], Any], shared: Any, tasks: Sequence[Any],
+             on_result: Callable[[int, Any], None]) -> None:
     from ..convert.converter import ConversionError
-    from ..convert.executors.ray import _connect, _import_ray
 
-    ray = _import_ray()
-    started = _connect(ray, address)
+    remote = ray.remote(num_cpus=1, max_retries=0)(_apply_in_one_thread)
+    fn_ref, shared_ref = ray.put(fn), ray.put(shared)
+    cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
+    window = max(2, _IN_FLIGHT_PER_CPU * cpus)
+    queue = deque(range(len(tasks)))
+    running: dict[Any, int] = {}
     try:
-        remote = ray.remote(num_cpus=1, max_retries=0)(_apply_in_one_thread)
-        fn_ref, shared_ref = ray.put(fn), ray.put(shared)
-        cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
-        window = max(2, _IN_FLIGHT_PER_CPU * cpus)
-        queue = deque(range(len(tasks)))
-        running: dict[Any, int] = {}
-        try:
-            while queue or running:
-                while queue and len(running) < window:
-                    i = queue.popleft()
-                    running[remote.remote(fn_ref, shared_ref, tasks[i])] = i
-                ready, _ = ray.wait(list(running), num_returns=1)
-                for ref in ready:
-                    i = running.pop(ref)
-                    try:
-                        result = ray.get(ref)
-                    except ray.exceptions.RayError as e:
-                        raise ConversionError(f"--executor ray: curation task {i} failed: {e}") from e
-                    on_result(i, result)
-        finally:
-            for ref in running:
-                ray.cancel(ref, force=True)
+        while queue or running:
+            while queue and len(running) < window:
+                i = queue.popleft()
+                running[remote.remote(fn_ref, shared_ref, tasks[i])] = i
+            ready, _ = ray.wait(list(running), num_returns=1)
+            for ref in ready:
+                i = running.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayError as e:
+                    raise ConversionError(f"--executor ray: curation task {i} failed: {e}") from e
+                on_result(i, result)
     finally:
-        if started:
-            ray.shutdown()
+        for ref in running:
+            ray.cancel(ref, force=True)

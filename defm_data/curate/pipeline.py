@@ -92,7 +92,7 @@ def curate(emb: MixtureEmbeddings, cfg: CurateConfig, *, shares: Mapping[str, fl
     ``evaluation``: the evaluation sets' embeddings for ``eval_leak``."""
     check_names(cfg)
     runner = runner or Runner()
-    with faiss_threads(1):  # one process per core is the parallelism (see executor.py)
+    with faiss_threads(1), runner.session():  # one process per core is the parallelism (see executor.py)
         return _curate(emb, cfg, shares, evaluation, runner, progress)
 
 

@@ -245,13 +245,6 @@ class Selection:
         keep = self.set_table(manifest, keys, where, ("keep",)).column("keep")
         return np.asarray(keep.to_numpy(zero_copy_only=False), bool)
 
-    def dropped_counts(self, manifest: Mapping[str, Any], keys: pa.Array | pa.ChunkedArray,
-                       where: str) -> dict[str, int]:
-        """The set's dropped samples by reason."""
-        r = self.set_table(manifest, keys, where, ("reason",)).column("reason")
-        vc = pc.value_counts(r.drop_null()) if len(r) else []
-        return {str(x["values"]): int(x["counts"]) for x in (vc.to_pylist() if len(r) else [])}
-
 
 def open_selection(path: str | os.PathLike | Selection) -> Selection:
     return path if isinstance(path, Selection) else Selection(path)

@@ -125,8 +125,9 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
               max_shard_bytes: int = DEFAULT_MAX_BYTES, target_count: int | None = None,
               val_fraction: float = 0.0, val_out: str | Path | None = None, seed: int = 0,
               overwrite: bool = False, name: str | None = None, skip_corrupt: bool = False,
-              progress: bool = False) -> dict[str, dict]:
-    """Returns the manifests written ({"out": ..., "val": ...})."""
+              progress: bool = False, selection: str | Path | None = None) -> dict[str, dict]:
+    """Returns the manifests written ({"out": ..., "val": ...}). ``selection``: only the samples a
+    ``defm-data curate`` selection keeps; the new manifest counts the others by the selection's reasons."""
     ins = [open_input(p) for p in inputs]
     if not ins:
         raise SetOpError("no inputs")
@@ -139,9 +140,12 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
         outdir.check_separate(val_out, [out], flag="--val-out")
     for od, flag in [(_location(out), "--out")] + ([(_location(val_out), "--val-out")] if val_fraction else []):
         _check_target(od, ins, overwrite, flag=flag)
+    chosen = _selected(ins, selection) if selection is not None else None
     damaged = _checked_inputs(ins, skip_corrupt)
     errors = ReadErrors()
     all_keys = _valid_keys(ins, errors, progress)
+    if chosen is not None:
+        all_keys = [k for k in all_keys if k in chosen[0]]
     corrupt = _corrupt_skips(damaged, errors)
     if len(set(all_keys)) != len(all_keys):
         raise SetOpError("the inputs share sample keys; merging them would duplicate samples")
@@ -159,10 +163,34 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
         outs["val"] = (_location(val_out), val_keys)
     written = {}
     for role, (od, wanted) in outs.items():
-        written[role] = _write(ins, od, wanted, src, samples_per_shard, max_shard_bytes, overwrite,
-                               {"inputs": [str(i.directory) for i in ins], "seed": seed, "role": role,
-                                "target_count": target_count, "val_fraction": val_fraction}, corrupt)
+        options = {"inputs": [str(i.directory) for i in ins], "seed": seed, "role": role,
+                   "target_count": target_count, "val_fraction": val_fraction}
+        if chosen is not None:
+            options["selection"] = {**chosen[1], "dropped": chosen[2] if role == "out" else {}}
+        written[role] = _write(ins, od, wanted, src, samples_per_shard, max_shard_bytes, overwrite, options,
+                               corrupt)
     return written
+
+
+def _selected(ins: list[SetInput], selection: str | Path) -> tuple[set[str], dict, dict[str, int]]:
+    """(the keys a selection keeps in the inputs, what the manifest records of it, the others by reason)."""
+    from ..format.selection import SelectionError, open_selection
+
+    sel = open_selection(selection)
+    kept: set[str] = set()
+    dropped: dict[str, int] = {}
+    for inp in ins:
+        where = storage.display(str(inp.directory))
+        if inp.manifest is None:
+            raise SelectionError(f"{where}: a conversion part has no manifest for a selection to name; finish "
+                                 "the conversion (or merge its parts with shard) first")
+        keys = mf.read_index(storage.join(inp.directory, inp.manifest.get("index", mf.INDEX_NAME)), ["key"],
+                             max_rows=int(inp.manifest["num_samples"])).column("key")
+        t = sel.set_table(inp.manifest, keys, where, ("key", "keep", "reason"))
+        kept.update(k for k, keep in zip(t.column("key").to_pylist(), t.column("keep").to_pylist()) if keep)
+        for reason in t.column("reason").drop_null().to_pylist():
+            dropped[reason] = dropped.get(reason, 0) + 1
+    return kept, {"path": storage.display(str(selection)), "digest": sel.digest}, dropped
 
 
 def _location(p: str | Path) -> str | Path:
@@ -234,7 +262,7 @@ def _build(ins: list[SetInput], od: Path, wanted: set[str], src: str, sps: int, 
         raise
     mf.write_index(od / mf.INDEX_NAME, rows)
     skipped: dict = {}
-    curation: dict = {"kept": 0, "dropped": {}}
+    curation: dict = {"kept": 0, "dropped": dict((options.get("selection") or {}).get("dropped", {}))}
     for inp in ins:
         if inp.manifest:
             mf.merge_skips(skipped, inp.manifest.get("skipped", {}))

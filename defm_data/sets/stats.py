@@ -301,22 +301,24 @@ def depth_partial(depths: Iterable[np.ndarray], preset: str) -> Partial:
     return b.finish()
 
 
-def shard_partial(shard: str, preset: str) -> Partial:
+def shard_partial(shard: str, preset: str, skip: frozenset[str] = frozenset()) -> Partial:
+    """The partial of a shard's samples, less those whose keys are in ``skip`` (a selection's dropped ones)."""
     from .reader import ReadErrors, iter_shard
 
     errors = ReadErrors()
     b = PartialBuilder(preset)
     for s in iter_shard(shard, errors=errors, with_seg=False, stored=True):
-        b.add_stored(s["stored"], s["meta"])
+        if s["key"] not in skip:
+            b.add_stored(s["stored"], s["meta"])
     p = b.finish()
     p.errors = dict(errors.counts)
     return p
 
 
-def _shard_task(task: tuple[str, str, dict[str, Any], str]) -> dict[str, Any]:
+def _shard_task(task: tuple[str, str, dict[str, Any], str, frozenset[str]]) -> dict[str, Any]:
     """One shard's partial, written to its cache file; runs in this process or in a worker."""
-    shard, cache_file, key, preset = task
-    part = shard_partial(shard, preset).to_json()
+    shard, cache_file, key, preset, skip = task
+    part = shard_partial(shard, preset, skip).to_json()
     try:
         atomic_write_json(Path(cache_file), {"key": key, "partial": part})
     except OSError as e:
@@ -343,6 +345,7 @@ class _Shard:
     cache: Path
     key: dict[str, Any]
     samples: int
+    skip: frozenset[str] = frozenset()  # keys a selection drops
 
 
 def _cache_dir_for(set_dir: Path | str, preset: str, out: Path) -> Path:
@@ -381,20 +384,41 @@ class StatsError(DefmError, ValueError):
     """Stats that cannot be computed as asked (no samples at all, an unknown mode)."""
 
 
+def _dropped_by_shard(set_dir: Path | str, m: dict[str, Any], selection: str) -> dict[str, frozenset[str]]:
+    """The keys a selection drops from a set, by shard path."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from ..format.manifest import INDEX_NAME, read_index
+    from ..format.selection import open_selection
+
+    t = read_index(storage.join(set_dir, m.get("index", INDEX_NAME)), ["key", "shard"],
+                   max_rows=int(m["num_samples"]))
+    kept = open_selection(selection).kept_mask(m, t.column("key"), storage.display(str(set_dir)))
+    gone = t.filter(pa.array(~kept))
+    out: dict[str, set[str]] = {}
+    for k, sh in zip(gone.column("key").to_pylist(), pc.cast(gone.column("shard"), pa.string()).to_pylist()):
+        out.setdefault(sh, set()).add(k)
+    return {sh: frozenset(ks) for sh, ks in out.items()}
+
+
 def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = "paper", mode: str = "pixels",
                   workers: int = 1, resume: bool = True, plot: bool | str | os.PathLike = True,
-                  progress: bool = True, base_dir: Any = None) -> dict[str, Any]:
+                  progress: bool = True, base_dir: Any = None, selection: str | os.PathLike | None = None
+                  ) -> dict[str, Any]:
     """Compute and write stats.json (and a PNG plot); returns the stats dict. See the module docstring.
 
     ``mixture_or_set``: a set directory or manifest.json, a mixture YAML, dict or MixtureConfig.
     ``plot``: True writes ``<out without .json>.png``; a path writes there; False skips it.
+    ``selection``: only the samples a ``defm-data curate`` selection keeps, in every source (a source's own
+    ``selection:`` in the mixture is honoured without it).
     """
     from ..stream.mixture import MixtureError, compute_quotas, load_mixture
 
     if mode not in MODES:
         raise StatsError(f"stats: mode must be one of {MODES}, got {mode!r}")
     out = Path(out)
-    mixture = load_mixture(mixture_or_set, base_dir=base_dir)
+    mixture = load_mixture(mixture_or_set, base_dir=base_dir).with_selection(selection)
     fp = transform_fingerprint(preset)
     shards: list[_Shard] = []
     sizes: list[int] = []
@@ -403,13 +427,18 @@ def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = 
         for set_dir in src.paths:
             m = load_manifest(set_dir)
             cdir = _cache_dir_for(set_dir if storage.is_remote(set_dir) else Path(set_dir), preset, out)
+            dropped = _dropped_by_shard(set_dir, m, src.selection) if src.selection is not None else {}
             for sh in m["shards"]:
                 key = {"version": STATS_VERSION, "sha256": sh["sha256"], "preset": preset, "transform": fp,
                        "hist": [HIST_BINS, *HIST_RANGE], "vf_bins": VF_BINS}
+                skip = dropped.get(sh["path"], frozenset())
                 stem = sh["path"].rsplit("/", 1)[-1].removesuffix(".tar")
+                if skip:  # a partial of fewer samples is another partial
+                    key["skip"] = hashlib.sha256("\n".join(sorted(skip)).encode()).hexdigest()[:32]
+                    stem += f".{key['skip'][:12]}"
                 shards.append(_Shard(si, str(storage.join(set_dir, sh["path"])), cdir / f"{stem}.json", key,
-                                     int(sh["num_samples"])))
-                n += int(sh["num_samples"])
+                                     int(sh["num_samples"]) - len(skip), skip))
+                n += int(sh["num_samples"]) - len(skip)
         sizes.append(n)
     if not sum(sizes):  # mean and std of nothing are NaN: an error, not a result
         paths = ", ".join(str(p) for src in mixture.sources for p in src.paths)
@@ -441,7 +470,8 @@ def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = 
         # the transform runs on arrays of a few thousand values and the counts gain nothing from OpenCV's threads:
         # threads only cost here, even in one process
         with compute_threads(1):
-            run_tasks(_shard_task, [(shards[i].path, str(shards[i].cache), shards[i].key, preset) for i in order],
+            run_tasks(_shard_task, [(shards[i].path, str(shards[i].cache), shards[i].key, preset, shards[i].skip)
+                                    for i in order],
                       processes=processes_for(workers, sum(shards[i].samples for i in todo), len(todo)),
                       on_result=on_result)
     finally:

@@ -135,7 +135,8 @@ class MixtureStream(IterableDataset):
         self.with_seg = with_seg
         self.max_errors = max_errors
         self.names = [s.name for s in self.mixture.sources]
-        self.indexes = [SourceIndex(s.paths, cache_root=index_cache) for s in self.mixture.sources]
+        self.indexes = [SourceIndex(s.paths, cache_root=index_cache, selection=s.selection)
+                        for s in self.mixture.sources]
         self.sizes = [ix.n for ix in self.indexes]
         self.quotas = compute_quotas(self.mixture, self.sizes)
         self.epoch_samples = int(sum(self.quotas))

@@ -26,6 +26,7 @@ import pyarrow.compute as pc
 
 from ..format.limits import max_sample_bytes
 from ..format.manifest import INDEX_NAME, ManifestError, load_manifest, read_index
+from ..format.selection import open_selection
 from . import index_cache
 from .plan import mix64
 from .. import storage
@@ -126,6 +127,15 @@ def _int_column(t: pa.Table, name: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(pc.fill_null(col, 0).to_numpy(zero_copy_only=False), np.int64), valid
 
 
+def _shard_counts(files: np.ndarray, shards: int) -> np.ndarray:
+    """Samples per shard of a filtered index in canonical order (its unusable rows, file -1, sort first and are
+    counted with the first shard)."""
+    counts = np.bincount(files[files >= 0], minlength=shards).astype(np.int64)
+    if shards:
+        counts[0] += int((files < 0).sum())
+    return counts
+
+
 class StreamIndexError(ManifestError):
     """A set whose index does not agree with its manifest."""
 
@@ -133,8 +143,10 @@ class StreamIndexError(ManifestError):
 class SourceIndex:
     """The samples of one mixture source (one or several sets), addressable by id."""
 
-    def __init__(self, set_dirs: Sequence[Path | str], *, cache_root: Path | None | bool = None):
+    def __init__(self, set_dirs: Sequence[Path | str], *, cache_root: Path | None | bool = None,
+                 selection: str | os.PathLike | None = None):
         self.set_dirs = [d if storage.is_remote(d) else Path(d) for d in set_dirs]
+        self.selection = None if selection is None else os.fspath(selection)
         self.shard_paths: list[str] = []
         counts: list[int] = []
         h = hashlib.sha256(f"v{CACHE_VERSION}".encode())
@@ -147,6 +159,11 @@ class SourceIndex:
                 counts.append(int(s["num_samples"]))
                 h.update(f"{s['path']}:{s['sha256']}:{s['num_samples']};".encode())
             h.update(b"|")
+        if self.selection is not None:  # fail now, before any index is read, when it was made for other sets
+            sel = open_selection(self.selection)
+            for d, m in zip(self.set_dirs, self._manifests):
+                sel.find_set(m, storage.display(str(d)))
+            h.update(f"selection:{sel.digest}|".encode())
         self.digest = h.hexdigest()[:32]
         for d, m in zip(self.set_dirs, self._manifests):  # the cache also follows edits of the index files
             ip = storage.join(d, m.get("index", INDEX_NAME))
@@ -168,11 +185,16 @@ class SourceIndex:
         if cache_root is not False:
             root = index_cache.default_root() if cache_root in (None, True) else Path(cache_root)  # type: ignore[arg-type]
             self._cache_dir = root / self._cache_key
+        if self.selection is not None:  # the source is the kept samples: its size comes from the filtered index
+            self.n = len(self.arrays()["file"])
+            self.shard_counts = _shard_counts(self.arrays()["file"], len(self.shard_paths))
 
     # ------------------------------------------------------------------------------------------ loading
     def _build(self) -> dict[str, np.ndarray]:
         files, offsets, sizes, digests = [], [], [], []
         base = 0
+        sel = None if self.selection is None else open_selection(self.selection)
+        expected = 0
         max_size = min(max_sample_bytes(), np.iinfo(np.int32).max)
         for d, m in zip(self.set_dirs, self._manifests):
             names = [s["path"] for s in m["shards"]]
@@ -183,6 +205,11 @@ class SourceIndex:
                 shard = pc.index_in(t.column("shard").cast(pa.string()), value_set=pa.array(names, pa.string()))
             except (OSError, ValueError, KeyError, pa.ArrowException) as e:
                 raise StreamIndexError(f"{ip}: cannot read the per-sample index ({e})") from e
+            expected += sum(int(s["num_samples"]) for s in m["shards"])
+            if sel is not None:
+                kept = sel.kept_mask(m, t.column("key"), storage.display(str(d)))
+                t, shard = t.filter(pa.array(kept)), pc.filter(shard, pa.array(kept))
+                expected -= int((~kept).sum())
             fidx = np.asarray(pc.fill_null(shard, -1).to_numpy(zero_copy_only=False), np.int64)
             off, off_ok = _int_column(t, "offset")
             size, size_ok = _int_column(t, "size")
@@ -195,7 +222,7 @@ class SourceIndex:
                             "the shard); they will be counted as index_mismatch when drawn", ip, int((~ok).sum()))
             got = np.bincount(fidx[fidx >= 0], minlength=len(names))
             for i, s in enumerate(m["shards"]):
-                if got[i] != int(s["num_samples"]):
+                if sel is None and got[i] != int(s["num_samples"]):
                     log.warning("%s: %d index rows for shard %s, manifest says %s", ip, got[i], s["path"],
                                 s["num_samples"])
             files.append(np.where(ok, fidx + base, -1).astype(np.int32))
@@ -204,9 +231,9 @@ class SourceIndex:
             digests.append(digest)
             base += len(names)
         f = np.concatenate(files) if files else np.zeros(0, np.int32)
-        if len(f) != self.n:
+        if len(f) != expected:
             raise StreamIndexError(f"{', '.join(str(d) for d in self.set_dirs)}: the index has {len(f)} rows, "
-                                   f"the manifest{'s' if len(self.set_dirs) > 1 else ''} {self.n} samples")
+                                   f"the manifest{'s' if len(self.set_dirs) > 1 else ''} {expected} samples")
         o = np.concatenate(offsets) if offsets else np.zeros(0, np.int64)
         z = np.concatenate(sizes) if sizes else np.zeros(0, np.int32)
         k = np.concatenate(digests) if digests else np.zeros(0, np.uint64)
@@ -214,7 +241,8 @@ class SourceIndex:
         return {"file": f[order], "offset": o[order], "size": z[order], "keyhash": k[order]}
 
     def _load_cached(self) -> dict[str, np.ndarray] | None:
-        return None if self._cache_dir is None else index_cache.load(self._cache_dir, self.n)
+        n = None if self.selection is not None else self.n
+        return None if self._cache_dir is None else index_cache.load(self._cache_dir, n)
 
     def arrays(self) -> dict[str, np.ndarray]:
         if self._arrays is None:
@@ -222,7 +250,7 @@ class SourceIndex:
             if arrs is None:
                 arrs = self._build()
                 if self._cache_dir is not None:
-                    if index_cache.write(self._cache_dir, arrs, self.n):
+                    if index_cache.write(self._cache_dir, arrs, len(arrs["file"])):
                         arrs = self._load_cached() or arrs
                     else:
                         self._cache_dir = None

@@ -43,11 +43,17 @@ def budget_bytes() -> int:
     return parse_bytes(env) if env else DEFAULT_CACHE_BYTES
 
 
-def load(d: Path, n: int) -> dict[str, np.ndarray] | None:
-    """The memory-mapped arrays of the folder ``d`` when it is complete and has ``n`` rows, else None."""
+def load(d: Path, n: int | None) -> dict[str, np.ndarray] | None:
+    """The memory-mapped arrays of the folder ``d`` when it is complete and has ``n`` rows (None: the rows its
+    marker records, for an index filtered by a selection), else None."""
     marker = d / COMPLETE
     if not marker.exists():
         return None
+    if n is None:
+        try:
+            n = int(marker.read_text().strip())
+        except (OSError, ValueError):
+            return None
     try:
         arrs = {k: np.load(d / f"{k}.npy", mmap_mode="r") for k in FIELDS}
     except (OSError, ValueError):

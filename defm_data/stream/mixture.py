@@ -18,6 +18,7 @@ A mixture is YAML (read with ``yaml.safe_load``) or a dict::
         path: s3://bucket/sets/scannet   # a URL (s3:// gs:// az:// https://) works wherever a path does
         weight: 2
         storage_options: {endpoint_url: "https://minio.example:9000"}   # optional fsspec options for its URLs
+        selection: curated/sel        # optional: stream only the samples a `defm-data curate` selection keeps
 
 Relative paths: against ``root`` when given (a relative ``root`` is relative to the mixture file's folder), else
 against the mixture file's folder; for a dict, against ``base_dir`` (default: the current directory). ``~`` and
@@ -34,6 +35,7 @@ Per-epoch quotas (:func:`compute_quotas`, exact integer arithmetic, documented i
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -46,13 +48,14 @@ from typing import Any, Mapping, Sequence
 import yaml
 
 from ..format.manifest import MANIFEST_NAME, resolve_set_dir
+from ..format.selection import resolve_path as resolve_selection_path
 from ..errors import DefmError
 from .. import storage
 
 TOP_KEYS = {"seed", "epoch_samples", "sources", "root", "name", "description"}
 #: descriptive keys a mixture may carry per source (Table I's columns in manifests/defm-60m.yaml); not used
 INFO_KEYS = {"type", "domain", "size_m", "converter", "notes"}
-SOURCE_KEYS = {"name", "path", "weight", "repeat", "cap", "transform", "storage_options"} | INFO_KEYS
+SOURCE_KEYS = {"name", "path", "weight", "repeat", "cap", "transform", "storage_options", "selection"} | INFO_KEYS
 
 
 class MixtureError(DefmError, ValueError):
@@ -68,6 +71,7 @@ class SourceConfig:
     cap: int | None = None
     transform: dict[str, Any] | None = field(default=None, compare=False, hash=False)
     storage_options: dict[str, Any] | None = field(default=None, compare=False, hash=False, repr=False)
+    selection: str | None = None  # a selection folder (or URL) whose kept samples are the source's samples
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,13 @@ class MixtureConfig:
             if s.name == name:
                 return s
         raise KeyError(f"{self.origin}: no source named {name!r}")
+
+    def with_selection(self, selection: str | os.PathLike | None) -> "MixtureConfig":
+        """Every source restricted to the samples ``selection`` keeps (a source's own ``selection:`` is replaced)."""
+        if selection is None:
+            return self
+        srcs = tuple(dataclasses.replace(s, selection=os.fspath(selection)) for s in self.sources)
+        return MixtureConfig(srcs, self.seed, self.epoch_samples, self.origin)
 
     def with_seed(self, seed: int | None) -> "MixtureConfig":
         if seed is None:
@@ -198,8 +209,12 @@ def parse_mixture(data: Mapping[str, Any], *, base_dir: str | os.PathLike | None
         tr = s.get("transform")
         if tr is not None and not isinstance(tr, Mapping):
             raise MixtureError(f"{where}: 'transform' must be a mapping of options, got {type(tr).__name__}")
+        sel = s.get("selection")
+        if sel is not None and (not isinstance(sel, (str, os.PathLike)) or not str(sel)):
+            raise MixtureError(f"{where}: 'selection' must be the path of a selection folder, got {sel!r}")
         sources.append(SourceConfig(name, paths, weight, repeat, cap, dict(tr) if tr is not None else None,
-                                    dict(so) if so else None))
+                                    dict(so) if so else None,
+                                    None if sel is None else resolve_selection_path(str(sel), base)))
     return MixtureConfig(tuple(sources), int(seed), epoch, origin)
 
 
