@@ -243,8 +243,8 @@ def kmeans_tree(vectors: np.ndarray, rows: np.ndarray, *, cluster_size: int, max
     if n == 0:
         return part
     k0 = max(1, min(coarse, math.ceil(n / cluster_size)))
-    if k0 > 1:  # the coarse cut: fitted here, its assignment spread
-        part = refine(vs, part, {0: k0}, seed=seed, niter=niter, runner=runner, label=f"{label}-coarse",
+    if k0 > 1:  # the coarse cut: fitted here (a rough cut needs fewer iterations), its assignment spread
+        part = refine(vs, part, {0: k0}, seed=seed, niter=max(1, niter // 2), runner=runner, label=f"{label}-coarse",
                       progress=progress)
     else:
         part.centroids = _mean_direction(vectors, rows)
