@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import mmap
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator, Sequence
 
@@ -114,33 +113,11 @@ class Runner:
                           on_result=on_result)
 
 
-#: tasks kept in flight per cluster CPU
-_IN_FLIGHT_PER_CPU = 2
-
-
 def _map_ray(ray: Any, fn: Callable[[Any, Any], Any], shared: Any, tasks: Sequence[Any],
              on_result: Callable[[int, Any], None]) -> None:
-    from ..convert.converter import ConversionError
+    from ..convert.executors.ray import run_windowed
 
     remote = ray.remote(num_cpus=1, max_retries=0)(_apply_in_one_thread)
-    fn_ref, shared_ref = ray.put(fn), ray.put(shared)
-    cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
-    window = max(2, _IN_FLIGHT_PER_CPU * cpus)
-    queue = deque(range(len(tasks)))
-    running: dict[Any, int] = {}
-    try:
-        while queue or running:
-            while queue and len(running) < window:
-                i = queue.popleft()
-                running[remote.remote(fn_ref, shared_ref, tasks[i])] = i
-            ready, _ = ray.wait(list(running), num_returns=1)
-            for ref in ready:
-                i = running.pop(ref)
-                try:
-                    result = ray.get(ref)
-                except ray.exceptions.RayError as e:
-                    raise ConversionError(f"--executor ray: curation task {i} failed: {e}") from e
-                on_result(i, result)
-    finally:
-        for ref in running:
-            ray.cancel(ref, force=True)
+    fn_ref, shared_ref = ray.put(fn), ray.put(shared)  # one copy in the object store, not one per task
+    run_windowed(ray, lambda i: remote.remote(fn_ref, shared_ref, tasks[i]), range(len(tasks)), on_result,
+                 lambda i: f"curation task {i}")

@@ -20,13 +20,15 @@ import os
 from collections import deque
 from pathlib import Path
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable, Sequence, TypeVar
 
 from ...parallel import compute_threads
 from ..converter import ConversionError
 from ..plan import ConvertSpec, Plan
 from ..units import run_unit
 from . import OnDone
+
+T = TypeVar("T")
 
 LOCAL_NUM_CPUS = 2
 #: tasks kept in flight per cluster CPU: enough to hide scheduling gaps, few enough to keep the driver light
@@ -82,6 +84,32 @@ class RayExecutor:
         run_units_ray(spec, plan, todo, on_done, address=self.address)
 
 
+def run_windowed(ray: Any, submit: Callable[[T], Any], items: Sequence[T], on_done: Callable[[T, Any], None],
+                 what: Callable[[T], str]) -> None:
+    """``submit(item)`` (a Ray task) for every item, ``IN_FLIGHT_PER_CPU`` per cluster CPU in flight;
+    ``on_done(item, result)`` here, in completion order. An error or Ctrl-C cancels the tasks still running."""
+    cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
+    window = max(2, IN_FLIGHT_PER_CPU * cpus)
+    queue = deque(items)
+    running: dict[Any, T] = {}
+    try:
+        while queue or running:
+            while queue and len(running) < window:
+                item = queue.popleft()
+                running[submit(item)] = item
+            ready, _ = ray.wait(list(running), num_returns=1)
+            for ref in ready:
+                item = running.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayError as e:
+                    raise ConversionError(f"--executor ray: {what(item)} failed: {e}") from e
+                on_done(item, result)
+    finally:
+        for ref in running:  # do not leave orphan tasks writing
+            ray.cancel(ref, force=True)
+
+
 def run_units_ray(spec: ConvertSpec, plan: Plan, todo: list[int], on_done: OnDone, address: str | None = None) -> None:
     """Run the units ``todo`` of ``plan`` as Ray tasks; ``on_done(record)`` for each, in completion order."""
     if not todo:
@@ -92,27 +120,13 @@ def run_units_ray(spec: ConvertSpec, plan: Plan, todo: list[int], on_done: OnDon
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(run_unit_in_one_thread)
         spec_ref = ray.put(spec)  # one copy in the object store, not one per task
-        cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
-        window = max(2, IN_FLIGHT_PER_CPU * cpus)
-        queue = deque(todo)
-        running: dict[Any, int] = {}
-        try:
-            while queue or running:
-                while queue and len(running) < window:
-                    u = queue.popleft()
-                    running[task.remote(spec_ref, u, plan.unit_items(u), plan.unit_offsets(u))] = u
-                ready, _ = ray.wait(list(running), num_returns=1)
-                for ref in ready:
-                    u = running.pop(ref)
-                    try:
-                        rec = ray.get(ref)
-                    except ray.exceptions.RayError as e:
-                        raise ConversionError(f"--executor ray: unit {u} failed: {e}") from e
-                    _check_visible(out, rec)
-                    on_done(rec)
-        finally:
-            for ref in running:  # an error or Ctrl-C: do not leave orphan tasks writing into --out
-                ray.cancel(ref, force=True)
+
+        def finished(u: int, rec: dict[str, Any]) -> None:
+            _check_visible(out, rec)
+            on_done(rec)
+
+        run_windowed(ray, lambda u: task.remote(spec_ref, u, plan.unit_items(u), plan.unit_offsets(u)), todo,
+                     finished, lambda u: f"unit {u}")
     finally:
         if started:
             ray.shutdown()
