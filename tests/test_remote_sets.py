@@ -154,6 +154,39 @@ def test_stream_over_s3_equals_the_local_stream(sets, mode, work):
     assert all(v == 0 for k, v in st.errors.items())
 
 
+def test_cached_stream_after_overwrite_reads_the_new_set_not_the_cached_old_one(s3, work, set_b):
+    """The shard cache keeps copies by the manifest's sha256: a set replaced under the same URLs (same shard names,
+    other bytes) is fetched anew, and streams exactly as the new set does locally."""
+    target = s3.url("cached-then-replaced")
+    convert(spec(target), progress=False)
+    cache = {"mode": "cached", "cache_dir": str(work / "cache-replaced")}
+    old, _ = _stream_pairs(target, remote=cache)
+    convert(spec_b(target), overwrite=True, progress=False)
+    local_b = work / "local-b"
+    convert(spec_b(local_b), progress=False)
+    want, _ = _stream_pairs(str(local_b))
+    got, st = _stream_pairs(target, remote=cache)
+    assert got == want and got != old
+    assert all(v == 0 for v in st.errors.values())
+
+
+def test_a_shard_replaced_after_the_manifest_was_read_is_refused_not_served(sets, s3, work):
+    """A cached stream that loaded a manifest, then finds other bytes under a shard's URL, counts the shard as
+    unreadable (and substitutes) instead of serving content its index does not describe."""
+    local, url = sets
+    target = s3.url("replaced-under-a-stream")
+    for rel in rfs.list_objects(url):
+        rfs.put_bytes(f"{target}/{rel}", rfs.read_bytes(f"{url}/{rel}"))
+    st = MixtureStream(target, seed=5, index_cache=False,
+                       remote={"mode": "cached", "cache_dir": str(work / "cache-under-a-stream")})
+    first = sorted(k for k in rfs.list_objects(target) if k.endswith(".tar"))[0]
+    data = bytearray(rfs.read_bytes(f"{target}/{first}"))
+    data[-2000] ^= 0xFF  # same size, other content
+    rfs.put_bytes(f"{target}/{first}", bytes(data))
+    n = sum(1 for _ in st)
+    assert n == 40 and st.errors["unreadable_shard"] >= 1
+
+
 def test_stream_over_s3_with_dataloader_workers_equals_local(sets):
     local, url = sets
     want, _ = _stream_pairs(str(local))
@@ -332,6 +365,32 @@ def test_shard_from_s3_to_s3_and_overwrite(sets, s3):
     assert not any(k.startswith(".defm-staging/") for k in after)
     assert {k for k in first if k.endswith(".tar")}.isdisjoint(after) or after != first  # the new packing replaced it
     assert len([k for k in after if k.endswith(".tar")]) == 5  # 40 samples, 8 a shard: no shard of the old set left
+
+
+def _users_prefix(s3, name: str) -> tuple[str, dict[str, str]]:
+    """A prefix holding only the user's own objects, one named like a shard the conversion writes."""
+    target = s3.url(name)
+    rfs.put_bytes(f"{target}/holiday.jpg", b"the user's photo")
+    rfs.put_bytes(f"{target}/synthetic-000000-0000.tar", b"the user's archive, named like a shard")
+    rfs.put_bytes(f"{target}/manifest.json", b'{"what": "the user\'s own manifest, not a set"}')
+    return target, object_hashes(target)
+
+
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_convert_and_shard_refuse_a_prefix_of_the_users_own_objects(sets, s3, overwrite):
+    """The local rule: a non-empty output that is not a defm-data set is refused, with or without --overwrite,
+    and every object in it stays byte-identical."""
+    local, url = sets
+    target, before = _users_prefix(s3, f"users-own-{overwrite}")
+    flag = ["--overwrite"] if overwrite else []
+    r = runner.invoke(app, ["convert", "synthetic", "--out", target, "--count", "8", "--no-progress", *flag])
+    assert r.exit_code == 2, r.output
+    assert "not empty and not a defm-data set (3 objects: holiday.jpg, manifest.json" in r.output, r.output
+    r = runner.invoke(app, ["shard", url, "--out", target, *flag])
+    assert r.exit_code == 2 and "not empty and not a defm-data set" in r.output, r.output
+    with pytest.raises(Exception, match="not a defm-data set"):
+        convert(spec(target), overwrite=overwrite, progress=False)
+    assert object_hashes(target) == before
 
 
 def _replaced_set(s3, name: str, work) -> tuple[str, dict[str, str]]:

@@ -2,6 +2,7 @@
 server with Range support: ranged reads, retries, metadata and shard caches, prefetching, redaction."""
 from __future__ import annotations
 
+import hashlib
 import multiprocessing as mp
 import os
 
@@ -12,6 +13,7 @@ from _remote_servers import TEST_SECRET, RangeHTTPServer, s3_fixture
 from defm_data import storage
 from defm_data.storage import fs, retry
 from defm_data.storage.cache import ShardCache, parse_bytes
+from defm_data.storage.errors import ObjectChanged
 from defm_data.storage.options import options_for, parse_option_args
 from defm_data.storage.reader import ReadOptions, RemoteReader
 
@@ -143,16 +145,35 @@ def test_shard_cache_fetches_once_across_processes_and_respects_its_limit(s3, tm
         before = s3.proxy.body_bytes
         paths = pool.map(_ensure_in_child, [(shards[0], root, limit, dict(os.environ))] * 3)
     assert len(set(paths)) == 1
-    assert s3.proxy.body_bytes - before == 300_000  # three processes, one download
+    # three processes, one download; without a manifest's sha256 each names the version by the object's ETag,
+    # which fs.info reads with a one-byte ranged GET
+    assert s3.proxy.body_bytes - before == 300_000 + 3
     cache = ShardCache(root, limit)
     for i, u in enumerate(shards):
         p = cache.ensure(u, 300_000)
         assert p.read_bytes()[:1] == bytes([i])
         assert cache.used_bytes() <= limit
-    assert not cache.path_for(shards[0]).exists()  # least recently used went first
+    assert not cache.path_for(shards[0], f"etag:{fs.info(shards[0])['etag']}").exists()  # least recently used first
     with pytest.raises(storage.StorageError, match="does not fit"):
         ShardCache(root, 100_000).ensure(shards[1], 300_000)
     assert parse_bytes("1.5K") == 1536 and parse_bytes("2G") == 2 << 30
+
+
+def test_shard_cache_keeps_versions_apart_and_refuses_content_other_than_the_manifests(s3, tmp_path):
+    url = put(s3, "t/versions/s.tar", b"a" * 1000)
+    cache = ShardCache(tmp_path / "shards", 1 << 20)
+    sha_a = hashlib.sha256(b"a" * 1000).hexdigest()
+    assert cache.ensure(url, 1000, sha_a).read_bytes() == b"a" * 1000
+    assert cache.ensure(url, 1000).read_bytes() == b"a" * 1000  # by the current ETag
+    put(s3, "t/versions/s.tar", b"b" * 1000)  # replaced under the same URL, same size
+    assert cache.ensure(url, 1000).read_bytes() == b"b" * 1000  # a new ETag: fetched anew
+    sha_b = hashlib.sha256(b"b" * 1000).hexdigest()
+    assert cache.ensure(url, 1000, sha_b).read_bytes() == b"b" * 1000  # the new manifest's shard: fetched anew
+    assert cache.ensure(url, 1000, sha_a).read_bytes() == b"a" * 1000  # the old manifest's: its own copy
+    other = ShardCache(tmp_path / "other", 1 << 20)  # where no copy of the old version is left
+    with pytest.raises(ObjectChanged, match="replaced or changed after the manifest was read"):
+        other.ensure(url, 1000, sha_a)
+    assert [p for p in (tmp_path / "other").iterdir() if not p.name.endswith(".lock")] == []  # nothing kept
 
 
 def test_prefetcher_overlaps_latency_and_returns_bytes_in_plan_order(s3):

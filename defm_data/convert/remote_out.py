@@ -100,18 +100,20 @@ def convert_to_url(spec: ConvertSpec, *, workers: int = 1, part: str | None = No
     try:
         swapped = not dry_run and remote_outdir.finish_interrupted_swap(url)
         listing = remote_outdir.set_listing(url)
+        state = remote_outdir.inspect_output(url, listing)
+        outdir.refuse_foreign(storage.display(url), state)  # as a local --out: someone else's objects stay theirs
     except (storage.StorageError, outdir.OutputError) as e:
         raise ConversionError(str(e)) from e
     if swapped:
         log.warning("%s: finished replacing the set there by the one an earlier --overwrite built",
                     storage.display(url))
-    if mf.MANIFEST_NAME in listing and not overwrite and not dry_run:
+    if state.kind == "finished" and not overwrite and not dry_run:
         raise ConversionError(f"{storage.display(url)} already holds a finished set (manifest.json); pass "
                               "--overwrite to replace it")
     if spec.max_pixels is not None and spec.max_pixels < 1:
         raise ConversionError(f"--max-pixels must be a positive number of pixels, got {spec.max_pixels}")
     p = parse_part(part)
-    replacing = overwrite and mf.MANIFEST_NAME in listing
+    replacing = overwrite and state.kind == "finished"
     if replacing and p is not None and not dry_run:
         raise ConversionError(f"{storage.display(url)}: --overwrite replaces the whole set and cannot be combined "
                               "with --part; convert the parts into a new prefix (or remove the old set first)")

@@ -137,10 +137,11 @@ def inspect_output(d: str | os.PathLike) -> OutputState:
     return OutputState("foreign", describe_entries(d))
 
 
-def refuse_foreign(d: Path, state: OutputState) -> None:
+def refuse_foreign(d: str | os.PathLike, state: OutputState) -> None:
+    """Refuse an output that holds someone else's files (a folder, or a prefix's ``display`` form)."""
     if state.kind == "foreign":
         raise OutputError(f"{d}: not empty and not a defm-data set ({state.detail}); nothing was changed. "
-                          "Choose an empty or new folder")
+                          "Choose an empty or new " + ("prefix" if "://" in str(d) else "folder"))
 
 
 # ---------------------------------------------------------------------------------------------------------

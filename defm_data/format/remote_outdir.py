@@ -2,6 +2,9 @@
 
 The counterpart of :mod:`.outdir` for ``s3://``, ``gs://`` and ``az://`` outputs, where there is no rename:
 
+* :func:`inspect_output` classifies a prefix as :func:`defm_data.format.outdir.inspect_output` does a folder, so a
+  remote ``--out`` follows the local rule exactly: a prefix holding objects that are neither a finished set of this
+  tool nor an unfinished conversion is someone else's, and is refused with or without ``--overwrite``.
 * :func:`owned_objects` are the only objects ever removed: those the set's own manifest, unit records and plan
   name, and the shards of its plan's units that a crash left before their record. Nothing else is ever listed.
 * A replacement (``--overwrite`` of a finished set) is built complete under :func:`staging_url`, a hidden folder
@@ -20,8 +23,8 @@ from typing import Any, Iterable
 
 from .. import storage
 from ..storage import fs as rfs
-from .manifest import MANIFEST_NAME
-from .outdir import (PLAN_DIR, PLAN_FILES, UNIT_FILE, UNITS_DIR, OutputError, named_by, plain_name,
+from .manifest import FORMAT_NAME, MANIFEST_NAME
+from .outdir import (PLAN_DIR, PLAN_FILES, UNIT_FILE, UNITS_DIR, OutputError, OutputState, named_by, plain_name,
                      unit_shard_names)
 
 #: the folder, inside the set's prefix, where a replacement is built
@@ -45,6 +48,28 @@ def _json_object(url: str) -> Any:
         return json.loads(rfs.read_bytes(url))
     except (ValueError, storage.ObjectNotFound):
         return None
+
+
+def describe_objects(listing: dict[str, int], limit: int = 5) -> str:
+    """``3 objects: a.jpg, notes/x.txt, old.tar`` — what a prefix holds, for a refusal."""
+    names = sorted(listing)
+    shown = ", ".join(names[:limit]) + (", ..." if len(names) > limit else "")
+    return f"{len(names)} object{'' if len(names) == 1 else 's'}: {shown}"
+
+
+def inspect_output(url: str, listing: dict[str, int]) -> OutputState:
+    """What the prefix ``url`` holds (``listing``: :func:`set_listing`): ``empty`` (an object store has no empty
+    folders, so a missing prefix is empty too), ``finished`` (this tool's manifest), ``unfinished`` (a conversion's
+    plan or unit records) or ``foreign`` (anything else: the objects are someone else's)."""
+    if not listing:
+        return OutputState("empty")
+    if MANIFEST_NAME in listing:
+        m = _json_object(str(storage.join(url, MANIFEST_NAME)))
+        if isinstance(m, dict) and m.get("format") == FORMAT_NAME:
+            return OutputState("finished")
+    if any(n.startswith((f"{PLAN_DIR}/", f"{UNITS_DIR}/")) for n in listing):
+        return OutputState("unfinished")
+    return OutputState("foreign", describe_objects(listing))
 
 
 def owned_objects(url: str, listing: dict[str, int]) -> list[str]:

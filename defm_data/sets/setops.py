@@ -291,7 +291,7 @@ def _open_remote_input(d: str) -> SetInput:
 
 def _remote_listing(url: str, overwrite: bool) -> dict[str, int]:
     """The objects under an output URL (an interrupted replacement finished first); refuses a read-only scheme,
-    and a non-empty prefix without --overwrite."""
+    a prefix holding someone else's objects, and a set without --overwrite."""
     from ..format import remote_outdir
     from ..storage.urls import READ_ONLY, scheme_of
 
@@ -301,13 +301,15 @@ def _remote_listing(url: str, overwrite: bool) -> dict[str, int]:
             raise SetOpError(f"{storage.display(url)}: {scheme_of(url)}:// locations are read-only")
         remote_outdir.finish_interrupted_swap(url)
         listing = remote_outdir.set_listing(url)
+        state = remote_outdir.inspect_output(url, listing)
+        outdir.refuse_foreign(storage.display(url), state)  # with or without --overwrite, as a local --out
     except (storage.StorageError, outdir.OutputError) as e:
         raise SetOpError(str(e)) from e
-    if mf.MANIFEST_NAME in listing and not overwrite:
+    if state.kind == "finished" and not overwrite:
         raise SetOpError(f"{storage.display(url)} already holds a finished set; pass --overwrite to replace it")
-    if listing and not overwrite:
-        raise SetOpError(f"{storage.display(url)} is not empty ({len(listing)} objects, e.g. {sorted(listing)[0]}); "
-                         "choose an empty prefix or pass --overwrite")
+    if state.kind == "unfinished" and not overwrite:
+        raise SetOpError(f"{storage.display(url)}: holds an unfinished conversion; finish it with the same convert "
+                         "command, or pass --overwrite to replace it")
     return listing
 
 

@@ -9,6 +9,9 @@
 * A download is written to ``.partial``, fsynced and renamed, so a complete-looking shard is always complete;
   leftovers of a killed process are removed (their lock is free) the next time space is made.
 * Recency is the file's mtime, refreshed at most once a second per shard and process.
+* A cached copy is the copy of one version of the object, never of the URL alone: its name carries the sha256
+  the set's manifest records for the shard (checked while downloading), or, where the caller knows none, the
+  store's ETag. A set replaced under the same URLs is therefore fetched anew, never served from the old copies.
 """
 from __future__ import annotations
 
@@ -56,12 +59,26 @@ class ShardCache:
         self.downloads = 0
         self.downloaded_bytes = 0
 
-    def path_for(self, url: str) -> Path:
-        return self.root / f"{hashlib.sha256(url.encode()).hexdigest()[:24]}-{basename(url)}"
+    def path_for(self, url: str, version: str) -> Path:
+        """The cached copy of ``version`` (a sha256 or an ETag) of the object at ``url``."""
+        key = hashlib.sha256(f"{url}\n{version}".encode()).hexdigest()[:32]
+        return self.root / f"{key}-{basename(url)}"
 
-    def ensure(self, url: str, size: int | None = None) -> Path:
-        """The cached copy of ``url`` (``size`` bytes when known), downloaded and made room for if missing."""
-        p = self.path_for(url)
+    def ensure(self, url: str, size: int | None = None, sha256: str | None = None) -> Path:
+        """The cached copy of ``url`` (``size`` bytes when known), downloaded and made room for if missing.
+
+        ``sha256``: the content the caller's manifest records; the copy is of that content or the download is
+        refused (:class:`~defm_data.storage.errors.ObjectChanged`). Without it, the object's current ETag (one
+        HEAD) names the version."""
+        if sha256 is None:
+            meta = fs.info(url)
+            if not meta.get("etag"):
+                raise StorageError(f"{display(url)}: the store reports no ETag and no sha256 was given, so a cached "
+                                   "copy could not be told from an older version (use ranged reads)")
+            version, size = f"etag:{meta['etag']}", meta["size"] if size is None else size
+        else:
+            version = f"sha256:{sha256}"
+        p = self.path_for(url, version)
         if self._complete(p, size):
             self._touch(p)
             return p
@@ -90,7 +107,7 @@ class ShardCache:
                 time.sleep(0.05)  # other processes' downloads hold the space; they finish or die soon
                 waited += 0.05
             try:
-                got = fs.download(url, partial, size=size)
+                got = fs.download(url, partial, size=size, sha256=sha256)
                 if got != size:
                     raise StorageError(f"{display(url)}: downloaded {got} bytes, expected {size}")
                 os.replace(partial, p)

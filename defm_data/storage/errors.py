@@ -22,3 +22,7 @@ class ObjectNotFound(StorageError, FileNotFoundError):
 
 class ReadOnlyLocation(StorageError):
     """A write to a location that is served read-only (``https://``)."""
+
+
+class ObjectChanged(StorageError):
+    """An object whose content is not the version a set's manifest describes (the set was replaced or edited)."""

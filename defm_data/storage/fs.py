@@ -20,7 +20,7 @@ from urllib.parse import urlsplit
 from typing import Any, Callable, TypeVar
 
 from . import retry
-from .errors import ObjectNotFound, ReadOnlyLocation, StorageError
+from .errors import ObjectChanged, ObjectNotFound, ReadOnlyLocation, StorageError
 from .options import CONNECT_TIMEOUT_S, READ_TIMEOUT_S, merge, options_for
 from .urls import READ_ONLY, display, protocol_of, scheme_of
 
@@ -266,15 +266,24 @@ class RangeStream(io.RawIOBase):
             yield data
 
 
-def download(url: str, dest: Path, *, size: int | None = None, block: int = 8 << 20) -> int:
-    """Copy an object to ``dest`` (written in place; the caller renames it). Returns the bytes written."""
+def download(url: str, dest: Path, *, size: int | None = None, block: int = 8 << 20,
+             sha256: str | None = None) -> int:
+    """Copy an object to ``dest`` (written in place; the caller renames it). Returns the bytes written. With
+    ``sha256``, the bytes are hashed as they arrive and an object with other content is refused
+    (:class:`ObjectChanged`): it is not the version the caller's manifest describes."""
     n = 0
+    h = hashlib.sha256() if sha256 is not None else None
     with open(dest, "wb") as f:
         for chunk in RangeStream(url, size, block=block).chunks(block):
             f.write(chunk)
+            if h is not None:
+                h.update(chunk)
             n += len(chunk)
         f.flush()
         os.fsync(f.fileno())
+    if h is not None and h.hexdigest() != sha256:
+        raise ObjectChanged(f"{display(url)}: its sha256 is {h.hexdigest()[:16]}…, the set's manifest says "
+                            f"{sha256[:16]}…: the object was replaced or changed after the manifest was read")
     return n
 
 

@@ -8,6 +8,9 @@
 * ``cached``: whole shards are downloaded into a node-local :class:`~defm_data.storage.cache.ShardCache` (byte
   limit, LRU, one download per shard per node) and samples are read from there; the next shards of the plan are
   fetched in the background. It pairs with ``shuffle_buffer`` (windows of shards) to bound the working set.
+  The consumer tells the reader each shard's sha256 and size from the set's manifest (:meth:`RemoteReader.expect`):
+  the cache keeps copies by content, and a shard whose bytes are not the manifest's is refused, so a set replaced
+  under the same URLs is never read from an older copy.
 
 :class:`ReadOptions` comes from the stream's ``remote=`` argument or the environment: ``DEFM_REMOTE_MODE``,
 ``DEFM_SHARD_CACHE``, ``DEFM_SHARD_CACHE_BYTES``, ``DEFM_REMOTE_CONCURRENCY``.
@@ -23,7 +26,7 @@ from typing import Any, Iterable, Mapping
 
 from . import fs
 from .cache import ShardCache, parse_bytes
-from .errors import StorageError
+from .errors import ObjectChanged, StorageError
 
 MODES = ("ranged", "cached")
 Ref = tuple[str, int, int]  # (url, offset, size)
@@ -73,10 +76,16 @@ class ReadOptions:
 class RemoteReader:
     """Byte ranges of remote shards for one process; re-created (empty) in each DataLoader worker."""
 
-    def __init__(self, options: ReadOptions | Mapping[str, Any] | str | None = None):
+    def __init__(self, options: ReadOptions | Mapping[str, Any] | str | None = None,
+                 expected: Mapping[str, tuple[str, int]] | None = None):
         self.options = ReadOptions.coerce(options)
+        self._expected: dict[str, tuple[str, int]] = dict(expected or {})
         self._pid = os.getpid()
         self._reset()
+
+    def expect(self, shards: Mapping[str, tuple[str, int]]) -> None:
+        """``{url: (sha256, bytes)}`` of shards as their set's manifest records them (what the cache must hold)."""
+        self._expected.update(shards)
 
     def _reset(self) -> None:
         self._lock = threading.Lock()
@@ -87,6 +96,7 @@ class RemoteReader:
         self._inflight_n = 0
         self._cache: ShardCache | None = None
         self._cache_jobs: dict[str, Future] = {}
+        self._changed: dict[str, StorageError] = {}  # shards refused as not the manifest's: never fetched again
 
     def _check_fork(self) -> None:
         if self._pid != os.getpid():  # a forked child must not touch the parent's threads
@@ -140,8 +150,20 @@ class RemoteReader:
                 if len(ahead) >= self.options.cache_ahead:
                     break
             for url in ahead:
-                if url not in self._cache_jobs:
-                    self._cache_jobs[url] = self._executor().submit(self.cache.ensure, url)
+                if url not in self._cache_jobs and url not in self._changed:
+                    self._cache_jobs[url] = self._executor().submit(self._ensure, url)
+
+    def _ensure(self, url: str) -> str:
+        """The local copy of the shard at ``url``: the version its manifest records, where that is known."""
+        bad = self._changed.get(url)
+        if bad is not None:
+            raise bad
+        sha, size = self._expected.get(url, (None, None))
+        try:
+            return str(self.cache.ensure(url, size, sha))
+        except ObjectChanged as e:
+            self._changed[url] = e
+            raise
 
     # ------------------------------------------------------------------------------------------ reading
     def read(self, url: str, offset: int, size: int) -> bytes:
@@ -176,7 +198,7 @@ class RemoteReader:
             job = self._cache_jobs.get(url)
         self._top_up_cached()
         for _ in range(3):  # the shard may be evicted between ensure() and open() by another process
-            path = job.result() if job is not None else self.cache.ensure(url)
+            path = job.result() if job is not None else self._ensure(url)
             job = None
             try:
                 fd = os.open(path, os.O_RDONLY)  # opened per read: an evicted shard's blocks are never held
@@ -195,7 +217,7 @@ class RemoteReader:
         self._reset()
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"options": asdict(self.options)}
+        return {"options": asdict(self.options), "expected": self._expected}
 
     def __setstate__(self, st: dict[str, Any]) -> None:
-        self.__init__(st["options"])  # type: ignore[misc]
+        self.__init__(st["options"], st.get("expected"))  # type: ignore[misc]

@@ -160,6 +160,8 @@ class MixtureStream(IterableDataset):
         self._retried = torch.zeros(_MAX_ROWS, dtype=torch.int64).share_memory_()
         self._remote = any(storage.is_remote(p) for s in self.mixture.sources for p in s.paths)
         self._files = ShardFiles(remote=remote)
+        for ix in self.indexes:
+            self._files.expect(ix.remote_shards)
         self._retries_seen = 0
         self._orders: list[PassOrder] | None = None
         self._logged = 0

@@ -136,6 +136,7 @@ class SourceIndex:
     def __init__(self, set_dirs: Sequence[Path | str], *, cache_root: Path | None | bool = None):
         self.set_dirs = [d if storage.is_remote(d) else Path(d) for d in set_dirs]
         self.shard_paths: list[str] = []
+        self.remote_shards: dict[str, tuple[str, int]] = {}  # url → (sha256, bytes) as the manifests record them
         counts: list[int] = []
         h = hashlib.sha256(f"v{CACHE_VERSION}".encode())
         self._manifests = []
@@ -144,6 +145,8 @@ class SourceIndex:
             self._manifests.append(m)
             for s in m["shards"]:
                 self.shard_paths.append(str(storage.join(d, s["path"])))
+                if storage.is_remote(d):
+                    self.remote_shards[self.shard_paths[-1]] = (str(s["sha256"]), int(s["bytes"]))
                 counts.append(int(s["num_samples"]))
                 h.update(f"{s['path']}:{s['sha256']}:{s['num_samples']};".encode())
             h.update(b"|")

@@ -42,12 +42,19 @@ class ShardFiles:
             remote = ReadOptions.coerce(remote)
         self._remote_options = remote
         self._remote: Any = None
+        self._expected: dict[str, tuple[str, int]] = {}
+
+    def expect(self, shards: dict[str, tuple[str, int]]) -> None:
+        """``{url: (sha256, bytes)}`` of remote shards from their manifests: a cached copy must be that content."""
+        self._expected.update(shards)
+        if self._remote is not None:
+            self._remote.expect(shards)
 
     def _remote_reader(self) -> Any:
         if self._remote is None:
             from ..storage.reader import RemoteReader
 
-            self._remote = RemoteReader(self._remote_options)
+            self._remote = RemoteReader(self._remote_options, self._expected)
         return self._remote
 
     def prefetch(self, refs: Iterable[tuple[str, int, int]], *, restart: bool = False) -> None:
@@ -114,10 +121,11 @@ class ShardFiles:
         self._fds.clear()
 
     def __getstate__(self) -> dict:
-        return {"max_open": self.max_open, "remote": self._remote_options}
+        return {"max_open": self.max_open, "remote": self._remote_options, "expected": self._expected}
 
     def __setstate__(self, st: dict) -> None:
         self.__init__(st["max_open"], st.get("remote"))  # type: ignore[misc]
+        self.expect(st.get("expected") or {})
 
     def __del__(self) -> None:
         try:
