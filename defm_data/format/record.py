@@ -103,6 +103,8 @@ def encode_sample_with_depth(
         seg_storage.update({"member": codec.SEG_MEMBER, "classes": sample.seg_classes, "ignore": sample.seg_ignore})
         members[codec.SEG_MEMBER] = seg_payload
         record["seg"] = seg_storage
+    if sample.projection is not None:  # only range images carry one: pinhole records are as before
+        record["projection"] = sample.projection
     if sample.extra:
         record["extra"] = sample.extra
     members["json"] = json.dumps(record, sort_keys=True, separators=(",", ":")).encode()

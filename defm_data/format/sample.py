@@ -50,7 +50,9 @@ class DepthSample:
     sensor: str | None = ""  # None: unknown (null in the record)
     split: str = "train"
     intrinsics: Intrinsics | None = None
-    depth_type: str = "planar"  # always planar z once a converter is done; "ray" only if explicitly kept
+    depth_type: str = "planar"  # always planar z once a converter is done; "ray" only if explicitly kept;
+    # "range" (distance from the sensor) for a range image, which has a ``projection`` instead of intrinsics
+    projection: dict[str, Any] | None = None  # a spherical range image's projection (FORMAT.md), else None
     labels: dict[str, Any] = field(default_factory=dict)  # e.g. {"class": 3, "class_name": "chair"}
     seg: np.ndarray | None = None  # optional per-pixel label map (uint8/uint16), same H×W as depth
     seg_classes: list[str] | None = None

@@ -11,13 +11,14 @@ import math
 from typing import Any
 
 from . import codec
+from .projection import ProjectionError, check_projection
 
 #: the record layout this tool writes and the newest it reads
 RECORD_VERSION = 1
 #: dtypes of the two stored arrays
 DEPTH_DTYPES = codec.ARRAY_DTYPES
 SEG_DTYPES = ("|u1", "<u2")
-DEPTH_TYPES = ("planar", "ray")
+DEPTH_TYPES = ("planar", "ray", "range")
 
 
 class RecordError(ValueError):
@@ -74,6 +75,16 @@ def check_record(meta: Any, key: str) -> dict[str, Any]:
             _need(_is_number(intr.get(f)), f"intrinsics.{f}", intr.get(f), "is not a finite number")
         for f in ("fx", "fy"):
             _need(intr[f] > 0, f"intrinsics.{f}", intr[f], "is not positive")
+    if "projection" in meta:  # a range image: spherical pixels, range values, no pinhole intrinsics
+        try:
+            check_projection(meta["projection"], meta["height"], meta["width"])
+        except ProjectionError as e:
+            raise RecordError(str(e)) from None
+        _need(meta["depth_type"] == "range", "depth_type", meta["depth_type"], "is not 'range' (the record has a "
+              "spherical projection)")
+        _need(intr is None, "intrinsics", intr, "is set on a spherical projection (a range image has none)")
+    else:
+        _need(meta["depth_type"] != "range", "depth_type", meta["depth_type"], "is 'range' without a projection")
     hw = [meta["height"], meta["width"]]
     st = meta.get("storage")
     _check_array_storage(st, "storage", codec.DEPTH_MEMBER, DEPTH_DTYPES, hw)

@@ -1,0 +1,109 @@
+"""A point cloud as a spherical range image: range = ‖p‖ binned by azimuth and elevation, closest point per cell.
+
+The sensor frame is the LiDAR's own: x forward, y left, z up (REP 103). For a point p:
+
+* azimuth ``a = atan2(y, x)``; column ``floor((π − a) · cols / 2π)`` (mod ``cols``): column 0 starts at 180°
+  (behind the sensor), azimuth decreases to the right, straight ahead is the middle of the image. This is
+  RangeNet++'s ``proj_x`` with ``yaw = −atan2(y, x)``, so images line up with those of LiDAR models;
+* elevation ``e = atan2(z, ‖(x, y)‖)``; row ``floor((fov_up − e) · rows / (fov_up − fov_down))``: row 0 at the top.
+  A point outside ``fov_down < e ≤ fov_up`` is dropped and counted (RangeNet++ clamps such points onto the edge
+  rows, where they overwrite real returns);
+* or, where the cloud has a per-point ``ring``, the row is the ring: ring 0 at the top when the rings' elevations
+  fall as the ring grows (Ouster), at the bottom when they rise (Velodyne, Hesai), decided from the cloud itself.
+  Each row's elevation is recorded (the mid-range of its points' elevations: exact whatever the point order);
+* the value is the range ``‖p‖`` in metres (not planar z), the smallest where several points share a cell.
+
+The record's ``projection`` (FORMAT.md) carries rows, columns, field of view and, for ring rows, each row's
+elevation, so any reader can turn a pixel back into its ray.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ...limits import max_pixels
+from .cloud import finite_mask
+from .closest import closest_per_cell
+
+#: the left edge of column 0, in degrees of azimuth (FORMAT.md ``azimuth_start_deg``)
+AZIMUTH_START_DEG = 180.0
+
+
+@dataclass(frozen=True)
+class RangeGrid:
+    """The range image's shape and vertical field of view (the image's edges, in degrees)."""
+
+    rows: int
+    cols: int
+    fov_up_deg: float
+    fov_down_deg: float
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.rows, int) and isinstance(self.cols, int) and self.rows >= 1 and self.cols >= 1):
+            raise ValueError(f"range image rows and cols must be positive integers, got {self.rows} x {self.cols}")
+        if self.rows * self.cols > max_pixels():
+            raise ValueError(f"a {self.rows} x {self.cols} range image is above the pixel limit ({max_pixels():,})")
+        up, down = self.fov_up_deg, self.fov_down_deg
+        if not (math.isfinite(up) and math.isfinite(down) and -90.0 <= down < up <= 90.0):
+            raise ValueError(f"field of view must satisfy -90 <= fov_down < fov_up <= 90 degrees, got up {up}, "
+                             f"down {down}")
+
+
+def range_image(points: np.ndarray, grid: RangeGrid, ring: np.ndarray | None = None
+                ) -> tuple[np.ndarray, dict[str, Any], dict[str, int]]:
+    """``(image, projection, counts)``: the (rows, cols) range image in metres (0 = no point; float64 for float64
+    points, else float32), the record's
+    ``projection`` object, and how many points were ``nonfinite``, ``zero``, ``outside_fov`` (uniform rows) or
+    ``ring_outside`` (a ring ≥ rows), and ``kept``."""
+    usable, nonfinite, zero = finite_mask(points)
+    p = points[usable] if (nonfinite or zero) else points
+    rings = None if ring is None else (ring[usable] if (nonfinite or zero) else ring)
+    work = np.float64 if p.dtype == np.float64 else np.float32
+    x, y, z = (p[:, i].astype(work, copy=False) for i in range(3))
+    flat = np.hypot(x, y)
+    rng = np.hypot(flat, z)
+    elevation = np.arctan2(z, flat)
+    col = np.floor((math.pi - np.arctan2(y, x)) * (grid.cols / (2 * math.pi))).astype(np.int64)
+    col[col >= grid.cols] = 0  # azimuth exactly -180° is the left edge of column 0
+    col[col < 0] = 0  # π − a rounded below 0 for a = π
+    counts = {"points": int(points.shape[0]), "nonfinite": nonfinite, "zero": zero}
+    row_elevation: list[float | None] | None = None
+    up, down = grid.fov_up_deg, grid.fov_down_deg
+    if rings is None:
+        t = (math.radians(up) - elevation) * (grid.rows / math.radians(up - down))
+        inside = (t >= 0) & (t < grid.rows)
+        row = t[inside].astype(np.int64)  # t >= 0: truncation is the floor
+        counts["outside_fov"] = int(t.size - row.size)
+    else:
+        inside = (rings >= 0) & (rings < grid.rows)
+        counts["ring_outside"] = int(rings.size - np.count_nonzero(inside))
+        row, row_elevation = _ring_rows(rings[inside], elevation[inside], grid.rows)
+        known = [e for e in row_elevation if e is not None]
+        if known:  # the image's edges: half a row spacing beyond the outermost rows
+            half = (max(known) - min(known)) / (2 * max(len(known) - 1, 1)) if len(known) > 1 else 0.5
+            up, down = min(90.0, max(known) + half), max(-90.0, min(known) - half)
+    image = closest_per_cell(row * grid.cols + col[inside], rng[inside], grid.rows * grid.cols)
+    counts["kept"] = int(row.size)
+    projection = {"model": "spherical", "rows": grid.rows, "cols": grid.cols, "fov_up_deg": float(up),
+                  "fov_down_deg": float(down), "azimuth_start_deg": AZIMUTH_START_DEG,
+                  "row_elevation_deg": row_elevation}
+    return image.reshape(grid.rows, grid.cols), projection, counts
+
+
+def _ring_rows(rings: np.ndarray, elevation: np.ndarray, rows: int) -> tuple[np.ndarray, list[float | None]]:
+    """Rows from rings (top row = highest beam) and each row's elevation in degrees (None for an empty row)."""
+    lo = np.full(rows, np.inf)
+    hi = np.full(rows, -np.inf)
+    np.minimum.at(lo, rings, elevation)
+    np.maximum.at(hi, rings, elevation)
+    present = np.flatnonzero(np.isfinite(lo))
+    mid = (lo + hi) / 2
+    # rings numbered top to bottom (elevation falling as the ring grows) map straight to rows
+    top_first = present.size > 1 and mid[present[0]] > mid[present[-1]]
+    row = rings if top_first else rows - 1 - rings
+    order = np.arange(rows) if top_first else np.arange(rows)[::-1]
+    elev = [round(math.degrees(float(mid[r])), 6) if np.isfinite(lo[r]) else None for r in order]
+    return row.astype(np.int64, copy=False), elev
