@@ -37,10 +37,14 @@ from typing import Any, Collection, Iterator
 
 from defm_data.convert.converter import (ConversionError, Converter, ConverterOptions, NothingToConvert, SkipInput,
                                         Skipped, as_skip, option, register)
-from defm_data.convert.sources.ros.bagreader import (CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, Bag, BagError, BagMessage, ReadProblem,
-                                     ROS1_SUFFIXES, TopicSummary, bag_kind, find_bags, open_bag)
+from defm_data.convert.sources.lidar.cloud import CloudError
+from defm_data.convert.sources.lidar.frames import LidarOptions, check_lidar_options
+from defm_data.convert.sources.ros.bagreader import (CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, POINTCLOUD2, Bag, BagError,
+                                                     BagMessage, ReadProblem, ROS1_SUFFIXES, TopicSummary, bag_kind,
+                                                     find_bags, open_bag)
 from defm_data.convert.sources.ros.camera_info import (CameraInfoTrack, calibration_from_msg, camera_info_topic_for,
                                        image_topic_base, uses_rectified_matrix)
+from defm_data.convert.sources.ros.clouds import CloudFrames, cloud_topics, describe_cloud_topic
 from defm_data.convert.sources.ros.compressed_depth import compressed_size, decode_compressed, parse_format, png_info
 from defm_data.convert.sources.ros.image_decode import (DEPTH_IMAGE_ENCODINGS, DecodedDepth, DepthDecodeError, canonical_encoding,
                                         decode_image)
@@ -53,8 +57,9 @@ _PERIOD_WINDOW = 32
 
 
 @dataclass
-class RosbagOptions(ConverterOptions):
-    topic: list[str] = option([], "depth topic to convert (repeatable); default: every depth topic of each bag")
+class RosbagOptions(LidarOptions):
+    topic: list[str] = option([], "depth or PointCloud2 topic to convert (repeatable); default: every depth topic "
+                                  "of each bag, and every PointCloud2 topic with --projection")
     list_topics: bool = option(False, "list each bag's depth topics (counts, rates, sizes) and its other topics, "
                                       "convert nothing")
     every: int = option(1, "keep every N-th message of each topic (counted in the time range, before decoding)")
@@ -73,6 +78,14 @@ class RosbagOptions(ConverterOptions):
     sensor: str = option("", "sensor name recorded in each sample (default: the depth topic)")
     split: str = option("train", "split recorded in each sample")
     max_depth: float = option(1000.0, "depth beyond this many metres becomes invalid")
+    projection: str | None = option(None, "convert PointCloud2 topics too: camera (planar depth in --lidar-camera) "
+                                          "or range (spherical range images)", choices=("camera", "range"))
+    lidar_camera: str | None = option(None, "camera_info topic whose camera the clouds are projected into "
+                                            "(--projection camera; default: the bag's only camera_info topic)")
+    extrinsics: str | None = option(None, "calibration YAML with lidar_to_camera (and optionally camera), used "
+                                          "instead of /tf_static", path=True)
+    camera_tolerance: float = option(0.05, "seconds: a cloud takes the camera_info nearest its stamp within this "
+                                           "(a camera_info that never changes matches any time)")
 
 
 @dataclass
@@ -215,6 +228,14 @@ def topic_table(name: str, bag: Bag, mono16_scale: float | None = None) -> list[
         lines.append("    (~Hz: frames over the bag's duration)")
     else:
         lines.append(f"  {NO_DEPTH}" + ("" if other else "; the bag has no topics at all"))
+    clouds = cloud_topics(topics)
+    if clouds:
+        lines.append(f"  point cloud topics ({len(clouds)}; converted with --projection camera|range):")
+        lines.append(f"    {'topic':44s} {'clouds':>7s} {'~Hz':>7s}  first cloud")
+        for t in clouds:
+            rate = (t.count - 1) / dur if dur > 0 and t.count > 1 else 0.0
+            lines.append(f"    {t.topic:44s} {t.count:7d} {rate:7.2f}  {describe_cloud_topic(bag, t)}")
+    other = [t for t in other if t.msgtype != POINTCLOUD2]
     if other:
         lines.append(f"  other topics ({len(other)}):")
         for t in other:
@@ -232,7 +253,8 @@ class Rosbag(Converter):
     layout = """BAG.bag | BAG/ (rosbag2: metadata.yaml + *.db3 or *.mcap) | BAG.mcap, or a folder of these
     depth topics: sensor_msgs/Image 16UC1 (mm) / 32FC1 (m) / mono16 (--mono16-scale);
     sensor_msgs/CompressedImage 16-bit PNG or compressedDepth (png/rvl, 16UC1 or 32FC1 inverse depth);
-    intrinsics from the camera_info beside each depth topic"""
+    intrinsics from the camera_info beside each depth topic;
+    sensor_msgs/PointCloud2 with --projection camera (camera_info + /tf_static or --extrinsics) | range"""
     Options = RosbagOptions
     options: RosbagOptions
     items_per_unit = 1
@@ -249,6 +271,13 @@ class Rosbag(Converter):
             raise ConversionError(f"rosbag: --intrinsics must be auto, K, P or none, got {o.intrinsics!r}")
         if o.mono16_scale is not None and not o.mono16_scale > 0:
             raise ConversionError(f"rosbag: --mono16-scale must be positive, got {o.mono16_scale}")
+        if not o.camera_tolerance >= 0:
+            raise ConversionError(f"rosbag: --camera-tolerance must be >= 0 seconds, got {o.camera_tolerance}")
+        check_lidar_options(o, self.name, o.projection)
+        #: the PointCloud2 half of each bag's reading (None: clouds are not converted)
+        self.clouds = CloudFrames(o, o.projection, camera_topic=o.lidar_camera, extrinsics=o.extrinsics,
+                                  tolerance_s=o.camera_tolerance, matrix="K" if o.intrinsics == "K" else "P") \
+            if o.projection else None
         self._info_map: dict[str, str] = {}
         for spec in o.camera_info:
             depth, sep, info = spec.partition("=")
@@ -335,24 +364,38 @@ class Rosbag(Converter):
         topics = bag.topics()
         depth, other = classify(bag, topics, o.mono16_scale, o.topic)
         by_name = {d.topic: d for d in depth}
+        cloud_names = [t.topic for t in cloud_topics(topics)] if self.clouds is not None else []
         if o.topic:
-            chosen = []
+            chosen, clouds = [], []
             for t in o.topic:
                 if t in by_name:
                     chosen.append(by_name[t])
+                elif t in cloud_names:
+                    clouds.append(t)
                 elif t in topics:
-                    report.skip("topic_not_depth", f"{t} ({topics[t].msgtype}) is not a depth topic")
+                    hint = " (a PointCloud2: convert it with --projection camera|range)" \
+                        if topics[t].msgtype == POINTCLOUD2 else ""
+                    report.skip("topic_not_depth", f"{t} ({topics[t].msgtype}) is not a depth topic{hint}")
                 else:
                     report.skip("topic_missing", f"{t} is not in this bag")
         else:
-            chosen = depth
-        if not chosen:
+            chosen, clouds = depth, cloud_names
+        if not chosen and not clouds:
             if o.topic:
                 return  # the skip records say which topics were asked for and why none is usable
             if bag.problems:  # nothing usable, and the bag is damaged: the damage is the reason
                 raise SkipInput(bag.problems[0].reason, "; ".join(p.detail for p in bag.problems[:_EXAMPLES])
                                 + f"; {no_depth_text(other)}")
-            raise SkipInput("no_depth_topics", no_depth_text(other))
+            raise SkipInput("no_depth_topics", no_depth_text(other) + ("" if self.clouds is None else
+                                                                       "; and no PointCloud2 topics"))
+        if clouds:
+            assert self.clouds is not None
+            problem = self.clouds.prepare(bag, topics, report.skip)
+            if problem:  # nothing to project into: once per topic, with how many clouds it holds
+                for t in clouds:
+                    report.skip(problem[0], f"{t} ({topics[t].count} clouds): {problem[1]}")
+                clouds = []
+        cloud_set = set(clouds)
         first, last = bag.time_range()
         start_ns = stop_ns = None
         if o.start is not None:
@@ -363,11 +406,11 @@ class Rosbag(Converter):
         pairing = {d.topic: self._info_map.get(d.topic) or camera_info_topic_for(d.topic, infos) for d in chosen}
         tracks = self._camera_info(bag, chosen, pairing, report)
         span = (last - first)
-        states = {d.topic: _TopicState() for d in chosen}
+        states = {t: _TopicState() for t in [d.topic for d in chosen] + clouds}
         guess = {d.topic: span / (d.count - 1) if d.count > 1 and span > 0 else None for d in chosen}
         min_gap = _seconds_to_ns(o.min_interval) if o.min_interval > 0 else 0
         skip = report.skip
-        for m in bag.messages([d.topic for d in chosen], start_ns, stop_ns):
+        for m in bag.messages([d.topic for d in chosen] + clouds, start_ns, stop_ns):
             if isinstance(m, ReadProblem):
                 skip(m.reason, m.detail)
                 continue
@@ -391,6 +434,12 @@ class Rosbag(Converter):
                 stamp, stamp_source = m.log_ns, "log_time"
             if min_gap and st.last_kept is not None and abs(stamp - st.last_kept) < min_gap:
                 continue
+            if m.topic in cloud_set:
+                cloud = self._cloud_sample(m, msg, item, stamp, stamp_source, report)
+                if cloud is not None:
+                    st.last_kept = stamp
+                    yield cloud
+                continue
             try:
                 dec = self._decode(m, msg)
             except Exception as e:  # one message's failure is that message's skip (as_skip says what must stop)
@@ -404,6 +453,24 @@ class Rosbag(Converter):
             st.last_kept = stamp
             period = statistics.median(st.deltas) if st.deltas else guess[m.topic]
             yield self._sample(m, msg, dec, item, stamp, stamp_source, pairing[m.topic], tracks, period, report)
+
+    def _cloud_sample(self, m: BagMessage, msg: Any, item: str, stamp: int, stamp_source: str,
+                      report: BagReport) -> DepthSample | None:
+        """The frame of one PointCloud2 message, or None with its skip recorded."""
+        o = self.options
+        assert self.clouds is not None
+        try:
+            return self.clouds.sample(m, msg, item=item, stamp=stamp, split=o.split,
+                                      sensor=o.sensor or o.lidar_model or m.topic,
+                                      extra={"log_time": m.log_ns, "stamp_source": stamp_source})
+        except CloudError as e:
+            report.skip(e.reason, e.detail)
+        except Exception as e:  # one message's failure is that message's skip (as_skip says what must stop)
+            failure = as_skip(e)
+            if failure is None:
+                raise
+            report.skip(failure.reason, f"{m.topic} @ {m.log_ns}: {failure.detail}")
+        return None
 
     def _matrix(self, topic: str) -> str:
         o = self.options

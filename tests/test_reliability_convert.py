@@ -270,6 +270,9 @@ ZERO_BYTE_INPUTS: dict[str, tuple[str, dict]] = {
     "vkitti2": ("Scene01/clone/frames/depth/Camera_0/depth_00000.png", {}),
     "shift": ("train/front/depth.zip", {}),
     "mde": ("n01440764/0.JPEG", {}),
+    "kitti-lidar": ("2011_09_26/2011_09_26_drive_0001_sync/velodyne_points/data/0000000000.bin",
+                    {"projection": "range"}),
+    "pointclouds": ("lab/000.pcd", {"projection": "range", "rows": 16, "cols": 64, "fov_up": 15.0, "fov_down": -15.0}),
 }
 
 

@@ -17,6 +17,8 @@ from defm_data.convert.engine import ConvertSpec, convert
 from defm_data.convert.sources.ros.compressed_depth import (depth_format, encode_compressed_depth, encode_png16,
                                             quantisation)
 
+from _bags import WRITERS, Msg, write_mcap, write_ros1, write_ros2  # noqa: F401 (the containers the tests fill)
+
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 ROS2_BAGS = REALDATA / "ros2_bags"
 
@@ -51,16 +53,6 @@ def frames() -> dict[str, list[np.ndarray]]:
 
 # ------------------------------------------------------------------------------------------------------------
 # bag content, independent of the container
-
-@dataclass
-class Msg:
-    topic: str
-    msgtype: str  # ROS 2 style
-    log_ns: int
-    stamp_ns: int
-    frame_id: str = ""
-    f: dict[str, Any] = field(default_factory=dict)
-
 
 def image(topic: str, k: int, arr: np.ndarray, encoding: str, *, bigendian: bool = False, pad: int = 0) -> Msg:
     """A sensor_msgs/Image of ``arr`` with ``pad`` junk bytes after every row."""
@@ -164,127 +156,6 @@ def scene(frames: dict[str, list[np.ndarray]]) -> tuple[list[Msg], dict[str, dic
         q=mhs, ab=(a, b), match="exact",
         intr=[{"fx": 500.0, "fy": 500.75, "cx": (19.25 + 0.5) / 2 - 0.5, "cy": (15.75 + 0.5) / 2 - 0.5}] * 3)
     return msgs, exp
-
-
-# ------------------------------------------------------------------------------------------------------------
-# containers
-
-def _ros_obj(ts: Any, ros1: bool, m: Msg) -> Any:
-    T = ts.types["builtin_interfaces/msg/Time"]
-    Hd = ts.types["std_msgs/msg/Header"]
-    hdr = dict(stamp=T(sec=m.stamp_ns // 10**9, nanosec=m.stamp_ns % 10**9), frame_id=m.frame_id)
-    if ros1:
-        hdr["seq"] = 0
-    header = Hd(**hdr)
-    f = m.f
-    cls = ts.types[m.msgtype]
-    if m.msgtype == "sensor_msgs/msg/Image":
-        return cls(header=header, height=f["height"], width=f["width"], encoding=f["encoding"],
-                   is_bigendian=f["is_bigendian"], step=f["step"], data=np.frombuffer(f["data"], np.uint8))
-    if m.msgtype == "sensor_msgs/msg/CompressedImage":
-        return cls(header=header, format=f["format"], data=np.frombuffer(f["data"], np.uint8))
-    if m.msgtype == "sensor_msgs/msg/CameraInfo":
-        roi = ts.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-        arrays = {n: np.asarray(f[n], np.float64) for n in ("d", "k", "r", "p")}
-        if ros1:
-            arrays = {n.upper(): v for n, v in arrays.items()}
-        return cls(header=header, height=f["height"], width=f["width"], distortion_model=f["distortion_model"],
-                   binning_x=f["binning_x"], binning_y=f["binning_y"], roi=roi, **arrays)
-    return cls(data=f["text"])
-
-
-def write_ros1(path: Path, msgs: list[Msg], *, compression: str = "", chunk: int | None = None) -> Path:
-    from rosbags.rosbag1 import Writer
-    from rosbags.typesys import Stores, get_typestore
-
-    ts = get_typestore(Stores.ROS1_NOETIC)
-    w = Writer(path)
-    if compression:
-        w.set_compression(Writer.CompressionFormat[compression.upper()])
-    if chunk:
-        w.chunk_threshold = chunk
-    with w:
-        conns: dict[str, Any] = {}
-        for m in msgs:
-            if m.topic not in conns:
-                conns[m.topic] = w.add_connection(m.topic, m.msgtype, typestore=ts)
-            w.write(conns[m.topic], m.log_ns, ts.serialize_ros1(_ros_obj(ts, True, m), m.msgtype))
-    return path
-
-
-def write_ros2(path: Path, msgs: list[Msg], storage: str) -> Path:
-    from rosbags.rosbag2 import StoragePlugin, Writer
-    from rosbags.typesys import Stores, get_typestore
-
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-    with Writer(path, version=9, storage_plugin=plugin) as w:
-        conns: dict[str, Any] = {}
-        for m in msgs:
-            if m.topic not in conns:
-                conns[m.topic] = w.add_connection(m.topic, m.msgtype, typestore=ts)
-            w.write(conns[m.topic], m.log_ns, ts.serialize_cdr(_ros_obj(ts, False, m), m.msgtype))
-    return path
-
-
-def _as_dict(m: Msg) -> dict[str, Any]:
-    if m.msgtype == "std_msgs/msg/String":
-        return {"data": m.f["text"]}
-    d = {"header": {"stamp": {"sec": m.stamp_ns // 10**9, "nanosec": m.stamp_ns % 10**9}, "frame_id": m.frame_id}}
-    d.update(m.f)
-    if m.msgtype == "sensor_msgs/msg/CameraInfo":
-        d["roi"] = {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}
-    return d
-
-
-def write_mcap(path: Path, msgs: list[Msg], *, chunk_size: int = 1 << 20) -> Path:
-    """A bare MCAP written by mcap_ros2 (its own CDR encoder, not rosbags')."""
-    from mcap_ros2.writer import Writer
-    from rosbags.typesys import Stores, get_typestore
-
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    with path.open("wb") as f:
-        w = Writer(f, chunk_size=chunk_size)
-        schemas: dict[str, Any] = {}
-        for m in msgs:
-            if m.msgtype not in schemas:
-                schemas[m.msgtype] = w.register_msgdef(m.msgtype, ts.generate_msgdef(m.msgtype, ros_version=2)[0])
-            w.write_message(m.topic, schemas[m.msgtype], _as_dict(m), log_time=m.log_ns, publish_time=m.log_ns)
-        w.finish()
-    return path
-
-
-def write_mcap_ros1(path: Path, msgs: list[Msg]) -> Path:
-    """A bare MCAP holding ROS 1 messages (schema encoding ros1msg), written by the plain mcap writer."""
-    from mcap.writer import Writer
-    from rosbags.typesys import Stores, get_typestore
-
-    ts = get_typestore(Stores.ROS1_NOETIC)
-    with path.open("wb") as f:
-        w = Writer(f)
-        w.start(profile="ros1", library="test")
-        chans: dict[str, int] = {}
-        schemas: dict[str, int] = {}
-        for m in msgs:
-            if m.msgtype not in schemas:
-                ros1_name = m.msgtype.replace("/msg/", "/")
-                text = ts.generate_msgdef(m.msgtype, ros_version=1)[0]
-                schemas[m.msgtype] = w.register_schema(ros1_name, "ros1msg", text.encode())
-            if m.topic not in chans:
-                chans[m.topic] = w.register_channel(m.topic, "ros1", schemas[m.msgtype])
-            w.add_message(chans[m.topic], log_time=m.log_ns, publish_time=m.log_ns,
-                          data=bytes(ts.serialize_ros1(_ros_obj(ts, True, m), m.msgtype)))
-        w.finish()
-    return path
-
-
-WRITERS = {
-    "ros1": lambda d, msgs: write_ros1(d / "run.bag", msgs),
-    "ros2_sqlite3": lambda d, msgs: write_ros2(d / "run", msgs, "sqlite3"),
-    "ros2_mcap": lambda d, msgs: write_ros2(d / "run", msgs, "mcap"),
-    "mcap": lambda d, msgs: write_mcap(d / "run.mcap", msgs),
-    "mcap_ros1": lambda d, msgs: write_mcap_ros1(d / "run.mcap", msgs),
-}
 
 
 def run(root: Path, out: Path, **options: Any) -> Any:

@@ -39,6 +39,8 @@ ROS1_MAGIC = b"#ROSBAG V2.0\n"
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+TF_STATIC_TOPIC = "/tf_static"
 
 
 class BagError(ValueError):

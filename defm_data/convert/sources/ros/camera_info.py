@@ -45,7 +45,7 @@ class Calibration:
         return Intrinsics(self.fx, self.fy, self.cx, self.cy)
 
 
-def _field(msg: Any, name: str) -> Any:
+def info_field(msg: Any, name: str) -> Any:
     """ROS 2 lower-case field, else the ROS 1 upper-case one (``k`` / ``K``)."""
     v = getattr(msg, name, None)
     return v if v is not None else getattr(msg, name.upper())
@@ -54,12 +54,12 @@ def _field(msg: Any, name: str) -> Any:
 def calibration_from_msg(msg: Any, matrix: str = "K") -> Calibration | None:
     """The calibration in a CameraInfo message (``matrix`` = ``"K"`` or ``"P"``); None if uncalibrated."""
     if matrix == "P":
-        p = np.asarray(_field(msg, "p"), np.float64).reshape(-1)
+        p = np.asarray(info_field(msg, "p"), np.float64).reshape(-1)
         if p.size != 12:
             return None
         fx, cx, fy, cy = p[0], p[2], p[5], p[6]
     else:
-        k = np.asarray(_field(msg, "k"), np.float64).reshape(-1)
+        k = np.asarray(info_field(msg, "k"), np.float64).reshape(-1)
         if k.size != 9:
             return None
         fx, cx, fy, cy = k[0], k[2], k[4], k[5]
@@ -75,7 +75,7 @@ def calibration_from_msg(msg: Any, matrix: str = "K") -> Calibration | None:
     if bx > 1 or by > 1:
         intr = intr.scaled(1.0 / bx, 1.0 / by)
         width, height = width // bx, height // by
-    d = tuple(float(x) for x in np.asarray(_field(msg, "d"), np.float64).reshape(-1))
+    d = tuple(float(x) for x in np.asarray(info_field(msg, "d"), np.float64).reshape(-1))
     return Calibration(intr.fx, intr.fy, intr.cx, intr.cy, width, height, str(msg.distortion_model),
                        d if any(d) else ())
 
