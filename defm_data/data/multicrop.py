@@ -16,6 +16,16 @@ reproducible from its seed):
    channel is per crop.
 
 The input is float metres (H, W) with 0 = hole; NaN, ±inf and negative values are treated as holes.
+
+**Range images** (a LiDAR's 360° scan, 64 × 1024 to 128 × 2048; FORMAT.md "Projection models") are cropped as
+*azimuth windows* instead: the crop's area fraction is taken of an H × H window (the frame's full height, not its
+whole area), its aspect from ``ratio`` as usual, its left edge at any column, and a crop that runs past the last
+column continues at the first (azimuth is periodic). A global crop is then 0.57–1 × the scan's height tall, a
+local one 0.22–0.57 ×, and pixels keep the shape they have in the scan. The whole scan squashed into a square
+would shrink azimuth 16–32× against elevation; crops of the usual kind can never reach their area fraction of so
+wide a frame and would all fall back to the same centred crop. Which frames: ``spherical=True`` (the trainer
+passes the record's projection), or, when not said, frames at least :data:`~.transforms.PANORAMA_ASPECT` times
+wider than tall, which no camera makes.
 """
 from __future__ import annotations
 
@@ -27,7 +37,7 @@ import torch
 
 from .augmentations import DepthAugment
 from .resample import RESAMPLE, resize_depth, resize_hole_aware, resize_nearest  # noqa: F401 (public names)
-from .transforms import Log1p3Transform
+from .transforms import Log1p3Transform, is_panorama
 
 
 def random_resized_crop_params(
@@ -55,6 +65,31 @@ def random_resized_crop_params(
         cw, ch = w, h
     ch, cw = max(1, min(ch, h)), max(1, min(cw, w))
     return (h - ch) // 2, (w - cw) // 2, ch, cw
+
+
+def window_crop_params(
+    h: int, w: int, scale: tuple[float, float], ratio: tuple[float, float], rng: np.random.Generator
+) -> tuple[int, int, int, int]:
+    """(top, left, height, width) of an azimuth window of a 360° frame: ``scale`` is a fraction of an h × h window,
+    ``left`` any column (the crop may wrap past the last one); see the module docstring."""
+    log_r = (math.log(ratio[0]), math.log(ratio[1]))
+    for _ in range(10):
+        target = h * h * rng.uniform(scale[0], scale[1])
+        aspect = math.exp(rng.uniform(log_r[0], log_r[1]))
+        cw = int(round(math.sqrt(target * aspect)))
+        ch = int(round(math.sqrt(target / aspect)))
+        if 0 < cw <= w and 0 < ch <= h:
+            return int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w)), ch, cw
+    return 0, int(rng.integers(0, w)), h, min(h, w)
+
+
+def _window(depth: np.ndarray, top: int, left: int, ch: int, cw: int) -> np.ndarray:
+    """Rows ``top:top+ch`` and the ``cw`` columns from ``left``, continuing at column 0 past the last."""
+    w = depth.shape[1]
+    rows = depth[top:top + ch]
+    if left + cw <= w:
+        return rows[:, left:left + cw]
+    return np.concatenate([rows[:, left:], rows[:, :left + cw - w]], axis=1)
 
 
 def _resize(crop: np.ndarray, size: int, mode: str) -> np.ndarray:
@@ -139,12 +174,16 @@ class DepthMultiCrop:
         return cls(**cfg)
 
     def _crops(self, depth: np.ndarray, n: int, size: int, scale: tuple[float, float],
-               augs: Sequence[DepthAugment], rng: np.random.Generator) -> np.ndarray:
+               augs: Sequence[DepthAugment], rng: np.random.Generator, spherical: bool = False) -> np.ndarray:
         h, w = depth.shape
         out = np.empty((n, size, size), np.float32)
         for i in range(n):
-            top, left, ch, cw = random_resized_crop_params(h, w, scale, self.ratio, rng)
-            crop = _resize(depth[top:top + ch, left:left + cw], size, self.resample)
+            if spherical:
+                top, left, ch, cw = window_crop_params(h, w, scale, self.ratio, rng)
+                crop = _resize(np.ascontiguousarray(_window(depth, top, left, ch, cw)), size, self.resample)
+            else:
+                top, left, ch, cw = random_resized_crop_params(h, w, scale, self.ratio, rng)
+                crop = _resize(depth[top:top + ch, left:left + cw], size, self.resample)
             if rng.random() < self.hflip_p:
                 crop = crop[:, ::-1]
             out[i] = augs[i](np.ascontiguousarray(crop), rng)
@@ -157,7 +196,10 @@ class DepthMultiCrop:
         x = torch.from_numpy(x) if isinstance(x, np.ndarray) else x
         return list(x.to(torch.float32).unbind(0))
 
-    def __call__(self, depth: np.ndarray, rng: np.random.Generator) -> dict[str, list[torch.Tensor]]:
+    def __call__(self, depth: np.ndarray, rng: np.random.Generator, *,
+                 spherical: bool | None = None) -> dict[str, list[torch.Tensor]]:
+        """The crops of one frame; ``spherical``: whether it is a 360° range image (cropped as azimuth windows),
+        None to decide by its shape (:func:`~.transforms.is_panorama`)."""
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"DepthMultiCrop needs an np.random.Generator, got {type(rng).__name__}")
         d = np.asarray(depth)
@@ -166,8 +208,10 @@ class DepthMultiCrop:
         d = d.astype(np.float32, copy=True)
         with np.errstate(invalid="ignore"):
             d[~(np.isfinite(d) & (d > 0))] = 0.0
-        g = self._crops(d, self.n_global, self.global_size, self.global_scale, self.global_augment, rng)
-        loc = self._crops(d, self.n_local, self.local_size, self.local_scale, [self.local_augment] * self.n_local, rng)
+        wrap = is_panorama(d.shape) if spherical is None else bool(spherical)
+        g = self._crops(d, self.n_global, self.global_size, self.global_scale, self.global_augment, rng, wrap)
+        loc = self._crops(d, self.n_local, self.local_size, self.local_scale, [self.local_augment] * self.n_local,
+                          rng, wrap)
         return {"global": self._finish(g), "local": self._finish(loc)}
 
     def to_json(self) -> dict[str, Any]:

@@ -321,6 +321,14 @@ class Log1p3Transform:
 
 INPUT_ORDERS = ("metres", "release")
 SQUARE_MODES = ("resize", "center_crop")
+#: a frame at least this many times wider than tall is a 360° LiDAR range image (64 x 1024 to 128 x 2048 are 16-32;
+#: the widest camera frames, KITTI's 1242 x 375, 3.3)
+PANORAMA_ASPECT = 8
+
+
+def is_panorama(shape: Sequence[int]) -> bool:
+    """Whether a frame of ``shape`` (H, W) is taken for a 360° range image where nothing else says so."""
+    return int(shape[-1]) >= PANORAMA_ASPECT * int(shape[-2])
 
 
 def apply_mean_std(x: torch.Tensor, norm: Any) -> torch.Tensor:
@@ -369,7 +377,15 @@ def _frames(depths: Any) -> list[np.ndarray]:
     return out
 
 
-def _square(depth: np.ndarray, mode: str) -> np.ndarray:
+def _square(depth: np.ndarray, mode: str, spherical: bool = False, aspect: float = 1.0) -> np.ndarray:
+    """The part of a frame that becomes the model input: all of it (``resize``) or its largest centred square
+    (``center_crop``); a 360° range image's centred window of its own height (straight ahead) at the target's
+    aspect either way, since squashing the whole revolution would shrink azimuth 16-32 times against elevation."""
+    if spherical:
+        h, w = depth.shape
+        cw = min(w, max(1, int(round(h * aspect))))
+        left = (w - cw) // 2
+        return depth[:, left:left + cw]
     if mode == "resize":
         return depth
     if mode == "center_crop":
@@ -390,7 +406,8 @@ def as_transform(transform: Any) -> Any:
 
 
 def prepare_input(depths: Any, size: int | Sequence[int], transform: Any, *, order: str = "metres",
-                  resample: str = "nearest", mode: str = "resize", pad_multiple: int = 1) -> torch.Tensor:
+                  resample: str = "nearest", mode: str = "resize", pad_multiple: int = 1,
+                  spherical: bool | Sequence[bool] | None = None) -> torch.Tensor:
     """Metric depth frames (a list of (H, W) arrays, a (B, H, W) array or tensor; metres, holes 0 / NaN / inf /
     negative) → the (B, 3, h, w) float32 model input, in ``order`` (see the module docstring).
 
@@ -398,7 +415,10 @@ def prepare_input(depths: Any, size: int | Sequence[int], transform: Any, *, ord
     needs its ``channels`` / ``normalize_channels`` split, as :class:`Log1p3Transform` has). ``mode``:
     ``resize`` squashes the whole frame to the size, ``center_crop`` first takes the largest centred square.
     ``resample``: the metres resampler (``metres`` order only). ``pad_multiple``: zero padding on the right and
-    bottom to this multiple after the normalisation (``release`` order; 32 for the CNN students).
+    bottom to this multiple after the normalisation (``release`` order; 32 for the CNN students). ``spherical``:
+    which frames are 360° range images (one flag, or one per frame; None: :func:`is_panorama` by their shape), whose
+    centred window of their own height at the target's aspect (straight ahead) is what the model sees, the view the
+    training crops' azimuth windows give (:mod:`defm_data.data.multicrop`).
     """
     from .resample import RESAMPLE, resize_depth
 
@@ -410,7 +430,12 @@ def prepare_input(depths: Any, size: int | Sequence[int], transform: Any, *, ord
     if h < 1 or w < 1:
         raise ValueError(f"input size must be positive, got {(h, w)}")
     tf = as_transform(transform)
-    frames = [_square(d, mode) for d in _frames(depths)]
+    raw = _frames(depths)
+    flags = [is_panorama(d.shape) for d in raw] if spherical is None else \
+        [bool(spherical)] * len(raw) if isinstance(spherical, bool) else [bool(f) for f in spherical]
+    if len(flags) != len(raw):
+        raise ValueError(f"spherical: {len(flags)} flags for {len(raw)} frames")
+    frames = [_square(d, mode, f, w / h) for d, f in zip(raw, flags)]
     if order == "metres":
         resized = [d if d.shape == (h, w) else resize_depth(d, h, w, resample) for d in frames]
         x = tf(torch.from_numpy(np.stack(resized)))

@@ -1,4 +1,9 @@
-"""Pictures of a set: a colour-mapped depth grid (holes black) with each tile's key, range and label."""
+"""Pictures of a set: a colour-mapped depth grid (holes black) with each tile's key, range and label.
+
+A LiDAR range image (64 x 2048: a 256-pixel tile would show it 8 pixels tall) is drawn folded: its revolution cut
+into 2, 4 or 8 strips of equal azimuth, stacked top to bottom (the strip nearest to square) with a grey line
+between strips.
+"""
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,6 +13,7 @@ import cv2
 import numpy as np
 
 from ..errors import DefmError
+from ..format.projection import is_range_image
 
 
 class PreviewError(DefmError, ValueError):
@@ -31,6 +37,21 @@ def colorize(depth: np.ndarray, *, lo: float | None = None, hi: float | None = N
     return out
 
 
+def fold_strips(img: np.ndarray) -> np.ndarray:
+    """A wide image cut into k = 1, 2, 4 or 8 strips of equal width stacked vertically, k the one that brings the
+    picture nearest to square; 2 grey rows between strips."""
+    h, w = img.shape[:2]
+    k = min((1, 2, 4, 8), key=lambda n: abs(np.log((w / n) / (h * n + 2 * (n - 1)))))
+    if k == 1:
+        return img
+    sw = -(-w // k)
+    out = np.full((k * h + 2 * (k - 1), sw) + img.shape[2:], 96, img.dtype)
+    for i in range(k):
+        part = img[:, i * sw:(i + 1) * sw]
+        out[i * (h + 2):i * (h + 2) + h, :part.shape[1]] = part
+    return out
+
+
 def preview_grid(samples: Iterable[dict[str, Any]], out: str | Path, *, n: int = 16, cols: int = 4,
                  tile: int = 256) -> Path:
     tiles = []
@@ -38,9 +59,11 @@ def preview_grid(samples: Iterable[dict[str, Any]], out: str | Path, *, n: int =
         if len(tiles) >= n:
             break
         d = s["depth"]
-        h, w = d.shape
-        scale = tile / max(h, w)
         img = colorize(d)
+        if is_range_image(s["meta"]):
+            img = fold_strips(img)
+        h, w = img.shape[:2]
+        scale = tile / max(h, w)
         img = cv2.resize(img, (max(1, int(w * scale)), max(1, int(h * scale))), interpolation=cv2.INTER_NEAREST)
         canvas = np.full((tile + 34, tile, 3), 24, np.uint8)
         canvas[:img.shape[0], :img.shape[1]] = img

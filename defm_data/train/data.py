@@ -11,6 +11,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..data.collate import CropCollator
+from ..format.projection import is_range_image
 from ..util import hash64
 
 
@@ -25,9 +26,12 @@ class CropTransform:
         self.multicrop, self.stream, self.seed, self.tag = multicrop, stream, int(seed), tag
 
     def __call__(self, sample: Mapping[str, Any]) -> dict[str, Any]:
-        labels = (sample.get("meta") or {}).get("labels") or {}
+        meta = sample.get("meta") or {}
+        labels = meta.get("labels") or {}
         rng = np.random.default_rng(_derive(self.seed, self.tag, self.stream.epoch, sample.get("source"), sample["key"]))
-        return {"crops": self.multicrop(sample["depth"], rng), "label": int(labels.get("class", -1)),
+        # a range image's record says so: its crops are azimuth windows (defm_data.data.multicrop)
+        crops = self.multicrop(sample["depth"], rng, spherical=is_range_image(meta))
+        return {"crops": crops, "label": int(labels.get("class", -1)),
                 "source": str(sample.get("source", "")), "key": str(sample["key"])}
 
 

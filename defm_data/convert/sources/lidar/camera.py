@@ -18,7 +18,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ....format.sample import Intrinsics
-from .cloud import finite_mask
 from .closest import closest_per_cell
 
 
@@ -51,16 +50,18 @@ class CameraProjection:
 
 def project_to_camera(points: np.ndarray, camera: CameraProjection) -> tuple[np.ndarray, dict[str, int]]:
     """``(depth, counts)``: the (H, W) float64 planar depth in metres (0 = no point) and how many points were
-    ``nonfinite``, ``zero``, ``behind`` the camera, ``outside`` the image, and ``kept`` (on a pixel)."""
-    usable, nonfinite, zero = finite_mask(points)
-    p = points[usable] if (nonfinite or zero) else points
+    ``nonfinite`` (NaN or infinite), ``zero`` ((0, 0, 0): "no return"), ``behind`` the camera, ``outside`` the
+    image, and ``kept`` (on a pixel)."""
     m = camera.matrix
-    q = p.astype(np.float64, copy=False) @ m[:, :3].T
+    q = points.astype(np.float64, copy=False) @ m[:, :3].T
     q += m[:, 3]
+    w = q[:, 2]  # NaN or inf for a point with a NaN or inf coordinate (the product takes every coordinate)
+    finite = np.abs(w) < np.inf
+    front = (w > 0) & finite
+    n = int(points.shape[0])
+    n_finite, n_front = int(np.count_nonzero(finite)), int(np.count_nonzero(front))
+    q = q[front]
     w = q[:, 2]
-    front = w > 0
-    behind = int(p.shape[0] - np.count_nonzero(front))
-    q, w = q[front], w[front]
     u = q[:, 0] / w
     v = q[:, 1] / w
     # bounded as floats before the cast (a point far off the axis has a huge u that an int cast would wrap), then
@@ -69,9 +70,18 @@ def project_to_camera(points: np.ndarray, camera: CameraProjection) -> tuple[np.
     col = np.floor(u[near] + 0.5).astype(np.int64)
     row = np.floor(v[near] + 0.5).astype(np.int64)
     inside = (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height)
+    # (0, 0, 0) is a driver's "no return", not a point at the LiDAR's origin: counted wherever it would land
+    zeros = ~points.any(axis=1)
+    n_zero = int(np.count_nonzero(zeros))
+    if n_zero:
+        inside &= ~zeros[front][near]
+        n_zero_front = int(np.count_nonzero(zeros[front]))
+    else:
+        n_zero_front = 0
     col, row = col[inside], row[inside]
     depth = closest_per_cell(row * camera.width + col, w[near][inside], camera.width * camera.height)
     kept = int(col.size)
-    counts = {"points": int(points.shape[0]), "nonfinite": nonfinite, "zero": zero, "behind": behind,
-              "outside": int(w.size - kept), "kept": kept}
+    counts = {"points": n, "nonfinite": n - n_finite, "zero": n_zero,
+              "behind": n_finite - n_front - (n_zero - n_zero_front), "outside": n_front - n_zero_front - kept,
+              "kept": kept}
     return depth.reshape(camera.height, camera.width), counts

@@ -51,12 +51,3 @@ def check_point_count(n: int, where: str) -> None:
     if n > max_points():
         raise CloudError("too_many_points", f"{where}: {n:,} points are above the limit of {max_points():,} "
                                             "(--max-pixels)")
-
-
-def finite_mask(points: np.ndarray) -> tuple[np.ndarray, int, int]:
-    """``(usable, nonfinite, zero)``: the points that are finite and not exactly (0, 0, 0) (a "no return" in many
-    drivers), and how many were dropped for each reason."""
-    finite = np.isfinite(points).all(axis=1)
-    zero = finite & ~points.any(axis=1)
-    usable = finite & ~zero
-    return usable, int(points.shape[0] - np.count_nonzero(finite)), int(np.count_nonzero(zero))

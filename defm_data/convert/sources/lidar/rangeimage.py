@@ -10,7 +10,8 @@ The sensor frame is the LiDAR's own: x forward, y left, z up (REP 103). For a po
   rows, where they overwrite real returns);
 * or, where the cloud has a per-point ``ring``, the row is the ring: ring 0 at the top when the rings' elevations
   fall as the ring grows (Ouster), at the bottom when they rise (Velodyne, Hesai), decided from the cloud itself.
-  Each row's elevation is recorded (the mid-range of its points' elevations: exact whatever the point order);
+  Each row's elevation is recorded (the mean of its points' elevations in whole micro-degrees, summed exactly, so
+  the same whatever the point order);
 * the value is the range ``‖p‖`` in metres (not planar z), the smallest where several points share a cell.
 
 The record's ``projection`` (FORMAT.md) carries rows, columns, field of view and, for ring rows, each row's
@@ -25,7 +26,6 @@ from typing import Any
 import numpy as np
 
 from ...limits import max_pixels
-from .cloud import finite_mask
 from .closest import closest_per_cell
 
 #: the left edge of column 0, in degrees of azimuth (FORMAT.md ``azimuth_start_deg``)
@@ -55,32 +55,34 @@ class RangeGrid:
 def range_image(points: np.ndarray, grid: RangeGrid, ring: np.ndarray | None = None
                 ) -> tuple[np.ndarray, dict[str, Any], dict[str, int]]:
     """``(image, projection, counts)``: the (rows, cols) range image in metres (0 = no point; float64 for float64
-    points, else float32), the record's
-    ``projection`` object, and how many points were ``nonfinite``, ``zero``, ``outside_fov`` (uniform rows) or
-    ``ring_outside`` (a ring ≥ rows), and ``kept``."""
-    usable, nonfinite, zero = finite_mask(points)
-    p = points[usable] if (nonfinite or zero) else points
-    rings = None if ring is None else (ring[usable] if (nonfinite or zero) else ring)
-    work = np.float64 if p.dtype == np.float64 else np.float32
-    x, y, z = (p[:, i].astype(work, copy=False) for i in range(3))
+    points, else float32), the record's ``projection`` object, and how many points were ``nonfinite`` (NaN or
+    infinite), ``zero`` ((0, 0, 0): "no return"), ``outside_fov`` (uniform rows) or ``ring_outside`` (a ring ≥
+    rows), and ``kept``."""
+    work = np.float64 if points.dtype == np.float64 else np.float32
+    x, y, z = (points[:, i].astype(work, copy=False) for i in range(3))
     flat = np.hypot(x, y)
-    rng = np.hypot(flat, z)
+    rng = np.hypot(flat, z)  # NaN or inf for a point with a NaN or inf coordinate, 0 for (0, 0, 0)
     elevation = np.arctan2(z, flat)
-    col = np.floor((math.pi - np.arctan2(y, x)) * (grid.cols / (2 * math.pi))).astype(np.int64)
-    col[col >= grid.cols] = 0  # azimuth exactly -180° is the left edge of column 0
-    col[col < 0] = 0  # π − a rounded below 0 for a = π
-    counts = {"points": int(points.shape[0]), "nonfinite": nonfinite, "zero": zero}
+    # π − atan2 is in [0, 2π] (float32(π) bounds float32 atan2 too): only azimuth −180° reaches cols, column 0
+    with np.errstate(invalid="ignore"):  # NaN points cast to garbage columns; they are masked below
+        col = np.floor((math.pi - np.arctan2(y, x)) * (grid.cols / (2 * math.pi))).astype(np.int64)
+    col[col >= grid.cols] = 0
+    finite = rng < np.inf  # NaN compares false
+    usable = finite & (rng > 0)
+    n_finite, n_usable = int(np.count_nonzero(finite)), int(np.count_nonzero(usable))
+    counts = {"points": int(points.shape[0]), "nonfinite": int(points.shape[0] - n_finite),
+              "zero": n_finite - n_usable}
     row_elevation: list[float | None] | None = None
     up, down = grid.fov_up_deg, grid.fov_down_deg
-    if rings is None:
+    if ring is None:
         t = (math.radians(up) - elevation) * (grid.rows / math.radians(up - down))
-        inside = (t >= 0) & (t < grid.rows)
+        inside = usable & (t >= 0) & (t < grid.rows)
         row = t[inside].astype(np.int64)  # t >= 0: truncation is the floor
-        counts["outside_fov"] = int(t.size - row.size)
+        counts["outside_fov"] = n_usable - int(row.size)
     else:
-        inside = (rings >= 0) & (rings < grid.rows)
-        counts["ring_outside"] = int(rings.size - np.count_nonzero(inside))
-        row, row_elevation = _ring_rows(rings[inside], elevation[inside], grid.rows)
+        inside = usable & (ring >= 0) & (ring < grid.rows)
+        row, row_elevation = _ring_rows(ring[inside], elevation[inside], grid.rows)
+        counts["ring_outside"] = n_usable - int(row.size)
         known = [e for e in row_elevation if e is not None]
         if known:  # the image's edges: half a row spacing beyond the outermost rows
             half = (max(known) - min(known)) / (2 * max(len(known) - 1, 1)) if len(known) > 1 else 0.5
@@ -93,17 +95,23 @@ def range_image(points: np.ndarray, grid: RangeGrid, ring: np.ndarray | None = N
     return image.reshape(grid.rows, grid.cols), projection, counts
 
 
+#: a ring's elevation is averaged in whole micro-degrees: float64 sums of integers below 2**53 are exact in any
+#: order, so the recorded elevations do not depend on the order of the points
+_MICRO = 1e6
+
+
 def _ring_rows(rings: np.ndarray, elevation: np.ndarray, rows: int) -> tuple[np.ndarray, list[float | None]]:
-    """Rows from rings (top row = highest beam) and each row's elevation in degrees (None for an empty row)."""
-    lo = np.full(rows, np.inf)
-    hi = np.full(rows, -np.inf)
-    np.minimum.at(lo, rings, elevation)
-    np.maximum.at(hi, rings, elevation)
-    present = np.flatnonzero(np.isfinite(lo))
-    mid = (lo + hi) / 2
+    """Rows from rings (top row = highest beam) and each row's mean elevation in degrees (None for an empty
+    row), rounded to a micro-degree."""
+    micro = np.rint(np.degrees(elevation.astype(np.float64)) * _MICRO)
+    counts = np.bincount(rings, minlength=rows)[:rows]
+    sums = np.bincount(rings, weights=micro, minlength=rows)[:rows]
+    present = np.flatnonzero(counts)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.rint(sums / counts) / _MICRO
     # rings numbered top to bottom (elevation falling as the ring grows) map straight to rows
-    top_first = present.size > 1 and mid[present[0]] > mid[present[-1]]
+    top_first = present.size > 1 and mean[present[0]] > mean[present[-1]]
     row = rings if top_first else rows - 1 - rings
-    order = np.arange(rows) if top_first else np.arange(rows)[::-1]
-    elev = [round(math.degrees(float(mid[r])), 6) if np.isfinite(lo[r]) else None for r in order]
+    order = range(rows) if top_first else range(rows - 1, -1, -1)
+    elev = [float(mean[r]) if counts[r] else None for r in order]
     return row.astype(np.int64, copy=False), elev
