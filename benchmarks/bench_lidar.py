@@ -25,6 +25,7 @@ from _rounds import per_round_ratio, rotated
 from defm_data.convert.sources.lidar.camera import CameraProjection, project_to_camera
 from defm_data.convert.sources.lidar.rangeimage import RangeGrid, range_image
 from defm_data.format.sample import Intrinsics
+from defm_data.malloc import keep_freed_memory
 
 VELO = np.array([[7.533745e-03, -9.999714e-01, -6.166020e-04, -4.069766e-03],
                  [1.480249e-02, 7.280733e-04, -9.998902e-01, -7.631618e-02],
@@ -57,6 +58,23 @@ def kitti_sweep(n: int = 120_000, seed: int = 1) -> np.ndarray:
 
 
 def floor_range(pts: np.ndarray, rows: int, cols: int, up: float, down: float) -> np.ndarray:
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        flat = np.sqrt(x * x + y * y)
+        rng = np.sqrt(flat * flat + z * z)
+        az = 2.0 * np.arctan(np.where(x >= 0, y / (flat + x), (flat - x) / y))
+        col = np.floor((math.pi - az) * (cols / (2 * math.pi))).astype(np.int64)
+        t = (math.radians(up) - np.arctan(z / flat)) * (rows / math.radians(up - down))
+    col[col >= cols] = 0
+    ok = (t >= 0) & (t < rows)
+    img = np.full(rows * cols, np.inf, np.float32)
+    np.minimum.at(img, t[ok].astype(np.int64) * cols + col[ok], rng[ok])
+    img[img == np.inf] = 0
+    return img.reshape(rows, cols)
+
+
+def atan2_floor_range(pts: np.ndarray, rows: int, cols: int, up: float, down: float) -> np.ndarray:
+    """The same image with numpy's hypot and arctan2 (RangeNet++'s arithmetic), for comparison."""
     x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
     flat = np.hypot(x, y)
     rng = np.hypot(flat, z)
@@ -98,6 +116,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=9)
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
+    keep_freed_memory()  # as every defm-data command runs: fresh image buffers do not fault in page by page
     scan, ring = ouster_scan()
     grid = RangeGrid(128, 2048, 22.5, -22.5)
     sweep = kitti_sweep()
@@ -105,9 +124,13 @@ def main() -> None:
     cam = CameraProjection(1242, 375, m, Intrinsics(P_RECT[0, 0], P_RECT[1, 1], P_RECT[0, 2], P_RECT[1, 2]))
     # the two sides compute the same images
     assert np.array_equal(range_image(scan, grid)[0], floor_range(scan, 128, 2048, 22.5, -22.5))
+    # the arctan2 arithmetic puts the same points in the same cells (its ranges differ in the last bit)
+    ref = atan2_floor_range(scan, 128, 2048, 22.5, -22.5)
+    assert np.array_equal(ref > 0, range_image(scan, grid)[0] > 0)
     assert np.array_equal(project_to_camera(sweep, cam)[0], floor_camera(sweep, m, 1242, 375))
     rows = {
         "range floor": lambda: floor_range(scan, 128, 2048, 22.5, -22.5),
+        "range, hypot + arctan2": lambda: atan2_floor_range(scan, 128, 2048, 22.5, -22.5),
         "range ours (field of view)": lambda: range_image(scan, grid),
         "range ours (ring rows)": lambda: range_image(scan, grid, ring),
         "camera floor": lambda: floor_camera(sweep, m, 1242, 375),

@@ -286,6 +286,19 @@ def test_range_image_conventions_and_ring_rows():
     assert c["ring_outside"] == 2
 
 
+def test_azimuth_by_half_angles_is_arctan2():
+    from defm_data.convert.sources.lidar.rangeimage import azimuth
+
+    rng = np.random.default_rng(3)
+    for dtype, tol in ((np.float64, 1e-15), (np.float32, 1e-6)):
+        p = rng.normal(size=(200000, 2)).astype(dtype)
+        p[:4] = [[-1.0, 0.0], [-1.0, -0.0], [0.0, 1.0], [0.0, -1.0]]  # ±180° on either side of the seam, ±90°
+        x, y = p[:, 0], p[:, 1]
+        got = azimuth(x, y, np.sqrt(x * x + y * y))
+        np.testing.assert_allclose(got, np.arctan2(y, x), rtol=0, atol=tol * np.pi)
+        assert got[0] == dtype(np.pi) and got[1] == -dtype(np.pi)
+
+
 def test_range_image_is_the_same_bytes_whatever_the_point_order():
     grid = RangeGrid(*MODELS["velodyne-hdl64e"].grid())
     pts = _scan(50000, seed=4)

@@ -55,10 +55,15 @@ def project_to_camera(points: np.ndarray, camera: CameraProjection) -> tuple[np.
     m = camera.matrix
     q = points.astype(np.float64, copy=False) @ m[:, :3].T
     q += m[:, 3]
-    w = q[:, 2]  # NaN or inf for a point with a NaN or inf coordinate (the product takes every coordinate)
-    finite = np.abs(w) < np.inf
-    front = (w > 0) & finite
     n = int(points.shape[0])
+    # (0, 0, 0) is a driver's "no return", not a point at the LiDAR's origin. It maps to exactly M's last column, so
+    # only points with that w are looked at; they are set aside as NaN
+    cand = np.flatnonzero(q[:, 2] == m[2, 3])
+    zeros = cand[~points[cand].any(axis=1)] if cand.size else cand
+    q[zeros, 2] = np.nan
+    w = q[:, 2]  # NaN or inf for a point with a NaN or inf coordinate (the product takes every coordinate)
+    finite = np.isfinite(w)
+    front = finite & (w > 0)
     n_finite, n_front = int(np.count_nonzero(finite)), int(np.count_nonzero(front))
     q = q[front]
     w = q[:, 2]
@@ -70,18 +75,9 @@ def project_to_camera(points: np.ndarray, camera: CameraProjection) -> tuple[np.
     col = np.floor(u[near] + 0.5).astype(np.int64)
     row = np.floor(v[near] + 0.5).astype(np.int64)
     inside = (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height)
-    # (0, 0, 0) is a driver's "no return", not a point at the LiDAR's origin: counted wherever it would land
-    zeros = ~points.any(axis=1)
-    n_zero = int(np.count_nonzero(zeros))
-    if n_zero:
-        inside &= ~zeros[front][near]
-        n_zero_front = int(np.count_nonzero(zeros[front]))
-    else:
-        n_zero_front = 0
     col, row = col[inside], row[inside]
     depth = closest_per_cell(row * camera.width + col, w[near][inside], camera.width * camera.height)
     kept = int(col.size)
-    counts = {"points": n, "nonfinite": n - n_finite, "zero": n_zero,
-              "behind": n_finite - n_front - (n_zero - n_zero_front), "outside": n_front - n_zero_front - kept,
-              "kept": kept}
+    counts = {"points": n, "nonfinite": n - n_finite - int(zeros.size), "zero": int(zeros.size),
+              "behind": n_finite - n_front, "outside": n_front - kept, "kept": kept}
     return depth.reshape(camera.height, camera.width), counts

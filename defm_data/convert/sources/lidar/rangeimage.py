@@ -52,6 +52,14 @@ class RangeGrid:
                              f"down {down}")
 
 
+def azimuth(x: np.ndarray, y: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """``atan2(y, x)`` in [−π, π] from the half-angle identity ``tan(a/2) = y / (ρ + x) = (ρ − x) / y`` (ρ the
+    distance from the z axis), each form where it has no cancellation: one ``arctan``, a fifth of numpy's
+    ``arctan2`` time in float32, within a few ulp of it. NaN where ρ = 0."""
+    with np.errstate(invalid="ignore", divide="ignore"):  # y = ±0 behind the sensor: ±inf, whose arctan is ±π/2
+        return 2.0 * np.arctan(np.where(x >= 0, y / (flat + x), (flat - x) / y))
+
+
 def range_image(points: np.ndarray, grid: RangeGrid, ring: np.ndarray | None = None
                 ) -> tuple[np.ndarray, dict[str, Any], dict[str, int]]:
     """``(image, projection, counts)``: the (rows, cols) range image in metres (0 = no point; float64 for float64
@@ -60,13 +68,13 @@ def range_image(points: np.ndarray, grid: RangeGrid, ring: np.ndarray | None = N
     rows), and ``kept``."""
     work = np.float64 if points.dtype == np.float64 else np.float32
     x, y, z = (points[:, i].astype(work, copy=False) for i in range(3))
-    flat = np.hypot(x, y)
-    rng = np.hypot(flat, z)  # NaN or inf for a point with a NaN or inf coordinate, 0 for (0, 0, 0)
-    elevation = np.arctan2(z, flat)
-    # π − atan2 is in [0, 2π] (float32(π) bounds float32 atan2 too): only azimuth −180° reaches cols, column 0
-    with np.errstate(invalid="ignore"):  # NaN points cast to garbage columns; they are masked below
-        col = np.floor((math.pi - np.arctan2(y, x)) * (grid.cols / (2 * math.pi))).astype(np.int64)
-    col[col >= grid.cols] = 0
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        flat = np.sqrt(x * x + y * y)
+        rng = np.sqrt(flat * flat + z * z)  # NaN or inf for a NaN or inf coordinate, 0 for (0, 0, 0)
+        elevation = np.arctan(z / flat)  # ±π/2 straight up or down
+        col = np.floor((math.pi - azimuth(x, y, flat)) * (grid.cols / (2 * math.pi))).astype(np.int64)
+    # azimuth −180° reaches cols (it is column 0); a NaN azimuth (straight up or down, or a NaN point) casts below 0
+    col[(col < 0) | (col >= grid.cols)] = 0
     finite = rng < np.inf  # NaN compares false
     usable = finite & (rng > 0)
     n_finite, n_usable = int(np.count_nonzero(finite)), int(np.count_nonzero(usable))
@@ -103,7 +111,8 @@ _MICRO = 1e6
 def _ring_rows(rings: np.ndarray, elevation: np.ndarray, rows: int) -> tuple[np.ndarray, list[float | None]]:
     """Rows from rings (top row = highest beam) and each row's mean elevation in degrees (None for an empty
     row), rounded to a micro-degree."""
-    micro = np.rint(np.degrees(elevation.astype(np.float64)) * _MICRO)
+    micro = np.multiply(elevation, 180.0 * _MICRO / math.pi, dtype=np.float64)
+    np.rint(micro, out=micro)
     counts = np.bincount(rings, minlength=rows)[:rows]
     sums = np.bincount(rings, weights=micro, minlength=rows)[:rows]
     present = np.flatnonzero(counts)
