@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+import defm_data
 from defm_data.convert.engine import ConvertSpec, convert
 from defm_data.data.collate import CropCollator
 from defm_data.data.multicrop import DepthMultiCrop, _window, window_crop_params
@@ -97,8 +98,14 @@ def test_stats_preview_and_verify_read_both_kinds(mixed, tmp_path):
     assert all(math.isfinite(v) for v in stats["mean"] + stats["std"])
     rep = verify_set(d / "scans")
     assert rep.ok and rep.samples_checked == 4, rep.problems
-    import defm_data
+    # shard merges camera frames and range images into one set, records unchanged
+    from defm_data.sets.setops import build_set
 
+    build_set([d / "cams", d / "scans"], tmp_path / "merged", progress=False)
+    kinds = sorted(s["meta"]["depth_type"] for s in defm_data.iter_samples(tmp_path / "merged"))
+    assert kinds == ["planar"] * 12 + ["range"] * 4
+    rep2 = verify_set(tmp_path / "merged")
+    assert rep2.ok and rep2.samples_checked == 16, rep2.problems
     samples = list(defm_data.iter_samples(d / "scans"))[:2] + list(defm_data.iter_samples(d / "cams"))[:2]
     out = preview_grid(samples, tmp_path / "grid.png", n=4, cols=2, tile=128)
     assert out.exists()
