@@ -39,7 +39,6 @@ from typing import Iterator
 from defm_data.convert.converter import ConversionError, Converter, SkipInput, option, register
 from defm_data.convert.sources.common import SideFileError
 from defm_data.convert.sources.lidar.camera import CameraProjection
-from defm_data.convert.sources.lidar.cloud import CloudError
 from defm_data.convert.sources.lidar.files import read_kitti_bin
 from defm_data.convert.sources.lidar.frames import LidarOptions, check_lidar_options, cloud_sample
 from defm_data.convert.sources.lidar.kitti_calib import kitti_camera
@@ -106,15 +105,10 @@ class KittiLidar(Converter):
         return self._cameras[key]
 
     def read(self, item: str) -> Iterator[DepthSample]:
+        # a CloudError is the scan's skip, counted under its reason
         o = self.options
-        try:
-            cloud = read_kitti_bin(self.path(item))
-        except CloudError as e:
-            raise SkipInput(e.reason, e.detail) from None
+        cloud = read_kitti_bin(self.path(item))
         camera = self._camera(item) if o.projection == "camera" else None
         extra = {"camera": o.camera} if camera is not None else {}
-        try:
-            yield cloud_sample(cloud, o, o.projection, origin={"path": item}, sensor="velodyne-hdl64e",
-                               split=o.split, camera=camera, where=item, extra=extra)
-        except CloudError as e:
-            raise SkipInput(e.reason, e.detail) from None
+        yield cloud_sample(cloud, o, o.projection, origin={"path": item}, sensor="velodyne-hdl64e", split=o.split,
+                           camera=camera, where=item, extra=extra)

@@ -23,9 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-from defm_data.convert.converter import ConversionError, Converter, SkipInput, option, register
+from defm_data.convert.converter import ConversionError, Converter, option, register
 from defm_data.convert.sources.lidar.camera import CameraProjection
-from defm_data.convert.sources.lidar.cloud import CloudError
 from defm_data.convert.sources.lidar.extrinsics import ExtrinsicsError, read_calibration
 from defm_data.convert.sources.lidar.files import read_cloud
 from defm_data.convert.sources.lidar.frames import LidarOptions, check_lidar_options, cloud_sample
@@ -84,11 +83,8 @@ class PointClouds(Converter):
         return [p for p in self.rel_items(self.options.glob) if Path(p).suffix.lower() in SUFFIXES]
 
     def read(self, item: str) -> Iterator[DepthSample]:
+        # a CloudError is the file's skip, counted under its reason
         o = self.options
-        try:
-            cloud = read_cloud(self.path(item))
-            yield cloud_sample(cloud, o, o.projection, origin={"path": item},
-                               sensor=o.sensor if o.sensor is not None else o.lidar_model, split=o.split,
-                               camera=self.camera, where=item)
-        except CloudError as e:
-            raise SkipInput(e.reason, e.detail) from None
+        yield cloud_sample(read_cloud(self.path(item)), o, o.projection, origin={"path": item},
+                           sensor=o.sensor if o.sensor is not None else o.lidar_model, split=o.split,
+                           camera=self.camera, where=item)

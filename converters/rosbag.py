@@ -35,7 +35,7 @@ from decimal import Decimal
 from pathlib import Path
 from typing import Any, Collection, Iterator
 
-from defm_data.convert.converter import (ConversionError, Converter, ConverterOptions, NothingToConvert, SkipInput,
+from defm_data.convert.converter import (ConversionError, Converter, NothingToConvert, SkipInput,
                                         Skipped, as_skip, option, register)
 from defm_data.convert.sources.lidar.cloud import CloudError
 from defm_data.convert.sources.lidar.frames import LidarOptions, check_lidar_options

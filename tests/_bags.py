@@ -83,12 +83,17 @@ def write_ros1(path: Path, msgs: list[Msg], *, compression: str = "", chunk: int
     if chunk:
         w.chunk_threshold = chunk
     with w:
-        conns: dict[str, Any] = {}
-        for m in msgs:
-            if m.topic not in conns:
-                conns[m.topic] = w.add_connection(m.topic, m.msgtype, typestore=ts)
-            w.write(conns[m.topic], m.log_ns, ts.serialize_ros1(_ros_obj(ts, True, m), m.msgtype))
+        _write_all(w, ts, msgs, lambda m: ts.serialize_ros1(_ros_obj(ts, True, m), m.msgtype))
     return path
+
+
+def _write_all(w: Any, ts: Any, msgs: list[Msg], serialize: Any) -> None:
+    """Every message into a rosbags writer, one connection per topic."""
+    conns: dict[str, Any] = {}
+    for m in msgs:
+        if m.topic not in conns:
+            conns[m.topic] = w.add_connection(m.topic, m.msgtype, typestore=ts)
+        w.write(conns[m.topic], m.log_ns, serialize(m))
 
 
 def write_ros2(path: Path, msgs: list[Msg], storage: str) -> Path:
@@ -98,11 +103,7 @@ def write_ros2(path: Path, msgs: list[Msg], storage: str) -> Path:
     ts = get_typestore(Stores.ROS2_HUMBLE)
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     with Writer(path, version=9, storage_plugin=plugin) as w:
-        conns: dict[str, Any] = {}
-        for m in msgs:
-            if m.topic not in conns:
-                conns[m.topic] = w.add_connection(m.topic, m.msgtype, typestore=ts)
-            w.write(conns[m.topic], m.log_ns, ts.serialize_cdr(_ros_obj(ts, False, m), m.msgtype))
+        _write_all(w, ts, msgs, lambda m: ts.serialize_cdr(_ros_obj(ts, False, m), m.msgtype))
     return path
 
 

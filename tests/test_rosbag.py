@@ -3,7 +3,6 @@ writers (bare MCAP, ROS 2 and ROS 1 messages), filled with real depth frames (Re
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 

@@ -5,16 +5,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...converter import SkipInput
 from ...limits import max_pixels
 
 
-class CloudError(ValueError):
-    """A cloud that cannot be decoded; ``reason`` is the short category its skip is counted under."""
-
-    def __init__(self, reason: str, detail: str):
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
-        self.detail = detail
+class CloudError(SkipInput, ValueError):
+    """A cloud that cannot be decoded or projected: the input's (or bag message's) skip, counted under ``reason``."""
 
 
 @dataclass

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -87,20 +87,25 @@ def camera_from_info(msg: Any, matrix: str = "P") -> CloudCamera | None:
                        str(msg.header.frame_id).lstrip("/"))
 
 
-def read_tf_static(bag: Bag, skip: Skip) -> TransformTree:
-    """Every transform on ``/tf_static`` (the whole bag: static transforms are latched at its start)."""
-    tree = TransformTree()
-    if TF_STATIC_TOPIC not in bag.topics():
-        return tree
-    for m in bag.messages([TF_STATIC_TOPIC]):
+def decoded_messages(bag: Bag, topic: str, skip: Skip, reason: str) -> Iterator[tuple[BagMessage, Any]]:
+    """``(message, decoded)`` of every readable message of a small side topic (the whole bag: latched and static
+    messages are recorded at its start); damage and undecodable messages are counted (``reason``) and passed over."""
+    for m in bag.messages([topic]):
         if isinstance(m, ReadProblem):
             skip(m.reason, m.detail)
             continue
         try:
-            msg = m.decode()
+            yield m, m.decode()
         except Exception as e:  # damaged bytes: that message only
-            skip("undecodable_message", f"{TF_STATIC_TOPIC} @ {m.log_ns}: {type(e).__name__}: {e}")
-            continue
+            skip(reason, f"{topic} @ {m.log_ns}: {type(e).__name__}: {e}")
+
+
+def read_tf_static(bag: Bag, skip: Skip) -> TransformTree:
+    """Every transform on ``/tf_static``."""
+    tree = TransformTree()
+    if TF_STATIC_TOPIC not in bag.topics():
+        return tree
+    for _, msg in decoded_messages(bag, TF_STATIC_TOPIC, skip, "undecodable_message"):
         for ts in msg.transforms:
             tr, rot = ts.transform.translation, ts.transform.rotation
             where = f"{TF_STATIC_TOPIC} {ts.header.frame_id} -> {ts.child_frame_id}"
@@ -153,16 +158,11 @@ class CloudFrames:
             return ("no_camera", f"--lidar-camera {topic} is not in this bag (camera_info topics: "
                                  f"{', '.join(infos) or 'none'})")
         self.track = CameraInfoTrack(topic)
-        for m in bag.messages([topic]):
-            if isinstance(m, ReadProblem):
-                skip(m.reason, m.detail)
-                continue
+        for m, msg in decoded_messages(bag, topic, skip, "undecodable_camera_info"):
             try:
-                msg = m.decode()
-                st = msg.header.stamp
-                self.track.add(int(st.sec) * 1_000_000_000 + int(st.nanosec), m.log_ns,
+                self.track.add(int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec), m.log_ns,
                                camera_from_info(msg, self.matrix))
-            except Exception as e:  # a damaged camera_info: that one message is unusable
+            except Exception as e:  # a camera_info whose fields are not what they claim: that message only
                 skip("undecodable_camera_info", f"{topic} @ {m.log_ns}: {type(e).__name__}: {e}")
         return None
 
