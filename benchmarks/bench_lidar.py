@@ -1,15 +1,17 @@
 """LiDAR projections beside a numpy floor of the same arithmetic, in one process.
 
 * range image: a 128 × 2048 scan (262 144 points, float32, an Ouster OS1-128 at 2048 columns) → 128 × 2048;
-  ours with uniform rows (field of view) and with rows from a ring field;
+  ours with uniform rows (field of view) beside that floor, and with rows from a ring field beside a floor of the
+  ring arithmetic (rows from the ring, each row's mean elevation over every 16th column);
 * camera: a 120 000-point KITTI-like sweep (float32) → 1242 × 375 through ``P_rect_02 · R_rect_00 ·
   Tr_velo_to_cam``.
 
 The floor is the minimal numpy code of the same arithmetic with nothing else: no finite / zero-point filter, no
 counts, no checks (range: hypot, atan2 twice, the two floors, the field-of-view mask, a min-reduction; camera: the
 matrix product, the divisions, the floors, the image mask, a min-reduction). Rows run in rounds in a rotating order
-(``_rounds.py``); a row's time is its median over rounds of the best of ``--repeat`` calls, and a ratio (floor time
-÷ ours, so > 1 is faster than the floor) is the median of the rounds' own ratios, with their range.
+(``_rounds.py``); a row's time is CPU time on one thread (so other tenants of a shared machine inflate it less than
+wall time), its median over rounds of the best of ``--repeat`` calls, and a ratio (floor time ÷ ours, so > 1 is
+faster than the floor) is the median of the rounds' own ratios, with their range.
 
     python benchmarks/bench_lidar.py [--rounds 9] [--repeat 5]
 """
@@ -17,11 +19,15 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import time
 
-import numpy as np
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")  # one thread: CPU time is then the time of the arithmetic itself
 
-from _rounds import per_round_ratio, rotated
+import numpy as np  # noqa: E402
+
+from _rounds import per_round_ratio, rotated  # noqa: E402
 from defm_data.convert.sources.lidar.camera import CameraProjection, project_to_camera
 from defm_data.convert.sources.lidar.rangeimage import RangeGrid, range_image
 from defm_data.format.sample import Intrinsics
@@ -73,6 +79,28 @@ def floor_range(pts: np.ndarray, rows: int, cols: int, up: float, down: float) -
     return img.reshape(rows, cols)
 
 
+def floor_ring(pts: np.ndarray, ring: np.ndarray, rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows from the ring (Velodyne order: ring 0 at the bottom) and each row's mean elevation in micro-degrees
+    over every 16th column, as ours records it."""
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        flat = np.sqrt(x * x + y * y)
+        rng = np.sqrt(flat * flat + z * z)
+        az = 2.0 * np.arctan(np.where(x >= 0, y / (flat + x), (flat - x) / y))
+        col = np.floor((math.pi - az) * (cols / (2 * math.pi))).astype(np.int64)
+        elev = np.arctan(z / flat)
+    col[col >= cols] = 0
+    ok = (ring >= 0) & (ring < rows)
+    r, c = ring[ok], col[ok]
+    some = (c & 15) == 0
+    micro = np.rint(np.multiply(elev[ok][some], 180e6 / math.pi, dtype=np.float64))
+    mean = np.bincount(r[some], weights=micro, minlength=rows) / np.bincount(r[some], minlength=rows)
+    img = np.full(rows * cols, np.inf, np.float32)
+    np.minimum.at(img, (rows - 1 - r) * cols + c, rng[ok])
+    img[img == np.inf] = 0
+    return img.reshape(rows, cols), mean
+
+
 def atan2_floor_range(pts: np.ndarray, rows: int, cols: int, up: float, down: float) -> np.ndarray:
     """The same image with numpy's hypot and arctan2 (RangeNet++'s arithmetic), for comparison."""
     x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
@@ -105,9 +133,9 @@ def best_ms(fn, repeat: int) -> float:
     fn()
     times = []
     for _ in range(repeat):
-        t = time.perf_counter()
+        t = time.process_time()
         fn()
-        times.append(time.perf_counter() - t)
+        times.append(time.process_time() - t)
     return min(times) * 1e3
 
 
@@ -124,6 +152,8 @@ def main() -> None:
     cam = CameraProjection(1242, 375, m, Intrinsics(P_RECT[0, 0], P_RECT[1, 1], P_RECT[0, 2], P_RECT[1, 2]))
     # the two sides compute the same images
     assert np.array_equal(range_image(scan, grid)[0], floor_range(scan, 128, 2048, 22.5, -22.5))
+    # ouster_scan numbers its rings top-down: the ring floor (bottom-up) then sees the image upside down
+    assert np.array_equal(range_image(scan, grid, 127 - ring)[0], floor_ring(scan, 127 - ring, 128, 2048)[0])
     # the arctan2 arithmetic puts the same points in the same cells (its ranges differ in the last bit)
     ref = atan2_floor_range(scan, 128, 2048, 22.5, -22.5)
     assert np.array_equal(ref > 0, range_image(scan, grid)[0] > 0)
@@ -132,6 +162,7 @@ def main() -> None:
         "range floor": lambda: floor_range(scan, 128, 2048, 22.5, -22.5),
         "range, hypot + arctan2": lambda: atan2_floor_range(scan, 128, 2048, 22.5, -22.5),
         "range ours (field of view)": lambda: range_image(scan, grid),
+        "ring floor": lambda: floor_ring(scan, ring, 128, 2048),
         "range ours (ring rows)": lambda: range_image(scan, grid, ring),
         "camera floor": lambda: floor_camera(sweep, m, 1242, 375),
         "camera ours": lambda: project_to_camera(sweep, cam),
@@ -140,11 +171,12 @@ def main() -> None:
     for r in range(args.rounds):
         for name in rotated(list(rows), r):
             times[name].append(best_ms(rows[name], args.repeat))
-    print(f"{'row':30s} {'ms (median)':>12s} {'x floor (range)':>22s}")
+    print(f"{'row':30s} {'CPU ms':>12s} {'x floor (range)':>22s}")
     for name in rows:
-        floor = "range floor" if name.startswith("range") else "camera floor"
+        floor = ("ring floor" if "ring" in name else "range floor") if name.startswith(("range", "ring")) \
+            else "camera floor"
         med = float(np.median(times[name]))
-        if name == floor:
+        if name in ("range floor", "ring floor", "camera floor"):
             print(f"{name:30s} {med:12.2f} {'1.00':>22s}")
         else:
             ratio, lo, hi = per_round_ratio(times[floor], times[name])

@@ -533,3 +533,28 @@ def test_pointclouds_folder_camera_and_range(tmp_path):
     from defm_data.convert.converter import ConversionError
     with pytest.raises(ConversionError, match="NaN"):
         _convert("pointclouds", root, tmp_path / "bad", projection="camera", calib=str(calib))
+
+
+def test_hostile_clouds_stay_within_a_small_address_space():
+    """Claims of 39 M points (under the limit) or 4·10¹⁸ (over it) with a few hundred bytes of data, and a .bin
+    and .pcd that declare more than they hold: refused before anything is sized from the claim."""
+    from _memlimit import run_child
+
+    got = run_child(r'''
+import numpy as np
+from defm_data.convert.sources.lidar.cloud import CloudError
+from defm_data.convert.sources.lidar.pointcloud2 import decode_pointcloud2, encode_pointcloud2
+m = encode_pointcloud2(np.ones((10, 3), np.float32))
+limit_address_space(64 << 20)
+reasons = []
+for change in ({"width": 39_000_000}, {"width": 2**31, "height": 2**31}, {"height": 6_000, "width": 6_000,
+               "row_step": 10**9}):
+    c = {**m, **change}
+    try:
+        decode_pointcloud2(c["height"], c["width"], c["fields"], c["is_bigendian"], c["point_step"], c["row_step"],
+                           c["data"])
+    except CloudError as e:
+        reasons.append(e.reason)
+print(json.dumps(reasons))
+''')
+    assert got == ["truncated_cloud", "too_many_points", "truncated_cloud"]

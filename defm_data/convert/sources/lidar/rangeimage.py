@@ -10,8 +10,8 @@ The sensor frame is the LiDAR's own: x forward, y left, z up (REP 103). For a po
   rows, where they overwrite real returns);
 * or, where the cloud has a per-point ``ring``, the row is the ring: ring 0 at the top when the rings' elevations
   fall as the ring grows (Ouster), at the bottom when they rise (Velodyne, Hesai), decided from the cloud itself.
-  Each row's elevation is recorded (the mean of its points' elevations in whole micro-degrees, summed exactly, so
-  the same whatever the point order);
+  Each row's elevation is recorded (the mean of its points' elevations in every 16th column, in whole
+  micro-degrees summed exactly, so the same whatever the point order);
 * the value is the range ``‖p‖`` in metres (not planar z), the smallest where several points share a cell.
 
 The record's ``projection`` (FORMAT.md) carries rows, columns, field of view and, for ring rows, each row's
@@ -89,7 +89,7 @@ def range_image(points: np.ndarray, grid: RangeGrid, ring: np.ndarray | None = N
         counts["outside_fov"] = n_usable - int(row.size)
     else:
         inside = usable & (ring >= 0) & (ring < grid.rows)
-        row, row_elevation = _ring_rows(ring[inside], elevation[inside], grid.rows)
+        row, row_elevation = _ring_rows(ring[inside], elevation[inside], col[inside], grid.rows)
         counts["ring_outside"] = n_usable - int(row.size)
         known = [e for e in row_elevation if e is not None]
         if known:  # the image's edges: half a row spacing beyond the outermost rows
@@ -106,18 +106,26 @@ def range_image(points: np.ndarray, grid: RangeGrid, ring: np.ndarray | None = N
 #: a ring's elevation is averaged in whole micro-degrees: float64 sums of integers below 2**53 are exact in any
 #: order, so the recorded elevations do not depend on the order of the points
 _MICRO = 1e6
+#: ... over the points in every 16th column (a pass over a sixteenth of the points, not a weighted count of all)
+_EVERY = 16
 
 
-def _ring_rows(rings: np.ndarray, elevation: np.ndarray, rows: int) -> tuple[np.ndarray, list[float | None]]:
-    """Rows from rings (top row = highest beam) and each row's mean elevation in degrees (None for an empty
-    row), rounded to a micro-degree."""
-    micro = np.multiply(elevation, 180.0 * _MICRO / math.pi, dtype=np.float64)
-    np.rint(micro, out=micro)
+def _ring_rows(rings: np.ndarray, elevation: np.ndarray, cols: np.ndarray, rows: int
+               ) -> tuple[np.ndarray, list[float | None]]:
+    """Rows from rings (top row = highest beam) and each row's elevation in degrees (None for an empty row): the
+    mean of its points' elevations in every 16th column (in all its columns where those hold none of its points),
+    rounded to a micro-degree. Which points are averaged depends on where they are, never on their order."""
     counts = np.bincount(rings, minlength=rows)[:rows]
-    sums = np.bincount(rings, weights=micro, minlength=rows)[:rows]
+    some = (cols & (_EVERY - 1)) == 0  # columns are >= 0 and _EVERY a power of two
+    n_some = np.bincount(rings[some], minlength=rows)[:rows]
+    if ((counts > 0) & (n_some == 0)).any():  # a sparse ring: average all points
+        some, n_some = np.ones(rings.shape, bool), counts
+    micro = np.multiply(elevation[some], 180.0 * _MICRO / math.pi, dtype=np.float64)
+    np.rint(micro, out=micro)
+    sums = np.bincount(rings[some], weights=micro, minlength=rows)[:rows]
     present = np.flatnonzero(counts)
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.rint(sums / counts) / _MICRO
+        mean = np.rint(sums / n_some) / _MICRO
     # rings numbered top to bottom (elevation falling as the ring grows) map straight to rows
     top_first = present.size > 1 and mean[present[0]] > mean[present[-1]]
     row = rings if top_first else rows - 1 - rings
