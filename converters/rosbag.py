@@ -21,6 +21,11 @@ header stamp, else the nearest stamp within half a frame period, else the latest
 Origin of each sample: ``{"bag": relative path, "topic", "stamp": header stamp in ns, "frame_id"}`` (the log time
 stands in where a publisher leaves the header stamp at 0; ``extra.stamp_source`` says so).
 
+Point clouds: with ``--projection camera|range`` the bag's ``sensor_msgs/PointCloud2`` topics (or those named with
+``--topic``) become depth frames too, projected into the ``--lidar-camera`` camera_info's camera (extrinsics from
+``/tf_static`` or ``--extrinsics``) or as range images (``--lidar-model`` or ``--rows --cols --fov-up --fov-down``,
+rows from a ``ring`` field where the clouds have one); see :mod:`defm_data.convert.sources.ros.clouds`.
+
 Bad input: a bag that does not open, or holds no depth topic, is skipped with its reason (naming what it does
 hold). Inside a bag, a damaged chunk, a truncated tail, an unknown encoding or a payload that does not decode is
 skipped per message or chunk (a ``Skipped`` marker the engine counts by reason in the manifest); the frames that
