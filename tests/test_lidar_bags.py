@@ -162,6 +162,10 @@ def test_list_topics_shows_point_clouds_and_bad_options(tmp_path):
                 {"projection": "camera", "extrinsics": str(tmp_path / "missing.yaml")}):
         with pytest.raises(ConversionError):
             _run(bag, tmp_path / "x", **bad)
+    # no camera to project into: one counted skip per cloud topic, naming the camera_info topics there are
+    summary = _run(bag, tmp_path / "nocam", projection="camera", lidar_camera="/nope/camera_info")
+    assert summary.num_samples == 0 and summary.skipped["no_camera"]["count"] == 2
+    assert "/cam/camera_info" in summary.skipped["no_camera"]["examples"][0]
     # without --projection, a PointCloud2 topic asked for by name says how to convert it
     summary = _run(bag, tmp_path / "none", topic=["/os/points"])
     assert "--projection" in summary.skipped["topic_not_depth"]["examples"][0]

@@ -96,6 +96,9 @@ def test_stats_preview_and_verify_read_both_kinds(mixed, tmp_path):
     assert set(per) == {"cams", "scans"} and per["scans"]["num_pixels"] == 4 * 32 * 512
     assert per["scans"]["num_samples"] == 4 and not stats["errors"]
     assert all(math.isfinite(v) for v in stats["mean"] + stats["std"])
+    from defm_data.sets.inspect_set import summary_lines
+
+    assert "resolution 512x32 (4)" in "\n".join(summary_lines(d / "scans"))
     rep = verify_set(d / "scans")
     assert rep.ok and rep.samples_checked == 4, rep.problems
     # shard merges camera frames and range images into one set, records unchanged
