@@ -62,7 +62,8 @@ def _cloud(topic: str, stamp: int, frame: str, fields: dict) -> Msg:
 
 
 def scene() -> tuple[list[Msg], dict[int, np.ndarray]]:
-    msgs = [Msg("/tf_static", "tf2_msgs/msg/TFMessage", T0, 0, f=dict(transforms=TF))]
+    broken = {"parent": "base_link", "child": "imu", "stamp_ns": T0, "t": (0.0, 0.0, 0.0), "q": (0, 0, float("nan"), 1)}
+    msgs = [Msg("/tf_static", "tf2_msgs/msg/TFMessage", T0, 0, f=dict(transforms=TF + [broken]))]
     want = {}
     for k in range(3):
         st = T0 + k * PERIOD
@@ -123,6 +124,7 @@ def test_clouds_into_the_camera_through_tf_static(tmp_path, container):
     assert sk["no_camera_info_in_tolerance"]["count"] == 1
     assert sk["truncated_cloud"]["count"] == 1 and sk["too_many_points"]["count"] == 1
     assert sk["bad_fields"]["count"] == 1
+    assert sk["bad_transform"]["count"] == 1 and "NaN" in sk["bad_transform"]["examples"][0]  # base_link -> imu
 
 
 def test_clouds_as_range_images_and_with_an_extrinsics_yaml(tmp_path):
