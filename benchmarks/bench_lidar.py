@@ -63,25 +63,8 @@ def kitti_sweep(n: int = 120_000, seed: int = 1) -> np.ndarray:
     return (d * rng.uniform(2.0, 80.0, (n, 1))).astype(np.float32)
 
 
-def floor_range(pts: np.ndarray, rows: int, cols: int, up: float, down: float) -> np.ndarray:
-    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        flat = np.sqrt(x * x + y * y)
-        rng = np.sqrt(flat * flat + z * z)
-        az = 2.0 * np.arctan(np.where(x >= 0, y / (flat + x), (flat - x) / y))
-        col = np.floor((math.pi - az) * (cols / (2 * math.pi))).astype(np.int64)
-        t = (math.radians(up) - np.arctan(z / flat)) * (rows / math.radians(up - down))
-    col[col >= cols] = 0
-    ok = (t >= 0) & (t < rows)
-    img = np.full(rows * cols, np.inf, np.float32)
-    np.minimum.at(img, t[ok].astype(np.int64) * cols + col[ok], rng[ok])
-    img[img == np.inf] = 0
-    return img.reshape(rows, cols)
-
-
-def floor_ring(pts: np.ndarray, ring: np.ndarray, rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
-    """Rows from the ring (Velodyne order: ring 0 at the bottom) and each row's mean elevation in micro-degrees
-    over every 16th column, as ours records it."""
+def _floor_polar(pts: np.ndarray, cols: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(range, column, elevation) of every point, the floors' shared arithmetic."""
     x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
     with np.errstate(invalid="ignore", divide="ignore"):
         flat = np.sqrt(x * x + y * y)
@@ -90,15 +73,33 @@ def floor_ring(pts: np.ndarray, ring: np.ndarray, rows: int, cols: int) -> tuple
         col = np.floor((math.pi - az) * (cols / (2 * math.pi))).astype(np.int64)
         elev = np.arctan(z / flat)
     col[col >= cols] = 0
+    return rng, col, elev
+
+
+def _closest(cells: np.ndarray, values: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    img = np.full(rows * cols, np.inf, np.float32)
+    np.minimum.at(img, cells, values)
+    img[img == np.inf] = 0
+    return img.reshape(rows, cols)
+
+
+def floor_range(pts: np.ndarray, rows: int, cols: int, up: float, down: float) -> np.ndarray:
+    rng, col, elev = _floor_polar(pts, cols)
+    t = (math.radians(up) - elev) * (rows / math.radians(up - down))
+    ok = (t >= 0) & (t < rows)
+    return _closest(t[ok].astype(np.int64) * cols + col[ok], rng[ok], rows, cols)
+
+
+def floor_ring(pts: np.ndarray, ring: np.ndarray, rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows from the ring (Velodyne order: ring 0 at the bottom) and each row's mean elevation in micro-degrees
+    over every 16th column, as ours records it."""
+    rng, col, elev = _floor_polar(pts, cols)
     ok = (ring >= 0) & (ring < rows)
     r, c = ring[ok], col[ok]
     some = (c & 15) == 0
     micro = np.rint(np.multiply(elev[ok][some], 180e6 / math.pi, dtype=np.float64))
     mean = np.bincount(r[some], weights=micro, minlength=rows) / np.bincount(r[some], minlength=rows)
-    img = np.full(rows * cols, np.inf, np.float32)
-    np.minimum.at(img, (rows - 1 - r) * cols + c, rng[ok])
-    img[img == np.inf] = 0
-    return img.reshape(rows, cols), mean
+    return _closest((rows - 1 - r) * cols + c, rng[ok], rows, cols), mean
 
 
 def atan2_floor_range(pts: np.ndarray, rows: int, cols: int, up: float, down: float) -> np.ndarray:
@@ -110,10 +111,7 @@ def atan2_floor_range(pts: np.ndarray, rows: int, cols: int, up: float, down: fl
     col[col >= cols] = 0
     t = (math.radians(up) - np.arctan2(z, flat)) * (rows / math.radians(up - down))
     ok = (t >= 0) & (t < rows)
-    img = np.full(rows * cols, np.inf, np.float32)
-    np.minimum.at(img, t[ok].astype(np.int64) * cols + col[ok], rng[ok])
-    img[img == np.inf] = 0
-    return img.reshape(rows, cols)
+    return _closest(t[ok].astype(np.int64) * cols + col[ok], rng[ok], rows, cols)
 
 
 def floor_camera(pts: np.ndarray, m: np.ndarray, w: int, h: int) -> np.ndarray:
