@@ -140,6 +140,32 @@ def preview(set_dir: str = typer.Argument(..., help="set directory or its manife
     typer.echo(f"wrote {path}")
 
 
+@app.command()
+def report(mixture_or_set: str = typer.Argument(..., help="a set directory or its manifest.json, a mixture YAML "
+                                                         "(or a URL)"),
+           out: Path = typer.Option(Path("report.html"), "--out", help="the HTML file to write"),
+           selection: Optional[str] = typer.Option(None, "--selection", help="a curation selection (its folder, "
+                                                   "selection.parquet or selection.json): counts by reason, "
+                                                   "examples and cluster galleries"),
+           stats: Optional[str] = typer.Option(None, "--stats", help="a stats.json of `defm-data stats`: per-channel "
+                                               "mean/std and histograms"),
+           samples: int = typer.Option(16, help="samples per source in the grid (a seeded choice)"),
+           records: int = typer.Option(256, help="records per source read for sensor, intrinsics and depth type"),
+           seed: int = typer.Option(0, help="seed of the choice of samples"),
+           progress: bool = typer.Option(True, help="show a progress bar")) -> None:
+    """One self-contained HTML report (opens offline, prints): overview, per-source tables and histograms from the
+    index, a sample grid per source, skips and curation decisions, the mixture's epoch, and optionally stats and a
+    curation selection."""
+    from ..report.build import build_report
+
+    s = build_report(mixture_or_set, out, selection=selection, stats=stats, samples=samples, records=records,
+                     seed=seed, progress=progress)
+    gaps = (f"; {s.undecodable} of them do not decode (shown as gaps)" if s.undecodable else "") + \
+        (f"; {s.unreadable_records} sampled records unreadable" if s.unreadable_records else "")
+    typer.echo(f"wrote {s.out} ({s.bytes / 1e6:.1f} MB): {s.sources} source(s), {s.samples:,} samples, "
+               f"{s.grid} drawn{gaps}, {s.seconds:.1f} s")
+
+
 def _one_of(*choices: str):
     def check(value: str) -> str:
         if value not in choices:

@@ -1,4 +1,5 @@
-"""Pictures of a set: a colour-mapped depth grid (holes black) with each tile's key, range and label."""
+"""Pictures of a set: the colour mapping of depth (one for every picture of a set: ``preview``, the report, PCA
+images) with its colour bar, and a colour-mapped depth grid (holes black) with each tile's key, range and label."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -14,21 +15,59 @@ class PreviewError(DefmError, ValueError):
     """Nothing to draw, or the picture cannot be written."""
 
 
-def colorize(depth: np.ndarray, *, lo: float | None = None, hi: float | None = None, log: bool = True) -> np.ndarray:
-    """uint8 BGR image: turbo colour map over valid depth (log-spaced by default), holes black."""
+#: the report's colour map: perceptually uniform, near bright and far dark, with holes in a grey viridis never takes
+PERCEPTUAL = cv2.COLORMAP_VIRIDIS
+HOLE_GREY = (128, 128, 128)
+
+
+def depth_range(depth: np.ndarray) -> tuple[float, float] | None:
+    """The 1st and 99th percentile of the valid depth (the default colour range), or None without valid depth."""
+    v = depth[depth > 0]
+    if not v.size:
+        return None
+    return float(np.percentile(v, 1)), float(np.percentile(v, 99))
+
+
+def _unit_position(depth: np.ndarray, lo: float, hi: float, log: bool) -> np.ndarray:
+    """Where each depth falls in [lo, hi] on the colour scale, 0 (lo) to 1 (hi), clipped."""
+    f = np.log if log else (lambda x: x)
+    lo_c, hi_c = max(lo, 1e-3), max(hi, lo + 1e-3)
+    lo_, hi_ = f(lo_c), f(hi_c)
+    return (f(np.clip(depth, lo_c, hi_c)) - lo_) / max(hi_ - lo_, 1e-9)
+
+
+def colorize(depth: np.ndarray, *, lo: float | None = None, hi: float | None = None, log: bool = True,
+             cmap: int = cv2.COLORMAP_TURBO, hole: tuple[int, int, int] = (0, 0, 0)) -> np.ndarray:
+    """uint8 BGR image: ``cmap`` over valid depth (log-spaced by default; near is the map's high end), holes in
+    ``hole``. ``lo``/``hi`` default to the frame's own 1st/99th percentile of valid depth."""
     valid = depth > 0
-    out = np.zeros(depth.shape + (3,), np.uint8)
+    out = np.empty(depth.shape + (3,), np.uint8)
+    out[...] = hole
     if not valid.any():
         return out
-    v = depth[valid]
-    lo = float(np.percentile(v, 1)) if lo is None else lo
-    hi = float(np.percentile(v, 99)) if hi is None else hi
-    f = np.log if log else (lambda x: x)
-    lo_, hi_ = f(max(lo, 1e-3)), f(max(hi, lo + 1e-3))
-    x = (f(np.clip(depth, max(lo, 1e-3), max(hi, lo + 1e-3))) - lo_) / max(hi_ - lo_, 1e-9)
-    img = cv2.applyColorMap((255 * (1 - x)).astype(np.uint8), cv2.COLORMAP_TURBO)
+    own = depth_range(depth)
+    assert own is not None
+    lo = own[0] if lo is None else lo
+    hi = own[1] if hi is None else hi
+    x = _unit_position(depth, lo, hi, log)
+    img = cv2.applyColorMap((255 * (1 - x)).astype(np.uint8), cmap)
     out[valid] = img[valid]
     return out
+
+
+def colorbar(lo: float, hi: float, *, length: int = 256, thickness: int = 12, log: bool = True,
+             cmap: int = cv2.COLORMAP_TURBO) -> np.ndarray:
+    """A horizontal BGR bar, ``lo`` metres at the left to ``hi`` at the right, coloured exactly as
+    :func:`colorize` colours those depths (the same mapping, evaluated at log- or linearly spaced depths)."""
+    lo_c, hi_c = max(lo, 1e-3), max(hi, lo + 1e-3)
+    depths = (np.geomspace(lo_c, hi_c, length) if log else np.linspace(lo_c, hi_c, length)).astype(np.float32)
+    row = colorize(depths[None, :], lo=lo, hi=hi, log=log, cmap=cmap)
+    return np.repeat(row, thickness, axis=0)
+
+
+def colorbar_position(depth_m: float, lo: float, hi: float, *, log: bool = True) -> float:
+    """Where ``depth_m`` sits along :func:`colorbar`, 0 (left) to 1 (right): for placing tick labels."""
+    return float(_unit_position(np.asarray([depth_m], np.float64), lo, hi, log)[0])
 
 
 def preview_grid(samples: Iterable[dict[str, Any]], out: str | Path, *, n: int = 16, cols: int = 4,

@@ -86,6 +86,10 @@ def _key_digests(keys: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
     return out, usable
 
 
+#: the public name of the vectorised digests, for readers that pick index rows by key (the report's seeded choice)
+key_digests = _key_digests
+
+
 def _digest_rows(data: np.ndarray, starts: np.ndarray, ends: np.ndarray, q_pow: np.ndarray,
                  p_pow: np.ndarray) -> np.ndarray:
     """The digests of the keys ``data[starts[j]:ends[j]]`` (each at most ``MAX_KEY_BYTES``, all in one chunk);

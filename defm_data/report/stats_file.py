@@ -1,0 +1,49 @@
+"""A ``stats.json`` that ``defm-data stats`` wrote, read for the report and checked enough that showing it cannot
+fail halfway: the per-channel mean/std (both modes), per source, and the depth and valid-fraction histograms."""
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+from .. import storage
+from .gather import ReportError
+
+STATS_FORMAT = "defm-stats"
+
+
+def _numbers(v: Any, n: int | None = None) -> bool:
+    """A list of ``n`` (any number of) JSON numbers; NaN and infinity count (a std of nothing is NaN)."""
+    return isinstance(v, list) and (n is None or len(v) == n) and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+
+
+def load_stats(path: str | os.PathLike) -> dict[str, Any]:
+    where = storage.display(str(path))
+    try:
+        raw = storage.read_text(path)
+    except (OSError, storage.StorageError) as e:
+        raise ReportError(f"{where}: cannot read ({getattr(e, 'strerror', None) or e})") from e
+    try:
+        st = json.loads(raw)
+    except (ValueError, RecursionError) as e:
+        raise ReportError(f"{where}: not valid JSON ({e})") from e
+    if not isinstance(st, dict) or st.get("format") != STATS_FORMAT:
+        got = st.get("format") if isinstance(st, dict) else type(st).__name__
+        raise ReportError(f"{where}: format is {got!r}, expected {STATS_FORMAT!r} (a file `defm-data stats` wrote)")
+    for k in ("mean", "std"):
+        if not _numbers(st.get(k), 3):
+            raise ReportError(f"{where}: {k} is not three numbers")
+    for name, key, edges in (("histograms", "counts", "edges_m"), ("valid_fraction", "counts", "edges")):
+        hs = st.get(name, {})
+        if not isinstance(hs, dict):
+            raise ReportError(f"{where}: {name} is not an object")
+        for src, h in hs.items():
+            if not (isinstance(h, dict) and _numbers(h.get(key)) and _numbers(h.get(edges))
+                    and len(h[edges]) == len(h[key]) + 1):
+                raise ReportError(f"{where}: {name}[{src!r}] has no matching {edges} and {key}")
+    per = st.get("per_source", {})
+    if not isinstance(per, dict) or not all(isinstance(v, dict) and _numbers(v.get("mean"), 3)
+                                            and _numbers(v.get("std"), 3) for v in per.values()):
+        raise ReportError(f"{where}: per_source is not a map of sources to mean and std")
+    return st
