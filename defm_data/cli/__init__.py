@@ -166,6 +166,28 @@ def report(mixture_or_set: str = typer.Argument(..., help="a set directory or it
                f"{s.grid} drawn{gaps}, {s.seconds:.1f} s")
 
 
+@app.command()
+def view(mixture_or_set: str = typer.Argument(..., help="a set directory or its manifest.json, a mixture YAML "
+                                                       "(or a URL)"),
+         out: Path = typer.Option(Path("set.rrd"), "--out", help="the Rerun recording to write (.rrd)"),
+         limit: Optional[int] = typer.Option(None, "--limit", help="at most this many frames per source (stored "
+                                             "order; default: all)"),
+         spawn: bool = typer.Option(False, "--spawn", help="open the recording in the Rerun viewer when written"),
+         progress: bool = typer.Option(True, help="show a progress bar")) -> None:
+    """A Rerun recording: each source's frames as depth images under a pinhole camera (a point cloud in the 3D
+    view), on a `sample` timeline, with each record as text. Needs the `view` extra (rerun-sdk)."""
+    from ..report.view import write_recording
+
+    s = write_recording(mixture_or_set, out, limit=limit, spawn=spawn, progress=progress)
+    for name, n in s.frames.items():
+        only = s.image_only.get(name, 0)
+        typer.echo(f"  {name:24s} {n:>8d} frames" + (f" ({only} as images only: no pinhole camera)" if only else ""))
+    if s.errors:
+        typer.echo("  samples that did not decode: " + ", ".join(f"{k} {v}" for k, v in sorted(s.errors.items())))
+    typer.echo(f"wrote {s.out} ({s.out.stat().st_size / 1e6:.1f} MB, {s.seconds:.1f} s); open it with "
+               f"`rerun {s.out}` or `python -m rerun {s.out}`")
+
+
 def _one_of(*choices: str):
     def check(value: str) -> str:
         if value not in choices:

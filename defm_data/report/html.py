@@ -123,6 +123,7 @@ figcaption .key { font-family: ui-monospace, Menlo, Consolas, monospace; font-we
 details summary { cursor: pointer; color: var(--accent); }
 pre { background: var(--panel); border: 1px solid var(--line); padding: .5rem; overflow-x: auto; font-size: .78rem; }
 .pair { display: grid; grid-template-columns: 1fr 1fr; gap: .3rem; }
+.grid.pairs { grid-template-columns: repeat(auto-fill, minmax(330px, 1fr)); }
 @media print {
   html { font-size: 10.5pt; }
   body { max-width: none; padding: 0; }
@@ -130,6 +131,7 @@ pre { background: var(--panel); border: 1px solid var(--line); padding: .5rem; o
   h2 { break-after: avoid; }
   section.source { break-before: page; }
   .grid { grid-template-columns: repeat(4, 1fr); }
+  .grid.pairs { grid-template-columns: repeat(2, 1fr); }
   figure, table, .charts svg { break-inside: avoid; }
   .charts svg, figure { background: none; }
   a { color: inherit; text-decoration: none; }

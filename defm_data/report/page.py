@@ -307,7 +307,8 @@ def selection_section(sel: SelectionView) -> str:
                     + [count(slot["dropped"].get(r, 0)) for r in reasons])
     out.append(table(["source", "rows", "kept"] + [esc(r) for r in reasons], rows))
     for (src, reason), examples in sorted(f.examples.items()):
-        out.append(f'<h3>{esc(src)}: dropped for <span class="mono">{esc(reason)}</span></h3><div class="grid">')
+        pairs = " pairs" if any(ex.duplicate_of for ex in examples) else ""
+        out.append(f'<h3>{esc(src)}: dropped for <span class="mono">{esc(reason)}</span></h3><div class="grid{pairs}">')
         for ex in examples:
             a = sel.samples.get((src, ex.key))
             b = sel.samples.get((ex.duplicate_of_source or src, ex.duplicate_of)) if ex.duplicate_of else None

@@ -176,8 +176,8 @@ def _offer_examples(batch: pa.RecordBatch, extra: list[str], k: int, seed: int,
     if not batch.num_rows:
         return
     reasons = pc.fill_null(batch.column("reason"), "unknown")
-    pairs = pa.StructArray.from_arrays([batch.column("source"), reasons], ["s", "r"])
-    for item in pc.unique(pairs).to_pylist():
+    pairs = pa.table({"s": batch.column("source"), "r": reasons}).group_by(["s", "r"]).aggregate([])
+    for item in pairs.to_pylist():
         s, r = item["s"], item["r"]
         if s is None:
             continue
