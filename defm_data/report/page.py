@@ -69,7 +69,7 @@ def overview(inp: ReportInputs) -> str:
     if inp.is_mixture:
         rows.append(("samples per epoch", data_cell("epoch_samples", count(inp.epoch_samples))
                      if inp.epoch_samples is not None else '<td class="bad">the stream refuses this mixture</td>'))
-    out = ["<h2 id=\"overview\">Overview</h2>", table(None, rows, cls="kv")]
+    out = ['<section id="overview"><h2>Overview</h2>', table(None, rows, cls="kv")]
     set_rows = []
     for s in inp.sources:
         for st in s.sets:
@@ -85,7 +85,7 @@ def overview(inp: ReportInputs) -> str:
     out.append("<h3>Sets, and how each was made</h3>")
     out.append(table(["source", "set", "samples", "shards", "bytes", "created (UTC)", "tool", "converter and options"],
                      set_rows))
-    return "\n".join(out)
+    return "\n".join(out) + "</section>"
 
 
 def mixture_section(inp: ReportInputs) -> str:
