@@ -1,7 +1,8 @@
 """``make demo``: the main job on the embedded default, end to end, with nothing but this repository.
 
 Generates the synthetic sets (three metric regimes + a validation set), converts and verifies them, writes a
-preview, and prints a summary; the later stages (stats, pretraining, distillation, evaluation) follow.
+preview, and prints a summary; the later stages (stats, the HTML report and a Rerun recording, pretraining,
+distillation, evaluation) follow.
 """
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from typing import Any
 from .convert.engine import ConvertSpec, convert
 from .errors import DefmError
 from .malloc import keep_freed_memory
+from .report.build import build_report
 from .sets.preview import preview_grid
 from .sets.reader import iter_samples
 from .sets.stats import compute_stats
@@ -58,7 +60,7 @@ def demo_mixture(out: Path) -> dict:
 
 #: what the demo writes at the top of its output folder; a folder that holds anything else is not the demo's own
 DEMO_NAMES = frozenset({"sets", "pretrain", "distill", "features", "preview.png", "stats.json", "stats.png",
-                        "pca.png"})
+                        "pca.png", "report.html", "demo.rrd"})
 
 
 class DemoOutputError(DefmError):
@@ -132,6 +134,18 @@ def main(argv: list[str] | None = None) -> None:
     print("  mean " + ", ".join(f"{v:.4f}" for v in st["mean"]) + "   std " + ", ".join(f"{v:.4f}" for v in st["std"]))
     print(f"  wrote {args.out / 'stats.json'} and {args.out / 'stats.png'} ({time.perf_counter() - t:.1f} s)")
 
+    t = step("4b. seeing the sets: the HTML report of the mixture and a Rerun recording")
+    rep = build_report(mixture, args.out / "report.html", stats=args.out / "stats.json", progress=False,
+                       title="the demo mixture (manifests/demo.yaml)")
+    print(f"  wrote {rep.out} ({rep.bytes / 1e6:.1f} MB, {rep.grid} samples drawn, {rep.seconds:.1f} s)")
+    try:
+        from .report.view import write_recording
+
+        rec = write_recording(mixture, args.out / "demo.rrd", limit=50, progress=False)
+        print(f"  wrote {rec.out} ({sum(rec.frames.values())} frames); open it with `rerun {rec.out}`")
+    except DefmError as e:  # rerun-sdk is an optional extra
+        print(f"  no recording: {e}")
+
     if args.data_only:
         print(f"\n== done ({time.perf_counter() - t_all:.0f} s; --data-only)")
         return
@@ -163,7 +177,7 @@ def main(argv: list[str] | None = None) -> None:
 
     res = run_pca(load_encoder(args.out / "pretrain"), [str(sets["val"])], args.out / "pca.png", count=8)
     print(f"  wrote {res['out']} ({time.perf_counter() - t:.0f} s)")
-    print(f"\n== done in {time.perf_counter() - t_all:.0f} s: {args.out}/preview.png, stats.png, pca.png")
+    print(f"\n== done in {time.perf_counter() - t_all:.0f} s: {args.out}/report.html, preview.png, stats.png, pca.png")
 
 
 TINY_OVERRIDES = ["train.log_every=25", "train.checkpoint_every=1000000"]

@@ -119,6 +119,23 @@ def test_verify_inspect_stats_preview_and_iter_samples_read_s3(sets, tmp_path):
     assert got == want and len(got) == 40
 
 
+def test_report_and_view_read_s3(sets, tmp_path):
+    """The report of a set on S3 has the local set's numbers and pictures; the recording has its frames."""
+    from defm_data.report.build import build_report
+    from defm_data.report.gather import gather
+
+    local, url = sets
+    got, want = gather(url, choose=8).sources[0], gather(str(local), choose=8).sources[0]
+    assert got.quantiles == want.quantiles and got.resolutions == want.resolutions
+    assert [r.key for r in got.chosen] == [r.key for r in want.chosen]
+    s = build_report(url, tmp_path / "r.html", samples=8, progress=False)
+    assert s.samples == 40 and s.grid == 8 and s.undecodable == 0 and s.unreadable_records == 0
+    html = (tmp_path / "r.html").read_text()
+    assert html.count("<figure data-key=") == 8 and TEST_SECRET not in html and TEST_KEY_ID not in html
+    r = runner.invoke(app, ["view", url, "--out", str(tmp_path / "s.rrd"), "--limit", "5", "--no-progress"])
+    assert r.exit_code == 0 and "5 frames" in r.output, r.output
+
+
 def test_stats_workers_forked_after_s3_reads_equal_one_process(sets, tmp_path, monkeypatch):
     """Forked workers inherit this process's S3 clients and event loop; each must open its own."""
     from defm_data.sets import stats

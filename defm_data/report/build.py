@@ -80,8 +80,10 @@ def _selection_samples(sel: Any, sources: list[SourceFacts], files: ShardFiles) 
 
 def build_report(target: Any, out: str | os.PathLike, *, selection: str | os.PathLike | None = None,
                  stats: str | os.PathLike | None = None, samples: int = DEFAULT_SAMPLES,
-                 records: int = DEFAULT_RECORDS, seed: int = 0, progress: bool = True) -> ReportSummary:
-    """Write the report of ``target`` (a set, its manifest, a mixture YAML, or their URLs) to ``out``."""
+                 records: int = DEFAULT_RECORDS, seed: int = 0, progress: bool = True,
+                 title: str | None = None) -> ReportSummary:
+    """Write the report of ``target`` (a set, its manifest, a mixture YAML or dict, or their URLs) to ``out``;
+    ``title`` names it (default: the target)."""
     t0 = time.perf_counter()
     if samples < 0 or records < 0:
         raise ReportError(f"--samples and --records must be >= 0, got {samples} and {records}")
@@ -89,6 +91,8 @@ def build_report(target: Any, out: str | os.PathLike, *, selection: str | os.Pat
     check_out(out)
     stats_data = load_stats(stats) if stats is not None else None
     inp = gather(target, choose=max(samples, records), seed=seed, progress=progress)
+    if title:
+        inp.target = title
     sel = read_selection(selection, [f.name for f in inp.sources], seed=seed) if selection is not None else None
     from tqdm import tqdm
 
