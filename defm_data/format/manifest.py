@@ -21,6 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import __version__
+from .documents import read_json_document
 from .record import RECORD_VERSION
 from ..errors import DefmError
 from .. import storage
@@ -106,17 +107,7 @@ def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
         raise ManifestError(f"{storage.display(d)}: no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
     if not storage.is_remote(mp) and not Path(mp).is_file():
         raise ManifestError(f"{where}: not a regular file")
-    try:
-        data = storage.local_copy(mp).read_bytes()
-    except (OSError, storage.StorageError) as e:
-        raise ManifestError(f"{where}: unreadable ({e})") from e
-    try:
-        m = json.loads(data)
-    except (ValueError, RecursionError) as e:
-        raise ManifestError(f"{where}: not valid JSON ({e})") from e
-    if not isinstance(m, dict) or m.get("format") != FORMAT_NAME:
-        got = m.get("format") if isinstance(m, dict) else type(m).__name__
-        raise ManifestError(f"{where}: format is {got!r}, expected {FORMAT_NAME!r}")
+    m = read_json_document(mp, FORMAT_NAME, ManifestError)
     version = m.get("format_version", 0)
     if not _is_count(version):
         raise ManifestError(f"{where}: format_version {version!r} is not an integer")

@@ -12,7 +12,7 @@ import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -200,30 +200,37 @@ def _index_location(s: SetInfo) -> Path | str:
     return storage.join(s.path, s.manifest.get("index", INDEX_NAME))
 
 
-def _open_index(s: SetInfo) -> pq.ParquetFile:
-    where = storage.display(str(_index_location(s)))
+def open_parquet(location: Path | str, what: str, required: Sequence[str]) -> pq.ParquetFile:
+    """A Parquet file (a path or URL) that has the ``required`` columns, opened for reading in batches."""
+    where = storage.display(str(location))
     try:
-        local = storage.local_copy(_index_location(s))
+        local = storage.local_copy(location)
         if not local.is_file():
             raise ReportError(f"{where}: {'not a regular file' if local.exists() else 'missing'}")
         pf = pq.ParquetFile(local)
     except (OSError, storage.StorageError, pa.ArrowException) as e:
-        raise ReportError(f"{where}: cannot read the per-sample index ({e})") from e
-    rows = pf.metadata.num_rows
-    if rows > int(s.manifest["num_samples"]):
-        raise ReportError(f"{where}: {rows} rows, more than the {s.manifest['num_samples']} samples of its set")
-    names = set(pf.schema_arrow.names)
-    missing = [c for c in _REQUIRED if c not in names]
+        raise ReportError(f"{where}: cannot read {what} ({e})") from e
+    missing = [c for c in required if c not in pf.schema_arrow.names]
     if missing:
-        raise ReportError(f"{where}: the index lacks the column(s) {', '.join(missing)}")
+        raise ReportError(f"{where}: {what} lacks the column(s) {', '.join(missing)}")
     return pf
 
 
-def _batches(pf: pq.ParquetFile, columns: list[str], where: str) -> Iterator[pa.RecordBatch]:
+def batches(pf: pq.ParquetFile, columns: list[str], where: str) -> Iterator[pa.RecordBatch]:
+    """The file's ``columns`` in batches of ``_BATCH_ROWS`` rows; a read failure names ``where``."""
     try:
         yield from pf.iter_batches(batch_size=_BATCH_ROWS, columns=columns)
     except (OSError, pa.ArrowException) as e:
-        raise ReportError(f"{where}: cannot read the per-sample index ({e})") from e
+        raise ReportError(f"{where}: cannot read ({e})") from e
+
+
+def _open_index(s: SetInfo) -> pq.ParquetFile:
+    pf = open_parquet(_index_location(s), "the per-sample index", _REQUIRED)
+    rows = pf.metadata.num_rows
+    if rows > int(s.manifest["num_samples"]):
+        raise ReportError(f"{storage.display(str(_index_location(s)))}: {rows} rows, more than the "
+                          f"{s.manifest['num_samples']} samples of its set")
+    return pf
 
 
 def _floats(col: pa.Array) -> np.ndarray:
@@ -260,7 +267,7 @@ def _gather_source(facts: SourceFacts, choose: int, seed: int, bar: Any) -> None
         where = storage.display(str(_index_location(s)))
         shard_paths = {sh["path"]: str(storage.join(s.path, sh["path"])) for sh in m["shards"]}
         cols = list(_REQUIRED) + [c for c in _OPTIONAL if c in pf.schema_arrow.names]
-        for batch in _batches(pf, cols, where):
+        for batch in batches(pf, cols, where):
             facts.index_rows += batch.num_rows
             _count_resolutions(facts, batch)
             for c in _OPTIONAL:
@@ -290,7 +297,7 @@ def _gather_source(facts: SourceFacts, choose: int, seed: int, bar: Any) -> None
         q.start_second_pass()
     for s, pf in zip(facts.sets, opened):
         where = storage.display(str(_index_location(s)))
-        for batch in _batches(pf, list(SUMMARY_COLUMNS), where):
+        for batch in batches(pf, list(SUMMARY_COLUMNS), where):
             for c in SUMMARY_COLUMNS:
                 quant[c].add_second(_floats(batch.column(c)))
             bar.update(batch.num_rows)
@@ -344,7 +351,7 @@ def find_rows(facts: SourceFacts, keys: set[str]) -> dict[str, ChosenRow]:
     for si, s in enumerate(facts.sets):
         pf = _open_index(s)
         shard_paths = {sh["path"]: str(storage.join(s.path, sh["path"])) for sh in s.manifest["shards"]}
-        for batch in _batches(pf, ["key", "shard", "offset", "size"], storage.display(str(_index_location(s)))):
+        for batch in batches(pf, ["key", "shard", "offset", "size"], storage.display(str(_index_location(s)))):
             hit = batch.filter(pc.fill_null(pc.is_in(batch.column("key"), value_set=wanted), False))
             if hit.num_rows:
                 for row in _chosen_rows(hit, si, shard_paths)(np.arange(hit.num_rows)):

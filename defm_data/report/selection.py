@@ -9,7 +9,6 @@ shown like known ones.
 """
 from __future__ import annotations
 
-import json
 import re
 from collections import Counter
 from dataclasses import dataclass, field
@@ -22,13 +21,13 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from .. import storage
-from .gather import ReportError, SeededChoice
+from ..format.documents import read_json_document
+from .gather import ReportError, SeededChoice, batches, open_parquet
 
 PARQUET, JSON_NAME = "selection.parquet", "selection.json"
 _REQUIRED = ("source", "key", "keep", "reason")
 _EXAMPLE_COLUMNS = ("duplicate_of", "duplicate_of_source", "similarity")
 _LEVEL = re.compile(r"^cluster_l(\d+)$")
-_BATCH_ROWS = 1 << 16
 #: distinct clusters counted at the coarsest level before the galleries give up (a hostile file stays small)
 MAX_CLUSTERS = 200_000
 
@@ -72,33 +71,11 @@ def _files(path: Path | str) -> tuple[Path | str, Path | str]:
     return storage.join(base, PARQUET), storage.join(base, JSON_NAME)
 
 
-def _open(parquet: Path | str) -> pq.ParquetFile:
-    where = storage.display(str(parquet))
-    try:
-        local = storage.local_copy(parquet)
-        if not local.is_file():
-            raise ReportError(f"{where}: {'not a regular file' if local.exists() else 'missing'}")
-        pf = pq.ParquetFile(local)
-    except (OSError, storage.StorageError, pa.ArrowException) as e:
-        raise ReportError(f"{where}: cannot read the selection ({e})") from e
-    missing = [c for c in _REQUIRED if c not in pf.schema_arrow.names]
-    if missing:
-        raise ReportError(f"{where}: not a curation selection (no column {', '.join(missing)})")
-    return pf
-
-
 def _meta(path: Path | str) -> dict[str, Any]:
-    where = storage.display(str(path))
     if not storage.exists(path):
-        raise ReportError(f"{where}: missing (a selection is selection.parquet with selection.json beside it)")
-    try:
-        m = json.loads(storage.read_text(path))
-    except (OSError, storage.StorageError, ValueError, RecursionError) as e:
-        raise ReportError(f"{where}: not readable JSON ({e})") from e
-    if not isinstance(m, dict) or m.get("format") != "defm-selection":
-        raise ReportError(f"{where}: format is {m.get('format') if isinstance(m, dict) else type(m).__name__!r}, "
-                          "expected 'defm-selection'")
-    return m
+        raise ReportError(f"{storage.display(str(path))}: missing (a selection is selection.parquet with "
+                          "selection.json beside it)")
+    return read_json_document(path, "defm-selection", ReportError)
 
 
 def read_selection(path: Path | str, sources: list[str], *, examples: int = 4, gallery_clusters: int = 6,
@@ -106,7 +83,7 @@ def read_selection(path: Path | str, sources: list[str], *, examples: int = 4, g
     """The selection at ``path`` (its folder or either file) summarised for the report's ``sources``."""
     parquet, meta_path = _files(path)
     facts = SelectionFacts(storage.display(str(storage.parent(parquet))), _meta(meta_path))
-    pf = _open(parquet)
+    pf = open_parquet(parquet, "the selection", _REQUIRED)
     where = storage.display(str(parquet))
     names = pf.schema_arrow.names
     facts.levels = sorted((c for c in names if _LEVEL.match(c)), key=lambda c: int(_LEVEL.match(c).group(1)))  # type: ignore[union-attr]
@@ -116,7 +93,7 @@ def read_selection(path: Path | str, sources: list[str], *, examples: int = 4, g
     distinct: dict[str, set[int] | None] = {lv: set() for lv in facts.levels}
     sizes: Counter = Counter()
     unknown: Counter = Counter()
-    for batch in _batches(pf, list(_REQUIRED) + extra + facts.levels, where):
+    for batch in batches(pf, list(_REQUIRED) + extra + facts.levels, where):
         facts.rows += batch.num_rows
         groups = pa.table({"s": batch.column("source"), "k": pc.fill_null(batch.column("keep"), False),
                            "r": pc.fill_null(batch.column("reason"), "unknown")})
@@ -163,13 +140,6 @@ def read_selection(path: Path | str, sources: list[str], *, examples: int = 4, g
     return facts
 
 
-def _batches(pf: pq.ParquetFile, columns: list[str], where: str):
-    try:
-        yield from pf.iter_batches(batch_size=_BATCH_ROWS, columns=columns)
-    except (OSError, pa.ArrowException) as e:
-        raise ReportError(f"{where}: cannot read the selection ({e})") from e
-
-
 def _offer_examples(batch: pa.RecordBatch, extra: list[str], k: int, seed: int,
                     choices: dict[tuple[str, str], SeededChoice]) -> None:
     """Offer a batch of dropped rows to each (source, reason)'s seeded choice of examples."""
@@ -199,7 +169,7 @@ def _pick_gallery_members(facts: SelectionFacts, pf: pq.ParquetFile, where: str,
                           n_clusters: int, n_members: int, seed: int) -> None:
     top = sorted(sizes.items(), key=lambda kv: (-kv[1], kv[0]))[:n_clusters]
     chosen = {c: SeededChoice(n_members, seed) for c, _ in top}
-    for batch in _batches(pf, ["source", "key", "keep", level], where):
+    for batch in batches(pf, ["source", "key", "keep", level], where):
         col = batch.column(level)
         for c, choice in chosen.items():
             part = batch.filter(pc.fill_null(pc.equal(col, c), False))

@@ -2,11 +2,11 @@
 fail halfway: the per-channel mean/std (both modes), per source, and the depth and valid-fraction histograms."""
 from __future__ import annotations
 
-import json
 import os
 from typing import Any
 
 from .. import storage
+from ..format.documents import read_json_document
 from .gather import ReportError
 
 STATS_FORMAT = "defm-stats"
@@ -20,17 +20,9 @@ def _numbers(v: Any, n: int | None = None) -> bool:
 
 def load_stats(path: str | os.PathLike) -> dict[str, Any]:
     where = storage.display(str(path))
-    try:
-        raw = storage.read_text(path)
-    except (OSError, storage.StorageError) as e:
-        raise ReportError(f"{where}: cannot read ({getattr(e, 'strerror', None) or e})") from e
-    try:
-        st = json.loads(raw)
-    except (ValueError, RecursionError) as e:
-        raise ReportError(f"{where}: not valid JSON ({e})") from e
-    if not isinstance(st, dict) or st.get("format") != STATS_FORMAT:
-        got = st.get("format") if isinstance(st, dict) else type(st).__name__
-        raise ReportError(f"{where}: format is {got!r}, expected {STATS_FORMAT!r} (a file `defm-data stats` wrote)")
+    if not storage.exists(path):
+        raise ReportError(f"{where}: missing")
+    st = read_json_document(path, STATS_FORMAT, ReportError, hint=" (a file `defm-data stats` wrote)")
     for k in ("mean", "std"):
         if not _numbers(st.get(k), 3):
             raise ReportError(f"{where}: {k} is not three numbers")
