@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 
 from .. import storage
 from ..errors import DefmError
-from ..format.manifest import INDEX_NAME, load_manifest, merge_curation, merge_skips
+from ..format.manifest import INDEX_NAME, MANIFEST_NAME, load_manifest, merge_curation, merge_skips
 from ..sets.stats import HIST_RANGE, VF_BINS, hist_edges
 from ..stream.index import key_digests
 from ..stream.mixture import MixtureConfig, MixtureError, compute_quotas, load_mixture
@@ -158,15 +158,20 @@ class ReportInputs:
 
 
 def is_mixture_file(target: Any) -> bool:
-    return isinstance(target, (Mapping, MixtureConfig)) or str(target).rstrip("/").endswith((".yaml", ".yml"))
+    """Whether ``target`` names a mixture (a file, a dict, a config) rather than one set (its folder or manifest)."""
+    if isinstance(target, (Mapping, MixtureConfig)):
+        return True
+    text = str(target)
+    if storage.is_remote(text):
+        return text.rstrip("/").endswith((".yaml", ".yml"))
+    p = Path(text)
+    return not (p.is_dir() or p.name == MANIFEST_NAME)
 
 
 def gather(target: Any, *, choose: int, seed: int = 0, progress: bool = False) -> ReportInputs:
     """Read every source's manifests and index; ``choose`` rows per source are picked for sampling."""
     try:
         mixture = load_mixture(target)
-    except MixtureError:
-        raise
     except (OSError, storage.StorageError) as e:
         raise ReportError(f"{storage.display(str(target))}: {e}") from e
     sources = []

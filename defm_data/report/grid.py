@@ -68,8 +68,12 @@ def _ticks(lo: float, hi: float, min_gap: float = 0.09) -> list[float]:
 def legend(lo: float, hi: float) -> str:
     """The colour bar in metres (log scale; near is bright) and the hole colour's key."""
     bar = colorbar(lo, hi, length=320, thickness=1, cmap=PERCEPTUAL)
-    spans = "".join(f'<span style="left:{100 * colorbar_position(t, lo, hi):.1f}%">{num(t, 2)}</span>'
-                    for t in _ticks(lo, hi))
+    def tick(t: float) -> str:
+        x = colorbar_position(t, lo, hi)  # the end labels sit inside the bar's ends
+        shift = "translateX(0)" if x < 0.02 else "translateX(-100%)" if x > 0.98 else "translateX(-50%)"
+        return f'<span style="left:{100 * x:.1f}%;transform:{shift}">{num(t, 2)}</span>'
+
+    spans = "".join(tick(t) for t in _ticks(lo, hi))
     grey = "#%02x%02x%02x" % HOLE_GREY[::-1]
     return (f'<div class="legend"><div><div class="bar">{img(png_uri(bar), f"colour bar {lo:.3g}-{hi:.3g} m")}'
             f'<div class="ticks">{spans}</div></div><div class="note">depth in metres, log scale '
@@ -102,5 +106,7 @@ def grid_html(views: Sequence[SampleView], source: str) -> tuple[str, int]:
             gaps += 1
             tiles.append(f'<figure class="failed" data-key="{esc(v.row.key)}"><div class="gap">does not decode: '
                          f'{esc(v.reason)}<br>{esc((v.problem or "")[:240])}</div>{_caption(v)}</figure>')
+    if not views:
+        return '<p class="note">no samples to draw</p>', 0
     head = legend(*rng) if rng else '<p class="note">no valid depth in these frames: every pixel is a hole</p>'
     return head + f'<div class="grid" data-source="{esc(source)}">' + "".join(tiles) + "</div>", gaps

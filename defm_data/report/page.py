@@ -77,7 +77,7 @@ def overview(inp: ReportInputs) -> str:
             how = {k: m[k] for k in ("converter_kind", "input", "num_inputs", "storage") if k in m}
             set_rows.append([esc(s.name), f'<span class="mono">{esc(st.location)}</span>',
                              data_cell("set_samples", count(m["num_samples"]), source=s.name),
-                             count(len(m["shards"])), size_bytes(int(m.get("total_bytes", 0) or 0)),
+                             count(len(m["shards"])), size_bytes(sum(int(sh["bytes"]) for sh in m["shards"])),
                              esc(m.get("created", "?")), esc(m.get("tool_version", "?")),
                              f'{esc(m.get("source", ""))} {_json(m.get("options", {}))}'
                              + (f'<br>curation {_json(m["curation_options"])}' if m.get("curation_options") else "")
@@ -184,7 +184,8 @@ def _reasons_table(title: str, reasons: dict[str, Any], pictures: dict[str, list
                 pic_html = img(pic.uri, f"input {pic.path}", cls="thumb") + f'<div class="note">{esc(pic.note)}</div>'
             elif pic is not None:
                 pic_html = f'<div class="note">{esc(pic.note)}</div>'
-            cells.append(f'<div><span class="mono">{esc(ex)}</span>{pic_html}</div>')
+            shown = ex if len(ex) <= 300 else ex[:300] + "…"
+            cells.append(f'<div><span class="mono">{esc(shown)}</span>{pic_html}</div>')
         rows.append([f'<span class="mono">{esc(reason)}</span>', data_cell(f"{title}.{reason}", count(v["count"])),
                      '<div class="examples">' + "".join(cells) + "</div>"])
     return table(["reason", "count", "examples"], rows)
@@ -221,9 +222,11 @@ def source_section(v: SourceView) -> tuple[str, int]:
             ("resolutions", _resolutions(f))]
     rows += _records_rows(v.records)
     if f.splits:
-        rows.append(("splits", esc(", ".join(f"{k} ({count(n)})" for k, n in sorted(f.splits.items())))))
+        rows.append(("splits", esc(", ".join(f"{k} ({count(n)})" for k, n in sorted(f.splits.items(), key=str)))))
     if f.labels:
-        rows.append(("labels", esc(", ".join(f"{k}: {count(n)}" for k, n in sorted(f.labels.items())[:40]))))
+        labels = sorted(f.labels.items(), key=lambda kv: str(kv[0]))
+        rows.append(("labels", esc(", ".join(f"{k}: {count(n)}" for k, n in labels[:40]))
+                     + (f" and {len(labels) - 40} more" if len(labels) > 40 else "")))
     failed = f' <span class="bad">({gaps} of {len(v.grid)} do not decode)</span>' if gaps else ""
     html = (f'<section class="source" id="{_anchor(f.name)}" data-source="{esc(f.name)}">'
             f"<h2>Source {esc(f.name)}</h2>" + table(None, rows, cls="kv") + _quantile_table(f) + _charts(f)

@@ -129,8 +129,12 @@ def write_recording(target: Any, out: str | os.PathLike, *, limit: int | None = 
 
     errors = ReadErrors()
     try:
+        used: set[str] = set()
         for src in mixture.sources:
             base = f"/{entity_name(src.name)}"
+            while base in used:  # two names that sanitise alike ("a b", "a_b") keep entities of their own
+                base += "_"
+            used.add(base)
             pending = {True: _Columns(), False: _Columns()}
             n = image_only = 0
             with tqdm(total=limit, desc=f"view {src.name}", unit="frame", disable=not progress) as bar:
