@@ -10,7 +10,10 @@ process held before the call):
 * ``inspect``: ``defm-data inspect``'s summary (reads the whole index table);
 * ``report``: ``build_report`` with its defaults (16 grid samples, 256 records), written to a file.
 
-Run: ``python benchmarks/bench_report.py [--samples 100000] [--also 1000000] [--root /tmp/bench-report]``.
+``--tile K`` adds a set of K × the largest set's samples made cheaply: its shards hard-linked under K names each and
+its index repeated (every key K times), for the time and memory of a large index.
+
+Run: ``python benchmarks/bench_report.py [--samples 100000] [--also 1000000] [--tile 10] [--root /tmp/bench-report]``.
 """
 from __future__ import annotations
 
@@ -96,6 +99,38 @@ def make_set(directory: Path, n: int, per_shard: int = 1000) -> Path:
     return directory
 
 
+def tile_set(src: Path, k: int, dest: Path) -> Path:
+    """A set of ``k`` × ``src``'s samples: its shards hard-linked under ``k`` names each, its index rows repeated
+    with those names (every key ``k`` times: for the memory and time of a large index, not for its numbers)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    sys.path.insert(0, str(REPO))
+    from defm_data.format import manifest as mf
+
+    m = mf.load_manifest(src)
+    if (dest / mf.MANIFEST_NAME).exists() and mf.load_manifest(dest)["num_samples"] == k * m["num_samples"]:
+        return dest
+    dest.mkdir(parents=True, exist_ok=True)
+    table = pq.read_table(src / mf.INDEX_NAME)
+    shards, parts = [], []
+    for c in range(k):
+        for sh in m["shards"]:
+            name = f"t{c:02d}-{sh['path']}"
+            if not (dest / name).exists():
+                os.link(src / sh["path"], dest / name)
+            shards.append(dict(sh, path=name))
+        parts.append(table.set_column(table.schema.get_field_index("shard"), "shard",
+                                      pc.binary_join_element_wise(f"t{c:02d}-", table["shard"], "")))
+    with pq.ParquetWriter(dest / mf.INDEX_NAME, table.schema) as w:
+        for t in parts:
+            w.write_table(t)
+    man = dict(m, shards=shards, num_samples=k * m["num_samples"], total_bytes=k * m["total_bytes"])
+    mf.atomic_write_json(dest / mf.MANIFEST_NAME, man)
+    return dest
+
+
 def measure(kind: str, set_dir: Path, out: Path) -> dict:
     env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
     r = subprocess.run([sys.executable, "-c", _CHILD, kind, str(set_dir), str(out)], env=env, capture_output=True,
@@ -112,10 +147,14 @@ def main() -> None:
     ap.add_argument("--also", type=int, nargs="*", default=[], help="more set sizes (flat memory)")
     ap.add_argument("--root", type=Path, default=Path("/tmp/bench-report"))
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--tile", type=int, default=0, help="also a set of this many times the largest set's samples, "
+                    "its shards linked under new names and its index repeated (a large index cheaply)")
     args = ap.parse_args()
     print(f"{'samples':>10s} {'run':8s} {'seconds (best of rounds)':>26s} {'peak RSS MB':>12s}")
-    for n in [args.samples, *args.also]:
-        d = make_set(args.root / f"set-{n}", n)
+    sizes = [args.samples, *args.also]
+    for n in sizes + ([args.tile * max(sizes)] if args.tile else []):
+        d = (make_set(args.root / f"set-{n}", n) if n in sizes else
+             tile_set(args.root / f"set-{max(sizes)}", args.tile, args.root / f"set-{n}-tiled"))
         for kind in ("floor", "inspect", "report"):
             runs = [measure(kind, d, args.root / f"report-{n}.html") for _ in range(args.rounds)]
             ok = [r for r in runs if "error" not in r]

@@ -225,6 +225,21 @@ def test_selection_section(mixture, tmp_path):
     assert "a_reason_from_a_newer_curate" in html
     assert "kept twin" in html and "similarity 0.97" in html
     assert "The largest clusters of cluster_l2" in html and html.count("cluster 0:") == 1
+    assert "rows in the selection" not in html  # one row per sample of every source
+
+
+def test_a_selection_of_other_sets_is_refused_or_noted(mixture, sets, tmp_path):
+    write_selection(tmp_path / "sel", mixture)
+    r = runner.invoke(app, ["report", str(sets["small"]), "--selection", str(tmp_path / "sel"), "--out",
+                            str(tmp_path / "r.html"), "--no-progress"])
+    assert r.exit_code == 2 and "rows of sources this report does not show" in r.output, r.output
+    t = pq.read_table(tmp_path / "sel" / "selection.parquet")
+    pq.write_table(t.slice(0, t.num_rows - 3), tmp_path / "sel" / "selection.parquet")
+    build_report(mixture, tmp_path / "r.html", selection=tmp_path / "sel", samples=0, records=0, progress=False)
+    assert "small: 4 rows in the selection, 7 samples in its sets" in (tmp_path / "r.html").read_text()
+    pq.write_table(t.set_column(2, "keep", pa.array([1] * t.num_rows)), tmp_path / "sel" / "selection.parquet")
+    with pytest.raises(DefmError, match="column keep is int64"):
+        build_report(mixture, tmp_path / "r.html", selection=tmp_path / "sel", progress=False)
 
 
 # ------------------------------------------------------------------------------------------------- bad input

@@ -93,7 +93,7 @@ def build_report(target: Any, out: str | os.PathLike, *, selection: str | os.Pat
     inp = gather(target, choose=max(samples, records), seed=seed, progress=progress)
     if title:
         inp.target = title
-    sel = read_selection(selection, [f.name for f in inp.sources], seed=seed) if selection is not None else None
+    sel = read_selection(selection, {f.name: f.num_samples for f in inp.sources}, seed=seed) if selection is not None else None
     from tqdm import tqdm
 
     files = ShardFiles()

@@ -78,20 +78,34 @@ def _meta(path: Path | str) -> dict[str, Any]:
     return read_json_document(path, "defm-selection", ReportError)
 
 
-def read_selection(path: Path | str, sources: list[str], *, examples: int = 4, gallery_clusters: int = 6,
+def _check_types(pf: pq.ParquetFile, levels: list[str], where: str) -> None:
+    schema = pf.schema_arrow
+    want = {"source": pa.types.is_string, "key": pa.types.is_string, "keep": pa.types.is_boolean,
+            "reason": pa.types.is_string, "duplicate_of": pa.types.is_string,
+            "duplicate_of_source": pa.types.is_string, "similarity": pa.types.is_floating,
+            **{lv: pa.types.is_integer for lv in levels}}
+    for name, ok in want.items():
+        if name in schema.names and not (ok(schema.field(name).type) or pa.types.is_null(schema.field(name).type)):
+            raise ReportError(f"{where}: column {name} is {schema.field(name).type}, not what a selection holds")
+
+
+def read_selection(path: Path | str, sizes: dict[str, int], *, examples: int = 4, gallery_clusters: int = 6,
                    gallery_members: int = 8, seed: int = 0) -> SelectionFacts:
-    """The selection at ``path`` (its folder or either file) summarised for the report's ``sources``."""
+    """The selection at ``path`` (its folder or either file) summarised for the report's sources (their names and
+    sample counts: a source whose rows do not number its samples gets a note)."""
+    sources = list(sizes)
     parquet, meta_path = _files(path)
     facts = SelectionFacts(storage.display(str(storage.parent(parquet))), _meta(meta_path))
     pf = open_parquet(parquet, "the selection", _REQUIRED)
     where = storage.display(str(parquet))
     names = pf.schema_arrow.names
     facts.levels = sorted((c for c in names if _LEVEL.match(c)), key=lambda c: int(_LEVEL.match(c).group(1)))  # type: ignore[union-attr]
+    _check_types(pf, facts.levels, where)
     coarsest = facts.levels[-1] if facts.levels else None
     extra = [c for c in _EXAMPLE_COLUMNS if c in names]
     choices: dict[tuple[str, str], SeededChoice] = {}
     distinct: dict[str, set[int] | None] = {lv: set() for lv in facts.levels}
-    sizes: Counter = Counter()
+    cluster_sizes: Counter = Counter()
     unknown: Counter = Counter()
     for batch in batches(pf, list(_REQUIRED) + extra + facts.levels, where):
         facts.rows += batch.num_rows
@@ -120,11 +134,16 @@ def read_selection(path: Path | str, sources: list[str], *, examples: int = 4, g
         if coarsest is not None and distinct[coarsest] is not None:
             for item in pc.value_counts(batch.column(coarsest)).to_pylist() if batch.num_rows else []:
                 if item["values"] is not None:
-                    sizes[item["values"]] += item["counts"]
+                    cluster_sizes[item["values"]] += item["counts"]
     if unknown:
         shown = ", ".join(f"{s!r} ({n})" for s, n in unknown.most_common(3))
         raise ReportError(f"{where}: rows of sources this report does not show: {shown}; make the report of the "
                           "mixture the selection was made for")
+    for name, n in sizes.items():
+        got = facts.by_source.get(name, {}).get("total", 0)
+        if got != n:
+            facts.notes.append(f"source {name}: {got:,} rows in the selection, {n:,} samples in its sets (a "
+                               "selection of other sets, or of an older version of them)")
     facts.cluster_counts = {lv: (len(ids) if ids is not None else -1) for lv, ids in distinct.items()}
     facts.examples = {k: c.chosen for k, c in choices.items()}
     declared = (facts.meta.get("counts") or {}).get("by_reason") if isinstance(facts.meta.get("counts"), dict) else None
@@ -134,9 +153,9 @@ def read_selection(path: Path | str, sources: list[str], *, examples: int = 4, g
     if coarsest is not None:
         if distinct[coarsest] is None:
             facts.notes.append(f"more than {MAX_CLUSTERS:,} clusters at {coarsest}: no galleries")
-        elif sizes:
+        elif cluster_sizes:
             facts.gallery_level = coarsest
-            _pick_gallery_members(facts, pf, where, coarsest, sizes, gallery_clusters, gallery_members, seed)
+            _pick_gallery_members(facts, pf, where, coarsest, cluster_sizes, gallery_clusters, gallery_members, seed)
     return facts
 
 
