@@ -98,6 +98,9 @@ th, td { border-bottom: 1px solid var(--line); padding: .28rem .6rem; text-align
 th { background: var(--panel); font-weight: 600; }
 td.num, th.num, td[data-field] { font-variant-numeric: tabular-nums; }
 table.kv { min-width: min(46rem, 100%); }
+table.sets td { border-bottom: none; }
+table.sets td.made { border-bottom: 1px solid var(--line); padding: 0 .6rem .5rem 1.6rem; color: var(--muted); }
+.mono { overflow-wrap: anywhere; }
 table.kv th { width: 12rem; background: none; }
 nav ul { columns: 3 16rem; padding-left: 1.2rem; margin: .4rem 0; }
 section.source { break-before: auto; }

@@ -78,20 +78,20 @@ def overview(inp: ReportInputs) -> str:
             set_rows.append([esc(s.name), f'<span class="mono">{esc(st.location)}</span>',
                              data_cell("set_samples", count(m["num_samples"]), source=s.name),
                              count(len(m["shards"])), size_bytes(sum(int(sh["bytes"]) for sh in m["shards"])),
-                             esc(m.get("created", "?")), esc(m.get("tool_version", "?")),
-                             f'{esc(m.get("source", ""))} {_json(m.get("options", {}))}'
-                             + (f'<br>curation {_json(m["curation_options"])}' if m.get("curation_options") else "")
-                             + (f"<br>{_json(how)}" if how else "")])
+                             esc(m.get("created", "?")), esc(m.get("tool_version", "?"))])
+            made = (f'converter {esc(m.get("source", ""))} {_json(m.get("options", {}))}'
+                    + (f'<br>curation {_json(m["curation_options"])}' if m.get("curation_options") else "")
+                    + (f"<br>{_json(how)}" if how else ""))
+            set_rows.append([f'<td colspan="7" class="made">{made}</td>'])
     out.append("<h3>Sets, and how each was made</h3>")
-    out.append(table(["source", "set", "samples", "shards", "bytes", "created (UTC)", "tool", "converter and options"],
-                     set_rows))
+    out.append(table(["source", "set", "samples", "shards", "bytes", "created (UTC)", "tool"], set_rows, cls="sets"))
     return "\n".join(out) + "</section>"
 
 
 def mixture_section(inp: ReportInputs) -> str:
     mx = inp.mixture
     out = ['<h2 id="mixture">Mixture: weights and what an epoch holds</h2>',
-           f'<p>{esc(mx.origin)}: seed {mx.seed}, '
+           f'<p>{esc(inp.target)}: seed {mx.seed}, '
            + (f"epoch_samples {count(mx.epoch_samples)}" if mx.epoch_samples is not None
               else "one natural pass per epoch (epoch_samples not set)") + ". Quotas are the stream's own plan "
            "(largest remainder over the weights, caps by water-filling, repeats fixed); a pass is one reading of "
