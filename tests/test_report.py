@@ -129,6 +129,7 @@ def test_report_of_a_mixture(mixture, sets, tmp_path):
     assert html.count('<figure data-key=') == 12  # 4 per source
     assert "http://" not in html.replace('xmlns="http://www.w3.org/2000/svg"', "") and "<script" not in html
     assert "synth" in html and "intrinsics" in html and "fx 45.7" in html  # the synthetic camera, from records
+    assert "Problems found" not in html
     # the same inputs and seed give the same page
     again = tmp_path / "again.html"
     build_report(mixture, again, samples=4, progress=False)
@@ -142,6 +143,7 @@ def test_a_sample_that_does_not_decode_is_a_counted_gap(tmp_path):
     html = (tmp_path / "r.html").read_text()
     assert s.undecodable == 1 and html.count('class="failed"') == 1
     assert "does not decode: corrupt_sample" in html and "(1 of 6 do not decode)" in html
+    assert "Problems found" in html and "1 of the 6 drawn samples do not decode" in html
 
 
 def test_skipped_inputs_are_drawn_from_their_files(tmp_path):

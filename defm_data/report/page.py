@@ -338,6 +338,29 @@ def selection_section(sel: SelectionView) -> str:
 
 # ------------------------------------------------------------------------------------------------- the page
 
+def problems(inp: ReportInputs, sources: Sequence[SourceView]) -> str:
+    """What a reader should see first: every gap the report found, with a link to where it shows."""
+    found = []
+    if inp.plan_problem:
+        found.append(f'<a href="#mixture">the mixture</a>: the stream refuses it ({esc(inp.plan_problem)})')
+    for v in sources:
+        f, link = v.facts, f'<a href="#{_anchor(v.facts.name)}">{esc(v.facts.name)}</a>'
+        bad = sum(1 for s in v.grid if not s.ok)
+        if bad:
+            found.append(f"{link}: {bad} of the {len(v.grid)} drawn samples do not decode")
+        if v.records.failed:
+            found.append(f"{link}: {v.records.failed} of the sampled records cannot be read")
+        if f.index_rows != f.num_samples:
+            found.append(f"{link}: {count(f.index_rows)} index rows for {count(f.num_samples)} samples")
+        missing = sum(f.missing.values())
+        if missing:
+            found.append(f"{link}: {count(missing)} missing (null or NaN) summary values in the index")
+    if not found:
+        return ""
+    return ('<section id="problems"><h2 class="bad">Problems found</h2><ul>'
+            + "".join(f"<li>{x}</li>" for x in found) + "</ul></section>")
+
+
 def render(inp: ReportInputs, sources: Sequence[SourceView], *, stats: dict[str, Any] | None = None,
            selection: SelectionView | None = None, seed: int = 0) -> tuple[str, int]:
     """The whole page, and how many grid samples did not decode."""
@@ -348,7 +371,7 @@ def render(inp: ReportInputs, sources: Sequence[SourceView], *, stats: dict[str,
     body = [f"<header><h1>defm-data report: {esc(inp.target)}</h1>"
             f'<p class="muted">made by defm-data {esc(__version__)} from the manifests and Parquet indexes '
             f"(every sample); the pictures decode a seeded choice of samples (seed {seed}).</p></header>",
-            "<nav><ul>" + "".join(f"<li>{n}</li>" for n in nav) + "</ul></nav>", overview(inp)]
+            "<nav><ul>" + "".join(f"<li>{n}</li>" for n in nav) + "</ul></nav>", problems(inp, sources), overview(inp)]
     if inp.is_mixture:
         body.append(mixture_section(inp))
     gaps = 0
