@@ -97,6 +97,10 @@ def build_report(target: Any, out: str | os.PathLike, *, selection: str | os.Pat
     from tqdm import tqdm
 
     files = ShardFiles()
+    # a shard the cache holds must be the one the manifest records (a set replaced under the same URLs)
+    files.expect({str(storage.join(st.path, sh["path"])): (str(sh["sha256"]), int(sh["bytes"]))
+                  for f in inp.sources for st in f.sets if storage.is_remote(str(st.path))
+                  for sh in st.manifest["shards"]})
     views = []
     for f in tqdm(inp.sources, desc="report: samples", unit="source", disable=not progress):
         read = list(read_samples(f.chosen, decode=samples, files=files))
