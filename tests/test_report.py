@@ -283,3 +283,14 @@ def test_bad_input_is_one_line(case, sets, tmp_path):
 
 def test_report_error_is_a_defm_error():
     assert issubclass(gather_mod.ReportError, DefmError)
+
+
+def test_a_range_image_tile_is_folded_into_strips_not_drawn_8_pixels_tall():
+    from defm_data.report.grid import tile_image
+
+    scan = np.random.default_rng(0).uniform(2.0, 60.0, (64, 2048)).astype(np.float32)
+    meta = {"depth_type": "range", "intrinsics": None,
+            "projection": {"model": "spherical", "rows": 64, "cols": 2048, "fov_up_deg": 3.0, "fov_down_deg": -25.0}}
+    assert tile_image(scan, 2.0, 60.0).shape[:2] == (8, 256)  # as a pinhole frame would be drawn
+    h, w = tile_image(scan, 2.0, 60.0, meta).shape[:2]
+    assert w == 256 and h > 100

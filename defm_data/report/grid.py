@@ -11,7 +11,8 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-from ..sets.preview import HOLE_GREY, PERCEPTUAL, colorbar, colorbar_position, colorize
+from ..format.projection import is_range_image
+from ..sets.preview import HOLE_GREY, PERCEPTUAL, colorbar, colorbar_position, colorize, fold_strips
 from .html import esc, img, num, percent, png_uri
 from .samples import SampleView
 
@@ -34,13 +35,18 @@ def shared_range(depths: Sequence[np.ndarray]) -> tuple[float, float] | None:
     return (lo, hi) if hi > lo else (lo * 0.9, lo * 1.1 + 1e-3)
 
 
-def tile_image(depth: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    h, w = depth.shape
+def tile_image(depth: np.ndarray, lo: float, hi: float, meta: dict[str, Any] | None = None) -> np.ndarray:
+    """A sample's tile, at most ``TILE_PX`` on its long side; a LiDAR range image folded into strips first (as
+    ``preview`` draws it), so a 64 x 2048 scan is not shown 8 pixels tall."""
+    image = colorize(depth, lo=lo, hi=hi, cmap=PERCEPTUAL, hole=HOLE_GREY)
+    if meta is not None and is_range_image(meta):
+        image = fold_strips(image)
+    h, w = image.shape[:2]
     scale = min(1.0, TILE_PX / max(h, w))
     if scale < 1.0:  # nearest: a hole never blends into its neighbours
-        depth = cv2.resize(depth, (max(1, round(w * scale)), max(1, round(h * scale))),
+        image = cv2.resize(image, (max(1, round(w * scale)), max(1, round(h * scale))),
                            interpolation=cv2.INTER_NEAREST)
-    return colorize(depth, lo=lo, hi=hi, cmap=PERCEPTUAL, hole=HOLE_GREY)
+    return image
 
 
 def origin_text(origin: Any) -> str:
@@ -101,7 +107,7 @@ def grid_html(views: Sequence[SampleView], source: str) -> tuple[str, int]:
         if v.ok and v.depth is not None:
             lo, hi = rng if rng else (1.0, 2.0)
             tiles.append(f'<figure data-key="{esc(v.row.key)}">'
-                         f'{img(png_uri(tile_image(v.depth, lo, hi)), f"depth of {v.row.key}")}{_caption(v)}</figure>')
+                         f'{img(png_uri(tile_image(v.depth, lo, hi, v.meta)), f"depth of {v.row.key}")}{_caption(v)}</figure>')
         else:
             gaps += 1
             tiles.append(f'<figure class="failed" data-key="{esc(v.row.key)}"><div class="gap">does not decode: '

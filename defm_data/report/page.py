@@ -284,7 +284,7 @@ def _mini(v: SampleView | None, label: str, rng: tuple[float, float] | None) -> 
     if not v.ok or v.depth is None:
         return f'<figure class="failed"><div class="gap">{esc(label)}: does not decode ({esc(v.reason)})</div></figure>'
     lo, hi = rng or (1.0, 2.0)
-    return (f'<figure>{img(png_uri(tile_image(v.depth, lo, hi)), f"{label} {v.row.key}")}<figcaption>{esc(label)} '
+    return (f'<figure>{img(png_uri(tile_image(v.depth, lo, hi, v.meta)), f"{label} {v.row.key}")}<figcaption>{esc(label)} '
             f'<span class="key">{esc(v.row.key)}</span><br>{esc(origin_text((v.meta or {}).get("origin")))}'
             "</figcaption></figure>")
 
