@@ -178,14 +178,14 @@ def test_index_key_digests_match_the_readers_digest():
     import random
     import string
 
-    from defm_data.stream.index import MAX_KEY_BYTES, key_digests, key_digest
+    from defm_data.stream.index import MAX_KEY_BYTES, _key_digests, key_digest
 
     rng = random.Random(0)
     keys = ["", "a", "synthetic_00000005_outdoor_f36f694c", "é☃x", "k" * MAX_KEY_BYTES, "k" * (MAX_KEY_BYTES + 1)]
     keys += ["".join(rng.choice(string.ascii_letters + "_-") for _ in range(rng.randint(1, 140))) for _ in range(2000)]
     for arr in (pa.chunked_array([pa.array(keys[:700]), pa.array(keys[700:] + [None])]),
                 pa.chunked_array([pa.array(keys).slice(3, 50)])):
-        digests, usable = key_digests(arr)
+        digests, usable = _key_digests(arr)
         for d, ok, k in zip(digests.tolist(), usable.tolist(), arr.to_pylist()):
             if k is None or len(k.encode()) > MAX_KEY_BYTES:
                 assert (d, ok) == (0, False)

@@ -30,6 +30,7 @@ import pyarrow.parquet as pq
 
 from .. import storage
 from ..errors import DefmError
+from .documents import read_json_document
 
 FORMAT_NAME = "defm-selection"
 FORMAT_VERSION = 1
@@ -113,18 +114,13 @@ class Selection:
                 raise self._fail(f"no {JSON_NAME} (not a selection, or one still being written)",
                                  storage.display(self.dir))
             local = storage.local_copy(self.json_path)
-            if not local.is_file():
-                raise self._fail("not a regular file")
-            if local.stat().st_size > 256 << 20:
-                raise self._fail(f"{local.stat().st_size} bytes: too large for a selection's JSON")
-            meta = json.loads(local.read_bytes())
         except (OSError, storage.StorageError) as e:
             raise self._fail(f"unreadable ({e})") from None
-        except (ValueError, RecursionError) as e:
-            raise self._fail(f"not valid JSON ({e})") from None
-        if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
-            got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
-            raise self._fail(f"format is {got!r}, expected {FORMAT_NAME!r}")
+        if not local.is_file():
+            raise self._fail("not a regular file")
+        if local.stat().st_size > 256 << 20:
+            raise self._fail(f"{local.stat().st_size} bytes: too large for a selection's JSON")
+        meta = read_json_document(self.json_path, FORMAT_NAME, SelectionError)
         v = meta.get("version")
         if not _is_count(v) or v > FORMAT_VERSION:
             raise self._fail(f"version {v!r} is not one this tool reads (up to {FORMAT_VERSION})")

@@ -47,7 +47,7 @@ MAX_KEY_BYTES = 4096
 def key_digest(key: str) -> int:
     """64-bit digest of a sample key, stored per index row and compared with the key found in the shard.
 
-    ``mix64(Σ b_i·P^(n−1−i) mod 2^64 ⊕ n)`` over the key's UTF-8 bytes: a polynomial, so :func:`key_digests`
+    ``mix64(Σ b_i·P^(n−1−i) mod 2^64 ⊕ n)`` over the key's UTF-8 bytes: a polynomial, so :func:`_key_digests`
     computes the same value for millions of index rows at once with numpy.
     """
     raw = key.encode("utf-8", "surrogateescape")
@@ -57,7 +57,7 @@ def key_digest(key: str) -> int:
     return int(mix64(np.uint64(h ^ len(raw))))
 
 
-def key_digests(keys: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
+def _key_digests(keys: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
     """(:func:`key_digest` of every key, usable mask), vectorised; a null, a key over ``MAX_KEY_BYTES`` or a
     non-string column is unusable (digest 0)."""
     out = np.zeros(len(keys), np.uint64)
@@ -220,7 +220,7 @@ class SourceIndex:
             fidx = np.asarray(pc.fill_null(shard, -1).to_numpy(zero_copy_only=False), np.int64)
             off, off_ok = _int_column(t, "offset")
             size, size_ok = _int_column(t, "size")
-            digest, key_ok = key_digests(t.column("key"))
+            digest, key_ok = _key_digests(t.column("key"))
             shard_bytes = np.asarray([s["bytes"] for s in m["shards"]] + [0], np.int64)[fidx]  # fidx -1: 0 bytes
             ok = (fidx >= 0) & off_ok & size_ok & key_ok & (off >= 0) & (off % 512 == 0) & (size >= 1024)
             ok &= (size <= max_size) & (off <= shard_bytes - size)
