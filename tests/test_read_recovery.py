@@ -174,7 +174,7 @@ def test_a_conversion_part_recovers_from_its_unit_index(tmp_path):
     assert "resuming at byte" in errors.examples["corrupt_tar"][0]
 
 
-def test_indexkey_digests_match_the_readers_digest():
+def test_index_key_digests_match_the_readers_digest():
     import random
     import string
 

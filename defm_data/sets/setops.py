@@ -27,6 +27,7 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from ..format import manifest as mf
 from ..format import outdir
@@ -131,13 +132,16 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
               overwrite: bool = False, name: str | None = None, skip_corrupt: bool = False,
               progress: bool = False, workers: int = 1, part: str | None = None, executor: str = "local",
               ray_address: str | None = None, keep: RowFilter | None = None,
-              on_pass: Callable[[str, PassProgress], None] | None = None) -> dict[str, dict]:
+              on_pass: Callable[[str, PassProgress], None] | None = None,
+              selection: str | Path | None = None) -> dict[str, dict]:
     """Returns the manifests written ({"out": ..., "val": ...}); empty for a ``part`` whose slice is done while
     other parts' are not (the part that finishes last, or a run without ``part``, builds the sets).
 
     ``workers``, ``part``, ``executor``, ``ray_address``: where the passes run (:class:`.passes.PassOptions`);
     ``keep``: a :data:`RowFilter` narrowing the samples the split and the subsample choose from; ``on_pass(name,
-    progress)`` hears how far each pass got (how many of its tasks an interrupted run had finished)."""
+    progress)`` hears how far each pass got (how many of its tasks an interrupted run had finished).
+    ``selection``: only the samples a ``defm-data curate`` selection keeps; the new manifest counts the others by
+    the selection's reasons."""
     opts = PassOptions(workers=workers, part=part, executor=executor, ray_address=ray_address, progress=progress)
     ins = [open_input(p) for p in inputs]
     if not ins:
@@ -153,6 +157,7 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
         outdir.check_separate(val_out, [out], flag="--val-out")
     for od, flag in [(_location(out), "--out")] + ([(_location(val_out), "--val-out")] if val_fraction else []):
         _check_target(od, ins, overwrite, flag=flag)
+    chosen = _selected(ins, selection) if selection is not None else None
     work = _work_dir(_location(out))
     if not storage.is_remote(out):
         outdir.check_separate(work, [i.directory for i in ins])
@@ -186,7 +191,7 @@ def build_set(inputs: Iterable[str | Path], out: str | Path, *, samples_per_shar
         try:
             written = _decide_and_write(ins, out, val_out, jr, shards, results, opts, samples_per_shard,
                                         max_shard_bytes, target_count, val_fraction, seed, overwrite, name,
-                                        skip_corrupt, keep, on_pass)
+                                        skip_corrupt, keep, on_pass, chosen)
         except SetOpError:
             _remove_work(jr)
             raise
@@ -198,7 +203,8 @@ def _decide_and_write(ins: list[SetInput], out: str | Path, val_out: str | Path 
                       shards: list[tuple[str | Path, dict]], results: list[dict[str, Any]], opts: PassOptions,
                       sps: int, msb: int, target_count: int | None, val_fraction: float, seed: int, overwrite: bool,
                       name: str | None, skip_corrupt: bool, keep: RowFilter | None,
-                      on_pass: Callable[[str, PassProgress], None] | None) -> dict[str, dict]:
+                      on_pass: Callable[[str, PassProgress], None] | None,
+                      chosen: "_Chosen | None") -> dict[str, dict]:
     work = jr.folder
     damaged = [why for (sp, rec), r in zip(shards, results) if (why := _damage(sp, rec, r)) is not None]
     if damaged and not skip_corrupt:
@@ -220,11 +226,12 @@ def _decide_and_write(ins: list[SetInput], out: str | Path, val_out: str | Path 
         return out
 
     hashes = column(work, n_in, "hash", np.uint64)
-    if repeated_keys(hashes, keys_of):
-        raise SetOpError("the inputs share sample keys; merging them would duplicate samples")
     mask = np.ones(len(hashes), bool)
-    if keep is not None:
-        mask = np.concatenate([np.asarray(keep(read_scan(work, i)), bool) for i in range(n_in)] or [mask])
+    for f in [f for f in (keep, chosen.row_filter() if chosen is not None else None) if f is not None]:
+        mask &= np.concatenate([np.asarray(f(read_scan(work, i)), bool) for i in range(n_in)] or [mask])
+    rows_in = np.flatnonzero(mask)
+    if repeated_keys(hashes[rows_in], lambda rows: keys_of(rows_in[rows])):
+        raise SetOpError("the inputs share sample keys; merging them would duplicate samples")
     try:
         sel = select(hashes, mask, val_fraction=val_fraction, target_count=target_count, keys_of=keys_of)
     except SelectionError as e:
@@ -252,7 +259,11 @@ def _decide_and_write(ins: list[SetInput], out: str | Path, val_out: str | Path 
                          sources_local, opts)
         options = {"inputs": [str(i.directory) for i in ins], "seed": seed, "role": role,
                    "target_count": target_count, "val_fraction": val_fraction}
-        written[role] = _write(ins, od, plan, work, src, options, skipped, overwrite, on_pass)
+        dropped = {}
+        if chosen is not None:
+            dropped = chosen.dropped if role == "out" else {}
+            options["selection"] = {**chosen.record, "dropped": dropped}
+        written[role] = _write(ins, od, plan, work, src, options, skipped, dropped, overwrite, on_pass)
     return written
 
 
@@ -272,7 +283,7 @@ class _RolePlan:
     opts: PassOptions
 
 
-def _build(work: Path, plan: _RolePlan, od: Path, src: str, options: dict, skipped: dict,
+def _build(work: Path, plan: _RolePlan, od: Path, src: str, options: dict, skipped: dict, dropped: dict[str, int],
            on_pass: Callable[[str, PassProgress], None] | None) -> dict:
     """Write the role's shards into ``od`` (a staging folder) as tasks, then its index and manifest."""
     build_dir = work / f"{BUILD_PREFIX}{plan.role}"
@@ -292,7 +303,7 @@ def _build(work: Path, plan: _RolePlan, od: Path, src: str, options: dict, skipp
         if p.name not in names:
             p.unlink()
     return finish_set(od, build_dir / FRAGMENTS_DIR, infos, source=src, options=options, skipped=skipped,  # type: ignore[arg-type]
-                      extra={"built_by": "defm-data shard"})
+                      dropped=dropped, extra={"built_by": "defm-data shard"})
 
 
 def _has(p: Path, size: int) -> bool:
@@ -327,6 +338,47 @@ def _remove_work(jr: Journal) -> None:
     _rmdir_quietly(jr.folder)
 
 
+@dataclass(frozen=True)
+class _Chosen:
+    """What a ``defm-data curate`` selection keeps of the inputs: the kept keys (one Arrow column, not a Python
+    set of strings), what the manifest records of it, and the others by reason."""
+
+    kept: pa.Array
+    record: dict
+    dropped: dict[str, int]
+
+    def row_filter(self) -> RowFilter:
+        return lambda t: np.asarray(pc.is_in(t.column("key"), value_set=self.kept).to_numpy(zero_copy_only=False),
+                                    bool)
+
+
+def _selected(ins: list[SetInput], selection: str | Path) -> _Chosen:
+    """Checked against every input's index before any shard is read."""
+    from ..format.selection import SelectionError, open_selection
+
+    sel = open_selection(selection)
+    kept: list[pa.Array] = []
+    dropped: dict[str, int] = {}
+    for inp in ins:
+        where = storage.display(str(inp.directory))
+        if inp.manifest is None:
+            raise SelectionError(f"{where}: a conversion part has no manifest for a selection to name; finish "
+                                 "the conversion (or merge its parts with shard) first")
+        keys = mf.read_index(storage.join(inp.directory, inp.manifest.get("index", mf.INDEX_NAME)), ["key"],
+                             max_rows=int(inp.manifest["num_samples"])).column("key")
+        t = sel.set_table(inp.manifest, keys, where, ("key", "keep", "reason"))
+        kept.append(t.filter(t.column("keep")).column("key").combine_chunks().cast(pa.string()))
+        for reason, n in zip(*_value_counts(t.column("reason").drop_null())):
+            dropped[reason] = dropped.get(reason, 0) + n
+    return _Chosen(pa.concat_arrays(kept) if kept else pa.array([], pa.string()),
+                   {"path": storage.display(str(selection)), "digest": sel.digest}, dropped)
+
+
+def _value_counts(col: pa.ChunkedArray) -> tuple[list, list]:
+    vc = pc.value_counts(col)
+    return vc.field("values").to_pylist(), vc.field("counts").to_pylist()
+
+
 def _location(p: str | Path) -> str | Path:
     """A URL stays a string (``Path`` would fold ``s3://`` into ``s3:/``); a local path becomes a Path."""
     return p if storage.is_remote(p) else Path(p)
@@ -349,11 +401,12 @@ def _check_target(od: Path, ins: list[SetInput], overwrite: bool, *, flag: str) 
 
 
 def _write(ins: list[SetInput], od: Path, plan: _RolePlan, work: Path, src: str, options: dict,
-           skipped: dict, overwrite: bool, on_pass: Callable[[str, PassProgress], None] | None) -> dict:
+           skipped: dict, dropped: dict[str, int], overwrite: bool,
+           on_pass: Callable[[str, PassProgress], None] | None) -> dict:
     """Build the set in a staging folder beside ``od`` and move it in once complete: a failure leaves ``od`` as
     it was (an old set stays intact), and only the old set's own files are ever removed."""
     if storage.is_remote(od):
-        return _write_remote(ins, str(od), lambda staged: _build(work, plan, staged, src, options, skipped, on_pass),
+        return _write_remote(ins, str(od), lambda staged: _build(work, plan, staged, src, options, skipped, dropped, on_pass),
                              overwrite)
     staging = outdir.staging_dir(od)
     outdir.check_separate(staging, [i.directory for i in ins])
@@ -363,7 +416,7 @@ def _write(ins: list[SetInput], od: Path, plan: _RolePlan, work: Path, src: str,
             outdir.prepare_staging(staging, keep_unfinished=_same_build(work, plan, staging))
             try:
                 with outdir.writing(staging):
-                    man = _build(work, plan, staging, src, options, skipped, on_pass)
+                    man = _build(work, plan, staging, src, options, skipped, dropped, on_pass)
             except SetOpError:
                 outdir.remove_owned(staging, keep_lock=False)
                 _rmdir_quietly(staging)
@@ -430,7 +483,7 @@ def _open_remote_input(d: str) -> SetInput:
 
 def _remote_listing(url: str, overwrite: bool) -> dict[str, int]:
     """The objects under an output URL (an interrupted replacement finished first); refuses a read-only scheme,
-    and a non-empty prefix without --overwrite."""
+    a prefix holding someone else's objects, and a set without --overwrite."""
     from ..format import remote_outdir
     from ..storage.urls import READ_ONLY, scheme_of
 
@@ -440,13 +493,15 @@ def _remote_listing(url: str, overwrite: bool) -> dict[str, int]:
             raise SetOpError(f"{storage.display(url)}: {scheme_of(url)}:// locations are read-only")
         remote_outdir.finish_interrupted_swap(url)
         listing = remote_outdir.set_listing(url)
+        state = remote_outdir.inspect_output(url, listing)
+        outdir.refuse_foreign(storage.display(url), state)  # with or without --overwrite, as a local --out
     except (storage.StorageError, outdir.OutputError) as e:
         raise SetOpError(str(e)) from e
-    if mf.MANIFEST_NAME in listing and not overwrite:
+    if state.kind == "finished" and not overwrite:
         raise SetOpError(f"{storage.display(url)} already holds a finished set; pass --overwrite to replace it")
-    if listing and not overwrite:
-        raise SetOpError(f"{storage.display(url)} is not empty ({len(listing)} objects, e.g. {sorted(listing)[0]}); "
-                         "choose an empty prefix or pass --overwrite")
+    if state.kind == "unfinished" and not overwrite:
+        raise SetOpError(f"{storage.display(url)}: holds an unfinished conversion; finish it with the same convert "
+                         "command, or pass --overwrite to replace it")
     return listing
 
 

@@ -140,11 +140,13 @@ def _blobs(source: str, t: pa.Table) -> Iterator[tuple[str, bytes | memoryview]]
 
 
 def finish_set(out_dir: Path, build_dir: str | Path, shards: list[dict[str, Any]], *, source: str, options: dict,
-               skipped: dict, extra: dict) -> dict[str, Any]:
-    """The new set's index (its shards' rows, streamed in order) and then its manifest, in ``out_dir``."""
+               skipped: dict, extra: dict, dropped: dict[str, int] | None = None) -> dict[str, Any]:
+    """The new set's index (its shards' rows, streamed in order) and then its manifest, in ``out_dir``;
+    ``dropped``: its curation's samples left out by reason (a selection's)."""
     sha = mf.write_index_tables(out_dir / mf.INDEX_NAME, (_read_fragment(build_dir, j) for j in range(len(shards))))
     man = mf.new_manifest(source=source, options=options, curation_options=None, shards=shards, skipped=skipped,
-                          curation={"kept": sum(s["num_samples"] for s in shards), "dropped": {}}, extra=extra,
+                          curation={"kept": sum(s["num_samples"] for s in shards), "dropped": dict(dropped or {})},
+                          extra=extra,
                           index_sha256=sha)
     mf.atomic_write_json(out_dir / mf.MANIFEST_NAME, man)
     return man

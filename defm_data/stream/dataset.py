@@ -135,7 +135,8 @@ class MixtureStream(IterableDataset):
         self.with_seg = with_seg
         self.max_errors = max_errors
         self.names = [s.name for s in self.mixture.sources]
-        self.indexes = [SourceIndex(s.paths, cache_root=index_cache) for s in self.mixture.sources]
+        self.indexes = [SourceIndex(s.paths, cache_root=index_cache, selection=s.selection)
+                        for s in self.mixture.sources]
         self.sizes = [ix.n for ix in self.indexes]
         self.quotas = compute_quotas(self.mixture, self.sizes)
         self.epoch_samples = int(sum(self.quotas))
@@ -160,6 +161,8 @@ class MixtureStream(IterableDataset):
         self._retried = torch.zeros(_MAX_ROWS, dtype=torch.int64).share_memory_()
         self._remote = any(storage.is_remote(p) for s in self.mixture.sources for p in s.paths)
         self._files = ShardFiles(remote=remote)
+        for ix in self.indexes:
+            self._files.expect(ix.remote_shards)
         self._retries_seen = 0
         self._orders: list[PassOrder] | None = None
         self._logged = 0

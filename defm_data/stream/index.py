@@ -26,7 +26,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from ..format.limits import max_sample_bytes
-from ..format.manifest import INDEX_NAME, ManifestError, iter_index, load_manifest
+from ..format.manifest import INDEX_NAME, ManifestError, iter_index, load_manifest, read_index
+from ..format.selection import Selection, open_selection
 from . import index_cache
 from .plan import mix64, mix64_int
 from .. import storage
@@ -96,6 +97,8 @@ def key_digests(keys: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
     return out, usable
 
 
+
+
 def _digest_rows(data: np.ndarray, starts: np.ndarray, ends: np.ndarray, q_pow: np.ndarray,
                  p_pow: np.ndarray) -> np.ndarray:
     """The digests of the keys ``data[starts[j]:ends[j]]`` (each at most ``MAX_KEY_BYTES``, all in one chunk);
@@ -136,21 +139,37 @@ def _int_column(t: pa.Table, name: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(pc.fill_null(col, 0).to_numpy(zero_copy_only=False), np.int64), valid
 
 
+def _shard_counts(files: np.ndarray, shards: int) -> np.ndarray:
+    """Samples per shard of a filtered index in canonical order (its unusable rows, file -1, sort first and are
+    counted with the first shard)."""
+    counts = np.bincount(files[files >= 0], minlength=shards).astype(np.int64)
+    if shards:
+        counts[0] += int((files < 0).sum())
+    return counts
+
+
 class StreamIndexError(ManifestError):
     """A set whose index does not agree with its manifest."""
 
 
-def _set_rows(d: Path | str, m: dict[str, Any], base: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(file, offset, size, key digest) of every index row of one set, in index order, read a row group at a
-    time (what a build holds beyond these 24 bytes a row is one group's columns); file ``-1``: an unusable row."""
+def _set_rows(d: Path | str, m: dict[str, Any], base: int,
+              sel: Selection | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(file, offset, size, key digest) of every index row of one set (that ``sel`` keeps), in index order, read a
+    row group at a time (what a build holds beyond these 24 bytes a row is one group's columns; a selection's
+    mask is a byte a row of the set); file ``-1``: an unusable row."""
     names = pa.array([s["path"] for s in m["shards"]], pa.string())
     shard_bytes = np.asarray([s["bytes"] for s in m["shards"]] + [0], np.int64)  # [-1]: no shard, 0 bytes
     max_size = min(max_sample_bytes(), np.iinfo(np.int32).max)
     ip = storage.join(d, m.get("index", INDEX_NAME))
+    max_rows = sum(int(s["num_samples"]) for s in m["shards"])
     files, offsets, sizes, digests = [], [], [], []
+    pos = 0
     try:
-        for t in iter_index(ip, ["key", "shard", "offset", "size"],
-                            max_rows=sum(int(s["num_samples"]) for s in m["shards"])):
+        kept = None if sel is None else sel.kept_mask(m, read_index(ip, ["key"], max_rows=max_rows).column("key"),
+                                                      storage.display(str(d)))
+        for t in iter_index(ip, ["key", "shard", "offset", "size"], max_rows=max_rows):
+            if kept is not None:
+                pos, t = pos + t.num_rows, t.filter(pa.array(kept[pos:pos + t.num_rows]))
             shard = pc.index_in(t.column("shard").cast(pa.string()), value_set=names)
             fidx = np.asarray(pc.fill_null(shard, -1).to_numpy(zero_copy_only=False), np.int64)
             off, off_ok = _int_column(t, "offset")
@@ -171,7 +190,7 @@ def _set_rows(d: Path | str, m: dict[str, Any], base: int) -> tuple[np.ndarray, 
                     "they will be counted as index_mismatch when drawn", ip, bad)
     got = np.bincount(f[f >= 0], minlength=len(names))
     for i, s in enumerate(m["shards"]):
-        if got[i] != int(s["num_samples"]):
+        if sel is None and got[i] != int(s["num_samples"]):
             log.warning("%s: %d index rows for shard %s, manifest says %s", ip, got[i], s["path"], s["num_samples"])
     return (np.where(f >= 0, f + base, -1).astype(np.int32), np.concatenate(offsets) if offsets else np.zeros(0, np.int64),
             np.concatenate(sizes) if sizes else np.zeros(0, np.int32),
@@ -181,9 +200,12 @@ def _set_rows(d: Path | str, m: dict[str, Any], base: int) -> tuple[np.ndarray, 
 class SourceIndex:
     """The samples of one mixture source (one or several sets), addressable by id."""
 
-    def __init__(self, set_dirs: Sequence[Path | str], *, cache_root: Path | None | bool = None):
+    def __init__(self, set_dirs: Sequence[Path | str], *, cache_root: Path | None | bool = None,
+                 selection: str | os.PathLike | None = None):
         self.set_dirs = [d if storage.is_remote(d) else Path(d) for d in set_dirs]
+        self.selection = None if selection is None else os.fspath(selection)
         self.shard_paths: list[str] = []
+        self.remote_shards: dict[str, tuple[str, int]] = {}  # url → (sha256, bytes) as the manifests record them
         counts: list[int] = []
         h = hashlib.sha256(f"v{CACHE_VERSION}".encode())
         self._manifests = []
@@ -192,9 +214,16 @@ class SourceIndex:
             self._manifests.append(m)
             for s in m["shards"]:
                 self.shard_paths.append(str(storage.join(d, s["path"])))
+                if storage.is_remote(d):
+                    self.remote_shards[self.shard_paths[-1]] = (str(s["sha256"]), int(s["bytes"]))
                 counts.append(int(s["num_samples"]))
                 h.update(f"{s['path']}:{s['sha256']}:{s['num_samples']};".encode())
             h.update(b"|")
+        if self.selection is not None:  # fail now, before any index is read, when it was made for other sets
+            sel = open_selection(self.selection)
+            for d, m in zip(self.set_dirs, self._manifests):
+                sel.find_set(m, storage.display(str(d)))
+            h.update(f"selection:{sel.digest}|".encode())
         self.digest = h.hexdigest()[:32]
         for d, m in zip(self.set_dirs, self._manifests):  # the cache also follows edits of the index files
             h.update(f"{m.get('index_sha256', '')}|".encode())  # what the index's bytes are, where recorded
@@ -217,22 +246,28 @@ class SourceIndex:
         if cache_root is not False:
             root = index_cache.default_root() if cache_root in (None, True) else Path(cache_root)  # type: ignore[arg-type]
             self._cache_dir = root / self._cache_key
+        if self.selection is not None:  # the source is the kept samples: its size comes from the filtered index
+            self.n = len(self.arrays()["file"])
+            self.shard_counts = _shard_counts(self.arrays()["file"], len(self.shard_paths))
 
     # ------------------------------------------------------------------------------------------ loading
     def _build(self) -> dict[str, np.ndarray]:
         files, offsets, sizes, digests = [], [], [], []
         base = 0
+        sel = None if self.selection is None else open_selection(self.selection)
+        expected = 0
         for d, m in zip(self.set_dirs, self._manifests):
-            f, o, z, k = _set_rows(d, m, base)
+            f, o, z, k = _set_rows(d, m, base, sel)
             files.append(f)
             offsets.append(o)
             sizes.append(z)
             digests.append(k)
+            expected += len(f) if sel is not None else sum(int(s["num_samples"]) for s in m["shards"])
             base += len(m["shards"])
         f = np.concatenate(files) if files else np.zeros(0, np.int32)
-        if len(f) != self.n:
+        if len(f) != expected:
             raise StreamIndexError(f"{', '.join(str(d) for d in self.set_dirs)}: the index has {len(f)} rows, "
-                                   f"the manifest{'s' if len(self.set_dirs) > 1 else ''} {self.n} samples")
+                                   f"the manifest{'s' if len(self.set_dirs) > 1 else ''} {expected} samples")
         o = np.concatenate(offsets) if offsets else np.zeros(0, np.int64)
         z = np.concatenate(sizes) if sizes else np.zeros(0, np.int32)
         k = np.concatenate(digests) if digests else np.zeros(0, np.uint64)
@@ -242,7 +277,8 @@ class SourceIndex:
         return {"file": f, "offset": o, "size": z, "keyhash": k}
 
     def _load_cached(self) -> dict[str, np.ndarray] | None:
-        return None if self._cache_dir is None else index_cache.load(self._cache_dir, self.n)
+        n = None if self.selection is not None else self.n
+        return None if self._cache_dir is None else index_cache.load(self._cache_dir, n)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The arrays, memory-mapped from the node's cache when it has them. The first process of a node to
@@ -255,7 +291,7 @@ class SourceIndex:
                     arrs = self._load_cached()  # built by another process while this one waited
                     if arrs is None:
                         arrs = self._build()
-                        if writable and index_cache.write(self._cache_dir, arrs, self.n):
+                        if writable and index_cache.write(self._cache_dir, arrs, len(arrs["file"])):
                             arrs = self._load_cached() or arrs
                         else:
                             self._cache_dir = None

@@ -20,13 +20,15 @@ import os
 from collections import deque
 from pathlib import Path
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Sequence, TypeVar
 
 from ...parallel import compute_threads
 from ..converter import ConversionError
 from ..plan import ConvertSpec, Plan
 from ..units import run_unit
 from . import OnDone
+
+T = TypeVar("T")
 
 LOCAL_NUM_CPUS = 2
 #: tasks kept in flight per cluster CPU: enough to hide scheduling gaps, few enough to keep the driver light
@@ -85,6 +87,32 @@ class RayExecutor:
         run_units_ray(spec, plan, todo, on_done, address=self.address)
 
 
+def run_windowed(ray: Any, submit: Callable[[T], Any], items: Sequence[T], on_done: Callable[[T, Any], None],
+                 what: Callable[[T], str]) -> None:
+    """``submit(item)`` (a Ray task) for every item, ``IN_FLIGHT_PER_CPU`` per cluster CPU in flight;
+    ``on_done(item, result)`` here, in completion order. An error or Ctrl-C cancels the tasks still running."""
+    cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
+    window = max(2, IN_FLIGHT_PER_CPU * cpus)
+    queue = deque(items)
+    running: dict[Any, T] = {}
+    try:
+        while queue or running:
+            while queue and len(running) < window:
+                item = queue.popleft()
+                running[submit(item)] = item
+            ready, _ = ray.wait(list(running), num_returns=1)
+            for ref in ready:
+                item = running.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayError as e:
+                    raise ConversionError(f"--executor ray: {what(item)} failed: {e}") from e
+                on_done(item, result)
+    finally:
+        for ref in running:  # do not leave orphan tasks writing
+            ray.cancel(ref, force=True)
+
+
 def run_tasks_ray(fn: Callable[[Any, Any], Any], shared: Any, tasks: Sequence[Any], *,
                   on_result: Callable[[int, Any], None], address: str | None = None,
                   describe: Callable[[int], str] = lambda i: f"task {i}") -> None:
@@ -98,26 +126,7 @@ def run_tasks_ray(fn: Callable[[Any, Any], Any], shared: Any, tasks: Sequence[An
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(_in_one_thread)
         shared_ref = ray.put(shared)
-        cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
-        window = max(2, IN_FLIGHT_PER_CPU * cpus)
-        queue = deque(range(len(tasks)))
-        running: dict[Any, int] = {}
-        try:
-            while queue or running:
-                while queue and len(running) < window:
-                    i = queue.popleft()
-                    running[remote.remote(fn, shared_ref, tasks[i])] = i
-                ready, _ = ray.wait(list(running), num_returns=1)
-                for ref in ready:
-                    i = running.pop(ref)
-                    try:
-                        result = ray.get(ref)
-                    except ray.exceptions.RayError as e:
-                        raise ConversionError(f"--executor ray: {describe(i)} failed: {e}") from e
-                    on_result(i, result)
-        finally:
-            for ref in running:  # an error or Ctrl-C: do not leave orphan tasks writing into the output
-                ray.cancel(ref, force=True)
+        run_windowed(ray, lambda i: remote.remote(fn, shared_ref, tasks[i]), range(len(tasks)), on_result, describe)
     finally:
         if started:
             ray.shutdown()
