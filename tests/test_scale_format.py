@@ -119,3 +119,26 @@ def test_the_plans_inputs_live_in_one_buffer():
     assert list(ItemList.of([""])) == [""] and len(ItemList.of(["", ""])) == 2
     with pytest.raises(IndexError):
         items[3]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 3000), st.integers(0, 900)), max_size=60), st.integers(1, 7),
+       st.integers(1, 9000), st.integers(1, 9))
+def test_the_cut_of_the_second_pass_is_the_sinks(tmp_path_factory, sizes, max_count, max_bytes, chunk):
+    """shard writes every new shard on its own; where each one ends must be where one ShardSink ends it."""
+    import numpy as np
+
+    from defm_data.format.shards import ShardSink, member_bytes, sample_size_estimate
+    from defm_data.sets.shard_layout import ShardCutter
+
+    members = [{"json": b"j" * a, "depth.zst": b"d" * b} for a, b in sizes]
+    sink = ShardSink(tmp_path_factory.mktemp("cut"), "c", max_count=max_count, max_bytes=max_bytes)
+    for i, m in enumerate(members):
+        sink.add(f"k{i}", m, {})
+    shards, _ = sink.close()
+    cutter = ShardCutter(max_count=max_count, max_bytes=max_bytes)
+    out = np.asarray([len(member_bytes(f"k{i}", m)) for i, m in enumerate(members)], np.int64)
+    est = np.asarray([sample_size_estimate(m) for m in members], np.int64)
+    for a in range(0, len(members), chunk):
+        cutter.feed(out[a:a + chunk], est[a:a + chunk])
+    assert np.diff(cutter.cuts()).tolist() == [s.num_samples for s in shards]

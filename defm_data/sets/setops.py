@@ -36,7 +36,7 @@ from ..convert.units import UNITS_DIR
 from .passes import (MERGE_LOCK, PASS_FILE, Journal, PassOptions, PassProgress, digest_of, file_identity,
                      run_pass)
 from .reader import ReadErrors
-from .shard_layout import SelectionError, cut_shards, repeated_keys, select
+from .shard_layout import SelectionError, ShardCutter, repeated_keys, select
 from .shard_scan import SCAN_DIR, SPOOL_DIR, ScanJob, column, merged_errors, read_scan, scan_input, spool_path
 from .shard_write import FRAGMENTS_DIR, LAYOUT_DIR, BuildJob, finish_set, save_layout, write_shard
 from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT
@@ -225,12 +225,17 @@ def _decide_and_write(ins: list[SetInput], out: str | Path, val_out: str | Path 
                 out[j] = k
         return out
 
-    hashes = column(work, n_in, "hash", np.uint64)
+    hashes = column(work, starts, "hash", np.uint64)
     mask = np.ones(len(hashes), bool)
-    for f in [f for f in (keep, chosen.row_filter() if chosen is not None else None) if f is not None]:
+    filters = [f for f in (keep, chosen.row_filter() if chosen is not None else None) if f is not None]
+    for f in filters:
         mask &= np.concatenate([np.asarray(f(read_scan(work, i)), bool) for i in range(n_in)] or [mask])
-    rows_in = np.flatnonzero(mask)
-    if repeated_keys(hashes[rows_in], lambda rows: keys_of(rows_in[rows])):
+    if filters:
+        rows_in = np.flatnonzero(mask)
+        repeated = repeated_keys(hashes[rows_in], lambda rows: keys_of(rows_in[rows]))
+    else:
+        repeated = repeated_keys(hashes, keys_of)
+    if repeated:
         raise SetOpError("the inputs share sample keys; merging them would duplicate samples")
     try:
         sel = select(hashes, mask, val_fraction=val_fraction, target_count=target_count, keys_of=keys_of)
@@ -246,13 +251,13 @@ def _decide_and_write(ins: list[SetInput], out: str | Path, val_out: str | Path 
     roles = {"out": (_location(out), sel.out)}
     if val_fraction and sel.val.any():
         roles["val"] = (_location(val_out), sel.val)
-    out_size, estimate = column(work, n_in, "out_size", np.int64), column(work, n_in, "estimate", np.int64)
     sources_local = tuple(str(spool_path(work, i)) if storage.is_remote(sp) else str(sp)
                           for i, (sp, _) in enumerate(shards))
+    cuts_of = _cut_roles(work, starts, {role: wanted for role, (_, wanted) in roles.items()}, sps, msb)
     written = {}
     for role, (od, wanted) in roles.items():
         rows = np.flatnonzero(wanted)
-        cuts = cut_shards(out_size[rows], estimate[rows], max_count=sps, max_bytes=msb)
+        cuts = cuts_of[role]
         save_layout(work, role, rows, cuts, starts)
         plan = _RolePlan(role, src.replace("+", "_"), cuts, digest_of([jr.fingerprint, role, sps, msb,
                                                                         _array_digest(rows)]),
@@ -265,6 +270,19 @@ def _decide_and_write(ins: list[SetInput], out: str | Path, val_out: str | Path 
             options["selection"] = {**chosen.record, "dropped": dropped}
         written[role] = _write(ins, od, plan, work, src, options, skipped, dropped, overwrite, on_pass)
     return written
+
+
+def _cut_roles(work: Path, starts: np.ndarray, wanted: dict[str, np.ndarray], sps: int,
+               msb: int) -> dict[str, np.ndarray]:
+    """Each new set's shard cuts, from one input shard's sizes at a time."""
+    cutters = {role: ShardCutter(max_count=sps, max_bytes=msb) for role in wanted}
+    for i in range(len(starts) - 1):
+        t = read_scan(work, i, ["out_size", "estimate"])
+        size, est = t.column(0).to_numpy(), t.column(1).to_numpy()
+        for role, mask in wanted.items():
+            m = mask[starts[i]:starts[i + 1]]
+            cutters[role].feed(size[m], est[m])
+    return {role: c.cuts() for role, c in cutters.items()}
 
 
 def _array_digest(a: np.ndarray) -> str:

@@ -6,8 +6,8 @@ bytes a column a sample; never a Python object per sample):
 * :func:`repeated_keys`: keys that appear more than once (by their seeded 64-bit hash, then compared as strings);
 * :func:`~defm_data.convert.curation.first_by_hash`: the ``n`` samples of a mask that rank first by
   ``(hash, key)`` — the rule of the split and the subsample, exactly as sorting every key would decide;
-* :func:`cut_shards`: where :class:`~defm_data.format.shards.ShardSink` would close each shard for a sequence of
-  samples, so the second pass can write every shard on its own, in parallel, to the bytes one sink writes.
+* :class:`ShardCutter`: where :class:`~defm_data.format.shards.ShardSink` would close each shard for a sequence
+  of samples, so the second pass can write every shard on its own, in parallel, to the bytes one sink writes.
 
 A mask over the input rows (``keep``) is where a selection plugs in: it narrows what the split and the
 subsample choose from.
@@ -20,10 +20,6 @@ from typing import Callable
 import numpy as np
 
 from ..convert.curation import first_by_hash
-
-#: how far :func:`cut_shards` looks ahead at a time for a shard's end
-_LOOKAHEAD = 4096
-
 
 def repeated_keys(hashes: np.ndarray, keys_of: Callable[[np.ndarray], list[str]]) -> list[str]:
     """Keys of more than one row; ``keys_of(rows)`` gives the keys of some rows (only those whose hash repeats
@@ -71,28 +67,31 @@ def select(hashes: np.ndarray, keep: np.ndarray, *, val_fraction: float, target_
     return Selection(first_by_hash(hashes, train, target_count, keys_of), val)
 
 
-def cut_shards(out_size: np.ndarray, estimate: np.ndarray, *, max_count: int, max_bytes: int) -> np.ndarray:
-    """The first sample of every shard (and, last, the number of samples) for samples written in this order:
-    a shard closes before the sample that would make it hold more than ``max_count`` samples, or take it past
-    ``max_bytes`` (its bytes so far plus the sample's ``estimate``; a shard always takes its first sample).
-    ``out_size[j]``: the bytes sample ``j`` adds. The same cut as :class:`~defm_data.format.shards.ShardSink`."""
-    n = len(out_size)
-    before = np.zeros(n + 1, np.int64)
-    np.cumsum(out_size, out=before[1:])  # bytes before sample j: before[j]
-    starts = [0] if n else []
-    s = 0
-    while s < n:
-        end = min(n, s + max_count)
-        j = s + 1
-        stop = end
-        while j < end:  # the first sample after s that no longer fits
-            hi = min(end, j + _LOOKAHEAD)
-            over = np.flatnonzero(before[j:hi] - before[s] + estimate[j:hi] > max_bytes)
-            if len(over):
-                stop = j + int(over[0])
-                break
-            j = hi
-        if stop < n:
-            starts.append(stop)
-        s = stop
-    return np.asarray(starts + [n], np.int64)
+class ShardCutter:
+    """Where :class:`~defm_data.format.shards.ShardSink` closes each shard, for samples fed in the order they are
+    written, a chunk at a time (an input shard's chosen rows): a shard closes before the sample that would make it
+    hold more than ``max_count`` samples, or take it past ``max_bytes`` (its bytes so far plus the sample's
+    ``estimate``; a shard always takes its first sample). ``out_size``: the bytes a sample adds. What it holds is
+    the shard being cut and the cuts, never a column of every sample."""
+
+    def __init__(self, *, max_count: int, max_bytes: int):
+        self.max_count, self.max_bytes = max_count, max_bytes
+        self.starts: list[int] = []  # the first sample of every shard
+        self.seen = 0
+        self._count = 0
+        self._bytes = 0
+
+    def feed(self, out_size: np.ndarray, estimate: np.ndarray) -> None:
+        count, held = self._count, self._bytes
+        for j, (size, est) in enumerate(zip(out_size.tolist(), estimate.tolist())):
+            if not count or count >= self.max_count or held + est > self.max_bytes:
+                self.starts.append(self.seen + j)
+                count, held = 0, 0
+            count += 1
+            held += size
+        self._count, self._bytes = count, held
+        self.seen += len(out_size)
+
+    def cuts(self) -> np.ndarray:
+        """The first sample of every shard and, last, the number of samples."""
+        return np.asarray(self.starts + [self.seen], np.int64)

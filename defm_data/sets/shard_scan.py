@@ -121,11 +121,15 @@ def read_scan(work: str | Path, i: int, columns: list[str] | None = None) -> pa.
     return t.select(columns) if columns is not None else t
 
 
-def column(work: str | Path, n: int, name: str, dtype: Any) -> np.ndarray:
-    """One column of every input shard's table, concatenated in input order (a numpy array: 8 bytes a sample for
-    the integer columns, never a Python object per sample)."""
-    parts = [np.asarray(read_scan(work, i, [name]).column(0).to_numpy(), dtype) for i in range(n)]
-    return np.concatenate(parts) if parts else np.zeros(0, dtype)
+def column(work: str | Path, starts: np.ndarray, name: str, dtype: Any) -> np.ndarray:
+    """One column of every input shard's table, in input order (``starts``: each table's first row, and the
+    total last): a numpy array of 8 bytes a sample for the integer columns, never a Python object per sample.
+    Each table's mapping is let go as soon as its column is copied out: thousands alive at once would hold their
+    pages too."""
+    out = np.empty(int(starts[-1]), dtype)
+    for i in range(len(starts) - 1):
+        out[starts[i]:starts[i + 1]] = read_scan(work, i, [name]).column(0).to_numpy()
+    return out
 
 
 def merged_errors(results: list[dict[str, Any]]) -> ReadErrors:
