@@ -4,9 +4,9 @@ Sets of 16×16 synthetic frames (uint16 mm codes that differ per sample, 1000 pe
 the format's own writer (encode_sample, the shard writer, the streamed index writer), in two processes, and
 cached under ``--cache`` (default ``/tmp/defm_bench_scale``) between runs. Each pass runs in a fresh process that
 reports its wall and CPU seconds and its peak RSS (VmHWM; with workers, the largest of its workers too), and its
-RSS before the pass starts (imports). The growth exponent is ``log(x_1M / x_100k) / log(10)``: 1.0 is linear time;
-for memory it is taken over what the pass adds beyond its imports and beyond the index's own columns (the Arrow
-size of ``index.parquet``), so 0 means flat.
+RSS before the pass starts (imports). The time exponent is ``log(t_1M / t_100k) / log(10)`` of CPU seconds (1.0 is
+linear); for memory the table prints what the pass adds beyond its imports and how much more that is at 1 M than at
+100 k beyond the index's own columns (the Arrow size of ``index.parquet``): about 0 is flat.
 
 Passes: ``verify``, ``verify --no-decode``, ``shard A B`` (merge of two sets of N into 2N), ``shard
 --val-fraction 0.05``, ``shard --target-count N/2``, ``stats`` (cold, one worker), ``inspect``, the conversion
@@ -222,8 +222,8 @@ def _print_row(name: str, version: str, n: int, got: dict) -> None:
 
 
 def _added(got: dict) -> float:
-    """What the pass adds beyond its imports and the index's own columns."""
-    return max(got["peak"], got["workers_peak"]) - got["before"] - got["index_columns"]
+    """What the pass adds to its process beyond its imports."""
+    return max(got["peak"], got["workers_peak"]) - got["before"]
 
 
 def _print_table(results: dict, sizes: list[int]) -> None:
@@ -231,17 +231,21 @@ def _print_table(results: dict, sizes: list[int]) -> None:
         return
     small, large = sizes[0], sizes[-1]
     ratio = large / small
-    print(f"growth from {small} to {large} samples (exponent: 1 = linear time, 0 = flat memory)")
-    print(f"{'pass':16s} {'version':12s} {'time s':>17s} {'peak MB':>15s} {'t exp':>6s} {'mem exp':>8s}")
+    print(f"growth from {small} to {large} samples: CPU seconds (this machine's wall clock follows its load); "
+          f"peak RSS; what the pass adds beyond its imports, and beyond that the index's own columns (its Arrow size "
+          f"at {large}); exponents: 1 = linear, 0 = flat")
+    print(f"{'pass':16s} {'version':12s} {'CPU s':>17s} {'peak MB':>15s} {'added MB':>15s} {'index MB':>9s} "
+          f"{'t exp':>6s} {'beyond the index':>17s}")
     for name, by_version in results.items():
         for version, by_n in by_version.items():
             a, b = by_n.get(small, {}), by_n.get(large, {})
-            if "wall" not in a or "wall" not in b:
+            if "cpu" not in a or "cpu" not in b:
                 continue
             pa_, pb = max(a["peak"], a["workers_peak"]), max(b["peak"], b["workers_peak"])
-            mem = exponent(max(_added(a), 1e6), max(_added(b), 1e6), ratio)
-            print(f"{name:16s} {version:12s} {a['wall']:8.1f} {b['wall']:8.1f} {pa_ / 1e6:7.0f} {pb / 1e6:7.0f} "
-                  f"{exponent(a['wall'], b['wall'], ratio):6.2f} {mem:8.2f}")
+            beyond = _added(b) - b["index_columns"] - max(0.0, _added(a) - a["index_columns"])
+            print(f"{name:16s} {version:12s} {a['cpu']:8.1f} {b['cpu']:8.1f} {pa_ / 1e6:7.0f} {pb / 1e6:7.0f} "
+                  f"{_added(a) / 1e6:7.0f} {_added(b) / 1e6:7.0f} {b['index_columns'] / 1e6:9.0f} "
+                  f"{exponent(a['cpu'], b['cpu'], ratio):6.2f} {beyond / 1e6:+14.0f} MB")
 
 
 if __name__ == "__main__":
