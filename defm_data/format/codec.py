@@ -20,7 +20,7 @@ The filter and level were chosen with ``benchmarks/bench_codec.py`` (table in th
 from __future__ import annotations
 
 import threading
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import zstandard
@@ -113,7 +113,7 @@ def array_layout(storage: Any, *, dtypes: tuple[str, ...] = ARRAY_DTYPES) -> tup
     return dtype, (shape[0], shape[1]), filt, expected
 
 
-def _decompress_bounded(payload: bytes, expected: int, what: str) -> bytes | np.ndarray:
+def _decompress_bounded(payload: bytes, expected: int, what: Callable[[], str]) -> bytes | np.ndarray:
     """The frame's content, which must be exactly ``expected`` bytes; never allocates more than that.
 
     python-zstandard sizes its output from the frame header, so the header is read first: a frame declaring
@@ -127,7 +127,7 @@ def _decompress_bounded(payload: bytes, expected: int, what: str) -> bytes | np.
     declared = params.content_size
     if declared != zstandard.CONTENTSIZE_UNKNOWN:
         if declared != expected:
-            raise CodecError(f"zstd frame declares {declared} bytes, {what} = {expected}")
+            raise CodecError(f"zstd frame declares {declared} bytes, {what()} = {expected}")
         try:
             return _decompressor().decompress(payload, max_output_size=expected)
         except zstandard.ZstdError as e:
@@ -144,24 +144,25 @@ def _decompress_bounded(payload: bytes, expected: int, what: str) -> bytes | np.
                 break
             got += n
         if got == expected and reader.read(1):  # also finishes the frame, which checks its checksum
-            raise CodecError(f"zstd frame decodes to more than {what} = {expected} bytes")
+            raise CodecError(f"zstd frame decodes to more than {what()} = {expected} bytes")
     except zstandard.ZstdError as e:
         raise CodecError(f"zstd: {e}") from e
     if got != expected:
-        raise CodecError(f"decoded {got} bytes, {what} = {expected}")
+        raise CodecError(f"decoded {got} bytes, {what()} = {expected}")
     return out
 
 
 def decode_array(payload: bytes, storage: dict[str, Any], *, dtypes: tuple[str, ...] = ARRAY_DTYPES) -> np.ndarray:
     """Inverse of :func:`encode_array`; raises :class:`CodecError` on any mismatch, in bounded memory."""
     dtype, shape, filt, expected = array_layout(storage, dtypes=dtypes)
-    raw = _decompress_bounded(payload, expected, f"record says {list(shape)}×{dtype.str}")
+    # every sample read comes here: the message is made only for a frame that fails
+    raw = _decompress_bounded(payload, expected, lambda: f"record says {list(shape)}×{dtype.str}")
     if len(raw) != expected:
         raise CodecError(f"decoded {len(raw)} bytes, record says {list(shape)}×{dtype.str} = {expected}")
+    if filt != "shuffle" or dtype.itemsize == 1:
+        return np.frombuffer(raw, dtype).reshape(shape)
     a = raw if isinstance(raw, np.ndarray) else np.frombuffer(raw, np.uint8)
-    if filt == "shuffle" and dtype.itemsize > 1:
-        a = a.reshape(dtype.itemsize, -1).T.reshape(-1)
-    return np.ascontiguousarray(a).view(dtype).reshape(shape)
+    return np.ascontiguousarray(a.reshape(dtype.itemsize, -1).T.reshape(-1)).view(dtype).reshape(shape)
 
 
 def check_divisor(divisor: Any) -> float:

@@ -107,7 +107,7 @@ class ShardFiles:
         a fifth of the stream's time)."""
         if offset < 0 or not 0 < size <= max_sample_bytes():
             raise SampleReadError("index_mismatch", f"{path}: impossible sample range {size} bytes at {offset}")
-        if storage.is_remote(path):
+        if path not in self._fds and storage.is_remote(path):  # an open descriptor: a local shard
             return self._read_remote(path, offset, size)
         fd = self._fd(path)
         if len(self._buf) < size:
