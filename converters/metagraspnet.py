@@ -12,7 +12,6 @@ The MetaGraspNet "V2" paper uses the same repository and layout **(U)**.
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -20,6 +19,7 @@ from typing import Iterator
 import numpy as np
 
 from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, SkipInput, option, register
+from defm_data.convert.sources.common import SideFileError, read_json
 from defm_data.convert.sources.depthio import DepthReadError, read_npz_member
 from defm_data.format.sample import DepthSample, Intrinsics
 
@@ -58,11 +58,13 @@ class MetaGraspNet(Converter):
         p = self.path(item)
         cam = p.with_name(f"{p.stem}_camera_params.json")
         try:
-            data = json.loads(cam.read_text())
+            data = read_json(cam)
             fx, fy = float(data["fx"]), float(data["fy"])
-        except FileNotFoundError:
-            raise SkipInput("no_camera_params", f"{item}: {cam.name} is missing") from None
-        except (OSError, ValueError, KeyError, TypeError) as e:
+        except SideFileError as e:
+            if e.missing:
+                raise SkipInput("no_camera_params", f"{item}: {cam.name} is missing") from None
+            raise SkipInput("bad_camera_params", f"{item}: {e}") from None
+        except (ValueError, KeyError, TypeError) as e:
             raise SkipInput("bad_camera_params", f"{item}: {cam.name}: {e!r}") from None
         if not (fx > 0 and fy > 0):
             raise SkipInput("bad_camera_params", f"{item}: {cam.name}: fx={fx}, fy={fy}")

@@ -20,7 +20,6 @@ used (``extra.fov_from``).
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +29,7 @@ import numpy as np
 
 from defm_data.convert.sources import raygeom
 from defm_data.convert.converter import ConversionError, ConverterOptions, SkipInput, option, register
-from defm_data.convert.sources.common import SideFileError, Uint16PngConverter, find_part, read_text
+from defm_data.convert.sources.common import SideFileError, Uint16PngConverter, find_part, read_json
 from defm_data.format.sample import DepthSample, Intrinsics
 
 DOMAINS = {"zbuffer": "depth_zbuffer", "euclidean": "depth_euclidean"}
@@ -51,12 +50,9 @@ class TaskonomyOptions(ConverterOptions):
 
 def read_fov(path: Path) -> float:
     """``field_of_view_rads`` from a Taskonomy point-info JSON."""
-    text = read_text(path)
+    data = read_json(path)
     try:
-        data = json.loads(text)
         fov = float(data["field_of_view_rads"])
-    except json.JSONDecodeError as e:
-        raise SideFileError(f"{path}: not valid JSON ({e})") from None
     except (KeyError, TypeError, ValueError):
         raise SideFileError(f"{path}: no numeric field_of_view_rads") from None
     if not 0 < fov < math.pi:

@@ -65,3 +65,25 @@ def batched(items: Iterable[T], n: int) -> Iterator[list[T]]:
     it = iter(items)
     while batch := list(itertools.islice(it, n)):
         yield batch
+
+
+def path_problem(path: str | os.PathLike) -> str:
+    """What stands in the way of ``path``, as words that follow it ("x does not exist", "x is a file"), for a
+    message that must not say "does not exist" of a file that does: a dangling link, a folder that may not be
+    entered, a file where a folder was expected."""
+    p = Path(path)
+    try:
+        os.stat(p)
+    except FileNotFoundError:
+        if os.path.islink(p):
+            return f"is a link to {os.readlink(p)}, which does not exist"
+        return "does not exist"
+    except PermissionError:
+        return "cannot be reached (permission denied)"
+    except NotADirectoryError:
+        return "cannot exist: a part of its path is a file, not a folder"
+    except OSError as e:
+        return f"cannot be reached ({e.strerror or e})"
+    if p.is_dir():
+        return "is a folder"
+    return "is a file" if p.is_file() else "is not a regular file or folder"

@@ -34,6 +34,7 @@ from typing import Any, ClassVar, Iterator
 
 from ..format.sample import DepthSample
 from ..errors import DefmError
+from ..util import path_problem
 from .inputs import InputPolicy, InputTree
 
 
@@ -138,7 +139,7 @@ class Converter:
             if self.root is None:
                 raise ConversionError(f"{self.name}: an input path is required")
             if not self.root.exists():
-                raise ConversionError(f"{self.name}: input {self.root} does not exist")
+                raise ConversionError(f"{self.name}: input {self.root} {path_problem(self.root)}")
         self.validate()
 
     def validate(self) -> None:

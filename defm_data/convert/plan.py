@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
 from ..format import manifest as mf
+from ..format.bounded import load_json, parse_json
+from ..format.limits import max_manifest_bytes
 from ..format.outdir import PLAN_DIR, shared_write, shared_write_json
 from ..format.shards import DEFAULT_MAX_BYTES, DEFAULT_MAX_COUNT
 from ..util import seeded_hash64
@@ -165,7 +166,7 @@ def saved_plan_matches(out: Path, plan: Plan) -> bool:
 def plan_record_matches(raw: bytes, plan: Plan) -> bool:
     """True when ``raw`` (a saved ``plan.json``, local or remote) records this plan."""
     try:
-        return json.loads(raw) == _plan_record(plan)[1]
+        return parse_json(raw, "plan.json", max_bytes=max_manifest_bytes()) == _plan_record(plan)[1]
     except ValueError:
         return False
 
@@ -175,7 +176,7 @@ def save_or_check_plan(out: Path, plan: Plan) -> None:
     body, record = _plan_record(plan)
     if pj.exists():
         try:
-            old = json.loads(pj.read_text())
+            old = load_json(pj, max_bytes=max_manifest_bytes(), what="plan")
         except ValueError:
             old = {}
         if old != record:
@@ -194,7 +195,7 @@ def save_or_check_plan(out: Path, plan: Plan) -> None:
 def load_input_report(out: Path) -> tuple[dict[str, dict], dict[str, dict]]:
     """(skipped, ignored) recorded when the plan was made (the frozen enumeration's, for every part alike)."""
     try:
-        data = json.loads((out / PLAN_DIR / INPUTS_FILE).read_text())
+        data = load_json(out / PLAN_DIR / INPUTS_FILE, max_bytes=max_manifest_bytes(), what="input report")
         return dict(data.get("skipped") or {}), dict(data.get("ignored") or {})
     except (OSError, ValueError, AttributeError):
         return {}, {}

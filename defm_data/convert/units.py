@@ -19,6 +19,8 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 from ..format import manifest as mf
+from ..format.bounded import ParseError, load_json
+from ..format.limits import max_manifest_bytes
 from ..format.outdir import UNITS_DIR, writing
 from ..format.keys import make_key
 from ..format.record import encode_sample_with_depth
@@ -286,8 +288,8 @@ def load_unit_record(out: Path, u: int) -> dict[str, Any] | None:
     if not p.exists():
         return None
     try:
-        rec = json.loads(p.read_text())
-    except json.JSONDecodeError:
+        rec = load_json(p, max_bytes=max_manifest_bytes(), what="unit record")
+    except ParseError:
         return None
     for s in rec["shards"]:
         sp = out / s["path"]

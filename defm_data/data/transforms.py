@@ -48,7 +48,6 @@ The two agree exactly when no resize is needed; with a resize they differ near h
 """
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any, Sequence
@@ -57,6 +56,13 @@ import numpy as np
 import torch
 
 from . import log1p3_cpu
+from ..errors import DefmError
+from ..format.bounded import load_json
+from ..util import path_problem
+
+
+class StatsFileError(DefmError, ValueError):
+    """A stats.json that cannot be used as normalisation constants (the message names it)."""
 
 PRESETS = ("paper", "defm")
 
@@ -71,12 +77,9 @@ _DEFM_MAX_C2 = 9.0  # log1p(9) == log(10): the release's mid-range scale
 def load_stats(path: str | Path) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
     """Read ``{"mean": [3 floats], "std": [3 floats], ...}`` from a stats.json; returns ``(mean, std)``."""
     p = Path(path)
-    try:
-        data = json.loads(p.read_text())
-    except OSError as e:
-        raise FileNotFoundError(f"{p}: cannot read stats file ({e})") from e
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{p}: not valid JSON ({e})") from e
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: cannot read stats file (it {path_problem(p)})")
+    data = load_json(p, what="stats file", error=StatsFileError)
     if not isinstance(data, dict) or "mean" not in data or "std" not in data:
         raise ValueError(f"{p}: stats file needs 'mean' and 'std' keys")
     try:

@@ -44,6 +44,7 @@ from ..data.resample import RESAMPLE
 from ..data.transforms import INPUT_ORDERS
 from ..data.transforms import PRESETS as LOG1P3_PRESETS
 from ..data.transforms import prepare_input
+from ..format.bounded import ParseError, load_json
 from ..format.manifest import load_manifest, resolve_set_dir
 from ..models.encoder import KINDS, Encoder, as_encoder, make_transform
 from ..sets.reader import iter_samples
@@ -319,18 +320,22 @@ def _save(dirpath: Path, fs: FeatureSet, inputs: dict[str, Any]) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+#: a feature cache's key list (~100 bytes a key): large enough for a 10 M-sample evaluation set
+_MAX_KEYS_BYTES = 1 << 30
+
+
 def _load(dirpath: Path, inputs: dict[str, Any], dense: bool) -> FeatureSet | None:
     try:
-        meta = json.loads((dirpath / "meta.json").read_text())
-    except (OSError, json.JSONDecodeError):
+        meta = load_json(dirpath / "meta.json", what="feature cache entry")
+    except ParseError:
         return None
-    if meta.get("inputs") != inputs or (dense and not meta.get("has_dense")):
+    if not isinstance(meta, dict) or meta.get("inputs") != inputs or (dense and not meta.get("has_dense")):
         return None
     try:
         def arr(name: str, mmap: bool = False) -> np.ndarray:
             return np.load(dirpath / name, allow_pickle=False, mmap_mode="r" if mmap else None)
 
-        keys = json.loads((dirpath / "keys.json").read_text())
+        keys = load_json(dirpath / "keys.json", max_bytes=_MAX_KEYS_BYTES, what="feature cache keys")
         seg = None
         if dense and meta.get("has_seg"):
             flat, shapes = arr("seg_flat.npy"), arr("seg_shapes.npy")
@@ -339,7 +344,7 @@ def _load(dirpath: Path, inputs: dict[str, Any], dense: bool) -> FeatureSet | No
         fs = FeatureSet(keys=keys, global_feats=arr("global.npy"), pooled=arr("pooled.npy"), labels=arr("labels.npy"),
                         dense=arr("dense.npy", mmap=True) if dense else None, seg=seg,
                         seg_classes=meta.get("seg_classes"), seg_ignore=meta.get("seg_ignore"), cache="hit")
-    except (OSError, ValueError, json.JSONDecodeError):
+    except (OSError, ValueError):  # ParseError is a ValueError
         return None  # a damaged entry is recomputed, never trusted
     if len(fs.keys) != meta.get("n") or fs.global_feats.shape[0] != len(fs.keys):
         return None

@@ -6,6 +6,12 @@ at most what an honest sample of the largest allowed size would.
 
 ``DEFM_MAX_DECODED_BYTES`` raises the decoded-array limit for sets with larger frames; the member limits follow
 from it.
+
+The files around the shards are bounded too, before they are parsed (:mod:`.bounded` applies these): a manifest
+(one entry per shard, ~350 bytes each, so 64 MiB holds ~190 000 shards; ``DEFM_MAX_MANIFEST_BYTES`` raises it),
+a mixture, config or model JSON, and how deeply any of them nests and (YAML) how far its aliases expand. Numbers
+read from a file are range-checked where they size something (a mixture's ``epoch_samples``, a model's input
+size).
 """
 from __future__ import annotations
 
@@ -16,20 +22,41 @@ DEFAULT_MAX_DECODED_BYTES = 1 << 28
 #: bound on a sample's JSON record
 MAX_JSON_BYTES = 1 << 24
 _ENV = "DEFM_MAX_DECODED_BYTES"
+#: default bound on a manifest.json
+DEFAULT_MAX_MANIFEST_BYTES = 1 << 26
+_MANIFEST_ENV = "DEFM_MAX_MANIFEST_BYTES"
+#: bound on a mixture, a training config, a model export's JSON and the other small files a command reads
+MAX_CONFIG_BYTES = 1 << 22
+#: how deeply the lists and mappings of any JSON or YAML file may nest (the package's own files: under 10)
+MAX_NESTING = 64
+#: values a YAML file may hold once its aliases are expanded (a 10 000-source mixture: ~60 000)
+MAX_YAML_NODES = 1_000_000
+#: the most samples a mixture's epoch may hold (its ``epoch_samples``, or the sum of its quotas): 10^11, 1600× the
+#: paper's 60 M, and small enough that the stream's schedule stays exact in int64 arithmetic
+MAX_EPOCH_SAMPLES = 10**11
+
+
+def _env_bytes(name: str, default: int) -> int:
+    raw = os.environ.get(name)
+    if not raw:
+        return default
+    try:
+        value = int(raw)
+    except ValueError:
+        raise ValueError(f"{name}={raw!r}: expected a number of bytes") from None
+    if value < 1:
+        raise ValueError(f"{name}={raw!r}: must be positive")
+    return value
 
 
 def max_decoded_bytes() -> int:
     """The decoded-array limit in bytes (the environment may raise or lower it)."""
-    raw = os.environ.get(_ENV)
-    if not raw:
-        return DEFAULT_MAX_DECODED_BYTES
-    try:
-        value = int(raw)
-    except ValueError:
-        raise ValueError(f"{_ENV}={raw!r}: expected a number of bytes") from None
-    if value < 1:
-        raise ValueError(f"{_ENV}={raw!r}: must be positive")
-    return value
+    return _env_bytes(_ENV, DEFAULT_MAX_DECODED_BYTES)
+
+
+def max_manifest_bytes() -> int:
+    """The manifest size limit in bytes (``DEFM_MAX_MANIFEST_BYTES`` may raise or lower it)."""
+    return _env_bytes(_MANIFEST_ENV, DEFAULT_MAX_MANIFEST_BYTES)
 
 
 def max_compressed_bytes() -> int:

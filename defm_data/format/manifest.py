@@ -21,6 +21,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import __version__
+from .bounded import parse_json, read_location, short_repr
+from .limits import max_manifest_bytes
 from .record import RECORD_VERSION
 from ..errors import DefmError
 from .. import storage
@@ -31,6 +33,9 @@ FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 INDEX_NAME = "index.parquet"
 MAX_EXAMPLES = 5
+#: uncompressed bytes an index row may take on average (keys and origins are short; a footer claiming more is
+#: refused before any column is read)
+MAX_INDEX_ROW_BYTES = 16 << 10
 
 INDEX_SCHEMA = pa.schema([
     ("key", pa.string()), ("shard", pa.string()), ("offset", pa.int64()), ("size", pa.int64()),
@@ -80,9 +85,14 @@ def read_index(path: Path | str, columns: list[str] | None = None, *, max_rows: 
     if not local.is_file():
         raise OSError(f"{storage.display(path)}: {'not a regular file' if local.exists() else 'missing'}")
     pf = pq.ParquetFile(local)
-    if max_rows is not None and pf.metadata.num_rows > max_rows:
-        raise ValueError(f"{storage.display(path)}: {pf.metadata.num_rows} rows, more than the {max_rows} samples "
+    meta = pf.metadata
+    if max_rows is not None and meta.num_rows > max_rows:
+        raise ValueError(f"{storage.display(path)}: {meta.num_rows} rows, more than the {max_rows} samples "
                          "of its set")
+    claimed = sum(meta.row_group(i).total_byte_size for i in range(meta.num_row_groups))
+    if claimed > MAX_INDEX_ROW_BYTES * max(meta.num_rows, 1) + (1 << 20):
+        raise ValueError(f"{storage.display(path)}: its footer claims {claimed} bytes for {meta.num_rows} rows, "
+                         f"more than {MAX_INDEX_ROW_BYTES} a row")
     return pf.read(columns=columns)
 
 
@@ -104,22 +114,15 @@ def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
     where = storage.display(mp)
     if not storage.exists(mp):
         raise ManifestError(f"{storage.display(d)}: no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
-    if not storage.is_remote(mp) and not Path(mp).is_file():
-        raise ManifestError(f"{where}: not a regular file")
-    try:
-        data = storage.local_copy(mp).read_bytes()
-    except (OSError, storage.StorageError) as e:
-        raise ManifestError(f"{where}: unreadable ({e})") from e
-    try:
-        m = json.loads(data)
-    except (ValueError, RecursionError) as e:
-        raise ManifestError(f"{where}: not valid JSON ({e})") from e
+    limit = max_manifest_bytes()
+    data = read_location(mp, limit, what="manifest (DEFM_MAX_MANIFEST_BYTES raises the limit)", error=ManifestError)
+    m = parse_json(data, where, max_bytes=limit, what="manifest", error=ManifestError)
     if not isinstance(m, dict) or m.get("format") != FORMAT_NAME:
-        got = m.get("format") if isinstance(m, dict) else type(m).__name__
-        raise ManifestError(f"{where}: format is {got!r}, expected {FORMAT_NAME!r}")
+        got = short_repr(m.get("format")) if isinstance(m, dict) else type(m).__name__
+        raise ManifestError(f"{where}: format is {got}, expected {FORMAT_NAME!r}")
     version = m.get("format_version", 0)
     if not _is_count(version):
-        raise ManifestError(f"{where}: format_version {version!r} is not an integer")
+        raise ManifestError(f"{where}: format_version {short_repr(version)} is not an integer")
     if version > FORMAT_VERSION:
         raise ManifestError(f"{where}: format_version {m['format_version']} is newer than this tool's {FORMAT_VERSION}")
     _check_fields(m, where)
@@ -147,22 +150,22 @@ def _check_fields(m: dict[str, Any], mp: str) -> None:
             raise ManifestError(f"{mp}: shards[{i}] is not an object")
         path = s.get("path")
         if not isinstance(path, str) or not path:
-            raise ManifestError(f"{mp}: shards[{i}] has no usable 'path' ({path!r})")
+            raise ManifestError(f"{mp}: shards[{i}] has no usable 'path' ({short_repr(path)})")
         if not safe_relative_path(path):
-            raise ManifestError(f"{mp}: unsafe shard path {path!r}")
+            raise ManifestError(f"{mp}: unsafe shard path {short_repr(path)}")
         for f in ("num_samples", "bytes"):
             if not _is_count(s.get(f)):
-                raise ManifestError(f"{mp}: shards[{i}].{f} = {s.get(f)!r} is not a count")
+                raise ManifestError(f"{mp}: shards[{i}].{f} = {short_repr(s.get(f))} is not a count")
         sha = s.get("sha256")
         if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
-            raise ManifestError(f"{mp}: shards[{i}].sha256 = {sha!r} is not a sha256 hex digest")
+            raise ManifestError(f"{mp}: shards[{i}].sha256 = {short_repr(sha)} is not a sha256 hex digest")
     if not _is_count(m.get("num_samples")):
-        raise ManifestError(f"{mp}: num_samples = {m.get('num_samples')!r} is not a count")
+        raise ManifestError(f"{mp}: num_samples = {short_repr(m.get('num_samples'))} is not a count")
     index = m.get("index", INDEX_NAME)
     if not safe_relative_path(index):
-        raise ManifestError(f"{mp}: unsafe index path {index!r}")
+        raise ManifestError(f"{mp}: unsafe index path {short_repr(index)}")
     if not isinstance(m.get("source", ""), str):
-        raise ManifestError(f"{mp}: source = {m.get('source')!r} is not a string")
+        raise ManifestError(f"{mp}: source = {short_repr(m.get('source'))} is not a string")
 
 
 def new_manifest(*, source: str, options: dict, curation_options: dict | None, shards: list[dict],

@@ -32,6 +32,8 @@ from typing import Callable, Iterable, Iterator
 
 from .. import storage
 from ..errors import DefmError
+from .bounded import ParseError, load_json
+from .limits import max_manifest_bytes
 from .manifest import FORMAT_NAME, INDEX_NAME, MANIFEST_NAME, atomic_write_bytes
 
 PLAN_DIR = ".plan"
@@ -96,8 +98,8 @@ class OutputState:
 
 def _load_json(p: Path) -> dict | None:
     try:
-        data = json.loads(p.read_text())
-    except (OSError, ValueError):
+        data = load_json(p, max_bytes=max_manifest_bytes(), what="set file")
+    except ParseError:
         return None
     return data if isinstance(data, dict) else None
 

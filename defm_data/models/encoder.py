@@ -24,6 +24,7 @@ from torch import Tensor, nn
 
 from ..data.transforms import INPUT_ORDERS, PRESETS, Log1p3Transform, prepare_input
 from .bifpn import INPUT_MULTIPLE as CNN_INPUT_MULTIPLE
+from ..format.bounded import short_repr
 from .exports import EncoderLoadError
 from .measure import state_digest
 from .students import CNNStudent
@@ -62,6 +63,24 @@ def make_transform(preset: Any) -> Any:
     raise TypeError(f"preset must be a name, a config dict or a callable, got {type(preset).__name__}")
 
 
+#: the largest input side an encoder accepts (from an export's JSON or an option): a 4096² batch of one is already
+#: 200 MB of input and, for a ViT/14, 85 000 tokens
+MAX_INPUT_SIZE = 4096
+
+
+def check_input_size(value: Any, multiple: int, where: str) -> int:
+    """``value`` as an input side: an integer in ``[multiple, MAX_INPUT_SIZE]`` divisible by ``multiple``, checked
+    before anything is sized from it."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value:
+        raise EncoderLoadError(f"{where}: input size {short_repr(value)} is not an integer")
+    size = int(value)
+    if not multiple <= size <= MAX_INPUT_SIZE:
+        raise EncoderLoadError(f"{where}: input size {size} is outside [{multiple}, {MAX_INPUT_SIZE}]")
+    if size % multiple:
+        raise EncoderLoadError(f"{where}: input size {size} is not a multiple of {multiple}")
+    return size
+
+
 class Encoder(nn.Module):
     """See the module docstring."""
 
@@ -92,10 +111,8 @@ class Encoder(nn.Module):
             default_size = CNN_DEFAULT_INPUT
         self.embed_dim = getattr(model, "embed_dim", None)
         self.dense_dim = getattr(model, "dense_dim", self.embed_dim)
-        self.input_size = int(input_size or default_size)
-        if self.input_size % self.input_multiple:
-            raise EncoderLoadError(f"{source or self.name}: input size {self.input_size} is not a multiple of "
-                                   f"{self.input_multiple}")
+        self.input_size = check_input_size(default_size if input_size is None else input_size, self.input_multiple,
+                                           source or self.name)
 
     @property
     def transform(self) -> Any:

@@ -26,6 +26,7 @@ from typing import Any, Mapping
 from torch import Tensor, nn
 
 from ..errors import DefmError
+from ..format.bounded import load_json
 from ..util import atomic_path, atomic_write_text
 from .registry import UnknownModelError, get_model
 from .release import load_release_state_dict
@@ -163,10 +164,7 @@ def build_cnn(name: str, options: Mapping[str, Any], where: str) -> nn.Module:
 # reading
 
 def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise EncoderLoadError(f"{path}: not valid JSON ({e})") from e
+    doc = load_json(path, what="model JSON", error=EncoderLoadError)
     if not isinstance(doc, dict):
         raise EncoderLoadError(f"{path}: not a JSON object")
     return doc

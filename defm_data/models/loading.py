@@ -36,7 +36,7 @@ from torch import Tensor, nn
 
 from ..data.transforms import PRESETS
 from .checkpoints import TRAIN_FILE, find_latest, load_file, pretrain_vit_config
-from .encoder import DEFAULT_PRESET, Encoder, model_kind
+from .encoder import DEFAULT_PRESET, Encoder, check_input_size, model_kind
 from .exports import (BACKBONE_CONFIG, BACKBONE_WEIGHTS, EXPORT_CONFIG, EXPORT_WEIGHTS,  # noqa: F401
                       EncoderLoadError, export_encoder, read_backbone_export, read_encoder_export)
 from .heads import DINOHead
@@ -273,9 +273,7 @@ def load_encoder(name_or_path: str | os.PathLike, *, checkpoint: str | os.PathLi
             raise EncoderLoadError(f"unknown preset {preset!r}; expected one of {PRESETS}")
         enc.preset = preset
     if input_size is not None:
-        if int(input_size) % enc.input_multiple:
-            raise EncoderLoadError(f"input_size {input_size} is not a multiple of {enc.input_multiple}")
-        enc.input_size = int(input_size)
+        enc.input_size = check_input_size(input_size, enc.input_multiple, "input_size")
     if input_order is not None:
         enc = Encoder(enc.model, kind=enc.kind, name=enc.name, preset=enc.preset, input_size=enc.input_size,
                       input_order=input_order, source=enc.source, info=enc.info)

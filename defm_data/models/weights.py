@@ -17,7 +17,6 @@ Remaps:
 """
 from __future__ import annotations
 
-import json
 import os
 import re
 import struct
@@ -28,6 +27,7 @@ import torch
 from torch import Tensor
 
 from ..errors import DefmError
+from ..format.bounded import parse_json
 
 #: (regex on a checkpoint key, replacement), applied in order before matching a CNN student's keys
 KEY_RENAMES: tuple[tuple[str, str], ...] = (
@@ -83,10 +83,8 @@ def safetensors_shapes(path: str | os.PathLike) -> dict[str, tuple[str, tuple[in
         if n > min(MAX_HEADER_BYTES, size - 8):
             raise WeightsError(f"{p}: safetensors header claims {n} bytes in a {size}-byte file")
         raw = f.read(n)
-    try:
-        header = json.loads(raw)
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise WeightsError(f"{p}: the safetensors header is not valid JSON ({e})") from e
+    header = parse_json(raw, f"{p}: the safetensors header", max_bytes=MAX_HEADER_BYTES, what="safetensors header",
+                        error=WeightsError)
     if not isinstance(header, dict):
         raise WeightsError(f"{p}: the safetensors header is not a JSON object")
     out: dict[str, tuple[str, tuple[int, ...]]] = {}

@@ -5,9 +5,8 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
-from ..format.manifest import load_manifest, resolve_set_dir
+from ..format.manifest import ManifestError, load_manifest, read_index, resolve_set_dir
 from .. import storage
 
 
@@ -18,7 +17,11 @@ def _q(a: np.ndarray, q: float) -> float:
 def summary_lines(path: str | Path) -> list[str]:
     d = resolve_set_dir(path)
     m = load_manifest(d)
-    t = pq.read_table(storage.local_copy(storage.join(d, m["index"])))
+    ip = storage.join(d, m["index"])
+    try:
+        t = read_index(ip, max_rows=m["num_samples"])
+    except (OSError, ValueError) as e:  # refused from its footer (more rows than the set has samples) or unreadable
+        raise ManifestError(f"{e}") from e
     lines = [
         f"set        {d}",
         f"source     {m['source']}  (tool {m['tool_version']}, format v{m['format_version']}, created {m['created']})",

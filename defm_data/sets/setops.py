@@ -19,6 +19,8 @@ from typing import Iterable, Iterator
 
 from ..format import manifest as mf
 from ..format import outdir
+from ..format.bounded import load_json, parse_json, read_location
+from ..format.limits import max_manifest_bytes
 from ..format.outdir import OutputLock
 from ..convert.units import UNITS_DIR, index_row
 from .reader import ReadErrors, scan_shard
@@ -56,7 +58,7 @@ def open_input(path: str | Path) -> SetInput:
     shards, source, recorded = [], "", []
     for u in units:
         try:
-            rec = json.loads(u.read_text())
+            rec = load_json(u, max_bytes=max_manifest_bytes(), what="unit record")
             part = [s for s in rec["shards"] if isinstance(s, dict)]
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise SetOpError(f"{u}: unreadable unit record ({e})") from e
@@ -69,7 +71,7 @@ def open_input(path: str | Path) -> SetInput:
     plan = d / ".plan" / "plan.json"
     if plan.exists():
         try:
-            source = str(json.loads(plan.read_text())["spec"]["source"])
+            source = str(load_json(plan, max_bytes=max_manifest_bytes(), what="plan")["spec"]["source"])
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise SetOpError(f"{plan}: unreadable plan ({e})") from e
     return SetInput(d, shards, source, None, recorded)
@@ -271,7 +273,8 @@ def _open_remote_input(d: str) -> SetInput:
     shards, source, recorded = [], "", []
     for n in names:
         try:
-            rec = json.loads(rfs.read_bytes(str(storage.join(d, n))))
+            rec = parse_json(read_location(storage.join(d, n), max_manifest_bytes(), what="unit record", cached=False),
+                             n, max_bytes=max_manifest_bytes())
             part = [s for s in rec["shards"] if isinstance(s, dict)]
         except (ValueError, KeyError, TypeError, storage.StorageError) as e:
             raise SetOpError(f"{storage.display(d)}/{n}: unreadable unit record ({e})") from e
@@ -283,7 +286,8 @@ def _open_remote_input(d: str) -> SetInput:
     plan = storage.join(d, ".plan/plan.json")
     if storage.exists(plan):
         try:
-            source = str(json.loads(rfs.read_bytes(str(plan)))["spec"]["source"])
+            source = str(parse_json(read_location(plan, max_manifest_bytes(), what="plan", cached=False), "plan.json",
+                                    max_bytes=max_manifest_bytes())["spec"]["source"])
         except (ValueError, KeyError, TypeError, storage.StorageError) as e:
             raise SetOpError(f"{storage.display(plan)}: unreadable plan ({e})") from e
     return SetInput(d, shards, source, None, recorded)

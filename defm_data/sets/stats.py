@@ -30,7 +30,6 @@ too little work for them to pay off (:func:`processes_for`).
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import math
 import os
@@ -42,10 +41,12 @@ import numpy as np
 
 from .. import storage
 from ..errors import DefmError
+from ..format.bounded import ParseError, load_json
 from ..format.codec import stored_to_metres
 from ..format.manifest import atomic_write_json, load_manifest
 from ..format.sample import COUNTABLE, count_values
 from ..parallel import compute_threads, run_tasks, usable_cpus
+from ..util import atomic_path
 
 log = logging.getLogger("defm_data.sets.stats")
 
@@ -346,9 +347,9 @@ class _Shard:
 
 
 def _cache_dir_for(set_dir: Path | str, preset: str, out: Path) -> Path:
+    alt = out.parent / ".stats-cache" / hashlib.sha256(str(set_dir).encode()).hexdigest()[:16] / preset
     if storage.is_remote(set_dir):  # partials of a remote set are cached beside the output
-        alt = out.parent / ".stats-cache" / hashlib.sha256(str(set_dir).encode()).hexdigest()[:16] / preset
-        alt.mkdir(parents=True, exist_ok=True)
+        _mkdir_or_warn(alt)
         return alt
     d = set_dir / ".stats" / preset
     try:
@@ -358,18 +359,25 @@ def _cache_dir_for(set_dir: Path | str, preset: str, out: Path) -> Path:
         probe.unlink()
         return d
     except OSError:
-        alt = out.parent / ".stats-cache" / hashlib.sha256(str(set_dir).encode()).hexdigest()[:16] / preset
-        alt.mkdir(parents=True, exist_ok=True)
+        _mkdir_or_warn(alt)
         log.warning("%s is not writable; caching stats partials in %s", set_dir, alt)
         return alt
 
 
+def _mkdir_or_warn(d: Path) -> None:
+    """A cache folder; where none can be made (a full or read-only disk) the partials are computed uncached."""
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        log.warning("cannot create the stats cache %s (%s); partials will not be cached", d, e.strerror or e)
+
+
 def _load_cached(path: Path, key: dict[str, Any]) -> Partial | None:
     try:
-        rec = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
+        rec = load_json(path, what="stats partial")
+    except ParseError:
         return None
-    if rec.get("key") != key:
+    if not isinstance(rec, dict) or rec.get("key") != key:
         return None
     try:
         return Partial.from_json(rec["partial"])
@@ -421,6 +429,9 @@ def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = 
             raise
         log.warning("mixture quotas unavailable (%s); weighted stats skipped", e)
         quotas = None
+    if mode == "weighted" and not sum(quotas or ()):
+        raise StatsError(f"{mixture.origin}: every source's quota is 0 (epoch_samples 0, or every weight 0), so "
+                         "there is no epoch to weight by; use --mode pixels or give the sources a quota")
 
     partials: list[Partial | None] = [_load_cached(s.cache, s.key) if resume else None for s in shards]
     todo = [i for i, p in enumerate(partials) if p is None]
@@ -455,11 +466,17 @@ def compute_stats(mixture_or_set: Any, out: str | os.PathLike, *, preset: str = 
     for p in per_source:
         total = total.merge(p)
     result = _assemble(mixture, per_source, total, quotas, preset, mode, len(shards), len(todo))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out, result)
-    if plot:
-        png = Path(plot) if not isinstance(plot, bool) else out.with_suffix(".png")
-        plot_stats(result, png)
+    png = None if not plot else Path(plot) if not isinstance(plot, bool) else out.with_suffix(".png")
+    for target, write in ((out, lambda: atomic_write_json(out, result)), (png, lambda: plot_stats(result, png))):
+        if target is None:
+            continue
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            write()
+        except OSError as e:  # a full disk, a read-only folder: the partials computed so far stay cached
+            raise StatsError(f"{target}: cannot write ({e.strerror or e}); a rerun after freeing space reuses "
+                             "the per-shard partials cached so far") from e
+    if png is not None:
         result["plot"] = str(png)
     return result
 
@@ -541,6 +558,9 @@ def plot_stats(stats: Mapping[str, Any], png: str | os.PathLike) -> Path:
     fig.tight_layout()
     png = Path(png)
     png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=100)
-    plt.close(fig)
+    try:
+        with atomic_path(png, f".{png.name}.tmp") as tmp:
+            fig.savefig(tmp, dpi=100, format="png")
+    finally:
+        plt.close(fig)
     return png

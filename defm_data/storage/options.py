@@ -27,6 +27,12 @@ from .urls import protocol_of
 CONNECT_TIMEOUT_S = 10.0
 READ_TIMEOUT_S = 60.0
 
+#: the most values (and the deepest nesting) one set of storage options may hold: fsspec's options are a few
+#: dozen; the bound keeps every walk over them (secret redaction, merging, publishing) small, whatever a mixture
+#: or a caller hands in (a YAML alias bomb expands to billions of nodes)
+MAX_OPTION_VALUES = 10_000
+MAX_OPTION_DEPTH = 16
+
 #: how the options reach child processes (spawned DataLoader workers, stats and conversion workers): the
 #: environment, exactly as the credentials variables themselves do; never a file
 ENV_VAR = "DEFM_STORAGE_OPTIONS"
@@ -35,6 +41,28 @@ _lock = threading.Lock()
 _cli: dict[str, Any] = {}
 _prefixes: dict[str, dict[str, Any]] = {}
 _loaded_env: str | None = None
+
+
+def check_shape(options: Any, where: str) -> None:
+    """Refuse options holding more than ``MAX_OPTION_VALUES`` values or nested deeper than ``MAX_OPTION_DEPTH``,
+    counted without recursion and stopping at the bound (a container shared many times counts each time)."""
+    seen = 0
+    stack: list[tuple[Any, int]] = [(options, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if isinstance(node, Mapping):
+            children: Iterable[Any] = node.values()
+        elif isinstance(node, (list, tuple)):
+            children = node
+        else:
+            continue
+        if depth > MAX_OPTION_DEPTH:
+            raise StorageError(f"{where}: nested deeper than {MAX_OPTION_DEPTH} levels")
+        for c in children:
+            seen += 1
+            if seen > MAX_OPTION_VALUES:
+                raise StorageError(f"{where}: more than {MAX_OPTION_VALUES} values")
+            stack.append((c, depth + 1))
 
 
 def env_options(protocol: str) -> dict[str, Any]:
@@ -114,7 +142,8 @@ def _load_env() -> None:
     _loaded_env = text
     try:
         d = json.loads(text)
-    except json.JSONDecodeError:
+        check_shape(d, ENV_VAR)
+    except (ValueError, RecursionError, StorageError):  # not what a parent process of ours published
         return
     if isinstance(d, dict):
         add_secrets_from(d)
@@ -126,6 +155,7 @@ def _load_env() -> None:
 
 def set_cli_options(options: Mapping[str, Any]) -> None:
     """The process-wide options of the command line (they apply to every URL)."""
+    check_shape(options, "--storage-option")
     add_secrets_from(options)
     with _lock:
         _load_env()
@@ -140,6 +170,7 @@ def register(prefix: str, options: Mapping[str, Any] | None) -> None:
         return
     if not isinstance(options, Mapping):
         raise StorageError(f"{prefix}: storage_options must be a mapping, got {type(options).__name__}")
+    check_shape(options, f"{prefix}: storage_options")
     add_secrets_from(options)
     with _lock:
         _load_env()

@@ -35,22 +35,38 @@ def add_secret(value: Any) -> None:
             _secrets.add(value)
 
 
+#: the most mappings one walk over options visits (options.py refuses larger ones before they get here)
+_MAX_WALK = 10_000
+
+
+def _secret_items(options: Any) -> Iterable[tuple[str, Any]]:
+    """(name, value) of every non-mapping value in a nested options mapping, without recursion; each mapping is
+    visited once, and at most ``_MAX_WALK`` of them (shared sub-mappings of an alias bomb cost nothing more)."""
+    seen: set[int] = set()
+    stack = [options]
+    while stack and len(seen) < _MAX_WALK:
+        node = stack.pop()
+        if not isinstance(node, Mapping) or id(node) in seen:
+            continue
+        seen.add(id(node))
+        for k, v in node.items():
+            if isinstance(v, Mapping):
+                stack.append(v)
+            else:
+                yield str(k), v
+
+
 def add_secrets_from(options: Mapping[str, Any]) -> None:
     """Register every secret-named value of a (possibly nested) options mapping."""
-    for k, v in options.items():
-        if isinstance(v, Mapping):
-            add_secrets_from(v)
-        elif is_secret_name(str(k)):
+    for k, v in _secret_items(options):
+        if is_secret_name(k):
             add_secret(str(v))
 
 
 def _secret_values(options: Any) -> Iterable[str]:
-    if isinstance(options, Mapping):
-        for k, v in options.items():
-            if isinstance(v, Mapping):
-                yield from _secret_values(v)
-            elif is_secret_name(str(k)) and isinstance(v, str):
-                yield v
+    for k, v in _secret_items(options):
+        if is_secret_name(k) and isinstance(v, str):
+            yield v
 
 
 def _env_secrets() -> Iterable[str]:
@@ -64,7 +80,7 @@ def _env_secrets() -> Iterable[str]:
 
         try:
             yield from _secret_values(json.loads(published))
-        except json.JSONDecodeError:
+        except (ValueError, RecursionError):
             pass
 
 

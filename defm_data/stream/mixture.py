@@ -1,6 +1,7 @@
 """Mixture configs: which converted sets a training job streams, and how many samples of each per epoch.
 
-A mixture is YAML (read with ``yaml.safe_load``) or a dict::
+A mixture is YAML (read with ``yaml.safe_load``, at most 4 MiB, its nesting and aliases bounded: see
+:mod:`defm_data.format.bounded`) or a dict::
 
     root: ..                 # optional: folder relative paths resolve against (itself relative to the file's folder)
     seed: 0                  # optional, default 0
@@ -43,10 +44,11 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-import yaml
-
-from ..format.manifest import MANIFEST_NAME, resolve_set_dir
+from ..format.bounded import load_yaml, parse_yaml, short_repr
+from ..format.limits import MAX_CONFIG_BYTES, MAX_EPOCH_SAMPLES
+from ..format.manifest import MANIFEST_NAME, load_manifest, resolve_set_dir
 from ..errors import DefmError
+from ..util import path_problem
 from .. import storage
 
 TOP_KEYS = {"seed", "epoch_samples", "sources", "root", "name", "description"}
@@ -109,7 +111,7 @@ def _resolve_remote(url: str, where: str, storage_options: Mapping[str, Any] | N
 def _resolve_path(raw: Any, base: Path | str, where: str,
                   storage_options: Mapping[str, Any] | None = None) -> Path | str:
     if not isinstance(raw, (str, os.PathLike)) or not str(raw):
-        raise MixtureError(f"{where}: path must be a non-empty string, got {raw!r}")
+        raise MixtureError(f"{where}: path must be a non-empty string, got {short_repr(raw)}")
     text = os.path.expandvars(os.path.expanduser(str(raw)))
     if storage.is_remote(text):
         return _resolve_remote(text, where, storage_options)
@@ -119,20 +121,23 @@ def _resolve_path(raw: Any, base: Path | str, where: str,
     if not p.is_absolute():
         p = base / p
     if not _is_set_path(p):
-        raise MixtureError(f"{where}: {p} does not exist (expected a set directory or its {MANIFEST_NAME})")
+        raise MixtureError(f"{where}: {p} {path_problem(p)}; expected a set directory or its {MANIFEST_NAME}")
     d = resolve_set_dir(p).resolve()
     if not (d / MANIFEST_NAME).exists():
         raise MixtureError(f"{where}: {d} has no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
     return d
 
 
-def _number(v: Any, where: str, what: str, *, integer: bool = False, positive: bool = False) -> float | int:
+def _number(v: Any, where: str, what: str, *, integer: bool = False, positive: bool = False,
+            at_most: int | float | None = None) -> float | int:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise MixtureError(f"{where}: {what} must be a finite number, got {v!r}")
+        raise MixtureError(f"{where}: {what} must be a finite number, got {short_repr(v)}")
     if integer and int(v) != v:
-        raise MixtureError(f"{where}: {what} must be an integer, got {v!r}")
+        raise MixtureError(f"{where}: {what} must be an integer, got {short_repr(v)}")
     if v < 0 or (positive and v == 0):
-        raise MixtureError(f"{where}: {what} must be {'> 0' if positive else '>= 0'}, got {v!r}")
+        raise MixtureError(f"{where}: {what} must be {'> 0' if positive else '>= 0'}, got {short_repr(v)}")
+    if at_most is not None and v > at_most:
+        raise MixtureError(f"{where}: {what} must be at most {at_most:.3g}, got {short_repr(v)}")
     return int(v) if integer else float(v)
 
 
@@ -155,13 +160,14 @@ def parse_mixture(data: Mapping[str, Any], *, base_dir: str | os.PathLike | None
         else:
             root = storage.local_path(raw_root)
             base = root if root.is_absolute() else base / root
-    seed = _number(data.get("seed", 0), origin, "seed", integer=True)
+    seed = _number(data.get("seed", 0), origin, "seed", integer=True, at_most=(1 << 64) - 1)
     epoch = data.get("epoch_samples")
-    epoch = None if epoch is None else _number(epoch, origin, "epoch_samples", integer=True)
+    epoch = None if epoch is None else _number(epoch, origin, "epoch_samples", integer=True, at_most=MAX_EPOCH_SAMPLES)
     raw_sources = data.get("sources")
     if not isinstance(raw_sources, Sequence) or isinstance(raw_sources, (str, bytes)) or not raw_sources:
         raise MixtureError(f"{origin}: 'sources' must be a non-empty list")
     sources: list[SourceConfig] = []
+    names: set[str] = set()
     for i, s in enumerate(raw_sources):
         where = f"{origin}: sources[{i}]"
         if not isinstance(s, Mapping):
@@ -173,8 +179,9 @@ def parse_mixture(data: Mapping[str, Any], *, base_dir: str | os.PathLike | None
         if not isinstance(name, str) or not name.strip():
             raise MixtureError(f"{where}: 'name' must be a non-empty string")
         where = f"{origin}: source {name!r}"
-        if any(x.name == name for x in sources):
+        if name in names:
             raise MixtureError(f"{where}: duplicate name")
+        names.add(name)
         raw_paths = s.get("path")
         if raw_paths is None:
             raise MixtureError(f"{where}: 'path' is required")
@@ -184,6 +191,10 @@ def parse_mixture(data: Mapping[str, Any], *, base_dir: str | os.PathLike | None
         so = s.get("storage_options")
         if so is not None and not isinstance(so, Mapping):
             raise MixtureError(f"{where}: 'storage_options' must be a mapping, got {type(so).__name__}")
+        try:
+            storage.options.check_shape(so or {}, f"{where}: storage_options")
+        except storage.StorageError as e:
+            raise MixtureError(str(e)) from None
         so = storage.options.merge(storage_options or {}, so or {}) or None
         paths = tuple(_resolve_path(p, base, where, so) for p in plist)
         if len(set(paths)) != len(paths):
@@ -192,9 +203,9 @@ def parse_mixture(data: Mapping[str, Any], *, base_dir: str | os.PathLike | None
         if has_w == has_r:
             raise MixtureError(f"{where}: give exactly one of 'weight' (relative share) or 'repeat' (fixed quota)")
         weight = _number(s["weight"], where, "weight") if has_w else None
-        repeat = _number(s["repeat"], where, "repeat") if has_r else None
+        repeat = _number(s["repeat"], where, "repeat", at_most=MAX_EPOCH_SAMPLES) if has_r else None
         cap = s.get("cap")
-        cap = None if cap is None else _number(cap, where, "cap", integer=True)
+        cap = None if cap is None else _number(cap, where, "cap", integer=True, at_most=MAX_EPOCH_SAMPLES)
         tr = s.get("transform")
         if tr is not None and not isinstance(tr, Mapping):
             raise MixtureError(f"{where}: 'transform' must be a mapping of options, got {type(tr).__name__}")
@@ -214,23 +225,21 @@ def load_mixture(mixture: "str | os.PathLike | Mapping[str, Any] | MixtureConfig
     if isinstance(mixture, MixtureConfig):
         return mixture
     if isinstance(mixture, Mapping):
+        if storage_options:
+            try:
+                storage.options.check_shape(storage_options, "storage_options")
+            except storage.StorageError as e:
+                raise MixtureError(str(e)) from None
         return parse_mixture(mixture, base_dir=base_dir, storage_options=storage_options)
     if storage.is_remote(mixture):
         return _load_remote_mixture(str(mixture), storage_options)
     p = storage.local_path(mixture)
     if p.is_dir() or p.name == MANIFEST_NAME:
         d = _resolve_path(p, Path.cwd(), str(p))
-        try:
-            name = str(json.loads((d / MANIFEST_NAME).read_text()).get("source") or d.name)
-        except json.JSONDecodeError as e:
-            raise MixtureError(f"{d / MANIFEST_NAME}: not valid JSON ({e})") from e
-        return MixtureConfig((SourceConfig(name, (d,), weight=1.0),), 0, None, str(p))
-    if not p.is_file():
-        raise MixtureError(f"{p}: no such mixture file")
-    try:
-        data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as e:
-        raise MixtureError(f"{p}: not valid YAML ({e})") from e
+        return MixtureConfig((SourceConfig(_set_name(d), (d,), weight=1.0),), 0, None, str(p))
+    if not p.is_file() and not p.exists():
+        raise MixtureError(f"{p}: no such mixture file ({p.name} {path_problem(p)})")
+    data = load_yaml(p, max_bytes=MAX_CONFIG_BYTES, what="mixture", error=MixtureError)
     return parse_mixture(data, base_dir=p.resolve().parent, origin=str(p), storage_options=storage_options)
 
 
@@ -242,18 +251,17 @@ def _load_remote_mixture(url: str, storage_options: Mapping[str, Any] | None) ->
             text = storage.read_text(url)
         except storage.StorageError as e:
             raise MixtureError(f"{e}") from e
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as e:
-            raise MixtureError(f"{storage.display(url)}: not valid YAML ({e})") from e
+        data = parse_yaml(text, storage.display(url), what="mixture", error=MixtureError)
         return parse_mixture(data, base_dir=str(storage.parent(url)), origin=storage.display(url),
                              storage_options=storage_options)
     d = _resolve_remote(url, storage.display(url), storage_options)
-    try:
-        name = str(json.loads(storage.read_text(storage.join(d, MANIFEST_NAME))).get("source") or storage.basename(d))
-    except json.JSONDecodeError as e:
-        raise MixtureError(f"{storage.display(d)}/{MANIFEST_NAME}: not valid JSON ({e})") from e
-    return MixtureConfig((SourceConfig(name, (d,), weight=1.0),), 0, None, storage.display(url))
+    return MixtureConfig((SourceConfig(_set_name(d), (d,), weight=1.0),), 0, None, storage.display(url))
+
+
+def _set_name(d: Path | str) -> str:
+    """A one-set mixture's source name: the set's ``source``, else its folder's name (a bad manifest raises
+    :class:`~defm_data.format.manifest.ManifestError`, as every reader of the set would)."""
+    return str(load_manifest(d).get("source") or storage.basename(d))
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -295,6 +303,9 @@ def compute_quotas(mixture: MixtureConfig, sizes: Sequence[int]) -> list[int]:
     budget = total - fixed
     if budget < 0:
         raise MixtureError(f"{mixture.origin}: epoch_samples={total} is smaller than the repeat quotas ({fixed})")
+    if max(total, fixed) > MAX_EPOCH_SAMPLES:
+        raise MixtureError(f"{mixture.origin}: an epoch of {max(total, fixed)} samples is more than the "
+                           f"{MAX_EPOCH_SAMPLES:.0e} the stream can schedule exactly (lower a repeat or epoch_samples)")
     active = list(weighted)
     while budget > 0 and active:
         wsum = sum(Fraction(srcs[i].weight) for i in active)  # type: ignore[arg-type]
@@ -308,6 +319,10 @@ def compute_quotas(mixture: MixtureConfig, sizes: Sequence[int]) -> list[int]:
             quotas[i] = srcs[i].cap  # type: ignore[assignment]
             budget -= srcs[i].cap  # type: ignore[operator]
             active.remove(i)
+    if budget > 0 and not weighted:
+        raise MixtureError(f"{mixture.origin}: cannot fill epoch_samples={total}: {budget} samples are left after "
+                           "the repeat quotas and no source has a weight above 0 to take them (give a source a "
+                           "weight, or lower epoch_samples)")
     if budget > 0:
         raise MixtureError(f"{mixture.origin}: cannot fill epoch_samples={total}: {budget} samples left over after "
                            "every weighted source reached its cap (raise a cap or lower epoch_samples)")

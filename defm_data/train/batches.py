@@ -12,7 +12,25 @@ from typing import Any, Callable, Iterator, Mapping
 
 import torch
 
+from ..errors import DefmError
+
 BuildLoader = Callable[[Mapping[str, Any], int, int], Any]
+
+
+class EmptyLoaderError(DefmError, RuntimeError):
+    """The training data gives not even one batch per epoch (the message names the mixture and the numbers)."""
+
+
+def no_batches_message(loader: Any) -> str:
+    """Why ``loader`` yields no batch, in the stream's own numbers where it is a stream's loader."""
+    stream = getattr(loader, "stream", None)
+    batch = getattr(loader, "batch_size", None)
+    if stream is None or batch is None:
+        return "the training loader yields no batches"
+    per_rank = stream.epoch_samples // stream.world_size
+    return (f"{stream.mixture.origin}: an epoch of {stream.epoch_samples} samples gives rank {stream.rank} of "
+            f"{stream.world_size} only {per_rank}, fewer than one batch of {batch}; nothing to train on (raise "
+            "epoch_samples or the sources' weights, or lower train.batch_size_global)")
 
 
 class Batches:
@@ -34,7 +52,7 @@ class Batches:
                 try:
                     b = next(self._it)
                 except StopIteration:
-                    raise RuntimeError("the training loader yields no batches") from None
+                    raise EmptyLoaderError(no_batches_message(self.loader)) from None
         self.consumed += 1
         return b
 

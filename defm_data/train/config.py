@@ -20,6 +20,8 @@ from typing import Any, Iterable, Mapping
 import yaml
 
 from ..errors import DefmError
+from ..format.bounded import parse_yaml, read_bounded
+from ..format.limits import MAX_CONFIG_BYTES
 from ..models.checkpoints import train_img_size as img_size  # noqa: F401  (the CLI and the demo read it here)
 
 
@@ -152,19 +154,14 @@ def packaged_configs() -> list[str]:
 def _read_yaml(name_or_path: str | Path) -> tuple[dict[str, Any], str]:
     p = Path(name_or_path)
     if p.suffix in (".yaml", ".yml") or p.exists():
-        if not p.is_file():
-            raise ConfigError(f"{p}: config file not found")
-        text, where = p.read_text(), str(p)
+        text, where = read_bounded(p, MAX_CONFIG_BYTES, what="config file", error=ConfigError), str(p)
     else:
         res = resources.files("defm_data") / "configs" / f"{name_or_path}.yaml"
         if not res.is_file():
             raise ConfigError(f"unknown config {name_or_path!r}: not a file and not one of the packaged configs "
                               f"({', '.join(packaged_configs())})")
         text, where = res.read_text(), f"defm_data/configs/{name_or_path}.yaml"
-    try:
-        data = yaml.safe_load(text) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{where}: invalid YAML ({e})") from e
+    data = parse_yaml(text, where, what="config file", error=ConfigError) or {}
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: a config must be a mapping, got {type(data).__name__}")
     return data, where
@@ -238,10 +235,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     path = [p for p in key.strip().split(".") if p]
     if not path:
         raise ConfigError(f"override {text!r} has an empty key")
-    try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
-    except yaml.YAMLError as e:
-        raise ConfigError(f"override {text!r}: value is not valid YAML ({e})") from e
+    value = parse_yaml(raw, f"override {key.strip()}", what="value", error=ConfigError) if raw.strip() else ""
     return path, value
 
 

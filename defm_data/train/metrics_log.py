@@ -12,6 +12,8 @@ import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
+from ..format.bounded import ParseError, parse_json
+
 METRICS_FILE = "metrics.jsonl"
 
 
@@ -20,6 +22,18 @@ def _before_resume(rec: Mapping[str, Any], start_it: int) -> bool:
     ``start`` steps or fewer (``iter`` = steps done)."""
     it = int(rec.get("iter", -1))
     return it < start_it or (any(k.endswith("knn_top1") for k in rec) and it == start_it)
+
+
+def _kept_line(line: str, start_it: int, where: Path) -> bool:
+    """A line of a resumed run's log that stays: a JSON object from before the resume point (a line cut short
+    by a crash, or anything else, goes)."""
+    if not line.strip():
+        return False
+    try:
+        rec = parse_json(line, str(where))
+    except ParseError:
+        return False
+    return isinstance(rec, dict) and _before_resume(rec, start_it)
 
 
 class MetricsLog:
@@ -31,8 +45,7 @@ class MetricsLog:
         if not enabled:
             return
         if self.path.exists():  # drop what a stopped run logged after its last checkpoint
-            kept = [ln for ln in self.path.read_text().splitlines()
-                    if ln.strip() and _before_resume(json.loads(ln), start_it)]
+            kept = [ln for ln in self.path.read_text().splitlines() if _kept_line(ln, start_it, self.path)]
             self.path.write_text("".join(ln + "\n" for ln in kept))
         self.f = self.path.open("a")
         if progress:

@@ -11,9 +11,10 @@ Integer depth stays integer all the way (codes + divisor, bit-exact); only masks
 """
 from __future__ import annotations
 
-import json
 import math
+import os
 import re
+import stat
 from pathlib import Path
 from typing import Any, Callable, ClassVar, Iterator, TypeVar
 
@@ -21,6 +22,7 @@ import numpy as np
 
 from ..converter import Converter, SkipInput
 from .depthio import read_png
+from ...format.bounded import parse_json, parse_yaml
 from ...format.sample import DEFAULT_MAX_DEPTH_M, DepthSample, Intrinsics, from_raw
 
 T = TypeVar("T")
@@ -65,13 +67,29 @@ def stem_timestamp(name: str) -> float | None:
 # ---------------------------------------------------------------------------------------------------------
 # side files
 
+#: the largest side file (calibration, intrinsics, a frame list) read into memory
+MAX_SIDE_FILE_BYTES = 1 << 26
+
+
 def read_text(path: Path) -> str:
+    """A side file as text, refused unread when it is not a regular file or holds over ``MAX_SIDE_FILE_BYTES``."""
     try:
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            raise SideFileError(f"{path}: not a regular file")
+        if st.st_size > MAX_SIDE_FILE_BYTES:
+            raise SideFileError(f"{path}: {st.st_size} bytes, over the {MAX_SIDE_FILE_BYTES}-byte limit for a "
+                                "side file")
         return Path(path).read_text(encoding="utf-8", errors="strict")
     except (FileNotFoundError, NotADirectoryError):
         raise SideFileError(f"{path}: missing", missing=True) from None
     except (OSError, UnicodeDecodeError) as e:
         raise SideFileError(f"{path}: unreadable ({e})") from None
+
+
+def read_json(path: Path) -> Any:
+    """A side file's JSON (:func:`read_text`, then bounded parsing: :mod:`defm_data.format.bounded`)."""
+    return parse_json(read_text(path), str(path), max_bytes=MAX_SIDE_FILE_BYTES, error=SideFileError)
 
 
 _NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
@@ -148,9 +166,8 @@ def calib_matrix(calib: dict[str, np.ndarray], key: str, shape: tuple[int, int],
 
 def read_open3d_intrinsics(path: Path) -> tuple[int, int, Intrinsics]:
     """Open3D ``camera_intrinsic.json``: ``{"width", "height", "intrinsic_matrix": 9 values column-major}``."""
-    text = read_text(path)
+    data = read_json(path)
     try:
-        data = json.loads(text)
         w, h = int(data["width"]), int(data["height"])
         m = np.asarray(data["intrinsic_matrix"], np.float64).reshape(3, 3).T  # column-major on disk
     except (KeyError, TypeError, ValueError) as e:
@@ -190,19 +207,11 @@ def camera_info_intrinsics(data: Any, *, where: str) -> tuple[int | None, int | 
 
 
 def read_mapping_file(path: Path) -> Any:
-    """A JSON or YAML file (``yaml.safe_load`` only: never constructs objects)."""
-    text = read_text(path)
+    """A JSON or YAML file (``yaml.safe_load`` only: never constructs objects; sizes, nesting and aliases
+    bounded)."""
     if path.suffix.lower() == ".json" or path.name == ".zattrs":
-        try:
-            return json.loads(text)
-        except json.JSONDecodeError as e:
-            raise SideFileError(f"{path}: not valid JSON ({e})") from None
-    import yaml
-
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        raise SideFileError(f"{path}: not valid YAML ({e})") from None
+        return read_json(path)
+    return parse_yaml(read_text(path), str(path), max_bytes=MAX_SIDE_FILE_BYTES, error=SideFileError)
 
 
 def fit_intrinsics(intr: Intrinsics, calib_wh: tuple[int, int] | None, image_wh: tuple[int, int]) -> Intrinsics:

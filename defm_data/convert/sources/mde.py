@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from ...errors import DefmError
+from ...format.bounded import load_json
 
 #: DeFM's pseudo-metric mapping for relative MDE output: D = EXP_SCALE · exp(-EXP_RATE · n)
 EXP_SCALE_M = 10.0
@@ -219,7 +219,9 @@ def _weight_files(source: ModelSource, commit: str | None) -> list[Path]:
         return [Path(single)]
     index = try_to_load_from_cache(source.location, "model.safetensors.index.json", revision=rev)
     if isinstance(index, str):
-        names = sorted(set(json.loads(Path(index).read_text()).get("weight_map", {}).values()))
+        doc = load_json(index, what="safetensors index", error=ModelLoadError)
+        weight_map = doc.get("weight_map") if isinstance(doc, dict) else None
+        names = sorted({str(v) for v in weight_map.values()}) if isinstance(weight_map, dict) else []
         found = [try_to_load_from_cache(source.location, n, revision=rev) for n in names]
         return [Path(f) for f in found if isinstance(f, str)]
     return []

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Collection, Iterator
 
-import yaml
+from ....format.bounded import load_yaml
 
 ROS1_SUFFIXES = (".bag", ".bag.active")
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -125,9 +125,11 @@ def find_bags(root: Path) -> list[Path]:
 
 def _rosbag2_metadata(path: Path) -> dict[str, Any]:
     try:
-        meta = yaml.safe_load((path / "metadata.yaml").read_text())
+        meta = load_yaml(path / "metadata.yaml", what="rosbag2 metadata.yaml", error=BagError)
         return dict(meta["rosbag2_bagfile_information"])
-    except (OSError, yaml.YAMLError, KeyError, TypeError) as e:
+    except (KeyError, TypeError, ValueError) as e:
+        if isinstance(e, BagError):
+            raise
         raise BagError(f"{path}: unreadable metadata.yaml ({e})") from None
 
 
