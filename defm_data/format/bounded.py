@@ -16,6 +16,8 @@ import stat
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ..errors import DefmError
 from .. import storage
 from .limits import MAX_CONFIG_BYTES, MAX_NESTING, MAX_YAML_NODES
@@ -182,6 +184,21 @@ def _node_shape(root: Any, max_nodes: int, max_depth: int) -> str | None:
     return None
 
 
+_FLOW_STEP = np.zeros(256, np.int32)
+_FLOW_STEP[[ord("["), ord("{")]] = 1
+_FLOW_STEP[[ord("]"), ord("}")]] = -1
+
+
+def _flow_nesting(text: bytes | str) -> int:
+    """The deepest run of unclosed ``[``/``{`` in ``text``, brackets inside quoted strings included (so an upper
+    bound of a YAML document's flow nesting), in one vectorised pass."""
+    opened = text.count(b"[" if isinstance(text, bytes) else "[") + text.count(b"{" if isinstance(text, bytes) else "{")
+    if opened == 0:
+        return 0
+    raw = np.frombuffer(text if isinstance(text, bytes) else text.encode("utf-8", "surrogatepass"), np.uint8)
+    return int(np.cumsum(_FLOW_STEP[raw]).max())
+
+
 def parse_yaml(text: bytes | str, where: str, *, max_bytes: int = MAX_CONFIG_BYTES, max_depth: int = MAX_NESTING,
                max_nodes: int = MAX_YAML_NODES, what: str = "YAML document",
                error: type[Exception] = ParseError) -> Any:
@@ -190,6 +207,8 @@ def parse_yaml(text: bytes | str, where: str, *, max_bytes: int = MAX_CONFIG_BYT
     import yaml
 
     check_size(text, where, max_bytes, what, error)
+    if _flow_nesting(text) > max_depth:  # PyYAML's scanner slows down with every open bracket: refuse first
+        raise error(f"{where}: refused, nested deeper than {max_depth} levels")
     loader = yaml.SafeLoader(text)
     try:
         node = loader.get_single_node()
@@ -199,9 +218,11 @@ def parse_yaml(text: bytes | str, where: str, *, max_bytes: int = MAX_CONFIG_BYT
         if why is not None:
             raise error(f"{where}: refused, {why}")
         return loader.construct_document(node)
+    except error:
+        raise
     except RecursionError:
         raise error(f"{where}: not valid YAML (nested deeper than {max_depth} levels)") from None
-    except yaml.YAMLError as e:
+    except (yaml.YAMLError, ValueError) as e:  # ValueError: an integer past Python's 4300-digit conversion limit
         raise error(f"{where}: not valid YAML ({one_line(str(e), 300)})") from None
     finally:
         loader.dispose()

@@ -90,7 +90,7 @@ def read_index(path: Path | str, columns: list[str] | None = None, *, max_rows: 
         raise ValueError(f"{storage.display(path)}: {meta.num_rows} rows, more than the {max_rows} samples "
                          "of its set")
     claimed = sum(meta.row_group(i).total_byte_size for i in range(meta.num_row_groups))
-    if claimed > MAX_INDEX_ROW_BYTES * max(meta.num_rows, 1) + (1 << 20):
+    if claimed > MAX_INDEX_ROW_BYTES * (meta.num_rows + 64):  # (+64: a small index's fixed overhead)
         raise ValueError(f"{storage.display(path)}: its footer claims {claimed} bytes for {meta.num_rows} rows, "
                          f"more than {MAX_INDEX_ROW_BYTES} a row")
     return pf.read(columns=columns)
