@@ -2,7 +2,8 @@
 
 Every call goes through :func:`defm_data.storage.retry.call` (the SDKs' own retries are switched off so each
 retry is seen and counted) and fails with a redacted :class:`StorageError` / :class:`ObjectNotFound` naming the
-URL. Filesystem instances are cached per (protocol, options) by fsspec itself and re-created after a fork.
+URL. Every call ends by its deadline (retry.py): an SDK call gets the time left as fsspec's ``timeout`` (its
+coroutine is cancelled then), a direct GET has its socket shut by :class:`_Watchdog`. Filesystem instances are cached per (protocol, options) by fsspec itself and re-created after a fork.
 ``https://`` locations are read-only: writes, deletes and listings are refused.
 """
 from __future__ import annotations
@@ -11,7 +12,9 @@ import hashlib
 import http.client
 import io
 import os
+import heapq
 import re
+import socket
 import ssl
 import threading
 import time
@@ -72,19 +75,36 @@ def _path(fs, url: str) -> str:
     return url if protocol_of(url) == "http" else type(fs)._strip_protocol(url)
 
 
-def _run(url: str, what: str, fn: Callable[[], T]) -> T:
+def _run(url: str, what: str, fn: Callable[[], T], nbytes: int = 0) -> T:
+    t0 = time.monotonic()
     try:
-        return retry.call(fn)
+        return retry.call(fn, nbytes=nbytes)
     except StorageError:
         raise
     except FileNotFoundError as e:
         raise ObjectNotFound(f"{display(url)}: no such object") from e
     except PermissionError as e:
         raise StorageError(f"{display(url)}: {what} refused (permission denied: {e})") from e
+    except retry.DeadlineExceeded as e:
+        limit = retry.DEFAULT_POLICY.deadline_for(nbytes)
+        raise StorageError(f"{display(url)}: {what} stopped after {time.monotonic() - t0:.1f} s, past its "
+                           f"{limit:g} s deadline (DEFM_STORAGE_DEADLINE, DEFM_STORAGE_MIN_RATE; "
+                           f"{type(e.__cause__ or e).__name__})") from e
     except Exception as e:  # noqa: BLE001 - every SDK error becomes one message that names the URL
         kind = retry.transient_kind(e)
         tail = f" after {retry.DEFAULT_POLICY.attempts} tries" if kind else ""
         raise StorageError(f"{display(url)}: {what} failed{tail} ({type(e).__name__}: {e})") from e
+
+
+def _sdk(fs, method: str, *args: Any, **kwargs: Any) -> Any:
+    """``fs.<method>(*args, **kwargs)`` within the running call's deadline: an async filesystem (s3fs, gcsfs,
+    adlfs, HTTP) runs the coroutine under fsspec's ``timeout``, which cancels it when the time is up."""
+    left = retry.remaining()
+    if left is not None and getattr(fs, "async_impl", False):
+        if left <= 0:
+            raise retry.DeadlineExceeded("no time left for another try")
+        kwargs["timeout"] = left
+    return getattr(fs, method)(*args, **kwargs)
 
 
 def _writable(url: str) -> None:
@@ -94,7 +114,7 @@ def _writable(url: str) -> None:
 
 def read_bytes(url: str) -> bytes:
     fs = filesystem(url)
-    data = _run(url, "read", lambda: fs.cat_file(_path(fs, url)))
+    data = _run(url, "read", lambda: _sdk(fs, "cat_file", _path(fs, url)))
     COUNTERS["requests"] += 1
     COUNTERS["bytes"] += len(data)
     return data
@@ -111,10 +131,11 @@ def read_range(url: str, offset: int, size: int) -> bytes:
     what = f"read of {size} bytes at {offset}"
     fast = _direct_url(url)
     if fast is not None:
-        data = _run(url, what, lambda: _direct_get(url, offset, size))
+        data = _run(url, what, lambda: _direct_get(url, offset, size), nbytes=size)
     else:
         fs = filesystem(url)
-        data = _run(url, what, lambda: fs.cat_file(_path(fs, url), start=offset, end=offset + size))
+        data = _run(url, what, lambda: _sdk(fs, "cat_file", _path(fs, url), start=offset, end=offset + size),
+                    nbytes=size)
     COUNTERS["requests"] += 1
     COUNTERS["bytes"] += len(data)
     if len(data) > size:  # a server that ignored the Range header sent the whole object
@@ -128,7 +149,7 @@ def info(url: str) -> dict[str, Any]:
     if _direct_url(url) is not None:
         return _run(url, "stat", lambda: _direct_info(url))
     fs = filesystem(url)
-    d = _run(url, "stat", lambda: fs.info(_path(fs, url)))
+    d = _run(url, "stat", lambda: _sdk(fs, "info", _path(fs, url)))
     if d.get("type") == "directory":
         raise ObjectNotFound(f"{display(url)}: a folder, not an object")
     etag = d.get("ETag") or d.get("etag") or d.get("md5Hash") or d.get("Last-Modified")
@@ -150,7 +171,7 @@ def list_objects(url: str) -> dict[str, int]:
         raise ReadOnlyLocation(f"{display(url)}: {scheme_of(url)}:// locations cannot be listed")
     fs = filesystem(url)
     base = _path(fs, url).rstrip("/")
-    found = _run(url, "listing", lambda: fs.find(base, detail=True))
+    found = _run(url, "listing", lambda: _sdk(fs, "find", base, detail=True))
     out = {}
     for p, d in found.items():
         rel = p[len(base):].lstrip("/") if p.startswith(base) else p
@@ -164,8 +185,8 @@ def put_file(local: str | os.PathLike, url: str) -> None:
     completed multipart upload), so no reader ever sees it partial."""
     _writable(url)
     fs = filesystem(url)
-    _run(url, "upload", lambda: fs.put_file(os.fspath(local), _path(fs, url)))
     size = Path(local).stat().st_size
+    _run(url, "upload", lambda: _sdk(fs, "put_file", os.fspath(local), _path(fs, url)), nbytes=size)
     got = info(url)["size"]
     if got is not None and got != size:
         raise StorageError(f"{display(url)}: uploaded {size} bytes, the store reports {got}")
@@ -174,7 +195,7 @@ def put_file(local: str | os.PathLike, url: str) -> None:
 def put_bytes(url: str, data: bytes) -> None:
     _writable(url)
     fs = filesystem(url)
-    _run(url, "upload", lambda: fs.pipe_file(_path(fs, url), data))
+    _run(url, "upload", lambda: _sdk(fs, "pipe_file", _path(fs, url), data), nbytes=len(data))
 
 
 def copy_object(src: str, dst: str) -> None:
@@ -182,7 +203,7 @@ def copy_object(src: str, dst: str) -> None:
     copy appears under its name only when complete."""
     _writable(dst)
     fs = filesystem(dst)
-    _run(dst, "copy", lambda: fs.copy(_path(fs, src), _path(fs, dst)))
+    _run(dst, "copy", lambda: _sdk(fs, "copy", _path(fs, src), _path(fs, dst)))
     want, got = info(src)["size"], info(dst)["size"]
     if want is not None and got != want:
         raise StorageError(f"{display(dst)}: copied {want} bytes from {display(src)}, the store reports {got}")
@@ -192,7 +213,7 @@ def remove(url: str) -> None:
     _writable(url)
     fs = filesystem(url)
     try:
-        _run(url, "delete", lambda: fs.rm_file(_path(fs, url)))
+        _run(url, "delete", lambda: _sdk(fs, "rm_file", _path(fs, url)))
     except ObjectNotFound:
         pass
 
@@ -367,19 +388,80 @@ class _Resign(Exception):
     pass
 
 
+class _Watchdog:
+    """One thread per process that shuts the socket of a direct GET down when its call's deadline passes, so a
+    server that trickles its answer (or stalls after the headers) ends the request then, whatever the per-socket
+    timeout lets through. Watching costs a heap push; the thread sleeps until the earliest deadline."""
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition()
+        self._heap: list[list[Any]] = []  # [deadline, seq, connection or None (cancelled), fired]
+        self._seq = 0
+        self._pid = -1
+
+    def watch(self, deadline: float, conn: http.client.HTTPConnection) -> list[Any]:
+        with self._cv:
+            if self._pid != os.getpid():  # a forked child has no thread: start its own
+                self._pid, self._heap = os.getpid(), []
+                threading.Thread(target=self._run, name="defm-storage-deadline", daemon=True).start()
+            self._seq += 1
+            entry = [deadline, self._seq, conn, False]
+            heapq.heappush(self._heap, entry)
+            self._cv.notify()
+            return entry
+
+    def cancel(self, entry: list[Any]) -> bool:
+        """Stop watching; True when the deadline had already fired (the connection is then shut)."""
+        with self._cv:
+            entry[2] = None
+            return bool(entry[3])
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while self._heap and self._heap[0][2] is None:
+                    heapq.heappop(self._heap)
+                if not self._heap:
+                    self._cv.wait()
+                    continue
+                wait = self._heap[0][0] - time.monotonic()
+                if wait > 0:
+                    self._cv.wait(wait)
+                    continue
+                entry = heapq.heappop(self._heap)
+                conn, entry[3] = entry[2], True
+            sock = getattr(conn, "sock", None)
+            if sock is not None:
+                try:
+                    sock.shutdown(socket.SHUT_RDWR)  # the blocked recv returns; the request fails at once
+                except OSError:
+                    pass
+
+
+_WATCHDOG = _Watchdog()
+
+
 def _direct_get_once(url: str, offset: int, size: int) -> tuple[bytes, dict[str, str], int]:
     target = _direct_url(url)
     assert target is not None
     parts = urlsplit(target)
     path = parts.path + (f"?{parts.query}" if parts.query else "")
     conn = _connection(parts.scheme, parts.netloc)
+    left = retry.remaining()
+    if left is not None and left <= 0:
+        raise retry.DeadlineExceeded("no time left for another try")
+    watched = _WATCHDOG.watch(time.monotonic() + left, conn) if left is not None else None
     try:
         conn.request("GET", path, headers={"Range": f"bytes={offset}-{offset + size - 1}"})
         resp = conn.getresponse()
         body = resp.read()
-    except (http.client.HTTPException, OSError):
+    except (http.client.HTTPException, OSError) as e:
         conn.close()  # a dropped keep-alive connection: the retry opens a new one
+        if watched is not None and _WATCHDOG.cancel(watched):
+            raise retry.DeadlineExceeded(f"the connection was closed at the deadline ({type(e).__name__})") from e
         raise
+    if watched is not None and _WATCHDOG.cancel(watched):
+        conn.close()  # answered just as the deadline fired: the answer is whole, the socket is shut
     headers = {k.lower(): v for k, v in resp.getheaders()}
     if resp.status in (200, 206):
         if resp.status == 200 and len(body) > size:  # the server ignored the Range header

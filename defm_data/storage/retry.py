@@ -6,6 +6,13 @@ fails at once. The policy: up to ``attempts`` tries; before try ``i + 1`` sleep 
 (AWS's "full jitter", which spreads the retries of many workers hitting one throttled prefix). The default
 (6 tries, base 0.2 s, cap 10 s) gives up after at most ~6 s of sleeping; ``DEFM_STORAGE_RETRIES`` sets the tries.
 The SDKs' own retry loops are switched off (fs.py) so that every retry happens, and is counted, here.
+
+Every call also has a **deadline**, a bound on its whole time, tries and sleeps included: ``deadline_s``
+(``DEFM_STORAGE_DEADLINE``, default 120 s) plus one second per ``min_rate`` bytes it moves
+(``DEFM_STORAGE_MIN_RATE``, default 1 MiB/s, so an 8 MiB block may take 128 s). A per-socket timeout alone lets a
+server that sends one byte every 20 s hold a read for ever; the request itself stops at the deadline
+(:func:`remaining` tells it how long it has: fs.py closes a direct GET's socket then and hands the SDKs the time
+left as their timeout), fails with :class:`DeadlineExceeded`, and is not tried again.
 """
 from __future__ import annotations
 
@@ -36,11 +43,21 @@ _MESSAGE_HINTS = (("SlowDown", "throttled"), ("reduce your request rate", "throt
                   ("RequestTimeout", "timeout"))
 
 
+class DeadlineExceeded(TimeoutError):
+    """A storage call ran past its deadline (see the module docstring)."""
+
+
 @dataclass(frozen=True)
 class RetryPolicy:
     attempts: int = 6
     base_s: float = 0.2
     cap_s: float = 10.0
+    deadline_s: float = 120.0
+    min_rate: float = float(1 << 20)
+
+    def deadline_for(self, nbytes: int = 0) -> float:
+        """Seconds a call moving ``nbytes`` may take in all."""
+        return self.deadline_s + max(0, nbytes) / self.min_rate
 
     def delay(self, attempt: int, rng: random.Random | None = None) -> float:
         """Seconds to sleep after failed try ``attempt`` (0-based): full jitter over the capped exponential."""
@@ -49,8 +66,21 @@ class RetryPolicy:
 
     @classmethod
     def from_env(cls) -> "RetryPolicy":
-        n = os.environ.get("DEFM_STORAGE_RETRIES")
-        return cls(attempts=max(1, int(n))) if n else cls()
+        kw: dict[str, float | int] = {}
+        for var, field, conv, low in (("DEFM_STORAGE_RETRIES", "attempts", int, 1),
+                                      ("DEFM_STORAGE_DEADLINE", "deadline_s", float, 0.001),
+                                      ("DEFM_STORAGE_MIN_RATE", "min_rate", float, 1.0)):
+            raw = os.environ.get(var)
+            if not raw:
+                continue
+            try:
+                value = conv(raw)
+            except ValueError:
+                raise ValueError(f"{var}={raw!r}: expected a number") from None
+            if not value >= low:  # also refuses NaN
+                raise ValueError(f"{var}={raw!r}: must be at least {low}")
+            kw[field] = value
+        return cls(**kw)  # type: ignore[arg-type]
 
 
 class RetryStats:
@@ -122,23 +152,42 @@ def transient_kind(exc: BaseException) -> str | None:
     return None
 
 
+_local = threading.local()
+
+
+def remaining() -> float | None:
+    """Seconds left before the deadline of the storage call running in this thread (None outside one)."""
+    deadline = getattr(_local, "deadline", None)
+    return None if deadline is None else deadline - time.monotonic()
+
+
 def call(fn: Callable[[], T], *, policy: RetryPolicy | None = None, stats: RetryStats = STATS,
-         sleep: Callable[[float], None] = time.sleep) -> T:
-    """``fn()``, retried on transient errors; the last error propagates (the caller words the message)."""
+         sleep: Callable[[float], None] = time.sleep, nbytes: int = 0) -> T:
+    """``fn()``, retried on transient errors within the deadline of a call moving ``nbytes``; the last error
+    propagates (the caller words the message), a :class:`DeadlineExceeded` once the deadline has passed."""
     policy = policy or DEFAULT_POLICY
-    for attempt in range(policy.attempts):
-        try:
-            return fn()
-        except Exception as e:  # noqa: BLE001 - classified just below
-            kind = transient_kind(e)
-            if kind is None:
-                raise
-            if attempt == policy.attempts - 1:
-                stats.add("gave_up")
-                raise
-            stats.add(kind)
-            sleep(policy.delay(attempt))
-    raise AssertionError("unreachable")
+    outer = getattr(_local, "deadline", None)
+    deadline = time.monotonic() + policy.deadline_for(nbytes)
+    _local.deadline = deadline if outer is None else min(outer, deadline)  # a call inside a call keeps the earlier
+    try:
+        for attempt in range(policy.attempts):
+            try:
+                return fn()
+            except Exception as e:  # noqa: BLE001 - classified just below
+                kind = transient_kind(e)
+                if kind is None:
+                    raise
+                left = _local.deadline - time.monotonic()
+                if attempt == policy.attempts - 1 or left <= 0:
+                    stats.add("gave_up")
+                    if left <= 0 and not isinstance(e, DeadlineExceeded):
+                        raise DeadlineExceeded(f"no answer within the deadline ({e})") from e
+                    raise
+                stats.add(kind)
+                sleep(min(policy.delay(attempt), left))
+        raise AssertionError("unreachable")
+    finally:
+        _local.deadline = outer
 
 
 DEFAULT_POLICY = RetryPolicy.from_env()
