@@ -65,11 +65,14 @@ def read_bounded(path: str | os.PathLike, limit: int, *, what: str = "file",
         raise error(f"{p}: {st.st_size} bytes, over the {limit}-byte limit for a {what}")
     try:
         with open(p, "rb") as f:
-            data = f.read(limit + 1)
+            data = f.read(st.st_size + 1)  # (not limit + 1: read(n) allocates n bytes first)
     except OSError as e:
         raise error(f"{p}: cannot read ({e.strerror or e})") from None
-    if len(data) > limit:
-        raise error(f"{p}: over the {limit}-byte limit for a {what}")
+    if len(data) > st.st_size:  # it grew while being read: read no more than the limit allows
+        with open(p, "rb") as f:
+            data = f.read(limit + 1)
+        if len(data) > limit:
+            raise error(f"{p}: over the {limit}-byte limit for a {what}")
     return data
 
 
@@ -209,7 +212,7 @@ def parse_yaml(text: bytes | str, where: str, *, max_bytes: int = MAX_CONFIG_BYT
     check_size(text, where, max_bytes, what, error)
     if _flow_nesting(text) > max_depth:  # PyYAML's scanner slows down with every open bracket: refuse first
         raise error(f"{where}: refused, nested deeper than {max_depth} levels")
-    loader = yaml.SafeLoader(text)
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)(text)  # libyaml's parser: ~10x the pure-Python one
     try:
         node = loader.get_single_node()
         if node is None:

@@ -164,7 +164,7 @@ class MixtureStream(IterableDataset):
         self._orders: list[PassOrder] | None = None
         self._logged = 0
         for ix in self.indexes:  # build (and cache) the index now, in the main process, not in every worker
-            ix.arrays()
+            ix.prepare()
 
     # ------------------------------------------------------------------------------------------ state
     @property

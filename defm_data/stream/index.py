@@ -216,6 +216,12 @@ class SourceIndex:
     def _load_cached(self) -> dict[str, np.ndarray] | None:
         return None if self._cache_dir is None else index_cache.load(self._cache_dir, self.n)
 
+    def prepare(self) -> None:
+        """Make sure the index exists: built and cached now when the cache lacks it, else left unmapped until it
+        is first read (a mixture of thousands of sources opens without mapping each one's arrays)."""
+        if self._arrays is None and not (self._cache_dir is not None and index_cache.is_complete(self._cache_dir, self.n)):
+            self.arrays()
+
     def arrays(self) -> dict[str, np.ndarray]:
         if self._arrays is None:
             arrs = self._load_cached()

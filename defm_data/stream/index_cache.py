@@ -13,6 +13,7 @@ memory-mapped is safe (its mapping stays valid); a process that opens it later b
 from __future__ import annotations
 
 import logging
+import mmap
 import os
 import re
 import time
@@ -43,13 +44,41 @@ def budget_bytes() -> int:
     return parse_bytes(env) if env else DEFAULT_CACHE_BYTES
 
 
+def is_complete(d: Path, n: int) -> bool:
+    """Whether the folder ``d`` holds a finished index of ``n`` rows (its marker says so), without mapping it."""
+    try:
+        return (d / COMPLETE).read_text().strip() == str(n)
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
+#: the header ``np.save`` writes for a 1-d little-endian array, read without ``np.load``'s literal_eval
+_NPY_HEADER = re.compile(rb"\{'descr': '(<[iu][48])', 'fortran_order': False, 'shape': \((\d+),\), \}")
+
+
+def _map(path: Path) -> np.ndarray:
+    """A read-only memory map of a 1-d ``.npy`` array: 4-5x cheaper than ``np.load(mmap_mode="r")``, which
+    matters for a mixture of thousands of sources; any other header goes through ``np.load``."""
+    with open(path, "rb") as f:
+        head = f.read(256)
+        m = _NPY_HEADER.match(head, 10) if head[:8] == b"\x93NUMPY\x01\x00" else None
+        start = 10 + int.from_bytes(head[8:10], "little")
+        dtype = np.dtype(m.group(1).decode()) if m else None
+        if m is None or start > len(head) or os.fstat(f.fileno()).st_size != start + int(m.group(2)) * dtype.itemsize:
+            return np.load(path, mmap_mode="r")
+        if int(m.group(2)) == 0:
+            return np.zeros(0, dtype)
+        mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    return np.frombuffer(mapped, dtype=dtype, offset=start)
+
+
 def load(d: Path, n: int) -> dict[str, np.ndarray] | None:
     """The memory-mapped arrays of the folder ``d`` when it is complete and has ``n`` rows, else None."""
     marker = d / COMPLETE
     if not marker.exists():
         return None
     try:
-        arrs = {k: np.load(d / f"{k}.npy", mmap_mode="r") for k in FIELDS}
+        arrs = {k: _map(d / f"{k}.npy") for k in FIELDS}
     except (OSError, ValueError):
         return None
     if not all(len(a) == n for a in arrs.values()):
@@ -75,10 +104,28 @@ def write(d: Path, arrs: dict[str, np.ndarray], n: int) -> bool:
         log.warning("stream index cache %s not writable (%s); keeping the index in memory", d, e)
         return False
     try:
-        prune(d.parent, keep=d)
+        _prune_when_over(d.parent, keep=d, added=sum(f.stat().st_size for f in d.iterdir()))
     except OSError as e:
         log.warning("stream index cache %s: could not remove old indexes (%s)", d.parent, e)
     return True
+
+
+#: the cache's size as this process last measured it, per root: (monotonic time, bytes), plus what it wrote since
+_measured: dict[Path, list[float]] = {}
+#: how long a measurement stands (other processes write to the same cache meanwhile)
+RESCAN_AFTER_S = 60.0
+
+
+def _prune_when_over(root: Path, *, keep: Path, added: int) -> None:
+    """:func:`prune` when the cache may be over its budget: after this process's own writes since it last
+    measured the cache, or once that measurement is older than ``RESCAN_AFTER_S``. A mixture of thousands of
+    sources builds thousands of indexes at start-up; scanning the whole cache after each one made that quadratic."""
+    seen = _measured.get(root)
+    if seen is not None:
+        seen[1] += added
+        if seen[1] <= budget_bytes() and time.monotonic() - seen[0] < RESCAN_AFTER_S:
+            return
+    prune(root, keep=keep)
 
 
 def _entry(d: os.DirEntry) -> tuple[float, int, list[Path]] | None:
@@ -129,4 +176,5 @@ def prune(root: Path, *, keep: Path, budget: int | None = None) -> list[Path]:
     if removed:
         log.info("stream index cache %s: removed %d indexes used the longest ago (budget %d bytes)", root,
                  len(removed), budget)
+    _measured[root] = [time.monotonic(), float(total)]
     return removed

@@ -1,0 +1,93 @@
+"""Opening a mixture of many sources: seconds to construct ``MixtureStream`` and to its first sample.
+
+``N`` sources, each its own small set (copies of one 2-sample set, so each has its own index to build), listed in
+one mixture YAML. Every figure comes from a fresh process (given up after ``--timeout`` seconds): ``cold`` with an empty stream-index cache (each
+source's index is built and written), ``warm`` with the cache the cold run left. ``--before REV`` runs the same
+measurement with the ``defm_data`` package of a git revision beside the working tree's (one run, side by side).
+
+Run: ``python benchmarks/bench_mixture_open.py [--sources 1000,10000] [--before REV]``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_stream_startup import export_revision  # noqa: E402
+
+_CHILD = r"""
+import json, sys, time
+t0 = time.perf_counter()
+from defm_data.stream import MixtureStream
+t1 = time.perf_counter()
+stream = MixtureStream(sys.argv[1], index_cache=sys.argv[2])
+t2 = time.perf_counter()
+first = next(iter(stream))
+t3 = time.perf_counter()
+print(json.dumps({"import": t1 - t0, "open": t2 - t1, "first": t3 - t2, "samples": stream.epoch_samples}))
+"""
+
+
+def make_sources(root: Path, n: int) -> Path:
+    """``n`` set folders and the mixture YAML listing them (``root/mix<n>.yaml``)."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from _setmaker import make_set
+
+    base = root / "base"
+    if not base.exists():
+        make_set(base, "base", [2])
+    for i in range(n):
+        d = root / f"s{i:05d}"
+        if not d.exists():
+            shutil.copytree(base, d, copy_function=shutil.copy)  # new mtimes: every index its own cache entry
+    mix = root / f"mix{n}.yaml"
+    mix.write_text("sources:\n" + "".join(f"  - {{name: src{i:05d}, path: s{i:05d}, weight: 1}}\n" for i in range(n)))
+    return mix
+
+
+def measure(pythonpath: Path, mix: Path, cache: Path, timeout: float) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(pythonpath), OMP_NUM_THREADS="1")
+    try:
+        r = subprocess.run([sys.executable, "-c", _CHILD, str(mix), str(cache)], env=env, capture_output=True,
+                           text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"error": f"not open after {timeout:.0f} s"}
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
+    if r.returncode or not lines:
+        return {"error": ((r.stderr.strip().splitlines() or ["?"])[-1])[:60]}
+    return json.loads(lines[-1])
+
+
+def fmt(m: dict) -> str:
+    return f"{m['error']:>26s}" if "error" in m else f"open {m['open']:7.2f} s, first {m['first']:5.2f} s"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sources", default="1000,10000")
+    ap.add_argument("--before", default=None, help="git revision to compare with (its defm_data package)")
+    ap.add_argument("--timeout", type=float, default=900.0, help="seconds before a measurement is given up")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(prefix="bench_mixture_open_") as tmp:
+        root = Path(tmp)
+        trees = {"this tree": REPO}
+        if args.before:
+            trees[args.before[:12]] = export_revision(args.before, root / "before")
+        print(f"{'sources':>8s} {'cache':>5s}  " + "  ".join(f"{k:>26s}" for k in trees))
+        for n in (int(float(x)) for x in args.sources.split(",")):
+            mix = make_sources(root / "sets", n)
+            caches = {k: root / f"cache-{i}-{n}" for i, k in enumerate(trees)}
+            for state in ("cold", "warm"):
+                row = [fmt(measure(path, mix, caches[k], args.timeout)) for k, path in trees.items()]
+                print(f"{n:>8d} {state:>5s}  " + "  ".join(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
