@@ -12,6 +12,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "iter_samples": ("defm_data.sets.reader", "iter_samples"),
     "iter_shard": ("defm_data.sets.reader", "iter_shard"),
+    "ReadErrors": ("defm_data.sets.reader", "ReadErrors"),
     "DepthSample": ("defm_data.format.sample", "DepthSample"),
     "Intrinsics": ("defm_data.format.sample", "Intrinsics"),
     "load_manifest": ("defm_data.format.manifest", "load_manifest"),

@@ -218,3 +218,38 @@ def test_without_an_index_a_broken_tar_still_keeps_what_decodes(one_shard):
     got, errors = _read(one_shard)
     assert got == list(range(N)) and errors.counts == {"truncated_shard": 1}
     assert "no index to recover the rest from" in errors.examples["truncated_shard"][0]
+
+
+def test_a_library_read_without_errors_says_what_it_skipped_once_per_shard(tmp_path, caplog):
+    """``iter_samples`` / ``iter_shard`` without ``errors=``: the set of 8 with one flipped header bit yields 7,
+    and says so once for the damaged shard, with the reason and count; nothing for the healthy shard."""
+    d = make_set(tmp_path / "e", "e", [4, 4])
+    shards = sorted(d.glob("*.tar"))
+    with tarfile.open(shards[1]) as tf:
+        pos = tf.getmember("e_000005.json").offset
+    _edit(shards[1], pos + 100, _flip)
+    with caplog.at_level("WARNING", logger="defm_data.sets.reader"):
+        got = [key_index(s["key"]) for s in iter_samples(d)]
+    assert got == [0, 1, 2, 3, 4, 6, 7]
+    (rec,) = [r for r in caplog.records if r.name == "defm_data.sets.reader"]
+    msg = rec.getMessage()
+    assert shards[1].name in msg and "skipped 1 sample (corrupt_tar: 1)" in msg and "errors='raise'" in msg
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="defm_data.sets.reader"):
+        it = iter_shard(shards[1])
+        assert [key_index(next(it)["key"]) for _ in range(2)] == [4, 6]
+        it.close()  # a caller that stops early still hears what was skipped before it stopped
+    assert len([r for r in caplog.records if "skipped 1 sample" in r.getMessage()]) == 1
+    caplog.clear()
+    errors = ReadErrors()  # a caller that counts is not warned: it reports the counts itself
+    with caplog.at_level("WARNING", logger="defm_data.sets.reader"):
+        assert len(list(iter_samples(d, errors=errors))) == 7
+    assert errors.counts == {"corrupt_tar": 1} and not caplog.records
+    from defm_data.sets.reader import SampleReadError
+
+    it = iter_samples(d, errors="raise")
+    assert [key_index(next(it)["key"]) for _ in range(5)] == [0, 1, 2, 3, 4]
+    with pytest.raises(SampleReadError, match=rf"corrupt_tar: .*{shards[1].name}"):
+        next(it)
+    with pytest.raises(TypeError, match="errors= must be"):
+        list(iter_samples(d, errors="skip"))

@@ -5,15 +5,25 @@ Shards are read in order by :func:`defm_data.format.tarscan.scan_tar`, and every
 escapes as an exception: a sample that fails is skipped and counted in :class:`ReadErrors` by reason, and a
 broken tar (a bad header, a member cut short, a missing end-of-archive marker) is counted and the rest of the
 shard is recovered from ``index.parquet``: reading resumes at the first index row after the damage.
+
+What happens to a sample that cannot be read is the caller's choice, through ``errors=``:
+
+* ``None`` (the default): skipped, and **logged**: one warning per shard that lost samples (logger
+  ``defm_data.sets.reader``), with the count by reason and the first example. A library call never loses data
+  silently, and one flipped bit in a 60 M-sample set does not stop an evaluation or a preview.
+* a :class:`ReadErrors`: skipped and counted there, without a warning (the caller reports them: ``stats``,
+  ``embed``, ``shard``).
+* ``"raise"``: the first problem raises :class:`SampleReadError`, naming the shard and the reason.
 """
 from __future__ import annotations
 
 import os
 import stat
 from collections import Counter
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, Iterator
+from typing import Any, BinaryIO, Iterator, Literal, Union
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -23,7 +33,10 @@ from ..format.manifest import (INDEX_NAME, MANIFEST_NAME, ManifestError, load_ma
                                resolve_set_dir)
 from ..format.record import SampleError, decode_members
 from ..format.tarscan import TarFormatError, TarSample, scan_tar
+from ..errors import DefmError
 from .. import storage
+
+log = logging.getLogger("defm_data.sets.reader")
 
 #: the only member extensions a reader ever looks at; anything else in a shard is ignored unread
 KNOWN_MEMBERS = ("json", DEPTH_MEMBER, SEG_MEMBER)
@@ -50,6 +63,25 @@ class ReadErrors:
 
     def to_json(self) -> dict[str, Any]:
         return {"counts": dict(self.counts), "examples": self.examples}
+
+    def summary(self) -> str:
+        """``"2 samples (corrupt_tar: 1, corrupt_sample: 1); first: <example>"``."""
+        reasons = ", ".join(f"{r}: {n}" for r, n in self.counts.most_common())
+        first = next((ex[0] for ex in self.examples.values() if ex), "")
+        return f"{self.total} sample{'s' if self.total != 1 else ''} ({reasons}); first: {first}"
+
+
+class SampleReadError(DefmError):
+    """A sample or shard that could not be read, raised for ``errors="raise"`` (the message names the shard)."""
+
+
+class _RaiseOnError(ReadErrors):
+    def add(self, reason: str, example: str) -> None:
+        raise SampleReadError(f"{reason}: {example}")
+
+
+#: what a reader does with a sample that fails (see the module docstring)
+OnError = Union[ReadErrors, Literal["raise"], None]
 
 
 @dataclass(frozen=True)
@@ -173,16 +205,30 @@ def _open_shard(path: str | os.PathLike) -> tuple[BinaryIO, int]:
     return f, os.fstat(f.fileno()).st_size
 
 
-def iter_shard(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True,
+def iter_shard(path: str | os.PathLike, *, errors: OnError = None, with_seg: bool = True,
                skip: int = 0, stored: bool = False) -> Iterator[dict[str, Any]]:
-    """Decoded samples of one shard; corrupt samples and damaged tar structure are skipped and counted.
+    """Decoded samples of one shard; corrupt samples and damaged tar structure are skipped and logged, counted
+    into ``errors``, or raised (``errors="raise"``): see the module docstring.
 
     ``skip`` sample groups at the start are passed over (they are still parsed and counted if corrupt);
     ``stored`` as in :func:`scan_shard`.
     """
-    for i, s in enumerate(scan_shard(path, errors=errors, with_seg=with_seg, stored=stored)):
-        if i >= skip and s.sample is not None:
-            yield s.sample
+    if errors == "raise":
+        sink: ReadErrors = _RaiseOnError()
+    elif errors is None:
+        sink = ReadErrors()
+    elif isinstance(errors, ReadErrors):
+        sink = errors
+    else:
+        raise TypeError(f"errors= must be None, 'raise' or a ReadErrors, got {errors!r}")
+    try:
+        for i, s in enumerate(scan_shard(path, errors=sink, with_seg=with_seg, stored=stored)):
+            if i >= skip and s.sample is not None:
+                yield s.sample
+    finally:  # also when the caller stops early: what was skipped up to there is still said
+        if errors is None and sink.total:
+            log.warning("%s: skipped %s (pass errors=ReadErrors() to count them, errors='raise' to stop)",
+                        storage.display(path), sink.summary())
 
 
 def shard_paths(path: str | os.PathLike) -> list[Path | str]:
@@ -191,10 +237,12 @@ def shard_paths(path: str | os.PathLike) -> list[Path | str]:
     return [storage.join(d, s["path"]) for s in m["shards"]]
 
 
-def iter_samples(path: str | os.PathLike, *, errors: ReadErrors | None = None, with_seg: bool = True,
+def iter_samples(path: str | os.PathLike, *, errors: OnError = None, with_seg: bool = True,
                  storage_options: dict[str, Any] | None = None) -> Iterator[dict[str, Any]]:
     """Every sample of a converted set (a set directory, its manifest.json, or their URL), in shard order.
 
+    A sample that cannot be read is skipped and logged once per shard (``errors=None``), counted into a
+    :class:`ReadErrors`, or raised (``errors="raise"``): see the module docstring.
     ``storage_options``: fsspec options for a URL (an endpoint, ``anon``...), on top of the environment's."""
     if storage_options and storage.is_remote(path):
         storage.register(str(resolve_set_dir(path)), storage_options)
