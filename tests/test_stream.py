@@ -265,6 +265,38 @@ def test_dataloader_workers_order_and_exact_resume(sets, tmp_path):
     assert st2.epoch == 1 and st2.position == 0
 
 
+_SPAWN_EXIT = """
+import atexit, gc, sys
+from defm_data.stream import MixtureStream
+
+def check():  # registered before the loader exists, so it runs after the stream's exit hook (last in, first out)
+    (it,) = [o for o in gc.get_objects() if type(o).__name__ == "_MultiProcessingDataLoaderIter"]
+    print("workers shut down:", bool(it._shutdown) and not any(w.is_alive() for w in it._workers))
+
+if __name__ == "__main__":  # (spawned workers import this file too)
+    atexit.register(check)
+    stream = MixtureStream(sys.argv[1], index_cache=False)
+    loader = stream.loader(batch_size=2, num_workers=1, multiprocessing_context="spawn", collate_fn=list)
+    batches = iter(loader)  # a global: alive until the interpreter exits, as a training loop's iterator is
+    next(batches)
+"""
+
+
+def test_a_spawned_loader_alive_at_exit_shuts_its_workers_down(sets, tmp_path):
+    """torch does not stop a loader's workers once the interpreter has begun to exit (a training run ends with
+    its loader's iterator still held), and spawned workers' queues can then leave "leaked semaphore" warnings;
+    the stream's exit hook stops them the normal way first."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "spawn_exit.py"
+    script.write_text(_SPAWN_EXIT)
+    r = subprocess.run([sys.executable, str(script), str(sets / "mid")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "workers shut down: True" in r.stdout, r.stdout + r.stderr
+    assert "leaked semaphore" not in r.stderr and "resource_tracker" not in r.stderr, r.stderr
+
+
 def test_persistent_workers_follow_set_epoch(sets, tmp_path):
     st = stream(sets, tmp_path, epoch_samples=40)
     loader = st.loader(batch_size=5, num_workers=2, persistent_workers=True, collate_fn=lambda b: ids(b))

@@ -15,10 +15,13 @@ source, so counts per rank never change (no DDP hang) and the replacement is the
 """
 from __future__ import annotations
 
+import atexit
 import logging
 import math
 import os
+import threading
 import warnings
+import weakref
 from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
@@ -415,7 +418,9 @@ class StreamLoader(DataLoader):
         epoch, start = s.epoch, s.position
         n_local = s.remaining
         taken = 0
-        for batch in super().__iter__():
+        inner = super().__iter__()
+        _shut_down_at_exit(inner)
+        for batch in inner:
             taken = min(taken + s.batch_size, n_local)
             if s.epoch == epoch:  # (in-process iteration advances the epoch itself at its very end)
                 s._pos = start + s.world_size * taken  # live state only: workers may still be reading _ctl
@@ -432,6 +437,34 @@ class StreamLoader(DataLoader):
         n = self.stream.remaining
         b = self.stream.batch_size
         return n // b if self.drop_last else math.ceil(n / b)
+
+
+#: the iterators of loaders with worker processes that may still be running
+_LIVE: "weakref.WeakSet[Any]" = weakref.WeakSet()
+_LIVE_LOCK = threading.Lock()
+_EXIT_HOOK: list[bool] = []
+
+
+def _shut_down_at_exit(it: Any) -> None:
+    """Stop ``it``'s workers when the interpreter exits with the iterator still alive (a ``sys.exit`` or an
+    exception in the middle of an epoch). torch skips that shutdown once exit has begun, and the queues of
+    spawned workers then leave "leaked semaphore" warnings; this hook runs before torch's own (atexit is last
+    in, first out) and shuts them down the normal way."""
+    if not hasattr(it, "_shutdown_workers"):
+        return  # no worker processes
+    with _LIVE_LOCK:
+        _LIVE.add(it)
+        if not _EXIT_HOOK:
+            atexit.register(_shut_down_live)
+            _EXIT_HOOK.append(True)
+
+
+def _shut_down_live() -> None:
+    for it in list(_LIVE):
+        try:
+            it._shutdown_workers()
+        except Exception:  # noqa: BLE001 - exiting anyway: a worker that will not stop is left to the OS
+            pass
 
 
 class _WorkerStart:
