@@ -14,6 +14,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -112,10 +113,15 @@ def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
     d = resolve_set_dir(path)
     mp = storage.join(d, MANIFEST_NAME)
     where = storage.display(mp)
-    if not storage.exists(mp):
-        raise ManifestError(f"{storage.display(d)}: no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
     limit = max_manifest_bytes()
-    data = read_location(mp, limit, what="manifest (DEFM_MAX_MANIFEST_BYTES raises the limit)", error=ManifestError)
+    try:
+        data = read_location(mp, limit, what="manifest (DEFM_MAX_MANIFEST_BYTES raises the limit)",
+                             error=ManifestError)
+    except ManifestError:
+        if not storage.exists(mp):
+            raise ManifestError(f"{storage.display(d)}: no {MANIFEST_NAME} (not a converted set, or conversion "
+                                "unfinished)") from None
+        raise
     m = parse_json(data, where, max_bytes=limit, what="manifest", error=ManifestError)
     if not isinstance(m, dict) or m.get("format") != FORMAT_NAME:
         got = short_repr(m.get("format")) if isinstance(m, dict) else type(m).__name__
@@ -129,16 +135,19 @@ def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
     return m
 
 
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+
+
 def _is_count(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
 def safe_relative_path(p: Any) -> bool:
-    """A non-empty relative path string without ``..`` or NUL: it cannot leave the folder it is joined to."""
+    """A non-empty relative path string without ``..`` or NUL: it cannot leave the folder it is joined to (a
+    POSIX path: string tests, as a manifest of 100 000 shards checks one per shard)."""
     if not isinstance(p, str) or not p or "\0" in p:
         return False
-    pp = Path(p)
-    return not pp.is_absolute() and ".." not in pp.parts
+    return not p.startswith("/") and ".." not in p.split("/")
 
 
 def _check_fields(m: dict[str, Any], mp: str) -> None:
@@ -157,7 +166,7 @@ def _check_fields(m: dict[str, Any], mp: str) -> None:
             if not _is_count(s.get(f)):
                 raise ManifestError(f"{mp}: shards[{i}].{f} = {short_repr(s.get(f))} is not a count")
         sha = s.get("sha256")
-        if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
+        if not (isinstance(sha, str) and _SHA256.fullmatch(sha)):
             raise ManifestError(f"{mp}: shards[{i}].sha256 = {short_repr(sha)} is not a sha256 hex digest")
     if not _is_count(m.get("num_samples")):
         raise ManifestError(f"{mp}: num_samples = {short_repr(m.get('num_samples'))} is not a count")

@@ -91,10 +91,6 @@ class MixtureConfig:
         return MixtureConfig(self.sources, int(seed), self.epoch_samples, self.origin)
 
 
-def _is_set_path(p: Path) -> bool:
-    return p.is_dir() or (p.is_file() and p.name.endswith(".json"))
-
-
 def _resolve_remote(url: str, where: str, storage_options: Mapping[str, Any] | None) -> str:
     try:
         d = str(resolve_set_dir(url))
@@ -109,7 +105,10 @@ def _resolve_remote(url: str, where: str, storage_options: Mapping[str, Any] | N
 
 
 def _resolve_path(raw: Any, base: Path | str, where: str,
-                  storage_options: Mapping[str, Any] | None = None) -> Path | str:
+                  storage_options: Mapping[str, Any] | None = None, real_dirs: dict[str, str] | None = None) -> Path | str:
+    """A source path as a resolved set directory (a URL stays a string). ``real_dirs`` remembers the resolved
+    parent folders across one mixture's sources (thousands of sets side by side resolve their common parents
+    once); plain ``os.path`` calls, as ``pathlib`` costs several times more per source."""
     if not isinstance(raw, (str, os.PathLike)) or not str(raw):
         raise MixtureError(f"{where}: path must be a non-empty string, got {short_repr(raw)}")
     text = os.path.expandvars(os.path.expanduser(str(raw)))
@@ -117,15 +116,29 @@ def _resolve_path(raw: Any, base: Path | str, where: str,
         return _resolve_remote(text, where, storage_options)
     if storage.is_remote(base) and not os.path.isabs(text):
         return _resolve_remote(str(storage.join(base, text)), where, storage_options)
-    p = storage.local_path(text)
-    if not p.is_absolute():
-        p = base / p
-    if not _is_set_path(p):
+    p = os.fspath(storage.local_path(text)) if text.startswith("file:") else text
+    if not os.path.isabs(p):
+        p = os.path.join(base, p)
+    if os.path.isdir(p):
+        d = p
+    elif p.endswith(".json") and os.path.isfile(p):
+        d = os.path.dirname(p)
+    else:
         raise MixtureError(f"{where}: {p} {path_problem(p)}; expected a set directory or its {MANIFEST_NAME}")
-    d = resolve_set_dir(p).resolve()
-    if not (d / MANIFEST_NAME).exists():
+    d = _realpath(d, {} if real_dirs is None else real_dirs)
+    if not os.path.exists(os.path.join(d, MANIFEST_NAME)):
         raise MixtureError(f"{where}: {d} has no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
-    return d
+    return Path(d)
+
+
+def _realpath(d: str, memo: dict[str, str]) -> str:
+    """``os.path.realpath(d)``, with the resolved parent folder taken from (and kept in) ``memo``."""
+    head, tail = os.path.split(os.path.normpath(d))
+    if not tail or tail in (".", "..") or os.path.islink(d):
+        return os.path.realpath(d)
+    if head not in memo:
+        memo[head] = os.path.realpath(head)
+    return os.path.join(memo[head], tail)
 
 
 def _number(v: Any, where: str, what: str, *, integer: bool = False, positive: bool = False,
@@ -168,6 +181,7 @@ def parse_mixture(data: Mapping[str, Any], *, base_dir: str | os.PathLike | None
         raise MixtureError(f"{origin}: 'sources' must be a non-empty list")
     sources: list[SourceConfig] = []
     names: set[str] = set()
+    real_dirs: dict[str, str] = {}
     for i, s in enumerate(raw_sources):
         where = f"{origin}: sources[{i}]"
         if not isinstance(s, Mapping):
@@ -196,7 +210,7 @@ def parse_mixture(data: Mapping[str, Any], *, base_dir: str | os.PathLike | None
         except storage.StorageError as e:
             raise MixtureError(str(e)) from None
         so = storage.options.merge(storage_options or {}, so or {}) or None
-        paths = tuple(_resolve_path(p, base, where, so) for p in plist)
+        paths = tuple(_resolve_path(p, base, where, so, real_dirs) for p in plist)
         if len(set(paths)) != len(paths):
             raise MixtureError(f"{where}: the same set is listed twice")
         has_w, has_r = s.get("weight") is not None, s.get("repeat") is not None
