@@ -199,7 +199,7 @@ def distil(out: Path, teacher: Path, mixture: dict, train_sets: list[Path], val:
 
 
 def evaluate(out: Path, train_sets: list[Path], val: Path, student_export: str) -> list[Any]:
-    from .eval import evaluate_encoder
+    from .eval import FeatureOptions, evaluate_encoder, feature_similarity
     from .models.checkpoints import pretrain_vit_config
     from .models.encoder import Encoder
     from .models.loading import load_encoder
@@ -221,6 +221,11 @@ def evaluate(out: Path, train_sets: list[Path], val: Path, student_export: str) 
         size = 112 if enc.kind == "vit" else 128
         rows.append(evaluate_encoder(enc, train_sets, val, name=name, size=size, cache_dir=out / "features",
                                      linear_kwargs={"epochs": 20}, seg_kwargs={"epochs": 5}))
+        if enc.kind == "cnn":  # what distillation is for: the student's features follow the teacher's
+            sim = feature_similarity(enc, teacher, val, options=FeatureOptions(size=128, cache_dir=out / "features"),
+                                     reference_options=FeatureOptions(size=112, cache_dir=out / "features"))
+            rows[-1].teacher_cka, rows[-1].teacher_cka_dense = sim.global_cka, sim.dense_cka
+            rows[-1].details["teacher_cka"] = sim
     return rows
 
 

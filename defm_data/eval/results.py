@@ -70,6 +70,9 @@ class EvalRow:
     knn_top5: float | None = None
     linear_top1: float | None = None
     seg_miou: float | None = None
+    #: linear CKA of the model's global / dense features to a teacher's (:mod:`defm_data.eval.similarity`)
+    teacher_cka: float | None = None
+    teacher_cka_dense: float | None = None
     details: dict[str, ProbeResult] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:

@@ -58,14 +58,21 @@ def compare_presets(model: Any, train_set: SetPaths, val_set: SetPaths, *,
 
 
 def format_eval_table(rows: Sequence[EvalRow]) -> str:
-    """Plain-text table of :func:`evaluate_encoder` rows: Model | Preset | kNN top-1 | kNN top-5 | Linear | mIoU."""
+    """Plain-text table of :func:`evaluate_encoder` rows: Model | Preset | kNN top-1 | kNN top-5 | Linear | mIoU,
+    and CKA to the teacher (global | dense) when a row has it."""
     head = ["Model", "Preset", "kNN top-1", "kNN top-5", "Linear top-1", "Seg mIoU"]
+    with_cka = any(r.teacher_cka is not None for r in rows)
+    if with_cka:
+        head += ["CKA to teacher", "dense CKA"]
 
     def num(v: Any) -> str:
         return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f}"
 
-    body = [[r.name, str(r.preset or "-"), *(num(v) for v in (r.knn_top1, r.knn_top5, r.linear_top1, r.seg_miou))]
-            for r in rows]
+    def values(r: EvalRow) -> tuple[Any, ...]:
+        base = (r.knn_top1, r.knn_top5, r.linear_top1, r.seg_miou)
+        return base + ((r.teacher_cka, r.teacher_cka_dense) if with_cka else ())
+
+    body = [[r.name, str(r.preset or "-"), *(num(v) for v in values(r))] for r in rows]
     widths = [max(len(head[i]), *(len(b[i]) for b in body)) if body else len(head[i]) for i in range(len(head))]
 
     def line(cells: list[str]) -> str:
