@@ -94,7 +94,11 @@ def read_index(path: Path | str, columns: list[str] | None = None, *, max_rows: 
     if claimed > MAX_INDEX_ROW_BYTES * (meta.num_rows + 64):  # (+64: a small index's fixed overhead)
         raise ValueError(f"{storage.display(path)}: its footer claims {claimed} bytes for {meta.num_rows} rows, "
                          f"more than {MAX_INDEX_ROW_BYTES} a row")
-    return pf.read(columns=columns)
+    return pf.read(columns=columns, use_threads=meta.num_rows > _THREADED_ROWS)
+
+
+#: an index smaller than this is read in this thread: a thread pool's hand-offs cost more than small reads
+_THREADED_ROWS = 1 << 20
 
 
 def resolve_set_dir(path: str | os.PathLike) -> Path | str:
@@ -103,7 +107,7 @@ def resolve_set_dir(path: str | os.PathLike) -> Path | str:
         url = storage.check_url(os.fspath(path))
         return str(storage.parent(url)) if url.endswith(".json") else url
     p = storage.local_path(path)
-    if p.is_file() and p.name.endswith(".json"):
+    if p.name.endswith(".json") and p.is_file():  # (the name first: a set folder costs no stat here)
         return p.parent
     return p
 

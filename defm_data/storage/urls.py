@@ -46,6 +46,8 @@ def protocol_of(url: str) -> str:
 
 def local_path(location: str | os.PathLike) -> Path:
     """A plain path or ``file://`` URL as a Path (``file://`` is only a spelling of a local path)."""
+    if isinstance(location, Path):
+        return location  # already local (a Path cannot spell a URL: it folds "//")
     s = os.fspath(location)
     if scheme_of(s) == "file":
         parts = urlsplit(s)
