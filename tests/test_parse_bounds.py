@@ -55,26 +55,26 @@ def set_dir(tmp_path):
 
 # ------------------------------------------------------------------------------------------------ mixtures
 
+def mixture_pointing(field: str, alias: str, set_dir: Path) -> str:
+    """A one-source mixture whose ``field`` is the YAML alias ``alias``."""
+    source = {"name": "a", "path": str(set_dir), "weight": 1, field: alias}
+    return (f"seed: {alias if field == 'seed' else 0}\nsources:\n  - {{"
+            + ", ".join(f"{k}: {v}" for k, v in source.items() if k != "seed") + "}\n")
+
+
 @pytest.mark.parametrize("field", ["seed", "weight", "path", "cap"])
 def test_an_alias_bomb_in_a_mixture_field_is_refused_before_it_is_expanded(tmp_path, set_dir, field):
-    source = {"name": "a", "path": str(set_dir), "weight": 1}
-    source[field] = "*b9"
-    body = (f"seed: {'*b9' if field == 'seed' else 0}\nsources:\n  - {{"
-            + ", ".join(f"{k}: {v}" for k, v in source.items() if k != "seed") + "}\n")
     p = tmp_path / "bomb.yaml"
-    p.write_text(laughs(10) + body)  # 9^10 = 3.5 billion strings
+    p.write_text(laughs(10) + mixture_pointing(field, "*b9", set_dir))  # 9^10 = 3.5 billion strings
     with pytest.raises(MixtureError, match=f"{p}: refused, more than {MAX_YAML_NODES} values once its aliases"):
         load_mixture(p)
 
 
 @pytest.mark.parametrize("field", ["seed", "weight", "path"])
 def test_a_large_value_in_a_mixture_field_is_quoted_short_on_one_line(tmp_path, set_dir, field):
-    source = {"name": "a", "path": str(set_dir), "weight": 1}
-    source[field] = "*b5"
-    body = (f"seed: {'*b5' if field == 'seed' else 0}\nsources:\n  - {{"
-            + ", ".join(f"{k}: {v}" for k, v in source.items() if k != "seed") + "}\n")
     p = tmp_path / "wide.yaml"
-    p.write_text(laughs(6, width=8) + body)  # 8^6 = 262 144 strings: inside the expansion limit, a huge repr
+    # 8^6 = 262 144 strings: inside the expansion limit, still a huge repr
+    p.write_text(laughs(6, width=8) + mixture_pointing(field, "*b5", set_dir))
     with pytest.raises(MixtureError) as e:
         load_mixture(p)
     msg = str(e.value)
@@ -242,3 +242,22 @@ def test_a_training_config_is_bounded(tmp_path):
     with pytest.raises(ConfigError, match="override optim.base_lr: refused"):
         load_config("tiny", ["optim.base_lr=" + "[" * (MAX_NESTING + 1) + "]" * (MAX_NESTING + 1)])
 
+
+
+def test_a_remote_mixture_is_sized_before_it_is_fetched(tmp_path, set_dir, monkeypatch):
+    from _remote_servers import RangeHTTPServer
+
+    monkeypatch.setenv("DEFM_REMOTE_CACHE", str(tmp_path / "remote-cache"))
+    site = tmp_path / "site"
+    site.mkdir()
+    sparse_file(site / "huge.yaml", 100 << 20)
+    (site / "bomb.yaml").write_text(laughs(10) + mixture_pointing("seed", "*b9", set_dir))
+    server = RangeHTTPServer(site).start()
+    try:
+        with pytest.raises(MixtureError, match=f"huge.yaml: 104857600 bytes, over the {MAX_CONFIG_BYTES}-byte"):
+            load_mixture(f"{server.url}/huge.yaml")
+        assert server.body_bytes < 1024  # asked for its size (a one-byte range), never fetched
+        with pytest.raises(MixtureError, match="bomb.yaml: refused, more than"):
+            load_mixture(f"{server.url}/bomb.yaml")
+    finally:
+        server.stop()

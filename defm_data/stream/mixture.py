@@ -44,7 +44,7 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from ..format.bounded import load_yaml, parse_yaml, short_repr
+from ..format.bounded import load_yaml, parse_yaml, read_location, short_repr
 from ..format.limits import MAX_CONFIG_BYTES, MAX_EPOCH_SAMPLES
 from ..format.manifest import MANIFEST_NAME, load_manifest, resolve_set_dir
 from ..errors import DefmError
@@ -262,9 +262,13 @@ def _load_remote_mixture(url: str, storage_options: Mapping[str, Any] | None) ->
     if url.rstrip("/").endswith((".yaml", ".yml")):
         try:
             storage.register(str(storage.parent(url)), storage_options)
-            text = storage.read_text(url)
         except storage.StorageError as e:
             raise MixtureError(f"{e}") from e
+        raw = read_location(url, MAX_CONFIG_BYTES, what="mixture", error=MixtureError)  # its size asked first
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise MixtureError(f"{storage.display(url)}: not valid YAML (not UTF-8 at byte {e.start})") from None
         data = parse_yaml(text, storage.display(url), what="mixture", error=MixtureError)
         return parse_mixture(data, base_dir=str(storage.parent(url)), origin=storage.display(url),
                              storage_options=storage_options)
