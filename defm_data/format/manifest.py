@@ -22,8 +22,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import __version__
-from .bounded import parse_json, read_location, short_repr
-from .limits import max_manifest_bytes
+from .bounded import short_repr
+from .documents import read_json_document
 from .record import RECORD_VERSION
 from ..errors import DefmError
 from .. import storage
@@ -117,19 +117,13 @@ def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
     d = resolve_set_dir(path)
     mp = storage.join(d, MANIFEST_NAME)
     where = storage.display(mp)
-    limit = max_manifest_bytes()
     try:
-        data = read_location(mp, limit, what="manifest (DEFM_MAX_MANIFEST_BYTES raises the limit)",
-                             error=ManifestError)
+        m = read_json_document(mp, FORMAT_NAME, ManifestError)
     except ManifestError:
         if not storage.exists(mp):
             raise ManifestError(f"{storage.display(d)}: no {MANIFEST_NAME} (not a converted set, or conversion "
                                 "unfinished)") from None
         raise
-    m = parse_json(data, where, max_bytes=limit, what="manifest", error=ManifestError)
-    if not isinstance(m, dict) or m.get("format") != FORMAT_NAME:
-        got = short_repr(m.get("format")) if isinstance(m, dict) else type(m).__name__
-        raise ManifestError(f"{where}: format is {got}, expected {FORMAT_NAME!r}")
     version = m.get("format_version", 0)
     if not _is_count(version):
         raise ManifestError(f"{where}: format_version {short_repr(version)} is not an integer")

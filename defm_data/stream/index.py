@@ -86,6 +86,10 @@ def _key_digests(keys: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
     return out, usable
 
 
+#: the public name of the vectorised digests, for readers that pick index rows by key (the report's seeded choice)
+key_digests = _key_digests
+
+
 def _digest_rows(data: np.ndarray, starts: np.ndarray, ends: np.ndarray, q_pow: np.ndarray,
                  p_pow: np.ndarray) -> np.ndarray:
     """The digests of the keys ``data[starts[j]:ends[j]]`` (each at most ``MAX_KEY_BYTES``, all in one chunk);
@@ -136,6 +140,7 @@ class SourceIndex:
     def __init__(self, set_dirs: Sequence[Path | str], *, cache_root: Path | None | bool = None):
         self.set_dirs = [d if storage.is_remote(d) else Path(d) for d in set_dirs]
         self.shard_paths: list[str] = []
+        self.remote_shards: dict[str, tuple[str, int]] = {}  # url → (sha256, bytes) as the manifests record them
         counts: list[int] = []
         h = hashlib.sha256(f"v{CACHE_VERSION}".encode())
         self._manifests = []
@@ -144,6 +149,8 @@ class SourceIndex:
             self._manifests.append(m)
             for s in m["shards"]:
                 self.shard_paths.append(str(storage.join(d, s["path"])))
+                if storage.is_remote(d):
+                    self.remote_shards[self.shard_paths[-1]] = (str(s["sha256"]), int(s["bytes"]))
                 counts.append(int(s["num_samples"]))
                 h.update(f"{s['path']}:{s['sha256']}:{s['num_samples']};".encode())
             h.update(b"|")
