@@ -44,12 +44,14 @@ def budget_bytes() -> int:
     return parse_bytes(env) if env else DEFAULT_CACHE_BYTES
 
 
-def is_complete(d: Path, n: int) -> bool:
-    """Whether the folder ``d`` holds a finished index of ``n`` rows (its marker says so), without mapping it."""
+def is_complete(d: Path, n: int | None) -> bool:
+    """Whether the folder ``d`` holds a finished index of ``n`` rows (None: any number) as its marker says,
+    without mapping it."""
     try:
-        return (d / COMPLETE).read_text().strip() == str(n)
+        rows = (d / COMPLETE).read_text().strip()
     except (OSError, UnicodeDecodeError):
         return False
+    return rows.isdigit() and (n is None or rows == str(n))
 
 
 #: the header ``np.save`` writes for a 1-d little-endian array, read without ``np.load``'s literal_eval
@@ -72,11 +74,17 @@ def _map(path: Path) -> np.ndarray:
     return np.frombuffer(mapped, dtype=dtype, offset=start)
 
 
-def load(d: Path, n: int) -> dict[str, np.ndarray] | None:
-    """The memory-mapped arrays of the folder ``d`` when it is complete and has ``n`` rows, else None."""
+def load(d: Path, n: int | None) -> dict[str, np.ndarray] | None:
+    """The memory-mapped arrays of the folder ``d`` when it is complete and has ``n`` rows (None: the rows its
+    marker records, for an index filtered by a selection), else None."""
     marker = d / COMPLETE
     if not marker.exists():
         return None
+    if n is None:
+        try:
+            n = int(marker.read_text().strip())
+        except (OSError, ValueError):
+            return None
     try:
         arrs = {k: _map(d / f"{k}.npy") for k in FIELDS}
     except (OSError, ValueError):
