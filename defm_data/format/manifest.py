@@ -14,6 +14,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -21,6 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import __version__
+from .bounded import short_repr
 from .documents import read_json_document
 from .record import RECORD_VERSION
 from ..errors import DefmError
@@ -32,6 +34,9 @@ FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 INDEX_NAME = "index.parquet"
 MAX_EXAMPLES = 5
+#: uncompressed bytes an index row may take on average (keys and origins are short; a footer claiming more is
+#: refused before any column is read)
+MAX_INDEX_ROW_BYTES = 16 << 10
 
 INDEX_SCHEMA = pa.schema([
     ("key", pa.string()), ("shard", pa.string()), ("offset", pa.int64()), ("size", pa.int64()),
@@ -81,10 +86,19 @@ def read_index(path: Path | str, columns: list[str] | None = None, *, max_rows: 
     if not local.is_file():
         raise OSError(f"{storage.display(path)}: {'not a regular file' if local.exists() else 'missing'}")
     pf = pq.ParquetFile(local)
-    if max_rows is not None and pf.metadata.num_rows > max_rows:
-        raise ValueError(f"{storage.display(path)}: {pf.metadata.num_rows} rows, more than the {max_rows} samples "
+    meta = pf.metadata
+    if max_rows is not None and meta.num_rows > max_rows:
+        raise ValueError(f"{storage.display(path)}: {meta.num_rows} rows, more than the {max_rows} samples "
                          "of its set")
-    return pf.read(columns=columns)
+    claimed = sum(meta.row_group(i).total_byte_size for i in range(meta.num_row_groups))
+    if claimed > MAX_INDEX_ROW_BYTES * (meta.num_rows + 64):  # (+64: a small index's fixed overhead)
+        raise ValueError(f"{storage.display(path)}: its footer claims {claimed} bytes for {meta.num_rows} rows, "
+                         f"more than {MAX_INDEX_ROW_BYTES} a row")
+    return pf.read(columns=columns, use_threads=meta.num_rows > _THREADED_ROWS)
+
+
+#: an index smaller than this is read in this thread: a thread pool's hand-offs cost more than small reads
+_THREADED_ROWS = 1 << 20
 
 
 def resolve_set_dir(path: str | os.PathLike) -> Path | str:
@@ -93,7 +107,7 @@ def resolve_set_dir(path: str | os.PathLike) -> Path | str:
         url = storage.check_url(os.fspath(path))
         return str(storage.parent(url)) if url.endswith(".json") else url
     p = storage.local_path(path)
-    if p.is_file() and p.name.endswith(".json"):
+    if p.name.endswith(".json") and p.is_file():  # (the name first: a set folder costs no stat here)
         return p.parent
     return p
 
@@ -103,18 +117,23 @@ def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
     d = resolve_set_dir(path)
     mp = storage.join(d, MANIFEST_NAME)
     where = storage.display(mp)
-    if not storage.exists(mp):
-        raise ManifestError(f"{storage.display(d)}: no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
-    if not storage.is_remote(mp) and not Path(mp).is_file():
-        raise ManifestError(f"{where}: not a regular file")
-    m = read_json_document(mp, FORMAT_NAME, ManifestError)
+    try:
+        m = read_json_document(mp, FORMAT_NAME, ManifestError)
+    except ManifestError:
+        if not storage.exists(mp):
+            raise ManifestError(f"{storage.display(d)}: no {MANIFEST_NAME} (not a converted set, or conversion "
+                                "unfinished)") from None
+        raise
     version = m.get("format_version", 0)
     if not _is_count(version):
-        raise ManifestError(f"{where}: format_version {version!r} is not an integer")
+        raise ManifestError(f"{where}: format_version {short_repr(version)} is not an integer")
     if version > FORMAT_VERSION:
         raise ManifestError(f"{where}: format_version {m['format_version']} is newer than this tool's {FORMAT_VERSION}")
     _check_fields(m, where)
     return m
+
+
+_SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
 def _is_count(v: Any) -> bool:
@@ -122,11 +141,11 @@ def _is_count(v: Any) -> bool:
 
 
 def safe_relative_path(p: Any) -> bool:
-    """A non-empty relative path string without ``..`` or NUL: it cannot leave the folder it is joined to."""
+    """A non-empty relative path string without ``..`` or NUL: it cannot leave the folder it is joined to (a
+    POSIX path: string tests, as a manifest of 100 000 shards checks one per shard)."""
     if not isinstance(p, str) or not p or "\0" in p:
         return False
-    pp = Path(p)
-    return not pp.is_absolute() and ".." not in pp.parts
+    return not p.startswith("/") and ".." not in p.split("/")
 
 
 def _check_fields(m: dict[str, Any], mp: str) -> None:
@@ -138,22 +157,22 @@ def _check_fields(m: dict[str, Any], mp: str) -> None:
             raise ManifestError(f"{mp}: shards[{i}] is not an object")
         path = s.get("path")
         if not isinstance(path, str) or not path:
-            raise ManifestError(f"{mp}: shards[{i}] has no usable 'path' ({path!r})")
+            raise ManifestError(f"{mp}: shards[{i}] has no usable 'path' ({short_repr(path)})")
         if not safe_relative_path(path):
-            raise ManifestError(f"{mp}: unsafe shard path {path!r}")
+            raise ManifestError(f"{mp}: unsafe shard path {short_repr(path)}")
         for f in ("num_samples", "bytes"):
             if not _is_count(s.get(f)):
-                raise ManifestError(f"{mp}: shards[{i}].{f} = {s.get(f)!r} is not a count")
+                raise ManifestError(f"{mp}: shards[{i}].{f} = {short_repr(s.get(f))} is not a count")
         sha = s.get("sha256")
-        if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
-            raise ManifestError(f"{mp}: shards[{i}].sha256 = {sha!r} is not a sha256 hex digest")
+        if not (isinstance(sha, str) and _SHA256.fullmatch(sha)):
+            raise ManifestError(f"{mp}: shards[{i}].sha256 = {short_repr(sha)} is not a sha256 hex digest")
     if not _is_count(m.get("num_samples")):
-        raise ManifestError(f"{mp}: num_samples = {m.get('num_samples')!r} is not a count")
+        raise ManifestError(f"{mp}: num_samples = {short_repr(m.get('num_samples'))} is not a count")
     index = m.get("index", INDEX_NAME)
     if not safe_relative_path(index):
-        raise ManifestError(f"{mp}: unsafe index path {index!r}")
+        raise ManifestError(f"{mp}: unsafe index path {short_repr(index)}")
     if not isinstance(m.get("source", ""), str):
-        raise ManifestError(f"{mp}: source = {m.get('source')!r} is not a string")
+        raise ManifestError(f"{mp}: source = {short_repr(m.get('source'))} is not a string")
 
 
 def new_manifest(*, source: str, options: dict, curation_options: dict | None, shards: list[dict],

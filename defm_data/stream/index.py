@@ -251,6 +251,13 @@ class SourceIndex:
         n = None if self.selection is not None else self.n
         return None if self._cache_dir is None else index_cache.load(self._cache_dir, n)
 
+    def prepare(self) -> None:
+        """Make sure the index exists: built and cached now when the cache lacks it, else left unmapped until it
+        is first read (a mixture of thousands of sources opens without mapping each one's arrays)."""
+        n = None if self.selection is not None else self.n
+        if self._arrays is None and not (self._cache_dir is not None and index_cache.is_complete(self._cache_dir, n)):
+            self.arrays()
+
     def arrays(self) -> dict[str, np.ndarray]:
         if self._arrays is None:
             arrs = self._load_cached()
