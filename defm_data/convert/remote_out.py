@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -74,11 +73,11 @@ def _fetch_records(url: str, units: list[int], listing: dict[str, int]) -> dict[
     candidates = [u for u in units if _record_name(u) in listing and _rows_name(u) in listing]
 
     def get(u: int) -> tuple[int, dict | None]:
-        try:
-            rec = json.loads(rfs.read_bytes(str(storage.join(url, _record_name(u)))))
-        except (json.JSONDecodeError, storage.ObjectNotFound):
+        rec = remote_outdir.read_record(str(storage.join(url, _record_name(u))), listing[_record_name(u)])
+        shards = rec.get("shards") if isinstance(rec, dict) else None
+        if not isinstance(shards, list):
             return u, None
-        ok = all(listing.get(s["path"]) == s["bytes"] for s in rec.get("shards", []))
+        ok = all(isinstance(s, dict) and listing.get(s.get("path")) == s.get("bytes") for s in shards)
         return u, rec if ok else None
 
     with ThreadPoolExecutor(max_workers=16) as pool:

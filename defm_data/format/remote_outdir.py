@@ -23,6 +23,8 @@ from typing import Any, Iterable
 
 from .. import storage
 from ..storage import fs as rfs
+from .bounded import ParseError, parse_json
+from .limits import max_manifest_bytes
 from .manifest import FORMAT_NAME, MANIFEST_NAME
 from .outdir import (PLAN_DIR, PLAN_FILES, UNIT_FILE, UNITS_DIR, OutputError, OutputState, named_by, plain_name,
                      unit_shard_names)
@@ -43,10 +45,16 @@ def set_listing(url: str) -> dict[str, int]:
     return {k: v for k, v in rfs.list_objects(url).items() if not k.startswith(f"{STAGING_PREFIX}/")}
 
 
-def _json_object(url: str) -> Any:
+def read_record(url: str, size: int | None = None) -> Any:
+    """A JSON record this tool writes under a prefix (manifest, plan, unit or swap record), parsed within the
+    manifest's size and nesting bounds; None when it is missing, too large or not JSON (``size``: its size from a
+    listing, else asked for first). A store that fails for good still raises."""
     try:
-        return json.loads(rfs.read_bytes(url))
-    except (ValueError, storage.ObjectNotFound):
+        n = storage.size_of(url) if size is None else size
+        if n > max_manifest_bytes():
+            return None
+        return parse_json(rfs.read_bytes(url), storage.display(url), max_bytes=max_manifest_bytes())
+    except (ParseError, storage.ObjectNotFound):
         return None
 
 
@@ -64,7 +72,7 @@ def inspect_output(url: str, listing: dict[str, int]) -> OutputState:
     if not listing:
         return OutputState("empty")
     if MANIFEST_NAME in listing:
-        m = _json_object(str(storage.join(url, MANIFEST_NAME)))
+        m = read_record(str(storage.join(url, MANIFEST_NAME)))
         if isinstance(m, dict) and m.get("format") == FORMAT_NAME:
             return OutputState("finished")
     if any(n.startswith((f"{PLAN_DIR}/", f"{UNITS_DIR}/")) for n in listing):
@@ -79,9 +87,9 @@ def owned_objects(url: str, listing: dict[str, int]) -> list[str]:
     names: set[str] = set()
     if MANIFEST_NAME in listing:
         names.add(MANIFEST_NAME)
-        names.update(named_by(_json_object(str(storage.join(url, MANIFEST_NAME))), index=True))
+        names.update(named_by(read_record(str(storage.join(url, MANIFEST_NAME))), index=True))
     names.update(f"{PLAN_DIR}/{n}" for n in PLAN_FILES)
-    is_unit_shard = unit_shard_names(_json_object(str(storage.join(url, f"{PLAN_DIR}/plan.json")))
+    is_unit_shard = unit_shard_names(read_record(str(storage.join(url, f"{PLAN_DIR}/plan.json")))
                                      if f"{PLAN_DIR}/plan.json" in listing else None)
     names.update(n for n in listing if is_unit_shard(n))
     for rel in listing:
@@ -89,7 +97,7 @@ def owned_objects(url: str, listing: dict[str, int]) -> list[str]:
         if UNIT_FILE.fullmatch(unit):
             names.add(rel)
             if unit.endswith(".json"):
-                names.update(named_by(_json_object(str(storage.join(url, rel)))))
+                names.update(named_by(read_record(str(storage.join(url, rel)))))
     return sorted(n for n in names if n in listing)
 
 
@@ -140,7 +148,7 @@ def swap_in(staged: str, url: str) -> None:
 def finish_interrupted_swap(url: str) -> bool:
     """Finish a :func:`swap_in` into ``url`` that was cut short; True when there was one."""
     staged = staging_url(url)
-    record = _json_object(str(storage.join(staged, SWAP_RECORD)))
+    record = read_record(str(storage.join(staged, SWAP_RECORD)))
     if record is None:
         return False
     old, new = (record.get(k) if isinstance(record, dict) else None for k in ("old", "new"))
