@@ -6,10 +6,14 @@ sample of the mixture has a row, also one without a usable embedding: ``status``
 so a selection can give every sample its reason and never misaligns.
 
 Large arrays may be memory-mapped (``vectors`` at 60 M x 384 float16 is 46 GB): consumers read them in slices.
+:func:`defm_data.curate.store.load_mixture_embeddings` builds this from an embedding store or imported Parquet; it
+writes zeros into the vector of every row whose status is not ``ok`` and fills ``info`` (the embeddings' origin,
+the counts by status, keys of the embeddings that are not in the mixture, samples the store could not read).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -28,6 +32,7 @@ class MixtureEmbeddings:
     status: np.ndarray             # uint8 (N,): ``EMBEDDING_STATUS`` codes
     valid_fraction: np.ndarray     # float32 (N,): the set index's valid fraction (NaN where unknown)
     digest: str                    # identity of these embeddings (store manifest digest, or the imported files')
+    info: dict[str, Any] = field(default_factory=dict)  # where the rows came from and what was left out
 
     def __post_init__(self) -> None:
         n = len(self.source_id)
@@ -36,6 +41,11 @@ class MixtureEmbeddings:
                 raise ValueError(f"MixtureEmbeddings: {name} has {len(getattr(self, name))} rows, source_id {n}")
         if self.vectors.ndim != 2:
             raise ValueError(f"MixtureEmbeddings: vectors must be (N, D), got shape {self.vectors.shape}")
+
+    def status_counts(self) -> dict[str, int]:
+        """How many rows have each status, by name (every name present, zeros included)."""
+        counts = np.bincount(np.asarray(self.status, np.uint8), minlength=len(EMBEDDING_STATUS))
+        return {name: int(counts[code]) for code, name in EMBEDDING_STATUS.items()}
 
     @property
     def n(self) -> int:

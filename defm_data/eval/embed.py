@@ -30,13 +30,14 @@ import numpy as np
 import torch
 
 from ..data.transforms import SQUARE_MODES, prepare_input
-from ..models.encoder import Encoder, as_encoder
-from ..models.loading import load_encoder
 from ..sets.reader import ReadErrors, iter_samples
 from ..util import batched
+from .embedders import embed_batches, make_embedder
 
 MODES = SQUARE_MODES
 INDEX_SUFFIX = ".index.parquet"
+#: what ``embed --out`` ends with for a features file of one set (anything else is an embedding store folder)
+FEATURE_SUFFIXES = (".parquet", ".npy")
 
 
 def _label_fields(meta: dict[str, Any]) -> tuple[int | None, str | None]:
@@ -116,24 +117,24 @@ def _index_table(rows: list[dict[str, Any]]):
     }
 
 
-@torch.no_grad()
 def embed_set(set_dir: str | os.PathLike, model: Any, out: str | os.PathLike, *, batch_size: int = 64,
               preset: str | None = None, size: int | None = None, mode: str = "resize",
               device: str | torch.device | None = None, progress: bool = False, overwrite: bool = True,
               order: str | None = None) -> dict[str, Any]:
     """Embed every sample of ``set_dir`` with ``model`` and write ``out`` (``.parquet`` or ``.npy``).
 
-    ``model``: an :class:`~defm_data.models.encoder.Encoder`, or anything :func:`~defm_data.load_encoder` accepts.
-    ``preset`` / ``size`` / ``order`` override the encoder's own (a released CNN in the release order takes any
-    size: its input is zero-padded to a multiple of 32). Returns ``{"out", "index", "rows", "dim", "skipped",
-    "seconds", "model"}``.
+    ``model``: an :class:`~defm_data.models.encoder.Encoder`, anything :func:`~defm_data.load_encoder` accepts,
+    or ``"thumbnail"`` (:mod:`defm_data.curate.thumbnail`; ``size`` is then its side). ``preset`` / ``size`` /
+    ``order`` override the encoder's own (a released CNN in the release order takes any size: its input is
+    zero-padded to a multiple of 32). Returns ``{"out", "index", "rows", "dim", "skipped", "seconds", "model"}``.
+    For the embeddings of a whole mixture, resumable and spread over processes, see
+    :func:`defm_data.eval.embed_store.embed_mixture`.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-
     out = Path(out)
-    if out.suffix not in (".parquet", ".npy"):
+    if out.suffix not in FEATURE_SUFFIXES:
         raise ValueError(f"{out}: the output must end in .parquet or .npy")
     if mode not in MODES:
         raise ValueError(f"unknown resize mode {mode!r}; expected one of {MODES}")
@@ -141,15 +142,9 @@ def embed_set(set_dir: str | os.PathLike, model: Any, out: str | os.PathLike, *,
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists (pass overwrite=True)")
-    enc: Encoder = as_encoder(model if isinstance(model, Encoder) else load_encoder(model), preset=preset)
-    if device is not None:
-        enc = enc.to(device)
-    enc.eval()
-    use_order = order or enc.input_order
-    s = int(size or enc.input_size)
-    if s % enc.input_multiple and enc.pad_multiple(use_order) == 1:
-        raise ValueError(f"size {s} is not a multiple of {enc.input_multiple} ({enc.name})")
-    desc = {**enc.describe(), "input_size": s, "input_order": use_order, "mode": mode, "set": str(set_dir)}
+    embedder = make_embedder(model, preset=preset, size=size, mode=mode, order=order, device=device)
+    desc = {**embedder.describe(), "set": str(set_dir)}
+    desc.pop("dim", None)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".part")
@@ -167,9 +162,7 @@ def embed_set(set_dir: str | os.PathLike, model: Any, out: str | os.PathLike, *,
         bar = tqdm(desc="embed", unit="img", dynamic_ncols=True)
     try:
         raw_f = raw.open("wb") if out.suffix == ".npy" else None
-        for batch in batched(iter_labelled(set_dir, errors), int(batch_size)):
-            x = enc.prepare([b["depth"] for b in batch], s, mode, order=use_order)
-            f = enc(x).float().cpu().numpy()
+        for batch, f in embed_batches(embedder, batched(iter_labelled(set_dir, errors), int(batch_size))):
             if dim is None:
                 dim = int(f.shape[1])
             meta = [{"row": n + i, **{k: b[k] for k in ("key", "source", "split", "label", "class_name")}}

@@ -331,11 +331,15 @@ _NO_LOCKS = frozenset({errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS})
 
 class OutputLock:
     """An exclusive ``fcntl`` lock on bytes ``[first, last)`` of ``<folder>/.defm-lock`` (``last=None``: all of
-    it). Work unit ``u`` is byte ``u``, so runs over overlapping units conflict and ``--part`` slices do not."""
+    it). Work unit ``u`` is byte ``u``, so runs over overlapping units conflict and ``--part`` slices do not.
 
-    def __init__(self, folder: str | os.PathLike, first: int = 0, last: int | None = None, *, what: str = "run"):
+    ``wait=True`` waits for the holder instead of refusing: for a short step that parts take in turn (whichever
+    finishes last completes the set's manifest, and two must not do it at once)."""
+
+    def __init__(self, folder: str | os.PathLike, first: int = 0, last: int | None = None, *, what: str = "run",
+                 wait: bool = False):
         self.folder = Path(folder)
-        self.first, self.last, self.what = first, last, what
+        self.first, self.last, self.what, self.wait = first, last, what, wait
         self._fd: int | None = None
 
     def __enter__(self) -> "OutputLock":
@@ -347,7 +351,7 @@ class OutputLock:
             raise OutputError(f"{path}: cannot create the lock file ({e.strerror or e})") from None
         length = 0 if self.last is None else max(1, self.last - self.first)
         try:
-            fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB, length, self.first)
+            fcntl.lockf(fd, fcntl.LOCK_EX | (0 if self.wait else fcntl.LOCK_NB), length, self.first)
         except OSError as e:
             if e.errno in _NO_LOCKS:  # e.g. NFS without a lock daemon: convert, but say what is not guarded
                 warnings.warn(f"{path}: the file system does not support locks ({e.strerror}); a second run into "

@@ -86,6 +86,12 @@ def _key_digests(keys: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
     return out, usable
 
 
+def key_digests(keys: pa.Array | pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
+    """(:func:`key_digest` of every key of a string column, usable mask), vectorised and in bounded memory (a
+    null, a key over ``MAX_KEY_BYTES`` or a column that is not strings is unusable, digest 0)."""
+    return _key_digests(pa.chunked_array([keys]) if isinstance(keys, pa.Array) else keys)
+
+
 def _digest_rows(data: np.ndarray, starts: np.ndarray, ends: np.ndarray, q_pow: np.ndarray,
                  p_pow: np.ndarray) -> np.ndarray:
     """The digests of the keys ``data[starts[j]:ends[j]]`` (each at most ``MAX_KEY_BYTES``, all in one chunk);

@@ -4,7 +4,8 @@ Each task runs :func:`defm_data.convert.units.run_unit` — the very function th
 OpenCV thread as in a local worker — so it writes the unit's shards, index rows and record (the commit marker)
 straight into ``--out``; the driver only collects the records as tasks finish and hands them to the engine's
 ``on_done``. Units are deterministic, so a Ray conversion gives the same shard bytes as a local one, and an
-interrupted one resumes like any other (finished units have their records on disk).
+interrupted one resumes like any other (finished units have their records on disk). :func:`run_ray_tasks` is the
+task loop itself, for other passes whose tasks commit their own files the same way (``defm-data embed``).
 
 Where Ray runs:
 
@@ -20,7 +21,7 @@ import os
 from collections import deque
 from pathlib import Path
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable, Sequence
 
 from ...parallel import compute_threads
 from ..converter import ConversionError
@@ -84,32 +85,50 @@ class RayExecutor:
 
 def run_units_ray(spec: ConvertSpec, plan: Plan, todo: list[int], on_done: OnDone, address: str | None = None) -> None:
     """Run the units ``todo`` of ``plan`` as Ray tasks; ``on_done(record)`` for each, in completion order."""
-    if not todo:
+    out = Path(spec.out)
+
+    def on_result(i: int, rec: dict[str, Any]) -> None:
+        _check_visible(out, rec)
+        on_done(rec)
+
+    run_ray_tasks(run_unit_in_one_thread, [(u, plan.unit_items(u), plan.unit_offsets(u)) for u in todo], on_result,
+                  shared=(spec,), address=address, what=lambda i: f"unit {todo[i]}")
+
+
+def run_ray_tasks(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], on_result: Callable[[int, Any], None], *,
+                  shared: tuple[Any, ...] = (), address: str | None = None,
+                  what: Callable[[int], str] = lambda i: f"task {i}") -> None:
+    """``fn(*shared, *tasks[i])`` for every task, as Ray tasks of one CPU (``address``, ``RAY_ADDRESS`` or a local
+    Ray, see the module docstring); ``on_result(i, result)`` in the driver, in completion order.
+
+    ``shared`` goes into the object store once, not once per task; ``fn`` and the results must pickle. A task that
+    fails stops the run with a :class:`ConversionError` naming it (``what(i)``); on any error or Ctrl-C the tasks
+    still running are cancelled, so none keeps writing after the driver has stopped.
+    """
+    if not tasks:
         return
     ray = _import_ray()
     started = _connect(ray, address)
-    out = Path(spec.out)
     try:
-        task = ray.remote(num_cpus=1, max_retries=0)(run_unit_in_one_thread)
-        spec_ref = ray.put(spec)  # one copy in the object store, not one per task
+        task = ray.remote(num_cpus=1, max_retries=0)(fn)
+        shared_refs = [ray.put(obj) for obj in shared]  # one copy in the object store, not one per task
         cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
         window = max(2, IN_FLIGHT_PER_CPU * cpus)
-        queue = deque(todo)
+        queue = deque(range(len(tasks)))
         running: dict[Any, int] = {}
         try:
             while queue or running:
                 while queue and len(running) < window:
-                    u = queue.popleft()
-                    running[task.remote(spec_ref, u, plan.unit_items(u), plan.unit_offsets(u))] = u
+                    i = queue.popleft()
+                    running[task.remote(*shared_refs, *tasks[i])] = i
                 ready, _ = ray.wait(list(running), num_returns=1)
                 for ref in ready:
-                    u = running.pop(ref)
+                    i = running.pop(ref)
                     try:
-                        rec = ray.get(ref)
+                        result = ray.get(ref)
                     except ray.exceptions.RayError as e:
-                        raise ConversionError(f"--executor ray: unit {u} failed: {e}") from e
-                    _check_visible(out, rec)
-                    on_done(rec)
+                        raise ConversionError(f"--executor ray: {what(i)} failed: {e}") from e
+                    on_result(i, result)
         finally:
             for ref in running:  # an error or Ctrl-C: do not leave orphan tasks writing into --out
                 ray.cancel(ref, force=True)
