@@ -2,10 +2,13 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any, List, Optional
 
 import typer
+
+from ..errors import DefmError
 
 eval_app = typer.Typer(help="Judge a frozen encoder: weighted kNN, linear probe, linear segmentation probe.",
                        no_args_is_help=True)
@@ -100,22 +103,62 @@ def distill_summary_lines(summary: Any) -> list[str]:
     return lines
 
 
-def embed(set_dir: str = typer.Argument(..., help="set directory (or a URL)"),
-          model: str = typer.Option(..., help=_MODEL_HELP),
+def embed(inputs: str = typer.Argument(..., metavar="INPUT",
+                                      help="a set directory, a mixture YAML, or their URL (s3:// gs:// az:// https://)"),
+          model: str = typer.Option(..., help=_MODEL_HELP + "; or thumbnail (an encoder-free log-depth descriptor)"),
           checkpoint: Optional[Path] = typer.Option(None, help="weights for a model name"),
-          out: Path = typer.Option(..., "--out", help="features.parquet, or features.npy (+ .index.parquet)"),
+          out: Path = typer.Option(..., "--out", help="an embedding store folder; or, for one set, features.parquet "
+                                                      "or features.npy (+ .index.parquet)"),
           batch_size: int = typer.Option(64), preset: Optional[str] = typer.Option(None, help="override the preset"),
-          size: Optional[int] = typer.Option(None, help="input side (default: the encoder's)"),
+          size: Optional[int] = typer.Option(None, help="input side (default: the encoder's; thumbnail: 16)"),
           mode: str = typer.Option("resize", help="resize or center_crop"),
-          device: str = typer.Option("cpu")) -> None:
-    """Extract the global (cls / pooled) feature of every sample in batches."""
-    from ..eval.embed import embed_set
+          order: Optional[str] = typer.Option(None, help="input order: metres or release (default: the encoder's)"),
+          resample: str = typer.Option("nearest", help="metres resampling: nearest or hole_aware"),
+          dtype: str = typer.Option("float16", help="store: float16 or float32"),
+          device: str = typer.Option("cpu", help="cpu, cuda, cuda:1, ..."),
+          workers: int = typer.Option(1, help="store: processes on this machine (this one and N - 1 workers)"),
+          part: Optional[str] = typer.Option(None, help="store: only slice i of N (e.g. 0/4) of the shards; the last "
+                                                        "part to finish writes the manifest"),
+          executor: str = typer.Option("local", help="store: local (processes) or ray"),
+          ray_address: Optional[str] = typer.Option(None, help="Ray cluster address (default: RAY_ADDRESS, else a "
+                                                               "local Ray)"),
+          overwrite: bool = typer.Option(False, help="store: replace a store made with another encoder or for other "
+                                                     "sets (only the store's own files are removed)"),
+          progress: bool = typer.Option(True, help="show a progress bar")) -> None:
+    """Embed every sample of a set or a mixture: an embedding store (one Parquet part per shard, resumable,
+    spread over processes, parts or Ray), or for one set a features file."""
+    from ..eval.embed import FEATURE_SUFFIXES, embed_set
 
-    enc = _encoder(model, checkpoint, None, device)
-    res = embed_set(set_dir, enc, out, batch_size=batch_size, preset=preset, size=size, mode=mode, device=device,
-                    progress=True)
-    typer.echo(f"wrote {res['out']}: {res['rows']} × {res['dim']} features ({res['seconds']:.1f} s, "
-               f"{res['skipped']} skipped)")
+    if out.suffix in FEATURE_SUFFIXES:
+        store_only = {"--workers": workers != 1, "--part": part is not None, "--executor": executor != "local",
+                      "--overwrite": overwrite, "--dtype": dtype != "float16"}
+        given = [k for k, v in store_only.items() if v]
+        if given:
+            _fail(f"{out}: {', '.join(given)} apply to an embedding store (an --out folder), not to a features file")
+        enc = "thumbnail" if model == "thumbnail" else _encoder(model, checkpoint, None, device)
+        res = embed_set(inputs, enc, out, batch_size=batch_size, preset=preset, size=size, mode=mode, device=device,
+                        progress=progress, order=order)
+        typer.echo(f"wrote {res['out']}: {res['rows']} × {res['dim']} features ({res['seconds']:.1f} s, "
+                   f"{res['skipped']} skipped)")
+        return
+    from ..eval.embed_store import embed_mixture
+    from ..models.exports import EncoderLoadError
+
+    try:
+        s = embed_mixture(inputs, model, out, checkpoint=checkpoint, preset=preset, size=size, mode=mode, order=order,
+                          resample=resample, dtype=dtype, batch_size=batch_size, device=device, workers=workers,
+                          part=part, executor=executor, ray_address=ray_address or os.environ.get("RAY_ADDRESS"),
+                          overwrite=overwrite, progress=progress)
+    except (EncoderLoadError, FileNotFoundError, ValueError) as e:
+        if isinstance(e, DefmError):
+            raise
+        _fail(str(e))
+    skipped = ", ".join(f"{n} {r}" for r, n in sorted(s.skipped.items())) or "none"
+    typer.echo(f"{s.out}: {s.parts_run} parts embedded now, {s.parts_done_before} already done, of "
+               f"{s.parts_in_run}{f' in this part (of {s.parts_total})' if s.parts_in_run != s.parts_total else ''}; "
+               f"{s.rows_written} rows written, skipped {skipped}, dim {s.dim} ({s.seconds:.1f} s)")
+    typer.echo(f"complete: digest {s.digest}" if s.finished else
+               "not complete yet: the other parts (--part) have still to run; the last to finish writes the manifest")
 
 
 def _common_eval(model: str, checkpoint: Optional[Path], preset: Optional[str], device: str) -> Any:

@@ -42,8 +42,10 @@ def _string_type(t: pa.DataType) -> bool:
         pa.types.is_dictionary(t) and (pa.types.is_string(t.value_type) or pa.types.is_large_string(t.value_type)))
 
 
-def open_embeddings(path: str | os.PathLike, *, max_rows: int, source: pa.NativeFile | None = None) -> EmbeddingFile:
-    """Open ``path`` (or the bytes in ``source``, read from it) and check its footer (see the module docstring)."""
+def open_embeddings(path: str | os.PathLike, *, max_rows: int, source: pa.NativeFile | None = None,
+                    limit: str = "") -> EmbeddingFile:
+    """Open ``path`` (or the bytes in ``source``, read from it) and check its footer (see the module docstring);
+    ``limit`` says what ``max_rows`` is, for the refusal."""
     path = Path(path)
     if source is None:
         if not path.is_file():
@@ -54,7 +56,8 @@ def open_embeddings(path: str | os.PathLike, *, max_rows: int, source: pa.Native
         raise StoreError(f"{path}: not a readable Parquet file ({str(e)[:200]})") from None
     md = pf.metadata
     if md.num_rows > max_rows:
-        raise StoreError(f"{path}: its footer claims {md.num_rows} rows, more than the {max_rows} it may hold here")
+        raise StoreError(f"{path}: its footer claims {md.num_rows} rows, more than "
+                         f"{limit or f'the {max_rows} it may hold here'}")
     schema = pf.schema_arrow
     missing = [c for c in REQUIRED if c not in schema.names]
     if missing:

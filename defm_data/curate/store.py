@@ -171,6 +171,10 @@ def load_mixture_embeddings(inputs: Any, embeddings: str | os.PathLike, *, unkno
         tmp.mkdir()
         try:
             _build(tmp, mixture, described, emb, manifest, files, unknown_keys, origin, key, progress)
+            if entry.exists():  # a damaged entry: moved aside (a reader may still map its files), then removed
+                trash = root / f".{key}.{os.getpid()}.old"
+                os.replace(entry, trash)
+                shutil.rmtree(trash, ignore_errors=True)
             os.replace(tmp, entry)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -292,21 +296,19 @@ class _Filler:
         self.unknown = 0
         self.unknown_examples: list[str] = []
 
-    def put(self, found: np.ndarray, batch: Any, where: str, sel: np.ndarray | None = None,
-            source: str | None = None) -> None:
-        """Rows ``found`` (−1: none) get the batch's vectors (``sel``: which rows of the batch these are)."""
-        idx = np.arange(len(batch.keys)) if sel is None else sel
+    def put(self, found: np.ndarray, batch: Any, where: str, source: str | None = None) -> None:
+        """Row ``found[i]`` (−1: none) gets the batch's vector ``i``; ``source``: the name to show for all rows."""
         missing = np.flatnonzero(found < 0)
         if missing.size:
-            names = [f"{(batch.sources[int(idx[i])].as_py() if source is None else source)}/"
-                     f"{batch.keys[int(idx[i])].as_py()}" for i in missing[:_EXAMPLES]]
+            names = [f"{(batch.sources[int(i)].as_py() if source is None else source)}/{batch.keys[int(i)].as_py()}"
+                     for i in missing[:_EXAMPLES]]
             if self.mode == "error":
                 raise StoreError(f"{where}: {missing.size} embedding(s) whose (source, key) is not in the mixture, e.g. "
                                  f"{', '.join(repr(x) for x in names)}; embed the mixture again, or pass "
                                  "unknown_keys='count' (curate: --unknown-keys count) to leave them out")
             self.unknown += int(missing.size)
             self.unknown_examples.extend(names[:_EXAMPLES - len(self.unknown_examples)])
-        hit = np.flatnonzero((found >= 0) & batch.present[idx])
+        hit = np.flatnonzero((found >= 0) & batch.present)
         target = found[hit]
         again = target[self.rows.status[target] != _NONE] if target.size else target
         if again.size or len(np.unique(target)) != len(target):
@@ -316,7 +318,7 @@ class _Filler:
                              "may appear once")
         if target.size:
             order = np.argsort(target)  # writes in row order: sequential pages of the memory map
-            self.vectors[target[order]] = batch.vectors[idx[hit][order]]
+            self.vectors[target[order]] = batch.vectors[hit[order]]
             self.rows.status[target] = _OK
 
 
@@ -338,7 +340,7 @@ def _build(tmp: Path, mixture: MixtureConfig, described: Mapping[str, Any], emb:
         dim, dtype = int(manifest["dim"]), manifest["dtype"]
         first = None
     else:
-        first = open_embeddings(files[0], max_rows=_import_limit(n, unknown_keys))
+        first = _open_import(files[0], n, unknown_keys)
         dim, dtype = _import_shape(first)
     vectors = np.lib.format.open_memmap(str(tmp / "vectors.npy"), mode="w+", dtype=dtype, shape=(n, dim))
     filler = _Filler(rows, vectors, unknown_keys, [s.name for s in mixture.sources])
@@ -366,6 +368,13 @@ def _build(tmp: Path, mixture: MixtureConfig, described: Mapping[str, Any], emb:
 
 def _import_limit(n: int, unknown_keys: str) -> int:
     return n if unknown_keys == "error" else IMPORT_ROWS_FACTOR * n + 1_000_000
+
+
+def _open_import(f: Path, n: int, unknown_keys: str) -> Any:
+    limit = _import_limit(n, unknown_keys)
+    why = (f"the mixture's {n} samples (so some keys are not in the mixture, or twice)" if unknown_keys == "error"
+           else f"{limit} ({IMPORT_ROWS_FACTOR} times the mixture's {n} samples, plus 10^6)")
+    return open_embeddings(f, max_rows=limit, limit=why)
 
 
 def _import_shape(ef: Any) -> tuple[int, str]:
@@ -463,7 +472,7 @@ def _fill_from_import(rows: _Rows, filler: _Filler, files: list[Path], first: An
     total = 0
     with _bar(n, "row", progress) as bar:
         for f in files:
-            ef = first if f == files[0] else open_embeddings(f, max_rows=limit)
+            ef = first if f == files[0] else _open_import(f, n, unknown_keys)
             total += ef.num_rows
             if total > limit:
                 raise StoreError(f"{f}: the imported files hold {total} rows, more than the mixture's {n} samples: "
@@ -471,17 +480,16 @@ def _fill_from_import(rows: _Rows, filler: _Filler, files: list[Path], first: An
             for batch in iter_batches(ef, dim=dim):
                 sid = np.asarray(pc.fill_null(pc.index_in(batch.sources, value_set=name_set), -1)
                                  .to_numpy(zero_copy_only=False), np.int64)
-                for s in np.unique(sid):
+                found = np.full(len(sid), -1, np.int64)
+                for s in np.unique(sid[sid >= 0]):
                     sel = np.flatnonzero(sid == s)
-                    if s < 0:
-                        filler.put(np.full(len(sel), -1, np.int64), batch, str(f), sel)
-                        continue
                     if s not in tables:
                         lo, hi = bounds[s]
-                        span = np.arange(lo, hi, dtype=np.int64)
-                        tables[int(s)] = KeyTable(span, rows.digest[lo:hi], rows.usable[lo:hi], rows.keys_at,
+                        tables[int(s)] = KeyTable(np.arange(lo, hi, dtype=np.int64), rows.digest[lo:hi],
+                                                  rows.usable[lo:hi], rows.keys_at,
                                                   where=f"source {names[s]!r} of {mixture.origin}")
-                    filler.put(tables[int(s)].lookup(batch.keys.take(pa.array(sel))), batch, str(f), sel)
+                    found[sel] = tables[int(s)].lookup(batch.keys.take(pa.array(sel)))
+                filler.put(found, batch, str(f))
                 bar.update(len(batch.keys))
             digests.append([f.name, _sha256_file(f)])
     return sha256_json({"import": digests})

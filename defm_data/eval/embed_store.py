@@ -114,6 +114,9 @@ def write_part(embedder: Embedder, job: PartJob) -> dict[str, Any]:
     """Embed one shard into its part (temporary name, rename) and commit it with its record; returns the record."""
     store = Path(job.store)
     final = store / sm.part_names(job.index)[0]
+    for name in sm.part_names(job.index):  # left by a run killed while it wrote this part (this run holds its lock)
+        for stale in (store / sm.PARTS_DIR).glob(f".{Path(name).name}.*.tmp"):
+            stale.unlink(missing_ok=True)
     tmp = final.with_name(f".{final.name}.{os.getpid()}.tmp")
     schema = sm.part_schema(job.dim, job.dtype, dict(job.metadata))
     errors = ReadErrors()
