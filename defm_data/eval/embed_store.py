@@ -347,8 +347,9 @@ def _job(out: Path, plan: dict[str, Any], ident: str, mixture: Any, i: int, dim:
     p = plan["parts"][i]
     src = mixture.sources[p["source"]]
     loc = src.paths[p["set"]]
-    meta = (("identity", ident), ("part", i), ("source", src.name), ("set", storage.display(loc)),
-            ("shard", p["shard"]), ("shard_sha256", p["sha256"]))
+    # contents only, no location: a set embedded from its copy on S3 gives the same bytes as from a local disk
+    meta = (("identity", ident), ("part", i), ("source", src.name), ("shard", p["shard"]),
+            ("shard_sha256", p["sha256"]))
     return PartJob(str(out), i, src.name, str(storage.join(loc, p["shard"])), ident, plan["dtype"],
                    int(plan["compute"]["batch_size"]), dim, meta)
 
