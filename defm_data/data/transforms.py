@@ -352,8 +352,9 @@ def pad_to_multiple(x: torch.Tensor, multiple: int, value: float = 0.0) -> torch
     return torch.nn.functional.pad(x, (0, pw, 0, ph), mode="constant", value=value)
 
 
-def _frames(depths: Any) -> list[np.ndarray]:
-    """Metric depth frames as float32 (H, W) arrays with holes (0, negative, NaN, ±inf) set to 0."""
+def _frames(depths: Any, clean: bool = True) -> list[np.ndarray]:
+    """Metric depth frames as float32 (H, W) arrays with holes (0, negative, NaN, ±inf) set to 0 (``clean``,
+    :func:`_clean`; else as they are)."""
     if isinstance(depths, torch.Tensor):
         depths = depths.detach().cpu().numpy()
     if isinstance(depths, np.ndarray) and depths.ndim == 2:
@@ -363,10 +364,15 @@ def _frames(depths: Any) -> list[np.ndarray]:
         d = np.asarray(d, dtype=np.float32)
         if d.ndim != 2 or 0 in d.shape:
             raise ValueError(f"depth frame {i} has shape {d.shape}, expected (H, W) metres")
-        out.append(np.where(np.isfinite(d) & (d > 0), d, np.float32(0.0)).astype(np.float32, copy=False))
+        out.append(_clean(d) if clean else d)
     if not out:
         raise ValueError("no depth frames given")
     return out
+
+
+def _clean(d: np.ndarray) -> np.ndarray:
+    """Holes (0, negative, NaN, ±inf) as 0, float32."""
+    return np.where(np.isfinite(d) & (d > 0), d, np.float32(0.0)).astype(np.float32, copy=False)
 
 
 def _square(depth: np.ndarray, mode: str) -> np.ndarray:
@@ -410,13 +416,17 @@ def prepare_input(depths: Any, size: int | Sequence[int], transform: Any, *, ord
     if h < 1 or w < 1:
         raise ValueError(f"input size must be positive, got {(h, w)}")
     tf = as_transform(transform)
-    frames = [_square(d, mode) for d in _frames(depths)]
     if order == "metres":
+        # nearest neighbour only picks values and the hole rule is pointwise, so with it the small frame is cleaned:
+        # the same bits as cleaning the large one first, at a fraction of the cost (1/25 for 640x480 to 112 px)
+        late = resample == "nearest"
+        frames = [_square(d, mode) for d in _frames(depths, clean=not late)]
         resized = [d if d.shape == (h, w) else resize_depth(d, h, w, resample) for d in frames]
-        x = tf(torch.from_numpy(np.stack(resized)))
+        x = tf(torch.from_numpy(np.stack([_clean(d) for d in resized] if late else resized)))
         if not isinstance(x, torch.Tensor) or x.ndim != 4 or x.shape[1] != 3:
             raise ValueError(f"transform {tf!r} must map (B,H,W) metres to a (B,3,H,W) tensor")
         return x.float()
+    frames = [_square(d, mode) for d in _frames(depths)]
     if not (callable(getattr(tf, "channels", None)) and callable(getattr(tf, "normalize_channels", None))):
         raise TypeError(f"the release input order needs a transform with channels() and normalize_channels(), "
                         f"got {tf!r}")

@@ -1,0 +1,152 @@
+"""``defm-data embed`` into an embedding store beside the encoder's own forward pass on the same batches, from one run.
+
+For each embedder — the tiny ViT (``vit_tiny14`` at 112 px, the ``tiny`` pretraining config), a small CNN student
+(ResNet-18×0.5 + BiFPN at 128 px, the demo's distilled student) and the ``thumbnail`` descriptor (16×16) — rows:
+
+* ``forward``: the encoder's forward pass alone, over the very batches ``embed`` feeds it (decoded and prepared
+  beforehand, held in memory); for the thumbnail, its computation over the decoded frames held in memory;
+* ``embed, 1 process``: :func:`defm_data.eval.embed_store.embed_mixture` writing a fresh store: read the shards,
+  decode, the input path, the forward pass, the Parquet parts and records, the manifest;
+* ``embed, N workers`` (``--workers``): the same with N processes.
+
+Every row runs with the same torch threads (``--threads``, default 1: the VM's two cores are shared, where two
+intra-op threads swing by factors under load); ``embed`` reads and prepares the next batch in a thread while the
+current one is encoded. Rows run round by round in a rotating order (benchmarks/_rounds.py); a rate is the median
+round, a ratio the median of the rounds' own ratios with their range.
+
+Frames: the demo's 160×128 synthetic frames, and 640×480 real-derived frames (the bench_loader frames, uint16 mm),
+``--distinct`` frames each stored under several keys (decoding costs the same per sample either way).
+
+Run: ``python benchmarks/bench_embed.py [--frames 1024] [--rounds 3] [--workers 2] [--threads 1]``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from _rounds import per_round_ratio, rotated  # noqa: E402
+from bench_stats import write_set  # noqa: E402
+
+from defm_data.convert.sources.synth import REGIMES, render  # noqa: E402
+from defm_data.curate.thumbnail import thumbnails  # noqa: E402
+from defm_data.eval.embed_store import embed_mixture  # noqa: E402
+from defm_data.eval.embedders import EncoderEmbedder, ThumbnailEmbedder  # noqa: E402
+from defm_data.format.record import encode_sample  # noqa: E402
+from defm_data.format.sample import DepthSample  # noqa: E402
+from defm_data.malloc import keep_freed_memory  # noqa: E402
+from defm_data.models.encoder import Encoder  # noqa: E402
+from defm_data.models.registry import create_model  # noqa: E402
+from defm_data.sets.reader import iter_samples  # noqa: E402
+from defm_data.util import batched  # noqa: E402
+
+BATCH = 64
+
+
+def synthetic_encoded(n: int) -> list:
+    out = []
+    for i in range(n):
+        f = render(0, REGIMES[i % 3], i)
+        out.append(encode_sample(DepthSample(origin={"path": str(i)}, depth=f.depth), source="bench",
+                                 key=f"bench_{i:07d}", float_storage="f16"))
+    return out
+
+
+def real_encoded(n: int, realdata: Path) -> list:
+    from bench_loader import base_frames, make_frame
+
+    bases = base_frames(realdata)
+    return [encode_sample(DepthSample(origin={"path": str(i)}, codes=make_frame(bases, i), divisor=1000.0),
+                          source="bench", key=f"bench_{i:07d}") for i in range(n)]
+
+
+def embedders() -> dict[str, object]:
+    torch.manual_seed(0)
+    vit = Encoder(create_model("vit_tiny14").eval(), name="vit_tiny14", preset="defm", input_size=112)
+    cnn = Encoder(create_model("resnet18", width_mult=0.5).eval(), name="resnet18x0.5", preset="defm",
+                  input_size=128)
+    out = {"tiny ViT (vit_tiny14, 112 px)": EncoderEmbedder(vit),
+           "CNN student (ResNet-18x0.5 + BiFPN, 128 px)": EncoderEmbedder(cnn),
+           "thumbnail (16x16)": ThumbnailEmbedder(16)}
+    for e in out.values():
+        e.describe()  # the weights' digest, computed once (it is not part of the throughput)
+    return out
+
+
+def forward_row(embedder, set_dir: Path):
+    """The forward pass alone over embed's own batches, prepared beforehand."""
+    depths = [s["depth"] for s in iter_samples(set_dir, with_seg=False)]
+    if isinstance(embedder, ThumbnailEmbedder):  # 256 frames in memory are enough for a rate (640x480: 300 MB)
+        batches = list(batched(depths[:256], BATCH))
+        return sum(len(b) for b in batches), lambda: [thumbnails(b, embedder.size) for b in batches]
+    prepared = [embedder.prepare(b) for b in batched(depths, BATCH)]
+    del depths
+    return sum(len(x) for x in prepared), lambda: [embedder.encode(x) for x in prepared]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=1024)
+    ap.add_argument("--per-shard", type=int, default=256)
+    ap.add_argument("--distinct", type=int, default=64)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--realdata", type=Path, default=REPO.parent / "shared" / "realdata")
+    args = ap.parse_args()
+    keep_freed_memory()
+    torch.set_num_threads(args.threads)
+    models = embedders()
+    with tempfile.TemporaryDirectory(prefix="bench_embed_") as tmp:
+        root = Path(tmp)
+        frame_sets = {"160x128 synthetic": synthetic_encoded(args.distinct)}
+        if args.realdata.exists():
+            frame_sets["640x480 real-derived"] = real_encoded(args.distinct, args.realdata)
+        shards = max(1, args.frames // args.per_shard)
+        n = shards * args.per_shard
+        print(f"{n} frames in {shards} shards per frame size; batch {BATCH}; torch threads {args.threads}; "
+              f"{args.rounds} rounds, rows interleaved in a rotating order; {os.cpu_count()} cores")
+        print(f"{'frames':22s} {'embedder':44s} {'row':24s} {'img/s':>8s} {'x forward':>10s} {'range':>12s}")
+        for frames_name, encoded in frame_sets.items():
+            set_dir = write_set(encoded, root / frames_name.replace(" ", "_"), shards, args.per_shard)
+            for model_name, emb in models.items():
+                fwd_n, fwd = forward_row(emb, set_dir)
+                out = root / "store"
+
+                def embed(workers: int, emb=emb) -> None:
+                    shutil.rmtree(out, ignore_errors=True)
+                    embed_mixture(set_dir, emb, out, batch_size=BATCH, workers=workers, progress=False)
+
+                runs = {"forward": (fwd_n, fwd), "embed, 1 process": (n, lambda: embed(1)),
+                        f"embed, {args.workers} workers": (n, lambda: embed(args.workers))}
+                rates: dict[str, list[float]] = {k: [] for k in runs}
+                for r in range(args.rounds):
+                    for name in rotated(list(runs), r):
+                        k, fn = runs[name]
+                        t0 = time.perf_counter()
+                        fn()
+                        rates[name].append(k / (time.perf_counter() - t0))
+                for name in runs:
+                    m, lo, hi = per_round_ratio(rates[name], rates["forward"])
+                    print(f"{frames_name:22s} {model_name:44s} {name:24s} {np.median(rates[name]):8.1f} "
+                          f"{m:10.2f} {lo:6.2f}-{hi:.2f}")
+                w, wlo, whi = per_round_ratio(rates[f"embed, {args.workers} workers"], rates["embed, 1 process"])
+                print(f"{'':22s} {'':44s} {args.workers} workers vs 1 process: {w:.2f}x ({wlo:.2f}-{whi:.2f})")
+                sys.stdout.flush()
+        print(f"load average at the end: {os.getloadavg()[0]:.2f}; "
+              f"{json.dumps({'torch': torch.__version__})}")
+
+
+if __name__ == "__main__":
+    main()
