@@ -103,8 +103,8 @@ def distill_summary_lines(summary: Any) -> list[str]:
     return lines
 
 
-def embed(inputs: str = typer.Argument(..., metavar="INPUT",
-                                      help="a set directory, a mixture YAML, or their URL (s3:// gs:// az:// https://)"),
+def embed(input: str = typer.Argument(..., metavar="INPUT",  # noqa: A002 - the reference says INPUT
+                                     help="a set directory, a mixture YAML, or their URL (s3:// gs:// az:// https://)"),
           model: str = typer.Option(..., help=_MODEL_HELP + "; or thumbnail (an encoder-free log-depth descriptor)"),
           checkpoint: Optional[Path] = typer.Option(None, help="weights for a model name"),
           out: Path = typer.Option(..., "--out", help="an embedding store folder; or, for one set, features.parquet "
@@ -136,7 +136,7 @@ def embed(inputs: str = typer.Argument(..., metavar="INPUT",
         if given:
             _fail(f"{out}: {', '.join(given)} apply to an embedding store (an --out folder), not to a features file")
         enc = "thumbnail" if model == "thumbnail" else _encoder(model, checkpoint, None, device)
-        res = embed_set(inputs, enc, out, batch_size=batch_size, preset=preset, size=size, mode=mode, device=device,
+        res = embed_set(input, enc, out, batch_size=batch_size, preset=preset, size=size, mode=mode, device=device,
                         progress=progress, order=order)
         typer.echo(f"wrote {res['out']}: {res['rows']} × {res['dim']} features ({res['seconds']:.1f} s, "
                    f"{res['skipped']} skipped)")
@@ -145,7 +145,7 @@ def embed(inputs: str = typer.Argument(..., metavar="INPUT",
     from ..models.exports import EncoderLoadError
 
     try:
-        s = embed_mixture(inputs, model, out, checkpoint=checkpoint, preset=preset, size=size, mode=mode, order=order,
+        s = embed_mixture(input, model, out, checkpoint=checkpoint, preset=preset, size=size, mode=mode, order=order,
                           resample=resample, dtype=dtype, batch_size=batch_size, device=device, workers=workers,
                           part=part, executor=executor, ray_address=ray_address or os.environ.get("RAY_ADDRESS"),
                           overwrite=overwrite, progress=progress)
