@@ -3,7 +3,6 @@ whatever the workers, parts or executor, resume after ``kill -9``, and the refus
 from __future__ import annotations
 
 import json
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from _procs import CLI, kill_when
+from _procs import kill_when
 
 from defm_data.cli import app
 from defm_data.convert.engine import ConvertSpec, convert
@@ -101,8 +100,7 @@ def test_thumbnail_store_round_trip(mix, tmp_path):
     assert len([p for p in (tmp_path / "cache").iterdir() if not p.name.startswith(".")]) == 2
 
 
-def test_same_bytes_whatever_workers_parts_and_executor(mix, vit, tmp_path):
-    ray = pytest.importorskip("ray")
+def test_same_bytes_whatever_workers_and_parts(mix, vit, tmp_path):
     kw = dict(model=str(vit), batch_size=4, progress=False)
     one = embed_mixture(mix / "mix.yaml", out=tmp_path / "one", **kw)
     two = embed_mixture(mix / "mix.yaml", out=tmp_path / "two", workers=2, **kw)
@@ -111,22 +109,32 @@ def test_same_bytes_whatever_workers_parts_and_executor(mix, vit, tmp_path):
     assert not p0.finished and not p1.finished and not (tmp_path / "parts" / "manifest.json").exists()
     p2 = embed_mixture(mix / "mix.yaml", out=tmp_path / "parts", part="2/3", **kw)
     assert p2.finished and p0.parts_in_run + p1.parts_in_run + p2.parts_in_run == 9
-    assert not ray.is_initialized()
-    r = embed_mixture(mix / "mix.yaml", out=tmp_path / "ray", executor="ray", **kw)
-    assert not ray.is_initialized()
     ref = _files(tmp_path / "one")
     assert len(ref) == 2 + 2 * 9
-    for other in ("two", "parts", "ray"):
-        assert _files(tmp_path / other) == ref, other
-    assert one.digest == two.digest == p2.digest == r.digest
+    assert _files(tmp_path / "two") == ref and _files(tmp_path / "parts") == ref
+    assert one.digest == two.digest == p2.digest
     # a rerun of a complete store does nothing
     again = embed_mixture(mix / "mix.yaml", out=tmp_path / "one", **kw)
     assert again.finished and again.parts_run == 0 and again.parts_done_before == 9
 
 
 @pytest.mark.slow
+def test_the_ray_executor_gives_the_same_bytes(mix, vit, tmp_path, monkeypatch):
+    """A local Ray, started and stopped by the run: the encoder is shipped to its workers once (its start, a
+    process importing torch per CPU, is most of this test's time)."""
+    ray = pytest.importorskip("ray")
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    kw = dict(model=str(vit), batch_size=4, progress=False)
+    local = embed_mixture(mix / "mix.yaml", out=tmp_path / "local", **kw)
+    assert not ray.is_initialized()
+    r = embed_mixture(mix / "mix.yaml", out=tmp_path / "ray", executor="ray", **kw)
+    assert not ray.is_initialized() and r.finished and r.parts_run == 9
+    assert _files(tmp_path / "ray") == _files(tmp_path / "local") and r.digest == local.digest
+
+
+@pytest.mark.slow
 def test_kill_minus_9_then_rerun_redoes_only_missing_parts(vit, tmp_path):
-    src = _synth(tmp_path / "set", 48, 4, 3)  # 16 parts
+    src = _synth(tmp_path / "set", 36, 4, 3)  # 12 parts
     args = ["embed", str(src), "--model", str(vit), "--size", "224", "--batch-size", "3", "--no-progress"]
     embed_mixture(src, str(vit), tmp_path / "ref", size=224, batch_size=3, progress=False)
     victim = tmp_path / "victim"
@@ -134,10 +142,10 @@ def test_kill_minus_9_then_rerun_redoes_only_missing_parts(vit, tmp_path):
     kill_when(args + ["--out", str(victim)], lambda: records() >= 3)
     assert not (victim / "manifest.json").exists()
     done = records()
-    assert 3 <= done < 16
-    r = subprocess.run(CLI + args + ["--out", str(victim)], check=True, capture_output=True, text=True)
-    assert f"{16 - done} parts embedded now, {done} already done" in r.stdout and "complete" in r.stdout
-    assert _files(victim) == _files(tmp_path / "ref")
+    assert 3 <= done < 12
+    s = embed_mixture(src, str(vit), victim, size=224, batch_size=3, progress=False)
+    assert s.finished and s.parts_done_before == done and s.parts_run == 12 - done
+    assert _files(victim) == _files(tmp_path / "ref")  # a temporary file of the killed run is gone too
 
 
 def test_stale_stores_are_refused_and_overwrite_removes_only_its_own_files(mix, tmp_path):

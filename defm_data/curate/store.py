@@ -31,7 +31,6 @@ built, the alignment holds about 16 bytes per sample of one source (digests and 
 """
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
@@ -46,6 +45,7 @@ import pyarrow.parquet as pq
 
 from .. import storage
 from ..format.manifest import INDEX_NAME, load_manifest
+from ..format.shards import sha256_file
 from ..storage.locks import file_lock
 from ..stream.index import key_digests
 from ..stream.mixture import MixtureConfig, SourceConfig, load_mixture
@@ -114,14 +114,6 @@ def _import_files(path: Path) -> list[Path]:
             raise StoreError(f"{path}: neither an embedding store ({MANIFEST_NAME}) nor a folder of .parquet files")
         return files
     raise StoreError(f"{path}: no such file or folder")
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 22):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -491,7 +483,7 @@ def _fill_from_import(rows: _Rows, filler: _Filler, files: list[Path], first: An
                     found[sel] = tables[int(s)].lookup(batch.keys.take(pa.array(sel)))
                 filler.put(found, batch, str(f))
                 bar.update(len(batch.keys))
-            digests.append([f.name, _sha256_file(f)])
+            digests.append([f.name, sha256_file(f)])
     return sha256_json({"import": digests})
 
 

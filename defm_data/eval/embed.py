@@ -16,7 +16,9 @@ Outputs (written to ``<out>.part`` and renamed, so a crash never leaves a trunca
   (row i of the matrix is row i of the index). Rows are streamed to disk, so memory stays at one batch.
 
 Samples are read in stored order (:func:`defm_data.sets.reader.iter_samples`); unreadable samples are skipped and counted
-in the returned summary (``skipped``), as the reader does.
+in the returned summary (``skipped``), as the reader does. The encoder (or the ``thumbnail`` descriptor) and the
+overlap of reading with the forward pass are :mod:`defm_data.eval.embedders`'; the embeddings of a whole mixture,
+resumable and spread over processes, are :mod:`defm_data.eval.embed_store`'s.
 """
 from __future__ import annotations
 

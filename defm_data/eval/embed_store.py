@@ -24,7 +24,6 @@ the loader gives them the status ``no_embedding``.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import os
 import time
 from dataclasses import dataclass, field
@@ -38,11 +37,12 @@ import pyarrow.parquet as pq
 from .. import storage
 from ..convert.plan import parse_part
 from ..curate import store_manifest as sm
+from ..curate.store import resolve_inputs
 from ..format import outdir
 from ..format.outdir import OutputError, OutputLock
+from ..format.shards import sha256_file
 from ..parallel import compute_threads, run_tasks, usable_cpus
 from ..sets.reader import ReadErrors, iter_shard
-from ..stream.mixture import load_mixture
 from ..util import atomic_write_bytes, batched
 from .embedders import Embedder, embed_batches, make_embedder
 
@@ -153,7 +153,7 @@ def write_part(embedder: Embedder, job: PartJob) -> dict[str, Any]:
         writer = None
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
-        sha = _sha256_file(tmp)
+        sha = sha256_file(tmp)
         size = tmp.stat().st_size
         os.replace(tmp, final)
     finally:
@@ -172,14 +172,6 @@ def _table(schema: pa.Schema, source: str, keys: list[str], vecs: np.ndarray) ->
     values = pa.array(np.ascontiguousarray(vecs).reshape(-1), type=schema.field("embedding").type.value_type)
     emb = pa.FixedSizeListArray.from_arrays(values, type=schema.field("embedding").type)
     return pa.table([pa.array([source] * len(keys), pa.string()), pa.array(keys, pa.string()), emb], schema=schema)
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _local_part(job: tuple[Embedder, PartJob]) -> dict[str, Any]:
@@ -263,7 +255,8 @@ def embed_mixture(inputs: Any, model: Any, out: str | os.PathLike, *, checkpoint
                   resample: str = "nearest", dtype: str = "float16", batch_size: int = 64, device: str = "cpu",
                   workers: int = 1, part: str | None = None, executor: str = "local", ray_address: str | None = None,
                   overwrite: bool = False, progress: bool = True) -> EmbedSummary:
-    """Write (or resume) the embedding store ``out`` of ``inputs`` (a set, a mixture YAML/dict, or their URL).
+    """Write (or resume) the embedding store ``out`` of ``inputs`` (a set, a list of sets, a mixture YAML/dict, or
+    their URL; :func:`defm_data.curate.store.resolve_inputs`).
 
     ``model``: ``"thumbnail"``, an :class:`~defm_data.models.encoder.Encoder` or module, or anything
     :func:`~defm_data.load_encoder` takes (with ``checkpoint`` for a name). ``preset`` / ``size`` / ``order`` /
@@ -286,7 +279,7 @@ def embed_mixture(inputs: Any, model: Any, out: str | os.PathLike, *, checkpoint
     part_slice = parse_part(part)
     if overwrite and part_slice is not None:
         raise sm.StoreError(f"{out}: --overwrite replaces the whole store and cannot be combined with --part")
-    mixture = load_mixture(inputs)
+    mixture = resolve_inputs(inputs)
     _check_out(out, mixture)
     _refuse_foreign(out)
     # on Ray the embedder is shipped on the CPU and moved to the device in each task
