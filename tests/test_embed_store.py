@@ -214,3 +214,27 @@ def test_cli_embed_store_and_refusal(mix, tmp_path):
     r = runner.invoke(app, ["embed", str(mix / "b1"), "--model", "thumbnail", "--out", str(tmp_path / "f.npy"),
                             "--part", "0/2"])
     assert r.exit_code == 2 and "--part apply to an embedding store" in r.output
+
+
+def test_unreadable_samples_are_counted_and_a_missing_shard_stops_the_run(tmp_path):
+    from _setmaker import make_set
+
+    from defm_data.format.codec import DEPTH_MEMBER
+
+    def ramp(i: int, h: int, w: int) -> np.ndarray:  # depth with a layout (a flat frame's descriptor is zero)
+        return (1000 + 50 * np.arange(w)[None, :] + 30 * np.arange(h)[:, None] + i).astype(np.uint16)
+
+    d = make_set(tmp_path / "s", "s", [4, 4, 4], codes_fn=ramp, extra_members={5: {DEPTH_MEMBER: b"not zstd"}})
+    st = embed_mixture([d], "thumbnail", tmp_path / "st", progress=False)
+    assert st.finished and st.rows_written == 11 and st.skipped == {"corrupt_sample": 1}
+    man = json.loads((tmp_path / "st" / "manifest.json").read_text())
+    assert man["skipped"] == {"corrupt_sample": 1} and [p["rows"] for p in man["parts"]] == [4, 3, 4]
+    e = load_mixture_embeddings([d], tmp_path / "st", cache_dir=tmp_path / "cache")
+    assert e.status.tolist() == [0] * 5 + [1] + [0] * 6 and not np.asarray(e.vectors[5]).any()
+    assert e.info["store_skipped"] == {"corrupt_sample": 1} and e.status_counts()["no_embedding"] == 1
+
+    (d / "s-0001-0000.tar").unlink()
+    with pytest.raises(sm.StoreError, match=r"s-0001-0000\.tar: cannot read the shard .*nothing was committed for it"):
+        embed_mixture(d, "thumbnail", tmp_path / "st2", progress=False)
+    assert sorted(p.name for p in (tmp_path / "st2" / "parts").iterdir()) == \
+        ["part-000000.json", "part-000000.parquet"]  # the shard before it is kept; nothing half-written
