@@ -192,6 +192,19 @@ def test_unfinished_foreign_and_damaged_stores(mix, tmp_path):
     p.write_bytes(bytes(data))
     with pytest.raises(sm.StoreError, match="sha256 differs"):
         load_mixture_embeddings(mix / "mix.yaml", st, cache_dir=tmp_path / "cache2")
+    # a manifest that lies: a part outside the store, a shard it does not hold, JSON nested too deep
+    good = (st / "manifest.json").read_text()
+    for edit, message in ((lambda m: m["parts"][0].update(file="../../etc/passwd"), "must be the part file"),
+                          (lambda m: m["parts"][2].update(shard="other.tar"), r"does not name input shard 2"),
+                          (lambda m: m.update(dim=10**9), r"dim 1000000000 is not in \[1, 65536\]")):
+        m = json.loads(good)
+        edit(m)
+        (st / "manifest.json").write_text(json.dumps(m))
+        with pytest.raises(sm.StoreError, match=message):
+            load_mixture_embeddings(mix / "mix.yaml", st, cache_dir=tmp_path / "cache3")
+    (st / "manifest.json").write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(sm.StoreError, match="not valid JSON"):
+        load_mixture_embeddings(mix / "mix.yaml", st, cache_dir=tmp_path / "cache3")
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "holiday.jpg").write_bytes(b"x")

@@ -136,7 +136,7 @@ def differences(old: Mapping[str, Any], new: Mapping[str, Any], limit: int = 6) 
     """What differs between the plan a store was made with and the one asked for now, in words."""
     out: list[str] = []
     oe, ne = old.get("embedder", {}), new["embedder"]
-    for k in sorted(set(oe) | set(ne)):
+    for k in sorted(set(oe) | set(ne), key=lambda k: (k == "digest", k)):  # the readable settings first
         if k != "source" and oe.get(k) != ne.get(k):
             out.append(f"encoder {k}: store {oe.get(k)!r}, now {ne.get(k)!r}")
     for k in ("dtype", "compute"):
@@ -252,7 +252,13 @@ def read_manifest(store: Path) -> dict[str, Any]:
     dim = m.get("dim")
     if not _count(dim) or not 1 <= dim <= MAX_DIM:
         raise StoreError(f"{p}: dim {dim!r} is not in [1, {MAX_DIM}]")
+    expected = plan_parts(m["inputs"])
     for i, part in enumerate(m["parts"]):
+        if any(part.get(k) != v for k, v in expected[i].items()):
+            raise StoreError(f"{p}: parts[{i}] does not name input shard {i} ({expected[i]['shard']})")
+        sha = part.get("part_sha256")
+        if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
+            raise StoreError(f"{p}: parts[{i}].part_sha256 = {sha!r} is not a sha256 hex digest")
         for f in ("rows", "bytes"):
             if not _count(part.get(f)):
                 raise StoreError(f"{p}: parts[{i}].{f} = {part.get(f)!r} is not a count")
