@@ -118,6 +118,28 @@ def test_same_bytes_whatever_workers_and_parts(mix, vit, tmp_path):
     assert again.finished and again.parts_run == 0 and again.parts_done_before == 9
 
 
+def _embed_part(args: tuple) -> None:
+    mix_yaml, out, part = args
+    embed_mixture(mix_yaml, "thumbnail", out, part=part, progress=False)
+
+
+def test_parts_running_at_once_complete_the_store_once(mix, tmp_path):
+    """Three part processes at once: each locks its slice, the manifest is written by whichever finds the others
+    done, under the lock the others wait for, and the store equals one made by a single run."""
+    import multiprocessing as mp
+
+    embed_mixture(mix / "mix.yaml", "thumbnail", tmp_path / "one", progress=False)
+    ctx = mp.get_context("fork")
+    procs = [ctx.Process(target=_embed_part, args=((mix / "mix.yaml", tmp_path / "parts", f"{i}/3"),))
+             for i in range(3)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+    assert [p.exitcode for p in procs] == [0, 0, 0]
+    assert _files(tmp_path / "parts") == _files(tmp_path / "one")
+
+
 @pytest.mark.slow
 def test_the_ray_executor_gives_the_same_bytes(mix, vit, tmp_path, monkeypatch):
     """A local Ray, started and stopped by the run: the encoder is shipped to its workers once (its start, a

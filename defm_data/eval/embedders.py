@@ -187,7 +187,7 @@ def embed_batches(embedder: Embedder, batches: Iterable[list[dict[str, Any]]], *
             yield batch, embedder.encode(x)
     finally:
         stop.set()
-        t.join()
+        t.join(timeout=10)  # it stops at its next batch; a remote read stuck past its retries is left behind (daemon)
 
 
 __all__ = ["embed_batches", "Embedder", "EncoderEmbedder", "THUMBNAIL", "ThumbnailEmbedder", "make_embedder"]
