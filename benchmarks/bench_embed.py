@@ -3,8 +3,10 @@
 For each embedder — the tiny ViT (``vit_tiny14`` at 112 px, the ``tiny`` pretraining config), a small CNN student
 (ResNet-18×0.5 + BiFPN at 128 px, the demo's distilled student) and the ``thumbnail`` descriptor (16×16) — rows:
 
+* ``decode``: reading the set with ``iter_samples`` (what any reader pays, for context);
 * ``forward``: the encoder's forward pass alone, over the very batches ``embed`` feeds it (decoded and prepared
-  beforehand, held in memory); for the thumbnail, its computation over the decoded frames held in memory;
+  beforehand, held in memory); for the thumbnail, which has no forward pass, decoding and describing the frames in
+  a plain loop (its floor);
 * ``embed, 1 process``: :func:`defm_data.eval.embed_store.embed_mixture` writing a fresh store: read the shards,
   decode, the input path, the forward pass, the Parquet parts and records, the manifest;
 * ``embed, N workers`` (``--workers``): the same with N processes.
@@ -84,12 +86,15 @@ def embedders() -> dict[str, object]:
     return out
 
 
-def forward_row(embedder, set_dir: Path):
-    """The forward pass alone over embed's own batches, prepared beforehand."""
+def forward_row(embedder, set_dir: Path, n: int):
+    """The forward pass alone over embed's own batches, prepared beforehand (the thumbnail: decode and describe)."""
+    if isinstance(embedder, ThumbnailEmbedder):
+        def loop() -> None:
+            for b in batched((s["depth"] for s in iter_samples(set_dir, with_seg=False)), BATCH):
+                thumbnails(b, embedder.size)
+
+        return n, loop
     depths = [s["depth"] for s in iter_samples(set_dir, with_seg=False)]
-    if isinstance(embedder, ThumbnailEmbedder):  # 256 frames in memory are enough for a rate (640x480: 300 MB)
-        batches = list(batched(depths[:256], BATCH))
-        return sum(len(b) for b in batches), lambda: [thumbnails(b, embedder.size) for b in batches]
     prepared = [embedder.prepare(b) for b in batched(depths, BATCH)]
     del depths
     return sum(len(x) for x in prepared), lambda: [embedder.encode(x) for x in prepared]
@@ -121,14 +126,18 @@ def main() -> None:
         for frames_name, encoded in frame_sets.items():
             set_dir = write_set(encoded, root / frames_name.replace(" ", "_"), shards, args.per_shard)
             for model_name, emb in models.items():
-                fwd_n, fwd = forward_row(emb, set_dir)
+                fwd_n, fwd = forward_row(emb, set_dir, n)
                 out = root / "store"
 
                 def embed(workers: int, emb=emb) -> None:
                     shutil.rmtree(out, ignore_errors=True)
                     embed_mixture(set_dir, emb, out, batch_size=BATCH, workers=workers, progress=False)
 
-                runs = {"forward": (fwd_n, fwd), "embed, 1 process": (n, lambda: embed(1)),
+                def decode() -> None:
+                    for _ in iter_samples(set_dir, with_seg=False):
+                        pass
+
+                runs = {"decode": (n, decode), "forward": (fwd_n, fwd), "embed, 1 process": (n, lambda: embed(1)),
                         f"embed, {args.workers} workers": (n, lambda: embed(args.workers))}
                 rates: dict[str, list[float]] = {k: [] for k in runs}
                 for r in range(args.rounds):
