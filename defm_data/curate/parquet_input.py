@@ -20,8 +20,8 @@ import pyarrow.parquet as pq
 
 from .store_manifest import MAX_DIM, StoreError
 
-#: the largest row group read (uncompressed bytes): one row group is decoded at a time
-MAX_ROW_GROUP_BYTES = 1 << 31
+#: the largest row group read (uncompressed bytes): one row group is held in memory at a time
+MAX_ROW_GROUP_BYTES = 1 << 30
 REQUIRED = ("source", "key", "embedding")
 _FLOATS = {pa.float16(): np.float16, pa.float32(): np.float32, pa.float64(): np.float64}
 
@@ -101,7 +101,7 @@ def iter_batches(ef: EmbeddingFile, *, dim: int | None, batch_rows: int = 65536)
     if dim is not None and ef.dim is not None and ef.dim != dim:
         raise StoreError(f"{ef.path}: embeddings of {ef.dim} values where the others have {dim}")
     np_type = _FLOATS[ef.value_type]
-    for rb in ef.file.iter_batches(batch_size=batch_rows, columns=list(REQUIRED)):
+    for rb in _record_batches(ef.file, batch_rows):
         sources = _strings(rb.column(0), ef.path, "source")
         keys = _strings(rb.column(1), ef.path, "key")
         emb = rb.column(2)
@@ -123,6 +123,13 @@ def iter_batches(ef: EmbeddingFile, *, dim: int | None, batch_rows: int = 65536)
             flat = emb.flatten().to_numpy(zero_copy_only=False)  # null elements become NaN
             out[present] = flat.reshape(int(present.sum()), want)
         yield Batch(sources, keys, out, present)
+
+
+def _record_batches(pf: pq.ParquetFile, batch_rows: int) -> Iterator[pa.RecordBatch]:
+    """The file's rows in batches, one row group at a time: pyarrow's reader over a whole file holds on to the
+    row groups it has read (peak ≈ the file), over one row group to that row group and a batch."""
+    for g in range(pf.metadata.num_row_groups):
+        yield from pf.iter_batches(batch_size=batch_rows, row_groups=[g], columns=list(REQUIRED))
 
 
 def _strings(col: pa.Array, path: Path, name: str) -> pa.Array:

@@ -31,8 +31,10 @@ built, the alignment holds about 16 bytes per sample of one source (digests and 
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import mmap
 import os
 import shutil
 from pathlib import Path
@@ -62,6 +64,8 @@ CHUNK_ROWS = 65536
 #: with unknown_keys="count", an import may hold this many times the mixture's samples (plus a margin)
 IMPORT_ROWS_FACTOR = 16
 _OK, _NONE, _NONFINITE, _ZERO = 0, 1, 2, 3
+#: read vectors are dropped from memory this often
+RELEASE_BYTES = 1 << 26
 _EXAMPLES = 5
 
 
@@ -280,10 +284,37 @@ def _read_index(tmp: Path, index_files: list[list[tuple[str, pq.ParquetFile, lis
     return rows
 
 
+class _VectorFile:
+    """The (N, D) ``.npy`` being built, written row by row with ``pwrite``: a memory map written at scattered rows
+    would bring its neighbouring pages into this process's resident set (the kernel maps 64 KiB around each
+    fault), so an import in random order would hold the whole matrix."""
+
+    def __init__(self, path: Path, n: int, dim: int, dtype: str):
+        m = np.lib.format.open_memmap(str(path), mode="w+", dtype=dtype, shape=(n, dim))  # header, sparse size
+        self.offset, self.dtype, self.dim = int(m.offset), np.dtype(dtype), dim
+        del m
+        self.row_bytes = dim * self.dtype.itemsize
+        self.fd = os.open(path, os.O_RDWR)
+
+    def write_rows(self, rows: np.ndarray, values: np.ndarray) -> None:
+        """``values[i]`` into row ``rows[i]``; ``rows`` sorted, so runs of consecutive rows go in one call."""
+        data = np.ascontiguousarray(values, dtype=self.dtype)
+        breaks = np.flatnonzero(np.diff(rows) != 1) + 1
+        starts = np.concatenate([[0], breaks])
+        ends = np.concatenate([breaks, [len(rows)]])
+        view, size = memoryview(data.reshape(-1).view(np.uint8)), self.row_bytes
+        for a, b in zip(starts.tolist(), ends.tolist()):
+            os.pwrite(self.fd, view[a * size:b * size], self.offset + int(rows[a]) * size)
+
+    def close(self) -> None:
+        os.fsync(self.fd)
+        os.close(self.fd)
+
+
 class _Filler:
     """Puts embeddings on their rows: checks repeats, collects keys that have no row."""
 
-    def __init__(self, rows: _Rows, vectors: np.ndarray, unknown_keys: str, names: Sequence[str]):
+    def __init__(self, rows: _Rows, vectors: _VectorFile, unknown_keys: str, names: Sequence[str]):
         self.rows, self.vectors, self.mode, self.names = rows, vectors, unknown_keys, list(names)
         self.unknown = 0
         self.unknown_examples: list[str] = []
@@ -295,8 +326,8 @@ class _Filler:
             names = [f"{(batch.sources[int(i)].as_py() if source is None else source)}/{batch.keys[int(i)].as_py()}"
                      for i in missing[:_EXAMPLES]]
             if self.mode == "error":
-                raise StoreError(f"{where}: {missing.size} embedding(s) whose (source, key) is not in the mixture, e.g. "
-                                 f"{', '.join(repr(x) for x in names)}; embed the mixture again, or pass "
+                raise StoreError(f"{where}: {missing.size} embedding(s) whose (source, key) is not in the mixture, "
+                                 f"e.g. {', '.join(repr(x) for x in names)}; embed the mixture again, or pass "
                                  "unknown_keys='count' (curate: --unknown-keys count) to leave them out")
             self.unknown += int(missing.size)
             self.unknown_examples.extend(names[:_EXAMPLES - len(self.unknown_examples)])
@@ -309,8 +340,8 @@ class _Filler:
                              f"{self.names[int(self.rows.source_id[row])]!r} has a second embedding; (source, key) "
                              "may appear once")
         if target.size:
-            order = np.argsort(target)  # writes in row order: sequential pages of the memory map
-            self.vectors[target[order]] = batch.vectors[hit[order]]
+            order = np.argsort(target)
+            self.vectors.write_rows(target[order], batch.vectors[hit[order]])
             self.rows.status[target] = _OK
 
 
@@ -334,8 +365,8 @@ def _build(tmp: Path, mixture: MixtureConfig, described: Mapping[str, Any], emb:
     else:
         first = _open_import(files[0], n, unknown_keys)
         dim, dtype = _import_shape(first)
-    vectors = np.lib.format.open_memmap(str(tmp / "vectors.npy"), mode="w+", dtype=dtype, shape=(n, dim))
-    filler = _Filler(rows, vectors, unknown_keys, [s.name for s in mixture.sources])
+    out = _VectorFile(tmp / "vectors.npy", n, dim, dtype)
+    filler = _Filler(rows, out, unknown_keys, [s.name for s in mixture.sources])
     info: dict[str, Any] = {"origin": origin["kind"], "path": str(emb)}
     if manifest is not None:
         _fill_from_store(rows, filler, emb, manifest, described, progress)
@@ -343,6 +374,8 @@ def _build(tmp: Path, mixture: MixtureConfig, described: Mapping[str, Any], emb:
         digest = manifest["digest"]
     else:
         digest = _fill_from_import(rows, filler, files, first, dim, n, unknown_keys, progress, mixture)
+    out.close()
+    vectors = np.load(tmp / "vectors.npy", mmap_mode="r+")
     _mark_unusable(vectors, rows.status)
     vectors.flush()
     counts = np.bincount(np.asarray(rows.status), minlength=len(EMBEDDING_STATUS))
@@ -381,9 +414,21 @@ def _import_shape(ef: Any) -> tuple[int, str]:
     return int(dim), "float16" if ef.value_type == pa.float16() else "float32"
 
 
+def release_pages(a: np.ndarray) -> None:
+    """Write a memory map's dirty pages to its file and drop them from this process's resident set."""
+    mm = getattr(a, "_mmap", None)
+    if isinstance(a, np.memmap) and mm is not None:
+        a.flush()
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            mm.madvise(mmap.MADV_DONTNEED)
+
+
 def _mark_unusable(vectors: np.ndarray, status: np.ndarray) -> None:
     """NaN / inf rows become nonfinite, all-zero rows zero; both, and rows without an embedding, hold zeros."""
+    step = max(CHUNK_ROWS, RELEASE_BYTES // max(1, vectors.shape[1] * vectors.itemsize) // 4)
     for a in range(0, len(status), CHUNK_ROWS):
+        if a and a % step < CHUNK_ROWS:
+            release_pages(vectors)
         b = min(a + CHUNK_ROWS, len(status))
         v, st = vectors[a:b], status[a:b]
         ok = st == _OK

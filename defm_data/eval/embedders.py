@@ -57,7 +57,8 @@ class EncoderEmbedder:
         self.order = order or encoder.input_order
         self.size = int(size or encoder.input_size)
         if self.size < 1 or (self.size % encoder.input_multiple and encoder.pad_multiple(self.order) == 1):
-            raise ValueError(f"size {self.size} is not a positive multiple of {encoder.input_multiple} ({encoder.name})")
+            raise ValueError(f"size {self.size} is not a positive multiple of {encoder.input_multiple} "
+                             f"({encoder.name})")
         self.mode, self.resample = mode, resample
         self._digest: str | None = None
         self._dim: int | None = None
