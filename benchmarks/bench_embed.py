@@ -19,7 +19,12 @@ round, a ratio the median of the rounds' own ratios with their range.
 Frames: the demo's 160×128 synthetic frames, and 640×480 real-derived frames (the bench_loader frames, uint16 mm),
 ``--distinct`` frames each stored under several keys (decoding costs the same per sample either way).
 
-Run: ``python benchmarks/bench_embed.py [--frames 1024] [--rounds 3] [--workers 2] [--threads 1]``.
+Then ``load_mixture_embeddings`` of ``--load-rows`` imported embeddings (D = 384, float16, one Parquet file in a
+random order, row groups of 100 000) against a set of that many samples (its manifest and index: an import reads
+nothing else), each in a fresh interpreter: seconds, peak RSS, and the growth exponent of the time.
+
+Run: ``python benchmarks/bench_embed.py [--frames 1024] [--rounds 3] [--workers 2] [--threads 1]
+[--load-rows 100000 1000000]`` (``--skip-throughput`` for the loader alone).
 """
 from __future__ import annotations
 
@@ -100,6 +105,75 @@ def forward_row(embedder, set_dir: Path, n: int):
     return sum(len(x) for x in prepared), lambda: [embedder.encode(x) for x in prepared]
 
 
+#: in a fresh interpreter; VmHWM, not ru_maxrss, which keeps the forking parent's peak across exec on Linux
+LOAD_CHILD = """
+import json, re, sys, time
+from defm_data.curate.store import load_mixture_embeddings
+t0 = time.perf_counter()
+e = load_mixture_embeddings(sys.argv[1], sys.argv[2], cache_dir=sys.argv[3])
+assert e.status_counts()["ok"] == e.n
+hwm = int(re.search(r"VmHWM:\\s+(\\d+)", open("/proc/self/status").read()).group(1)) / 1024
+print(json.dumps({"seconds": time.perf_counter() - t0, "peak_mb": hwm}))
+"""
+
+
+def fake_set(d: Path, n: int, per_shard: int = 1000) -> list[str]:
+    """A set's manifest and index of ``n`` samples (no shards: an import reads only these); returns the keys."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from defm_data.format import manifest as mf
+
+    d.mkdir(parents=True)
+    shards = [{"path": f"bench-{i:06d}.tar", "num_samples": min(per_shard, n - i * per_shard), "bytes": 0,
+               "sha256": "0" * 64} for i in range((n + per_shard - 1) // per_shard)]
+    keys = [f"bench_{i:09d}_{i * 2654435761 % 2**32:08x}" for i in range(n)]
+    pq.write_table(pa.table({"key": keys, "shard": [s["path"] for s in shards for _ in range(s["num_samples"])],
+                             "valid_fraction": np.ones(n, np.float32)}), d / mf.INDEX_NAME)
+    mf.atomic_write_json(d / mf.MANIFEST_NAME, mf.new_manifest(source="bench", options={}, curation_options=None,
+                                                               shards=shards, skipped={}, curation={}))
+    return keys
+
+
+def import_file(path: Path, keys: list[str], dim: int = 384) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rng = np.random.default_rng(0)
+    order = rng.permutation(len(keys))
+    arr = np.asarray(keys)
+    with pq.ParquetWriter(str(path), pa.schema([("source", pa.string()), ("key", pa.string()),
+                                                ("embedding", pa.list_(pa.float16(), dim))])) as w:
+        for a in range(0, len(keys), 100_000):
+            idx = order[a:a + 100_000]
+            v = rng.standard_normal((len(idx), dim)).astype(np.float16)
+            w.write_table(pa.table({"source": ["bench"] * len(idx), "key": arr[idx],
+                                    "embedding": pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), dim)}))
+
+
+def loader_rows(sizes: list[int], root: Path) -> None:
+    import subprocess
+
+    print("load_mixture_embeddings of imported embeddings (D 384 float16, random order), a fresh interpreter each")
+    print(f"{'rows':>10s} {'seconds':>9s} {'rows/s':>10s} {'peak RSS MB':>12s}")
+    got = []
+    for n in sizes:
+        d = root / f"load{n}"
+        keys = fake_set(d / "set", n)
+        import_file(d / "emb.parquet", keys)
+        del keys
+        r = subprocess.run([sys.executable, "-c", LOAD_CHILD, str(d / "set"), str(d / "emb.parquet"),
+                            str(d / "cache")], check=True, capture_output=True, text=True)
+        res = json.loads(r.stdout.strip().splitlines()[-1])
+        got.append((n, res["seconds"], res["peak_mb"]))
+        print(f"{n:10d} {res['seconds']:9.1f} {n / res['seconds']:10.0f} {res['peak_mb']:12.0f}")
+        shutil.rmtree(d, ignore_errors=True)
+    if len(got) >= 2:
+        (n0, t0, m0), (n1, t1, m1) = got[0], got[-1]
+        print(f"growth from {n0} to {n1}: time exponent {np.log(t1 / t0) / np.log(n1 / n0):.2f}, "
+              f"peak RSS x{m1 / m0:.2f} for x{n1 / n0:.0f} rows")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=1024)
@@ -109,52 +183,61 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--realdata", type=Path, default=REPO.parent / "shared" / "realdata")
+    ap.add_argument("--load-rows", type=int, nargs="*", default=[100_000, 1_000_000])
+    ap.add_argument("--skip-throughput", action="store_true")
     args = ap.parse_args()
     keep_freed_memory()
     torch.set_num_threads(args.threads)
-    models = embedders()
     with tempfile.TemporaryDirectory(prefix="bench_embed_") as tmp:
         root = Path(tmp)
-        frame_sets = {"160x128 synthetic": synthetic_encoded(args.distinct)}
-        if args.realdata.exists():
-            frame_sets["640x480 real-derived"] = real_encoded(args.distinct, args.realdata)
-        shards = max(1, args.frames // args.per_shard)
-        n = shards * args.per_shard
-        print(f"{n} frames in {shards} shards per frame size; batch {BATCH}; torch threads {args.threads}; "
-              f"{args.rounds} rounds, rows interleaved in a rotating order; {os.cpu_count()} cores")
-        print(f"{'frames':22s} {'embedder':44s} {'row':24s} {'img/s':>8s} {'x forward':>10s} {'range':>12s}")
-        for frames_name, encoded in frame_sets.items():
-            set_dir = write_set(encoded, root / frames_name.replace(" ", "_"), shards, args.per_shard)
-            for model_name, emb in models.items():
-                fwd_n, fwd = forward_row(emb, set_dir, n)
-                out = root / "store"
+        if not args.skip_throughput:
+            throughput(args, root)
+        if args.load_rows:
+            loader_rows(args.load_rows, root)
 
-                def embed(workers: int, emb=emb) -> None:
-                    shutil.rmtree(out, ignore_errors=True)
-                    embed_mixture(set_dir, emb, out, batch_size=BATCH, workers=workers, progress=False)
 
-                def decode() -> None:
-                    for _ in iter_samples(set_dir, with_seg=False):
-                        pass
+def throughput(args: argparse.Namespace, root: Path) -> None:
+    models = embedders()
+    frame_sets = {"160x128 synthetic": synthetic_encoded(args.distinct)}
+    if args.realdata.exists():
+        frame_sets["640x480 real-derived"] = real_encoded(args.distinct, args.realdata)
+    shards = max(1, args.frames // args.per_shard)
+    n = shards * args.per_shard
+    print(f"{n} frames in {shards} shards per frame size; batch {BATCH}; torch threads {args.threads}; "
+          f"{args.rounds} rounds, rows interleaved in a rotating order; {os.cpu_count()} cores")
+    print(f"{'frames':22s} {'embedder':44s} {'row':24s} {'img/s':>8s} {'x forward':>10s} {'range':>12s}")
+    for frames_name, encoded in frame_sets.items():
+        set_dir = write_set(encoded, root / frames_name.replace(" ", "_"), shards, args.per_shard)
+        for model_name, emb in models.items():
+            fwd_n, fwd = forward_row(emb, set_dir, n)
+            out = root / "store"
 
-                runs = {"decode": (n, decode), "forward": (fwd_n, fwd), "embed, 1 process": (n, lambda: embed(1)),
-                        f"embed, {args.workers} workers": (n, lambda: embed(args.workers))}
-                rates: dict[str, list[float]] = {k: [] for k in runs}
-                for r in range(args.rounds):
-                    for name in rotated(list(runs), r):
-                        k, fn = runs[name]
-                        t0 = time.perf_counter()
-                        fn()
-                        rates[name].append(k / (time.perf_counter() - t0))
-                for name in runs:
-                    m, lo, hi = per_round_ratio(rates[name], rates["forward"])
-                    print(f"{frames_name:22s} {model_name:44s} {name:24s} {np.median(rates[name]):8.1f} "
-                          f"{m:10.2f} {lo:6.2f}-{hi:.2f}")
-                w, wlo, whi = per_round_ratio(rates[f"embed, {args.workers} workers"], rates["embed, 1 process"])
-                print(f"{'':22s} {'':44s} {args.workers} workers vs 1 process: {w:.2f}x ({wlo:.2f}-{whi:.2f})")
-                sys.stdout.flush()
-        print(f"load average at the end: {os.getloadavg()[0]:.2f}; "
-              f"{json.dumps({'torch': torch.__version__})}")
+            def embed(workers: int, emb=emb) -> None:
+                shutil.rmtree(out, ignore_errors=True)
+                embed_mixture(set_dir, emb, out, batch_size=BATCH, workers=workers, progress=False)
+
+            def decode() -> None:
+                for _ in iter_samples(set_dir, with_seg=False):
+                    pass
+
+            runs = {"decode": (n, decode), "forward": (fwd_n, fwd), "embed, 1 process": (n, lambda: embed(1)),
+                    f"embed, {args.workers} workers": (n, lambda: embed(args.workers))}
+            rates: dict[str, list[float]] = {k: [] for k in runs}
+            for r in range(args.rounds):
+                for name in rotated(list(runs), r):
+                    k, fn = runs[name]
+                    t0 = time.perf_counter()
+                    fn()
+                    rates[name].append(k / (time.perf_counter() - t0))
+            for name in runs:
+                m, lo, hi = per_round_ratio(rates[name], rates["forward"])
+                print(f"{frames_name:22s} {model_name:44s} {name:24s} {np.median(rates[name]):8.1f} "
+                      f"{m:10.2f} {lo:6.2f}-{hi:.2f}")
+            w, wlo, whi = per_round_ratio(rates[f"embed, {args.workers} workers"], rates["embed, 1 process"])
+            print(f"{'':22s} {'':44s} {args.workers} workers vs 1 process: {w:.2f}x ({wlo:.2f}-{whi:.2f})")
+            sys.stdout.flush()
+    print(f"load average at the end: {os.getloadavg()[0]:.2f}; "
+          f"{json.dumps({'torch': torch.__version__})}")
 
 
 if __name__ == "__main__":
