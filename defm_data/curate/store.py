@@ -27,7 +27,10 @@ once — ``vectors.npy`` (N, D), ``keys.arrow`` (an Arrow IPC file of the keys),
 ``~/.cache/defm-data/embeddings``) in a folder named by the digest of (the store's digest or the imported files'
 size and time, the sets' contents and index files, the options). It is built in a temporary folder and renamed;
 processes that need the same entry build it once (a lock), and a second call maps it in milliseconds. While it is
-built, the alignment holds about 16 bytes per sample of one source (digests and row numbers).
+built, an import is read one Parquet row group at a time (pyarrow decodes a row group at once, about four times its
+size), the vectors go to their file with ``pwrite`` (never held in memory), and per sample about 40 bytes are kept
+(key digest and row number sorted per source; status, source, valid fraction, shard memory-mapped); ``benchmarks/bench_embed.py``
+measures it.
 """
 from __future__ import annotations
 
