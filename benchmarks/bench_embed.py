@@ -11,7 +11,8 @@ For each embedder — the tiny ViT (``vit_tiny14`` at 112 px, the ``tiny`` pretr
   decode, the input path, the forward pass, the Parquet parts and records, the manifest;
 * ``embed, N workers`` (``--workers``): the same with N processes.
 
-Every row runs with the same torch threads (``--threads``, default 1: the VM's two cores are shared, where two
+A row's CPU ms per image (this process and its workers, every thread) says what it costs where no core is free;
+img/s and the ratios say what it gets from this machine. Every row runs with the same torch threads (``--threads``, default 1: the VM's two cores are shared, where two
 intra-op threads swing by factors under load); ``embed`` reads and prepares the next batch in a thread while the
 current one is encoded. Rows run round by round in a rotating order (benchmarks/_rounds.py); a rate is the median
 round, a ratio the median of the rounds' own ratios with their range.
@@ -89,6 +90,14 @@ def embedders() -> dict[str, object]:
     for e in out.values():
         e.describe()  # the weights' digest, computed once (it is not part of the throughput)
     return out
+
+
+def cpu_seconds() -> float:
+    """CPU time of this process and of its finished children (the forked workers), threads included."""
+    import resource
+
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def forward_row(embedder, set_dir: Path, n: int):
@@ -205,7 +214,8 @@ def throughput(args: argparse.Namespace, root: Path) -> None:
     n = shards * args.per_shard
     print(f"{n} frames in {shards} shards per frame size; batch {BATCH}; torch threads {args.threads}; "
           f"{args.rounds} rounds, rows interleaved in a rotating order; {os.cpu_count()} cores")
-    print(f"{'frames':22s} {'embedder':44s} {'row':24s} {'img/s':>8s} {'x forward':>10s} {'range':>12s}")
+    print(f"{'frames':22s} {'embedder':44s} {'row':24s} {'img/s':>8s} {'x forward':>10s} {'range':>12s} "
+          f"{'CPU ms/img':>10s}")
     for frames_name, encoded in frame_sets.items():
         set_dir = write_set(encoded, root / frames_name.replace(" ", "_"), shards, args.per_shard)
         for model_name, emb in models.items():
@@ -223,16 +233,18 @@ def throughput(args: argparse.Namespace, root: Path) -> None:
             runs = {"decode": (n, decode), "forward": (fwd_n, fwd), "embed, 1 process": (n, lambda: embed(1)),
                     f"embed, {args.workers} workers": (n, lambda: embed(args.workers))}
             rates: dict[str, list[float]] = {k: [] for k in runs}
+            cpu: dict[str, list[float]] = {k: [] for k in runs}
             for r in range(args.rounds):
                 for name in rotated(list(runs), r):
                     k, fn = runs[name]
-                    t0 = time.perf_counter()
+                    c0, t0 = cpu_seconds(), time.perf_counter()
                     fn()
                     rates[name].append(k / (time.perf_counter() - t0))
+                    cpu[name].append((cpu_seconds() - c0) / k * 1e3)
             for name in runs:
                 m, lo, hi = per_round_ratio(rates[name], rates["forward"])
                 print(f"{frames_name:22s} {model_name:44s} {name:24s} {np.median(rates[name]):8.1f} "
-                      f"{m:10.2f} {lo:6.2f}-{hi:.2f}")
+                      f"{m:10.2f} {lo:6.2f}-{hi:.2f} {np.median(cpu[name]):10.2f}")
             w, wlo, whi = per_round_ratio(rates[f"embed, {args.workers} workers"], rates["embed, 1 process"])
             print(f"{'':22s} {'':44s} {args.workers} workers vs 1 process: {w:.2f}x ({wlo:.2f}-{whi:.2f})")
             sys.stdout.flush()
