@@ -322,7 +322,8 @@ def embed_mixture(inputs: Any, model: Any, out: str | os.PathLike, *, checkpoint
                     from ..convert.executors.ray import run_ray_tasks
 
                     run_ray_tasks(_ray_part, [(job, device) for job in jobs], on_result, shared=(embedder,),
-                                  address=ray_address, what=lambda j: f"part {jobs[j].index} ({jobs[j].shard})")
+                                  address=ray_address, what=lambda j: f"part {jobs[j].index} ({jobs[j].shard})",
+                                  num_gpus=1 if cuda else 0)
                 else:
                     procs = max(1, min(int(workers), usable_cpus(), len(jobs)))
                     run_tasks(_local_part, [(embedder, job) for job in jobs], processes=procs, on_result=on_result)

@@ -97,9 +97,10 @@ def run_units_ray(spec: ConvertSpec, plan: Plan, todo: list[int], on_done: OnDon
 
 def run_ray_tasks(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], on_result: Callable[[int, Any], None], *,
                   shared: tuple[Any, ...] = (), address: str | None = None,
-                  what: Callable[[int], str] = lambda i: f"task {i}") -> None:
-    """``fn(*shared, *tasks[i])`` for every task, as Ray tasks of one CPU (``address``, ``RAY_ADDRESS`` or a local
-    Ray, see the module docstring); ``on_result(i, result)`` in the driver, in completion order.
+                  what: Callable[[int], str] = lambda i: f"task {i}", num_gpus: float = 0) -> None:
+    """``fn(*shared, *tasks[i])`` for every task, as Ray tasks of one CPU (and ``num_gpus``: Ray shows a task only
+    the GPUs it asked for) on ``address``, ``RAY_ADDRESS`` or a local Ray (see the module docstring);
+    ``on_result(i, result)`` in the driver, in completion order.
 
     ``shared`` goes into the object store once, not once per task; ``fn`` and the results must pickle. A task that
     fails stops the run with a :class:`ConversionError` naming it (``what(i)``); on any error or Ctrl-C the tasks
@@ -110,7 +111,7 @@ def run_ray_tasks(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], on_r
     ray = _import_ray()
     started = _connect(ray, address)
     try:
-        task = ray.remote(num_cpus=1, max_retries=0)(fn)
+        task = ray.remote(num_cpus=1, num_gpus=num_gpus, max_retries=0)(fn)
         shared_refs = [ray.put(obj) for obj in shared]  # one copy in the object store, not one per task
         cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
         window = max(2, IN_FLIGHT_PER_CPU * cpus)
