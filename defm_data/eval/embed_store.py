@@ -233,7 +233,9 @@ def _check_plan(out: Path, plan: dict[str, Any], overwrite: bool) -> None:
     if old is not None and sm.identity(old) != sm.identity(plan):
         if not overwrite:
             diff = "; ".join(sm.differences(old, plan))
-            raise sm.StoreError(f"{out}: an embedding store of something else ({diff}); pass --overwrite to replace "
+            hint = (" (a registry name without --checkpoint is a new random initialisation every run)"
+                    if str(plan["embedder"].get("source", "")).endswith("(random init)") else "")
+            raise sm.StoreError(f"{out}: the store was made otherwise ({diff}){hint}; pass --overwrite to replace "
                                 "it, or choose another --out")
         remove_store(out)
         old = None
