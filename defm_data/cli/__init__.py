@@ -18,7 +18,7 @@ from typer.core import TyperGroup
 
 from ..errors import DefmError
 from ..malloc import keep_freed_memory
-from . import model_cmds, train_cmd
+from . import curate_cmd, model_cmds, train_cmd
 from .convert_cmd import convert_app, register_converters
 
 INTERRUPTED_EXIT = 130
@@ -73,6 +73,7 @@ register_converters()
 app.add_typer(convert_app, name="convert")
 model_cmds.register(app)
 app.command()(train_cmd.train)
+app.command()(curate_cmd.curate)
 
 
 @app.command()
@@ -88,13 +89,17 @@ def shard(inputs: List[str] = typer.Argument(..., help="set directories (or conv
           overwrite: bool = typer.Option(False, help="replace finished sets at --out / --val-out"),
           skip_corrupt: bool = typer.Option(False, help="build from inputs whose shards fail their sha256, keeping "
                                                         "the samples that still read (the rest are counted)"),
+          selection: Optional[str] = typer.Option(None, "--selection", help="only the samples a `defm-data "
+                                                  "curate` selection keeps (the manifest counts the others by "
+                                                  "reason)"),
           progress: bool = typer.Option(True, help="show a progress bar")) -> None:
     """Build a new set from existing sets or parts: merge, split off validation, subsample, re-pack."""
     from ..sets.setops import build_set
 
     written = build_set(inputs, out, samples_per_shard=samples_per_shard, max_shard_bytes=max_shard_bytes,
                         target_count=target_count, val_fraction=val_fraction, val_out=val_out, seed=seed,
-                        overwrite=overwrite, name=name, skip_corrupt=skip_corrupt, progress=progress)
+                        overwrite=overwrite, name=name, skip_corrupt=skip_corrupt, progress=progress,
+                        selection=selection)
     for role, m in written.items():
         typer.echo(f"{role}: {m['num_samples']} samples in {len(m['shards'])} shards")
     corrupt = next(iter(written.values()))["skipped"].get("corrupt_input")
@@ -140,6 +145,54 @@ def preview(set_dir: str = typer.Argument(..., help="set directory or its manife
     typer.echo(f"wrote {path}")
 
 
+@app.command()
+def report(mixture_or_set: str = typer.Argument(..., help="a set directory or its manifest.json, a mixture YAML "
+                                                         "(or a URL)"),
+           out: Path = typer.Option(Path("report.html"), "--out", help="the HTML file to write"),
+           selection: Optional[str] = typer.Option(None, "--selection", help="a curation selection (its folder, "
+                                                   "selection.parquet or selection.json): counts by reason, "
+                                                   "examples and cluster galleries"),
+           stats: Optional[str] = typer.Option(None, "--stats", help="a stats.json of `defm-data stats`: per-channel "
+                                               "mean/std and histograms"),
+           samples: int = typer.Option(16, help="samples per source in the grid (a seeded choice)"),
+           records: int = typer.Option(256, help="records per source read for sensor, intrinsics and depth type"),
+           seed: int = typer.Option(0, help="seed of the choice of samples"),
+           progress: bool = typer.Option(True, help="show a progress bar")) -> None:
+    """One self-contained HTML report (opens offline, prints): overview, per-source tables and histograms from the
+    index, a sample grid per source, skips and curation decisions, the mixture's epoch, and optionally stats and a
+    curation selection."""
+    from ..report.build import build_report
+
+    s = build_report(mixture_or_set, out, selection=selection, stats=stats, samples=samples, records=records,
+                     seed=seed, progress=progress)
+    gaps = (f"; {s.undecodable} of them do not decode (shown as gaps)" if s.undecodable else "") + \
+        (f"; {s.unreadable_records} sampled records unreadable" if s.unreadable_records else "")
+    typer.echo(f"wrote {s.out} ({s.bytes / 1e6:.1f} MB): {s.sources} source(s), {s.samples:,} samples, "
+               f"{s.grid} drawn{gaps}, {s.seconds:.1f} s")
+
+
+@app.command()
+def view(mixture_or_set: str = typer.Argument(..., help="a set directory or its manifest.json, a mixture YAML "
+                                                       "(or a URL)"),
+         out: Path = typer.Option(Path("set.rrd"), "--out", help="the Rerun recording to write (.rrd)"),
+         limit: Optional[int] = typer.Option(None, "--limit", help="at most this many frames per source (stored "
+                                             "order; default: all)"),
+         spawn: bool = typer.Option(False, "--spawn", help="open the recording in the Rerun viewer when written"),
+         progress: bool = typer.Option(True, help="show a progress bar")) -> None:
+    """A Rerun recording: each source's frames as depth images under a pinhole camera (a point cloud in the 3D
+    view), on a `sample` timeline, with each record as text. Needs the `view` extra (rerun-sdk)."""
+    from ..report.view import write_recording
+
+    s = write_recording(mixture_or_set, out, limit=limit, spawn=spawn, progress=progress)
+    for name, n in s.frames.items():
+        only = s.image_only.get(name, 0)
+        typer.echo(f"  {name:24s} {n:>8d} frames" + (f" ({only} as images only: no pinhole camera)" if only else ""))
+    if s.errors:
+        typer.echo("  samples that did not decode: " + ", ".join(f"{k} {v}" for k, v in sorted(s.errors.items())))
+    typer.echo(f"wrote {s.out} ({s.out.stat().st_size / 1e6:.1f} MB, {s.seconds:.1f} s); open it with "
+               f"`rerun {s.out}` or `python -m rerun {s.out}`")
+
+
 def _one_of(*choices: str):
     def check(value: str) -> str:
         if value not in choices:
@@ -161,12 +214,15 @@ def stats(mixture_or_set: str = typer.Argument(..., help="a mixture YAML, a set 
           workers: int = typer.Option(1, help="parallel processes (per-shard partials)"),
           resume: bool = typer.Option(True, help="reuse cached per-shard partials"),
           plot: bool = typer.Option(True, help="write the histogram / valid-fraction plot"),
+          selection: Optional[str] = typer.Option(None, "--selection", help="only the samples a `defm-data "
+                                                  "curate` selection keeps (a mixture source's own selection: "
+                                                  "is honoured without it)"),
           progress: bool = typer.Option(True, help="show a progress bar")) -> None:
     """Dataset-wide per-channel mean/std of the transformed input, depth histograms and valid fractions."""
     from ..sets.stats import compute_stats
 
     st = compute_stats(mixture_or_set, out, preset=preset, mode=mode, workers=workers, resume=resume,
-                       plot=plot, progress=progress)
+                       plot=plot, progress=progress, selection=selection)
     fmt = lambda v: "[" + ", ".join(f"{x:.6f}" for x in v) + "]"  # noqa: E731
     typer.echo(f"preset {preset}, mode {mode}: mean {fmt(st['mean'])} std {fmt(st['std'])} "
                f"over {st.get('num_pixels', 0):,} pixels")

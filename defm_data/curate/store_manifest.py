@@ -1,5 +1,5 @@
 """The embedding store on disk: what ``defm-data embed`` writes and what :mod:`.store` reads (FORMAT.md,
-"Embedding stores").
+"An embedding store").
 
 A store is a folder::
 

@@ -321,6 +321,14 @@ class Log1p3Transform:
 
 INPUT_ORDERS = ("metres", "release")
 SQUARE_MODES = ("resize", "center_crop")
+#: a frame at least this many times wider than tall is a 360° LiDAR range image (64 x 1024 to 128 x 2048 are 16-32;
+#: the widest camera frames, KITTI's 1242 x 375, 3.3)
+PANORAMA_ASPECT = 8
+
+
+def is_panorama(shape: Sequence[int]) -> bool:
+    """Whether a frame of ``shape`` (H, W) is taken for a 360° range image where nothing else says so."""
+    return int(shape[-1]) >= PANORAMA_ASPECT * int(shape[-2])
 
 
 def apply_mean_std(x: torch.Tensor, norm: Any) -> torch.Tensor:
@@ -375,7 +383,15 @@ def _clean(d: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(d) & (d > 0), d, np.float32(0.0)).astype(np.float32, copy=False)
 
 
-def _square(depth: np.ndarray, mode: str) -> np.ndarray:
+def _square(depth: np.ndarray, mode: str, spherical: bool = False, aspect: float = 1.0) -> np.ndarray:
+    """The part of a frame that becomes the model input: all of it (``resize``) or its largest centred square
+    (``center_crop``); a 360° range image's centred window of its own height (straight ahead) at the target's
+    aspect either way, since squashing the whole revolution would shrink azimuth 16-32 times against elevation."""
+    if spherical:
+        h, w = depth.shape
+        cw = min(w, max(1, int(round(h * aspect))))
+        left = (w - cw) // 2
+        return depth[:, left:left + cw]
     if mode == "resize":
         return depth
     if mode == "center_crop":
@@ -396,7 +412,8 @@ def as_transform(transform: Any) -> Any:
 
 
 def prepare_input(depths: Any, size: int | Sequence[int], transform: Any, *, order: str = "metres",
-                  resample: str = "nearest", mode: str = "resize", pad_multiple: int = 1) -> torch.Tensor:
+                  resample: str = "nearest", mode: str = "resize", pad_multiple: int = 1,
+                  spherical: bool | Sequence[bool] | None = None) -> torch.Tensor:
     """Metric depth frames (a list of (H, W) arrays, a (B, H, W) array or tensor; metres, holes 0 / NaN / inf /
     negative) → the (B, 3, h, w) float32 model input, in ``order`` (see the module docstring).
 
@@ -404,7 +421,10 @@ def prepare_input(depths: Any, size: int | Sequence[int], transform: Any, *, ord
     needs its ``channels`` / ``normalize_channels`` split, as :class:`Log1p3Transform` has). ``mode``:
     ``resize`` squashes the whole frame to the size, ``center_crop`` first takes the largest centred square.
     ``resample``: the metres resampler (``metres`` order only). ``pad_multiple``: zero padding on the right and
-    bottom to this multiple after the normalisation (``release`` order; 32 for the CNN students).
+    bottom to this multiple after the normalisation (``release`` order; 32 for the CNN students). ``spherical``:
+    which frames are 360° range images (one flag, or one per frame; None: :func:`is_panorama` by their shape), whose
+    centred window of their own height at the target's aspect (straight ahead) is what the model sees, the view the
+    training crops' azimuth windows give (:mod:`defm_data.data.multicrop`).
     """
     from .resample import RESAMPLE, resize_depth
 
@@ -416,17 +436,21 @@ def prepare_input(depths: Any, size: int | Sequence[int], transform: Any, *, ord
     if h < 1 or w < 1:
         raise ValueError(f"input size must be positive, got {(h, w)}")
     tf = as_transform(transform)
+    # nearest neighbour only picks values and the hole rule is pointwise, so with it the small frame is cleaned:
+    # the same bits as cleaning the large one first, at a fraction of the cost (1/25 for 640x480 to 112 px)
+    late = order == "metres" and resample == "nearest"
+    raw = _frames(depths, clean=not late)
+    flags = [is_panorama(d.shape) for d in raw] if spherical is None else \
+        [bool(spherical)] * len(raw) if isinstance(spherical, bool) else [bool(f) for f in spherical]
+    if len(flags) != len(raw):
+        raise ValueError(f"spherical: {len(flags)} flags for {len(raw)} frames")
+    frames = [_square(d, mode, f, w / h) for d, f in zip(raw, flags)]
     if order == "metres":
-        # nearest neighbour only picks values and the hole rule is pointwise, so with it the small frame is cleaned:
-        # the same bits as cleaning the large one first, at a fraction of the cost (1/25 for 640x480 to 112 px)
-        late = resample == "nearest"
-        frames = [_square(d, mode) for d in _frames(depths, clean=not late)]
         resized = [d if d.shape == (h, w) else resize_depth(d, h, w, resample) for d in frames]
         x = tf(torch.from_numpy(np.stack([_clean(d) for d in resized] if late else resized)))
         if not isinstance(x, torch.Tensor) or x.ndim != 4 or x.shape[1] != 3:
             raise ValueError(f"transform {tf!r} must map (B,H,W) metres to a (B,3,H,W) tensor")
         return x.float()
-    frames = [_square(d, mode) for d in _frames(depths)]
     if not (callable(getattr(tf, "channels", None)) and callable(getattr(tf, "normalize_channels", None))):
         raise TypeError(f"the release input order needs a transform with channels() and normalize_channels(), "
                         f"got {tf!r}")

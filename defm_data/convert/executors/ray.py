@@ -4,8 +4,9 @@ Each task runs :func:`defm_data.convert.units.run_unit` — the very function th
 OpenCV thread as in a local worker — so it writes the unit's shards, index rows and record (the commit marker)
 straight into ``--out``; the driver only collects the records as tasks finish and hands them to the engine's
 ``on_done``. Units are deterministic, so a Ray conversion gives the same shard bytes as a local one, and an
-interrupted one resumes like any other (finished units have their records on disk). :func:`run_ray_tasks` is the
-task loop itself, for other passes whose tasks commit their own files the same way (``defm-data embed``).
+interrupted one resumes like any other (finished units have their records on disk). :func:`run_windowed` is the
+task loop itself, and :func:`run_ray_tasks` the whole of it (start or reach Ray, ship the shared objects once, run
+a function over tasks) for other passes whose tasks commit their own files the same way (``defm-data embed``).
 
 Where Ray runs:
 
@@ -21,13 +22,15 @@ import os
 from collections import deque
 from pathlib import Path
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Sequence, TypeVar
 
 from ...parallel import compute_threads
 from ..converter import ConversionError
 from ..plan import ConvertSpec, Plan
 from ..units import run_unit
 from . import OnDone
+
+T = TypeVar("T")
 
 LOCAL_NUM_CPUS = 2
 #: tasks kept in flight per cluster CPU: enough to hide scheduling gaps, few enough to keep the driver light
@@ -83,16 +86,52 @@ class RayExecutor:
         run_units_ray(spec, plan, todo, on_done, address=self.address)
 
 
+def run_windowed(ray: Any, submit: Callable[[T], Any], items: Sequence[T], on_done: Callable[[T, Any], None],
+                 what: Callable[[T], str]) -> None:
+    """``submit(item)`` (a Ray task) for every item, ``IN_FLIGHT_PER_CPU`` per cluster CPU in flight;
+    ``on_done(item, result)`` here, in completion order. An error or Ctrl-C cancels the tasks still running."""
+    cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
+    window = max(2, IN_FLIGHT_PER_CPU * cpus)
+    queue = deque(items)
+    running: dict[Any, T] = {}
+    try:
+        while queue or running:
+            while queue and len(running) < window:
+                item = queue.popleft()
+                running[submit(item)] = item
+            ready, _ = ray.wait(list(running), num_returns=1)
+            for ref in ready:
+                item = running.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayError as e:
+                    raise ConversionError(f"--executor ray: {what(item)} failed: {e}") from e
+                on_done(item, result)
+    finally:
+        for ref in running:  # do not leave orphan tasks writing
+            ray.cancel(ref, force=True)
+
+
 def run_units_ray(spec: ConvertSpec, plan: Plan, todo: list[int], on_done: OnDone, address: str | None = None) -> None:
     """Run the units ``todo`` of ``plan`` as Ray tasks; ``on_done(record)`` for each, in completion order."""
+    if not todo:
+        return
+    ray = _import_ray()
+    started = _connect(ray, address)
     out = Path(spec.out)
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(run_unit_in_one_thread)
+        spec_ref = ray.put(spec)  # one copy in the object store, not one per task
 
-    def on_result(i: int, rec: dict[str, Any]) -> None:
-        _check_visible(out, rec)
-        on_done(rec)
+        def finished(u: int, rec: dict[str, Any]) -> None:
+            _check_visible(out, rec)
+            on_done(rec)
 
-    run_ray_tasks(run_unit_in_one_thread, [(u, plan.unit_items(u), plan.unit_offsets(u)) for u in todo], on_result,
-                  shared=(spec,), address=address, what=lambda i: f"unit {todo[i]}")
+        run_windowed(ray, lambda u: task.remote(spec_ref, u, plan.unit_items(u), plan.unit_offsets(u)), todo,
+                     finished, lambda u: f"unit {u}")
+    finally:
+        if started:
+            ray.shutdown()
 
 
 def run_ray_tasks(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], on_result: Callable[[int, Any], None], *,
@@ -100,11 +139,10 @@ def run_ray_tasks(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], on_r
                   what: Callable[[int], str] = lambda i: f"task {i}", num_gpus: float = 0) -> None:
     """``fn(*shared, *tasks[i])`` for every task, as Ray tasks of one CPU (and ``num_gpus``: Ray shows a task only
     the GPUs it asked for) on ``address``, ``RAY_ADDRESS`` or a local Ray (see the module docstring);
-    ``on_result(i, result)`` in the driver, in completion order.
+    ``on_result(i, result)`` in the driver, in completion order (:func:`run_windowed`).
 
     ``shared`` goes into the object store once, not once per task; ``fn`` and the results must pickle. A task that
-    fails stops the run with a :class:`ConversionError` naming it (``what(i)``); on any error or Ctrl-C the tasks
-    still running are cancelled, so none keeps writing after the driver has stopped.
+    fails stops the run with a :class:`ConversionError` naming it (``what(i)``).
     """
     if not tasks:
         return
@@ -112,27 +150,8 @@ def run_ray_tasks(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], on_r
     started = _connect(ray, address)
     try:
         task = ray.remote(num_cpus=1, num_gpus=num_gpus, max_retries=0)(fn)
-        shared_refs = [ray.put(obj) for obj in shared]  # one copy in the object store, not one per task
-        cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
-        window = max(2, IN_FLIGHT_PER_CPU * cpus)
-        queue = deque(range(len(tasks)))
-        running: dict[Any, int] = {}
-        try:
-            while queue or running:
-                while queue and len(running) < window:
-                    i = queue.popleft()
-                    running[task.remote(*shared_refs, *tasks[i])] = i
-                ready, _ = ray.wait(list(running), num_returns=1)
-                for ref in ready:
-                    i = running.pop(ref)
-                    try:
-                        result = ray.get(ref)
-                    except ray.exceptions.RayError as e:
-                        raise ConversionError(f"--executor ray: {what(i)} failed: {e}") from e
-                    on_result(i, result)
-        finally:
-            for ref in running:  # an error or Ctrl-C: do not leave orphan tasks writing into --out
-                ray.cancel(ref, force=True)
+        refs = [ray.put(obj) for obj in shared]  # one copy in the object store, not one per task
+        run_windowed(ray, lambda i: task.remote(*refs, *tasks[i]), range(len(tasks)), on_result, what)
     finally:
         if started:
             ray.shutdown()
