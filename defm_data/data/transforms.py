@@ -363,8 +363,9 @@ def pad_to_multiple(x: torch.Tensor, multiple: int, value: float = 0.0) -> torch
     return torch.nn.functional.pad(x, (0, pw, 0, ph), mode="constant", value=value)
 
 
-def _frames(depths: Any) -> list[np.ndarray]:
-    """Metric depth frames as float32 (H, W) arrays with holes (0, negative, NaN, ±inf) set to 0."""
+def _frames(depths: Any, clean: bool = True) -> list[np.ndarray]:
+    """Metric depth frames as float32 (H, W) arrays with holes (0, negative, NaN, ±inf) set to 0 (``clean``,
+    :func:`_clean`; else as they are)."""
     if isinstance(depths, torch.Tensor):
         depths = depths.detach().cpu().numpy()
     if isinstance(depths, np.ndarray) and depths.ndim == 2:
@@ -374,10 +375,15 @@ def _frames(depths: Any) -> list[np.ndarray]:
         d = np.asarray(d, dtype=np.float32)
         if d.ndim != 2 or 0 in d.shape:
             raise ValueError(f"depth frame {i} has shape {d.shape}, expected (H, W) metres")
-        out.append(np.where(np.isfinite(d) & (d > 0), d, np.float32(0.0)).astype(np.float32, copy=False))
+        out.append(_clean(d) if clean else d)
     if not out:
         raise ValueError("no depth frames given")
     return out
+
+
+def _clean(d: np.ndarray) -> np.ndarray:
+    """Holes (0, negative, NaN, ±inf) as 0, float32."""
+    return np.where(np.isfinite(d) & (d > 0), d, np.float32(0.0)).astype(np.float32, copy=False)
 
 
 def _square(depth: np.ndarray, mode: str, spherical: bool = False, aspect: float = 1.0) -> np.ndarray:
@@ -433,7 +439,10 @@ def prepare_input(depths: Any, size: int | Sequence[int], transform: Any, *, ord
     if h < 1 or w < 1:
         raise ValueError(f"input size must be positive, got {(h, w)}")
     tf = as_transform(transform)
-    raw = _frames(depths)
+    # nearest neighbour only picks values and the hole rule is pointwise, so with it the small frame is cleaned:
+    # the same bits as cleaning the large one first, at a fraction of the cost (1/25 for 640x480 to 112 px)
+    late = order == "metres" and resample == "nearest"
+    raw = _frames(depths, clean=not late)
     flags = [is_panorama(d.shape) for d in raw] if spherical is None else \
         [bool(spherical)] * len(raw) if isinstance(spherical, bool) else [bool(f) for f in spherical]
     if len(flags) != len(raw):
@@ -441,7 +450,7 @@ def prepare_input(depths: Any, size: int | Sequence[int], transform: Any, *, ord
     frames = [_square(d, mode, f, w / h) for d, f in zip(raw, flags)]
     if order == "metres":
         resized = [d if d.shape == (h, w) else resize_depth(d, h, w, resample) for d in frames]
-        x = tf(torch.from_numpy(np.stack(resized)))
+        x = tf(torch.from_numpy(np.stack([_clean(d) for d in resized] if late else resized)))
         if not isinstance(x, torch.Tensor) or x.ndim != 4 or x.shape[1] != 3:
             raise ValueError(f"transform {tf!r} must map (B,H,W) metres to a (B,3,H,W) tensor")
         return x.float()

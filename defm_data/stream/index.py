@@ -87,8 +87,11 @@ def _key_digests(keys: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
     return out, usable
 
 
-#: the public name of the vectorised digests, for readers that pick index rows by key (the report's seeded choice)
-key_digests = _key_digests
+def key_digests(keys: pa.Array | pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
+    """(:func:`key_digest` of every key of a string column, usable mask), vectorised and in bounded memory (a
+    null, a key over ``MAX_KEY_BYTES`` or a column that is not strings is unusable, digest 0): the public name, for
+    readers that pick or match index rows by key (the report's seeded choice, the embeddings' alignment)."""
+    return _key_digests(pa.chunked_array([keys]) if isinstance(keys, pa.Array) else keys)
 
 
 def _digest_rows(data: np.ndarray, starts: np.ndarray, ends: np.ndarray, q_pow: np.ndarray,

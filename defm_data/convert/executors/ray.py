@@ -4,7 +4,9 @@ Each task runs :func:`defm_data.convert.units.run_unit` — the very function th
 OpenCV thread as in a local worker — so it writes the unit's shards, index rows and record (the commit marker)
 straight into ``--out``; the driver only collects the records as tasks finish and hands them to the engine's
 ``on_done``. Units are deterministic, so a Ray conversion gives the same shard bytes as a local one, and an
-interrupted one resumes like any other (finished units have their records on disk).
+interrupted one resumes like any other (finished units have their records on disk). :func:`run_windowed` is the
+task loop itself, and :func:`run_ray_tasks` the whole of it (start or reach Ray, ship the shared objects once, run
+a function over tasks) for other passes whose tasks commit their own files the same way (``defm-data embed``).
 
 Where Ray runs:
 
@@ -127,6 +129,29 @@ def run_units_ray(spec: ConvertSpec, plan: Plan, todo: list[int], on_done: OnDon
 
         run_windowed(ray, lambda u: task.remote(spec_ref, u, plan.unit_items(u), plan.unit_offsets(u)), todo,
                      finished, lambda u: f"unit {u}")
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_ray_tasks(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], on_result: Callable[[int, Any], None], *,
+                  shared: tuple[Any, ...] = (), address: str | None = None,
+                  what: Callable[[int], str] = lambda i: f"task {i}", num_gpus: float = 0) -> None:
+    """``fn(*shared, *tasks[i])`` for every task, as Ray tasks of one CPU (and ``num_gpus``: Ray shows a task only
+    the GPUs it asked for) on ``address``, ``RAY_ADDRESS`` or a local Ray (see the module docstring);
+    ``on_result(i, result)`` in the driver, in completion order (:func:`run_windowed`).
+
+    ``shared`` goes into the object store once, not once per task; ``fn`` and the results must pickle. A task that
+    fails stops the run with a :class:`ConversionError` naming it (``what(i)``).
+    """
+    if not tasks:
+        return
+    ray = _import_ray()
+    started = _connect(ray, address)
+    try:
+        task = ray.remote(num_cpus=1, num_gpus=num_gpus, max_retries=0)(fn)
+        refs = [ray.put(obj) for obj in shared]  # one copy in the object store, not one per task
+        run_windowed(ray, lambda i: task.remote(*refs, *tasks[i]), range(len(tasks)), on_result, what)
     finally:
         if started:
             ray.shutdown()
