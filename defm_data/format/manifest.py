@@ -14,6 +14,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
@@ -21,6 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import __version__
+from .bounded import short_repr
 from .documents import read_json_document
 from .record import RECORD_VERSION
 from ..errors import DefmError
@@ -32,6 +34,9 @@ FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 INDEX_NAME = "index.parquet"
 MAX_EXAMPLES = 5
+#: uncompressed bytes an index row may take on average (keys and origins are short; a footer claiming more is
+#: refused before any column is read)
+MAX_INDEX_ROW_BYTES = 16 << 10
 
 INDEX_SCHEMA = pa.schema([
     ("key", pa.string()), ("shard", pa.string()), ("offset", pa.int64()), ("size", pa.int64()),
@@ -121,23 +126,34 @@ def open_index(path: Path | str, *, max_rows: int | None = None) -> pq.ParquetFi
     if not local.is_file():
         raise OSError(f"{storage.display(path)}: {'not a regular file' if local.exists() else 'missing'}")
     pf = pq.ParquetFile(local)
-    if max_rows is not None and pf.metadata.num_rows > max_rows:
-        raise ValueError(f"{storage.display(path)}: {pf.metadata.num_rows} rows, more than the {max_rows} samples "
+    meta = pf.metadata
+    if max_rows is not None and meta.num_rows > max_rows:
+        raise ValueError(f"{storage.display(path)}: {meta.num_rows} rows, more than the {max_rows} samples "
                          "of its set")
+    claimed = sum(meta.row_group(i).total_byte_size for i in range(meta.num_row_groups))
+    if claimed > MAX_INDEX_ROW_BYTES * (meta.num_rows + 64):  # (+64: a small index's fixed overhead)
+        raise ValueError(f"{storage.display(path)}: its footer claims {claimed} bytes for {meta.num_rows} rows, "
+                         f"more than {MAX_INDEX_ROW_BYTES} a row")
     return pf
 
 
 def read_index(path: Path | str, columns: list[str] | None = None, *, max_rows: int | None = None) -> pa.Table:
     """A whole index (:func:`open_index`'s refusals first), read as one file, without the dataset layer (several
     times faster)."""
-    return open_index(path, max_rows=max_rows).read(columns=columns)
+    pf = open_index(path, max_rows=max_rows)
+    return pf.read(columns=columns, use_threads=pf.metadata.num_rows > _THREADED_ROWS)
+
+
+#: an index smaller than this is read in this thread: a thread pool's hand-offs cost more than small reads
+_THREADED_ROWS = 1 << 20
 
 
 def iter_index(path: Path | str, columns: list[str], *, max_rows: int | None = None,
                batch_rows: int = ROW_GROUP_ROWS) -> Iterator[pa.Table]:
     """An index in tables of at most ``batch_rows`` rows, in order (:func:`open_index`'s refusals first): what a
     reader of a whole index holds at once, whatever its length."""
-    for batch in open_index(path, max_rows=max_rows).iter_batches(batch_size=batch_rows, columns=columns):
+    for batch in open_index(path, max_rows=max_rows).iter_batches(batch_size=batch_rows, columns=columns,
+                                                                  use_threads=False):
         yield pa.Table.from_batches([batch])
 
 
@@ -147,7 +163,7 @@ def resolve_set_dir(path: str | os.PathLike) -> Path | str:
         url = storage.check_url(os.fspath(path))
         return str(storage.parent(url)) if url.endswith(".json") else url
     p = storage.local_path(path)
-    if p.is_file() and p.name.endswith(".json"):
+    if p.name.endswith(".json") and p.is_file():  # (the name first: a set folder costs no stat here)
         return p.parent
     return p
 
@@ -157,18 +173,23 @@ def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
     d = resolve_set_dir(path)
     mp = storage.join(d, MANIFEST_NAME)
     where = storage.display(mp)
-    if not storage.exists(mp):
-        raise ManifestError(f"{storage.display(d)}: no {MANIFEST_NAME} (not a converted set, or conversion unfinished)")
-    if not storage.is_remote(mp) and not Path(mp).is_file():
-        raise ManifestError(f"{where}: not a regular file")
-    m = read_json_document(mp, FORMAT_NAME, ManifestError)
+    try:
+        m = read_json_document(mp, FORMAT_NAME, ManifestError)
+    except ManifestError:
+        if not storage.exists(mp):
+            raise ManifestError(f"{storage.display(d)}: no {MANIFEST_NAME} (not a converted set, or conversion "
+                                "unfinished)") from None
+        raise
     version = m.get("format_version", 0)
     if not _is_count(version):
-        raise ManifestError(f"{where}: format_version {version!r} is not an integer")
+        raise ManifestError(f"{where}: format_version {short_repr(version)} is not an integer")
     if version > FORMAT_VERSION:
         raise ManifestError(f"{where}: format_version {m['format_version']} is newer than this tool's {FORMAT_VERSION}")
     _check_fields(m, where)
     return m
+
+
+_SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
 def _is_count(v: Any) -> bool:
@@ -176,15 +197,15 @@ def _is_count(v: Any) -> bool:
 
 
 def _is_sha256(v: Any) -> bool:
-    return isinstance(v, str) and len(v) == 64 and all(c in "0123456789abcdef" for c in v)
+    return isinstance(v, str) and _SHA256.fullmatch(v) is not None
 
 
 def safe_relative_path(p: Any) -> bool:
-    """A non-empty relative path string without ``..`` or NUL: it cannot leave the folder it is joined to."""
+    """A non-empty relative path string without ``..`` or NUL: it cannot leave the folder it is joined to (a
+    POSIX path: string tests, as a manifest of 100 000 shards checks one per shard)."""
     if not isinstance(p, str) or not p or "\0" in p:
         return False
-    pp = Path(p)
-    return not pp.is_absolute() and ".." not in pp.parts
+    return not p.startswith("/") and ".." not in p.split("/")
 
 
 def _check_fields(m: dict[str, Any], mp: str) -> None:
@@ -196,24 +217,24 @@ def _check_fields(m: dict[str, Any], mp: str) -> None:
             raise ManifestError(f"{mp}: shards[{i}] is not an object")
         path = s.get("path")
         if not isinstance(path, str) or not path:
-            raise ManifestError(f"{mp}: shards[{i}] has no usable 'path' ({path!r})")
+            raise ManifestError(f"{mp}: shards[{i}] has no usable 'path' ({short_repr(path)})")
         if not safe_relative_path(path):
-            raise ManifestError(f"{mp}: unsafe shard path {path!r}")
+            raise ManifestError(f"{mp}: unsafe shard path {short_repr(path)}")
         for f in ("num_samples", "bytes"):
             if not _is_count(s.get(f)):
-                raise ManifestError(f"{mp}: shards[{i}].{f} = {s.get(f)!r} is not a count")
+                raise ManifestError(f"{mp}: shards[{i}].{f} = {short_repr(s.get(f))} is not a count")
         sha = s.get("sha256")
         if not _is_sha256(sha):
-            raise ManifestError(f"{mp}: shards[{i}].sha256 = {sha!r} is not a sha256 hex digest")
+            raise ManifestError(f"{mp}: shards[{i}].sha256 = {short_repr(sha)} is not a sha256 hex digest")
     if not _is_count(m.get("num_samples")):
-        raise ManifestError(f"{mp}: num_samples = {m.get('num_samples')!r} is not a count")
+        raise ManifestError(f"{mp}: num_samples = {short_repr(m.get('num_samples'))} is not a count")
     index = m.get("index", INDEX_NAME)
     if "index_sha256" in m and not _is_sha256(m["index_sha256"]):
-        raise ManifestError(f"{mp}: index_sha256 = {m['index_sha256']!r} is not a sha256 hex digest")
+        raise ManifestError(f"{mp}: index_sha256 = {short_repr(m['index_sha256'])} is not a sha256 hex digest")
     if not safe_relative_path(index):
-        raise ManifestError(f"{mp}: unsafe index path {index!r}")
+        raise ManifestError(f"{mp}: unsafe index path {short_repr(index)}")
     if not isinstance(m.get("source", ""), str):
-        raise ManifestError(f"{mp}: source = {m.get('source')!r} is not a string")
+        raise ManifestError(f"{mp}: source = {short_repr(m.get('source'))} is not a string")
 
 
 def new_manifest(*, source: str, options: dict, curation_options: dict | None, shards: list[dict],

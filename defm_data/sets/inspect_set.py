@@ -7,11 +7,13 @@ from __future__ import annotations
 
 from collections import Counter
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
 
-from ..format.manifest import iter_index, load_manifest, resolve_set_dir
+from ..format.manifest import ManifestError, iter_index, load_manifest, resolve_set_dir
 from .. import storage
 
 _FLOATS = ("valid_fraction", "depth_min", "depth_median", "depth_max")
@@ -26,6 +28,15 @@ def _counts(col) -> Counter:
     return Counter(dict(zip(vc.field("values").to_pylist(), vc.field("counts").to_pylist())))
 
 
+def _batches(index: str | Path, max_rows: int) -> Iterator[pa.Table]:
+    """The columns the summary needs, a row group at a time; an index refused from its footer (more rows than
+    the set has samples) or unreadable is the manifest's error."""
+    try:
+        yield from iter_index(index, ["width", "height", *_FLOATS, "label", "split"], max_rows=max_rows)
+    except (OSError, ValueError, pa.ArrowException) as e:
+        raise ManifestError(f"{e}") from e
+
+
 def summary_lines(path: str | Path) -> list[str]:
     d = resolve_set_dir(path)
     m = load_manifest(d)
@@ -35,8 +46,7 @@ def summary_lines(path: str | Path) -> list[str]:
     splits: Counter = Counter()
     floats: dict[str, list[np.ndarray]] = {c: [] for c in _FLOATS}
     rows = 0
-    for t in iter_index(storage.join(d, m["index"]), ["width", "height", *_FLOATS, "label", "split"],
-                        max_rows=m["num_samples"]):
+    for t in _batches(storage.join(d, m["index"]), m["num_samples"]):
         w, h = np.asarray(t["width"], np.int64), np.asarray(t["height"], np.int64)
         wh, at, n = np.unique(np.stack([w, h], axis=1), axis=0, return_index=True, return_counts=True)
         for (a, b), i, k in zip(wh.tolist(), at.tolist(), n.tolist()):

@@ -67,7 +67,7 @@ def key_digest(key: str) -> int:
     return mix64_int(h ^ n)
 
 
-def key_digests(keys: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
+def _key_digests(keys: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
     """(:func:`key_digest` of every key, usable mask), vectorised; a null, a key over ``MAX_KEY_BYTES`` or a
     non-string column is unusable (digest 0)."""
     out = np.zeros(len(keys), np.uint64)
@@ -97,6 +97,11 @@ def key_digests(keys: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
     return out, usable
 
 
+def key_digests(keys: pa.Array | pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
+    """(:func:`key_digest` of every key of a string column, usable mask), vectorised and in bounded memory (a
+    null, a key over ``MAX_KEY_BYTES`` or a column that is not strings is unusable, digest 0): the public name, for
+    readers that pick or match index rows by key (the report's seeded choice, the embeddings' alignment)."""
+    return _key_digests(pa.chunked_array([keys]) if isinstance(keys, pa.Array) else keys)
 
 
 def _digest_rows(data: np.ndarray, starts: np.ndarray, ends: np.ndarray, q_pow: np.ndarray,
@@ -279,6 +284,13 @@ class SourceIndex:
     def _load_cached(self) -> dict[str, np.ndarray] | None:
         n = None if self.selection is not None else self.n
         return None if self._cache_dir is None else index_cache.load(self._cache_dir, n)
+
+    def prepare(self) -> None:
+        """Make sure the index exists: built and cached now when the cache lacks it, else left unmapped until it
+        is first read (a mixture of thousands of sources opens without mapping each one's arrays)."""
+        n = None if self.selection is not None else self.n
+        if self._arrays is None and not (self._cache_dir is not None and index_cache.is_complete(self._cache_dir, n)):
+            self.arrays()
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The arrays, memory-mapped from the node's cache when it has them. The first process of a node to

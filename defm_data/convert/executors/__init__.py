@@ -1,7 +1,7 @@
 """Executors run work where the user asks: this process, local worker processes, or Ray tasks (``--executor``).
 
 Two entry points share the two pools (:func:`defm_data.parallel.run_tasks` for local processes,
-:func:`.ray.run_tasks_ray` for Ray):
+:func:`.ray.run_ray_tasks` for Ray):
 
 * a conversion's executor is a callable ``run(spec, plan, todo, on_done)``: it runs
   :func:`defm_data.convert.units.run_unit` for each unit in ``todo`` and calls ``on_done(record)`` in the driver
@@ -74,6 +74,19 @@ def run_jobs(fn: Callable[[Any, Any], Any], shared: Any, tasks: Sequence[Any], *
     if executor == "local":
         run_tasks(_call, _Bound(fn, shared, tasks), processes=workers, on_result=on_result)
         return
-    from .ray import run_tasks_ray
+    from .ray import _in_one_thread, run_ray_tasks
 
-    run_tasks_ray(fn, shared, tasks, on_result=on_result, address=address, describe=describe)
+    run_ray_tasks(_in_one_thread, _Single(tasks), on_result, shared=(fn, shared), address=address, what=describe)
+
+
+@dataclass
+class _Single(Sequence):
+    """Each task as the one argument after the shared ones (:func:`.ray.run_ray_tasks` spreads a task's tuple)."""
+
+    tasks: Sequence[Any]
+
+    def __len__(self) -> int:
+        return len(self.tasks)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        return (self.tasks[i],)

@@ -4,7 +4,11 @@ Each task runs :func:`defm_data.convert.units.run_unit` — the very function th
 OpenCV thread as in a local worker — so it writes the unit's shards, index rows and record (the commit marker)
 straight into ``--out``; the driver only collects the records as tasks finish and hands them to the engine's
 ``on_done``. Units are deterministic, so a Ray conversion gives the same shard bytes as a local one, and an
-interrupted one resumes like any other (finished units have their records on disk).
+interrupted one resumes like any other (finished units have their records on disk). :func:`run_windowed` is the
+task loop itself, and :func:`run_ray_tasks` the whole of it (start or reach Ray, ship the shared objects once, run
+a function over tasks): the units run through it, and so do the other passes whose tasks commit their own files
+the same way (``defm-data embed``; ``verify``, ``shard`` and ``stats`` through
+:func:`defm_data.convert.executors.run_jobs`).
 
 Where Ray runs:
 
@@ -113,40 +117,21 @@ def run_windowed(ray: Any, submit: Callable[[T], Any], items: Sequence[T], on_do
             ray.cancel(ref, force=True)
 
 
-def run_tasks_ray(fn: Callable[[Any, Any], Any], shared: Any, tasks: Sequence[Any], *,
-                  on_result: Callable[[int, Any], None], address: str | None = None,
-                  describe: Callable[[int], str] = lambda i: f"task {i}") -> None:
-    """``fn(shared, task)`` for every task as Ray tasks of one CPU; ``on_result(i, result)`` in the driver, in
-    completion order. ``shared`` goes into the object store once, not once per task; ``fn`` must be a module-level
-    function. The conversion's units and the whole-set passes (``verify``, ``shard``, ``stats``) run through here."""
-    if not tasks:
-        return
-    ray = _import_ray()
-    started = _connect(ray, address)
-    try:
-        remote = ray.remote(num_cpus=1, max_retries=0)(_in_one_thread)
-        shared_ref = ray.put(shared)
-        run_windowed(ray, lambda i: remote.remote(fn, shared_ref, tasks[i]), range(len(tasks)), on_result, describe)
-    finally:
-        if started:
-            ray.shutdown()
-
-
 def run_units_ray(spec: ConvertSpec, plan: Plan, todo: list[int], on_done: OnDone, address: str | None = None) -> None:
     """Run the units ``todo`` of ``plan`` as Ray tasks; ``on_done(record)`` for each, in completion order."""
     out = Path(spec.out)
 
-    def on_result(i: int, rec: dict[str, Any]) -> None:
+    def finished(i: int, rec: dict[str, Any]) -> None:
         _check_visible(out, rec)
         on_done(rec)
 
-    run_tasks_ray(_run_unit_job, spec, _UnitJobs(plan, todo), on_result=on_result, address=address,
-                  describe=lambda i: f"unit {todo[i]}")
+    run_ray_tasks(_in_one_thread, _UnitJobs(plan, todo), finished, shared=(_run_unit_job, spec), address=address,
+                  what=lambda i: f"unit {todo[i]}")
 
 
 @dataclass
 class _UnitJobs(Sequence):
-    """Each unit's inputs, made as its task is submitted (not every unit's at once)."""
+    """Each unit's task, its inputs cut from the plan as it is submitted (not every unit's at once)."""
 
     plan: Plan
     todo: list[int]
@@ -156,4 +141,27 @@ class _UnitJobs(Sequence):
 
     def __getitem__(self, i):  # type: ignore[override]
         u = self.todo[i]
-        return u, self.plan.unit_items(u), self.plan.unit_offsets(u)
+        return ((u, self.plan.unit_items(u), self.plan.unit_offsets(u)),)
+
+
+def run_ray_tasks(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], on_result: Callable[[int, Any], None], *,
+                  shared: tuple[Any, ...] = (), address: str | None = None,
+                  what: Callable[[int], str] = lambda i: f"task {i}", num_gpus: float = 0) -> None:
+    """``fn(*shared, *tasks[i])`` for every task, as Ray tasks of one CPU (and ``num_gpus``: Ray shows a task only
+    the GPUs it asked for) on ``address``, ``RAY_ADDRESS`` or a local Ray (see the module docstring);
+    ``on_result(i, result)`` in the driver, in completion order (:func:`run_windowed`).
+
+    ``shared`` goes into the object store once, not once per task; ``fn`` and the results must pickle. A task that
+    fails stops the run with a :class:`ConversionError` naming it (``what(i)``).
+    """
+    if not tasks:
+        return
+    ray = _import_ray()
+    started = _connect(ray, address)
+    try:
+        task = ray.remote(num_cpus=1, num_gpus=num_gpus, max_retries=0)(fn)
+        refs = [ray.put(obj) for obj in shared]  # one copy in the object store, not one per task
+        run_windowed(ray, lambda i: task.remote(*refs, *tasks[i]), range(len(tasks)), on_result, what)
+    finally:
+        if started:
+            ray.shutdown()
