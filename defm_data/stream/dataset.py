@@ -368,7 +368,7 @@ class MixtureStream(IterableDataset):
                               reason="index_mismatch")
         path = ix.shard_paths[fi]
         where = f"{path}@{offset}"
-        key, members = parse_sample(self._files.read(path, offset, size), KEEP, where)
+        key, members = parse_sample(self._files.read_view(path, offset, size), KEEP, where)
         if key_digest(key) != keyhash:
             raise SampleError(f"{where}: holds sample {key!r}, not the one its index row names",
                               reason="index_mismatch")

@@ -99,12 +99,15 @@ class ShardFiles:
             os.close(old)
         return fd
 
-    def read(self, path: str, offset: int, size: int) -> bytes | memoryview:
-        """``size`` bytes at ``offset``; the range is checked against the limits before anything is allocated.
+    def read(self, path: str, offset: int, size: int) -> bytes:
+        """``size`` bytes at ``offset``; the range is checked against the limits before anything is allocated."""
+        data = self.read_view(path, offset, size)
+        return data if isinstance(data, bytes) else bytes(data)
 
-        A local read lands in this reader's own buffer and is valid until its next read: a new buffer for every
-        sample would fault its pages in one by one (50 page faults a 640×480 sample with glibc's default malloc,
-        a fifth of the stream's time)."""
+    def read_view(self, path: str, offset: int, size: int) -> bytes | memoryview:
+        """Like :meth:`read`, but a local read lands in this reader's own buffer and is valid only until its next
+        read: the stream's way, as a new buffer for every sample would fault its pages in one by one (50 page
+        faults a 640×480 sample with glibc's default malloc, a fifth of the stream's time)."""
         if offset < 0 or not 0 < size <= max_sample_bytes():
             raise SampleReadError("index_mismatch", f"{path}: impossible sample range {size} bytes at {offset}")
         if path not in self._fds and storage.is_remote(path):  # an open descriptor: a local shard
