@@ -1,4 +1,5 @@
-"""The selection on disk and its consumers: writer, reader, hostile files, MixtureStream, shard, stats, the CLI."""
+"""The selection on disk and its consumers: writer, reader, hostile files, MixtureStream, shard, stats (the CLI
+end to end, from converted sets through ``embed``: tests/test_curate_end_to_end.py)."""
 from __future__ import annotations
 
 import json
@@ -227,22 +228,3 @@ def test_shard_materialises_the_selection_and_counts_reasons(selection, sets, tm
     assert full["num_samples"] == 400
     res = CliRunner().invoke(app, ["shard", str(sets / "other"), "--out", str(tmp_path / "o"), "--selection", str(out)])
     assert res.exit_code == 2 and "made for other inputs" in res.output
-
-
-def test_cli_curate(selection, sets, tmp_path, monkeypatch):
-    out, emb, r, meta, mix = selection
-    (tmp_path / "mix.yaml").write_text(json.dumps(_mixture(sets)))
-    monkeypatch.setattr(curate_run, "load_embeddings", lambda mixture, path: _embeddings(mixture))
-    args = ["curate", str(tmp_path / "mix.yaml"), "--embeddings", "unused", "--dedup-eps", str(EPS),
-            "--target-count", "300", "--seed", "2", "--out", str(tmp_path / "sel"), "--no-progress"]
-    res = CliRunner().invoke(app, args)
-    assert res.exit_code == 0, res.output
-    assert "kept 300 of 520 samples" in res.output
-    assert (tmp_path / "sel" / "selection.parquet").read_bytes() == (out / "selection.parquet").read_bytes()
-    pics = json.loads((tmp_path / "sel" / "selection.json").read_text())["pictures"]
-    assert set(pics) == {"cluster_sizes.png", "clusters.png", "duplicates.png"}
-    assert all((tmp_path / "sel" / p).stat().st_size > 1000 for p in pics)
-    res = CliRunner().invoke(app, args)
-    assert res.exit_code == 2 and "pass --overwrite" in res.output
-    res = CliRunner().invoke(app, args[:-3] + ["--out", str(tmp_path / "s2"), "--mode", "nope"])
-    assert res.exit_code == 2 and "mode must be one of semdedup, components" in res.output

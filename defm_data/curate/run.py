@@ -25,19 +25,10 @@ from .embeddings import MixtureEmbeddings
 from .executor import Runner
 from .output import check_out, inputs_of, write_selection
 from .pictures import draw
+from .store import load_mixture_embeddings
 from .pipeline import CurateResult, curate
 
 _KEEP = frozenset(("json", DEPTH_MEMBER))
-
-
-def load_embeddings(mixture: MixtureConfig, embeddings: str | os.PathLike) -> MixtureEmbeddings:
-    """The mixture's embeddings, aligned with its samples (engineer "embed"'s loader, defm_data/curate/store.py)."""
-    try:
-        from .store import load_mixture_embeddings
-    except ImportError:  # REMAINING STEP: the loader lands with `defm-data embed` (defm_data/curate/store.py)
-        raise CurateError(f"{embeddings}: this install has no embedding loader (defm_data.curate.store); "
-                          "update defm-data") from None
-    return load_mixture_embeddings(mixture, embeddings)
 
 
 def epoch_shares(mixture: MixtureConfig, emb: MixtureEmbeddings) -> dict[str, float]:
@@ -85,14 +76,14 @@ def run_curate(input: str, embeddings: str, out: str | os.PathLike, cfg: CurateC
     """The whole command; returns the selection's JSON and the result."""
     check_out(out, overwrite)  # before any work
     mixture = load_mixture(input)
-    emb = load_embeddings(mixture, embeddings)
+    emb = load_mixture_embeddings(mixture, embeddings, progress=progress)
     evaluation, against_inputs = None, []
     if against:
         eval_mix = MixtureConfig(tuple(s for a in against for s in load_mixture(a).sources), origin=", ".join(against))
         names = [s.name for s in eval_mix.sources]
         if len(set(names)) != len(names):
             raise CurateError(f"--against: two evaluation sets share the source name {names!r}")
-        evaluation = load_embeddings(eval_mix, against_embeddings or embeddings)
+        evaluation = load_mixture_embeddings(eval_mix, against_embeddings or embeddings, progress=progress)
         against_inputs = inputs_of(eval_mix)
     result = curate(emb, cfg, shares=epoch_shares(mixture, emb), evaluation=evaluation, runner=runner,
                     progress=progress)
