@@ -14,11 +14,16 @@ and one hard negative: the same layout (camera, floor, walls, distractors) with 
 pair counts as a duplicate when ``1 − cos < ε``. Recall: the share of near-duplicates found, per change and in
 all; false positives: the share of hard negatives taken for duplicates; precision over all pairs.
 
-Run: ``python benchmarks/bench_curate_depth.py [--frames 300] [--encoder RUN_OR_EXPORT]``.
+Run: ``python benchmarks/bench_curate_depth.py [--frames 300] [--encoder RUN_OR_EXPORT | --pretrain ITERS]``.
+``--pretrain ITERS`` first pretrains the demo's tiny ViT (DINO + iBOT + KoLeo, ``make demo``'s step 5) on the demo
+sets in ``--data`` (generated there when missing) for ``ITERS`` steps into ``--work``, and measures its cls token
+beside the thumbnail.
 """
 from __future__ import annotations
 
 import argparse
+import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -27,6 +32,11 @@ from defm_data.convert.sources.synth import REGIMES, SHAPES, render
 
 CHANGES = ("camera", "noise", "holes", "crop", "scale")
 EPS = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
+#: an encoder's global features may sit much closer together than thumbnails do (a ViT at random init puts
+#: everything within 1e-3): its table spans the finer scale too
+EPS_WIDE = (1e-5, 1e-4, 1e-3) + EPS
+#: recall targets of the table that compares descriptors whatever their scale (ε chosen to reach each)
+RECALLS = (0.5, 0.8, 0.9, 0.95, 0.99)
 
 
 def _rotation(axis: np.ndarray, deg: float) -> np.ndarray:
@@ -92,13 +102,13 @@ def _thumbnail():
     return lambda frames: thumbnails(frames)
 
 
-def _encoder(path: str):
+def _encoder(path_or_encoder):
     import torch
 
     from defm_data import load_encoder
     from defm_data.data.transforms import prepare_input
 
-    enc = load_encoder(path)
+    enc = load_encoder(path_or_encoder) if isinstance(path_or_encoder, str) else path_or_encoder
     enc.eval()
 
     def embed(frames: list[np.ndarray]) -> np.ndarray:
@@ -108,7 +118,7 @@ def _encoder(path: str):
     return embed
 
 
-def report(name: str, embed, frames: int) -> None:
+def report(name: str, embed, frames: int, eps_grid: tuple[float, ...] = EPS) -> None:
     pos: dict[str, list[float]] = {c: [] for c in CHANGES}
     neg: list[float] = []
     for i in range(frames):
@@ -124,12 +134,23 @@ def report(name: str, embed, frames: int) -> None:
     print(f"\n{name}, {frames} base frames, {len(allpos)} near-duplicates, {len(neg_d)} hard negatives")
     print("| ε | " + " | ".join(f"recall {c}" for c in CHANGES) + " | recall (all) | false positives | precision |")
     print("| ---: " * (len(CHANGES) + 4) + "|")
-    for eps in EPS:
+    def row(eps: float) -> str:
         rec = [float((dist[c] < eps).mean()) for c in CHANGES]
         tp, fp = int((allpos < eps).sum()), int((neg_d < eps).sum())
         prec = tp / (tp + fp) if tp + fp else float("nan")
-        print(f"| {eps} | " + " | ".join(f"{r:.3f}" for r in rec) +
-              f" | {tp / len(allpos):.3f} | {fp / len(neg_d):.3f} | {prec:.3f} |")
+        return (" | ".join(f"{r:.3f}" for r in rec) +
+                f" | {tp / len(allpos):.3f} | {fp / len(neg_d):.3f} | {prec:.3f} |")
+
+    for eps in eps_grid:
+        print(f"| {eps:g} | " + row(eps))
+    # at equal recall (ε the smallest that finds that share of all near-duplicates): comparable across scales
+    print("\n| recall target | ε | " + " | ".join(f"recall {c}" for c in CHANGES) +
+          " | recall (all) | false positives | precision |")
+    print("| ---: " * (len(CHANGES) + 5) + "|")
+    ranked = np.sort(allpos)
+    for r in RECALLS:
+        eps = float(np.nextafter(ranked[min(len(ranked) - 1, int(np.ceil(r * len(ranked))) - 1)], np.inf))
+        print(f"| {r} | {eps:.2e} | " + row(eps))
     print("median 1 − cos: " + ", ".join(f"{c} {np.median(dist[c]):.4f}" for c in CHANGES) +
           f", hard negative {np.median(neg_d):.4f}")
 
@@ -138,10 +159,37 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--encoder", default=None, help="a trained encoder for load_encoder (our run or export)")
+    ap.add_argument("--pretrain", type=int, default=0, metavar="ITERS",
+                    help="pretrain the demo's tiny ViT this many steps on the demo sets and measure it")
+    ap.add_argument("--data", type=Path, default=Path("demo_out"), help="a `make demo` output (for --pretrain)")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/bench-curate"), help="where --pretrain trains")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads")
     a = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(a.threads)
+    if a.pretrain:
+
+        from _demo_data import tiny_encoder
+
+        torch.manual_seed(0)
+        t0 = time.perf_counter()
+        a.encoder = str(tiny_encoder(a.data, a.work / f"tiny_vit_{a.pretrain}", a.pretrain))
+        print(f"pretraining: {time.perf_counter() - t0:.0f} s")
     report("thumbnail (16 × 16 log-depth)", _thumbnail(), a.frames)
     if a.encoder:
-        report(f"encoder {a.encoder}", _encoder(a.encoder), a.frames)
+        report(f"encoder {a.encoder}", _encoder(a.encoder), a.frames, EPS_WIDE)
+    if a.pretrain:  # the same architecture untrained: what the pretraining added
+        from defm_data import load_encoder
+        from defm_data.models.checkpoints import pretrain_vit_config
+        from defm_data.models.encoder import Encoder
+        from defm_data.models.vit import build_vit
+        from defm_data.train.config import load_config
+
+        trained = load_encoder(a.encoder)
+        vit = build_vit(pretrain_vit_config(load_config("tiny"), drop_path=0.0)).eval()
+        report("the same tiny ViT at random init", _encoder(Encoder(vit, name="vit random", preset=trained.preset,
+                                                                    input_size=trained.input_size)), a.frames, EPS_WIDE)
 
 
 if __name__ == "__main__":

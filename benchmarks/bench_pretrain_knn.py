@@ -31,8 +31,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from defm_data.data.multicrop import DepthMultiCrop
-from defm_data.demo import REGIMES, demo_mixture
-from defm_data.demo import main as demo_main
+from _demo_data import demo_sets
+from defm_data.demo import demo_mixture
 from defm_data.eval.embed import iter_labelled, labelled_images
 from defm_data.models.students import create_student
 from defm_data.models.vit import build_vit
@@ -112,11 +112,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    sets = [args.data / "sets" / r for r in REGIMES]
-    val = args.data / "sets" / "val"
-    if not all((s / "manifest.json").exists() for s in sets + [val]):
-        print(f"generating the demo sets in {args.data} (make demo's data steps)")
-        demo_main(["--out", str(args.data), "--data-only"])
+    sets, val = demo_sets(args.data)
     it = args.iters
     cfg = load_config("tiny", [f"optim.iterations={it}", f"optim.warmup_iters={max(it // 10, 1)}",
                                f"train.knn_every={max(it // 4, 1)}", "train.checkpoint_every=1000000000",

@@ -6,7 +6,7 @@ from typing import Iterator
 
 from defm_data.convert.converter import ConversionError, Converter, ConverterOptions, option, register
 from defm_data.format.sample import DepthSample, Intrinsics
-from defm_data.convert.sources.synth import REGIME_PARAMS, REGIMES, SEG_CLASSES, SEG_IGNORE, SHAPES, render
+from defm_data.convert.sources.synth import REGIME_PARAMS, REGIMES, SEG_CLASSES, SEG_IGNORE, SHAPES, Frame, render
 
 
 @dataclass
@@ -48,10 +48,15 @@ class Synthetic(Converter):
     def sequence_of(self, item: str) -> str:
         return item.split("_", 1)[1]
 
+    def frame(self, index: int, regime: str) -> Frame:
+        """The rendered frame of an item (a subclass may render other frames under the same record)."""
+        o = self.options
+        return render(o.seed, regime, index, width=o.width, height=o.height, artifacts=o.artifacts)
+
     def read(self, item: str) -> Iterator[DepthSample]:
         o = self.options
         idx, regime = item.split("_", 1)
-        f = render(o.seed, regime, int(idx), width=o.width, height=o.height, artifacts=o.artifacts)
+        f = self.frame(int(idx), regime)
         yield DepthSample(
             origin={"path": item, "seed": o.seed}, depth=f.depth, source_encoding="float32 metres (rendered)",
             sensor=f"synthetic-{regime}", split=o.split, intrinsics=Intrinsics(f.fx, f.fy, f.cx, f.cy),

@@ -25,6 +25,17 @@ def _stream_index_cache_of_the_session(tmp_path_factory):
         yield
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _embedding_cache_of_the_session(tmp_path_factory):
+    """Embeddings loaded with the default cache (``curate``, the loader) are cached here, not in ~/.cache."""
+    if "DEFM_DATA_CACHE" not in os.environ:
+        os.environ["DEFM_DATA_CACHE"] = str(tmp_path_factory.mktemp("defm-data-cache"))
+        yield
+        os.environ.pop("DEFM_DATA_CACHE", None)
+    else:
+        yield
+
+
 @pytest.fixture(scope="session")
 def realdata() -> Path:
     if not REALDATA.exists():

@@ -43,10 +43,8 @@ def work(tmp_path_factory):
     # one store for the training sources and the evaluation set: a store may hold more sets than a curation uses
     stored = {"sources": info["mixture"]["sources"] + [{"name": "val", "path": str(info["val"]), "weight": 1.0}]}
     (root / "embed.yaml").write_text(yaml.safe_dump(stored))
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("DEFM_DATA_CACHE", str(root / "cache"))
-        invoke("embed", str(root / "embed.yaml"), "--model", "thumbnail", "--out", str(root / "emb"))
-        yield root, info
+    invoke("embed", str(root / "embed.yaml"), "--model", "thumbnail", "--out", str(root / "emb"))
+    return root, info
 
 
 def curate_args(root: Path, out: Path, *extra: str) -> list[str]:
@@ -166,11 +164,9 @@ def test_a_tiny_encoder_store(work, tmp_path):
     root, info = work
     torch.manual_seed(0)
     export_encoder(tmp_path / "vit", create_model("vit_tiny14"), name="vit_tiny14", input_size=28)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("DEFM_DATA_CACHE", str(root / "cache"))
-        invoke("embed", str(root / "mix.yaml"), "--model", str(tmp_path / "vit"), "--out", str(tmp_path / "emb"))
-        out = invoke("curate", str(root / "mix.yaml"), "--embeddings", str(tmp_path / "emb"), "--dedup-eps", "0",
-                     "--target-count", "30", "--out", str(tmp_path / "sel"))
+    invoke("embed", str(root / "mix.yaml"), "--model", str(tmp_path / "vit"), "--out", str(tmp_path / "emb"))
+    out = invoke("curate", str(root / "mix.yaml"), "--embeddings", str(tmp_path / "emb"), "--dedup-eps", "0",
+                 "--target-count", "30", "--out", str(tmp_path / "sel"))
     meta = json.loads((tmp_path / "sel" / "selection.json").read_text())
     rows = pq.read_table(tmp_path / "sel" / "selection.parquet").to_pylist()
     assert meta["dimension"] == json.loads((tmp_path / "emb" / "manifest.json").read_text())["dim"] > 16 and meta["counts"]["kept"] == 30 == sum(x["keep"] for x in rows)

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import json
 import re
+from collections import Counter
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 import yaml
@@ -179,69 +181,96 @@ def test_stats_section(mixture, tmp_path):
 
 # ------------------------------------------------------------------------------------------------- selection
 
-def write_selection(folder: Path, mixture: Path) -> dict[str, int]:
-    """A selection per the contract (one row per sample, mixture order), made here with pyarrow."""
-    stream = MixtureStream(str(mixture), index_cache=False)
-    rows: dict[str, list] = {c: [] for c in ("source", "key", "keep", "reason", "duplicate_of",
-                                             "duplicate_of_source", "similarity", "cluster_l1", "cluster_l2")}
-    counts: dict[str, int] = {}
-    for src in stream.mixture.sources:
-        keys = [k for p in src.paths for k in pq.read_table(Path(p) / "index.parquet", columns=["key"])["key"].to_pylist()]
-        for i, k in enumerate(keys):
-            reason = None
-            if i % 5 == 1:
-                reason = "semantic_duplicate"
-            elif i % 11 == 2:
-                reason = "balance"
-            elif i == 4:
-                reason = "a_reason_from_a_newer_curate"
-            dup = keys[i - 1] if reason == "semantic_duplicate" else None
-            rows["source"].append(src.name)
-            rows["key"].append(k)
-            rows["keep"].append(reason is None)
-            rows["reason"].append(reason)
-            rows["duplicate_of"].append(dup)
-            rows["duplicate_of_source"].append(src.name if dup else None)
-            rows["similarity"].append(0.97 if dup else None)
-            rows["cluster_l1"].append(i // 3)
-            rows["cluster_l2"].append(i % 2)
-            if reason:
-                counts[reason] = counts.get(reason, 0) + 1
-    folder.mkdir(parents=True, exist_ok=True)
-    schema = pa.schema([("source", pa.string()), ("key", pa.string()), ("keep", pa.bool_()), ("reason", pa.string()),
-                        ("duplicate_of", pa.string()), ("duplicate_of_source", pa.string()),
-                        ("similarity", pa.float32()), ("cluster_l1", pa.int32()), ("cluster_l2", pa.int32())])
-    pq.write_table(pa.table(rows, schema=schema), folder / "selection.parquet")
-    (folder / "selection.json").write_text(json.dumps({
-        "format": "defm-selection", "version": 1, "inputs": str(mixture), "embeddings": "test", "config": {},
-        "counts": {"by_reason": counts, "by_source": {}}, "levels": 2, "entropy": {}, "pictures": []}))
-    return counts
+@pytest.fixture(scope="module")
+def curated(tmp_path_factory) -> dict:
+    """Sets with duplicates, leaks and flat frames (tests/_curate_data.scene_mixture), embedded and curated by the
+    real ``embed`` and ``curate``."""
+    from _curate_data import scene_mixture
+    from defm_data.curate.config import CurateConfig
+    from defm_data.curate.run import run_curate
+    from defm_data.eval.embed_store import embed_mixture
+
+    root = tmp_path_factory.mktemp("report-curated")
+    info = scene_mixture(root / "sets")
+    (root / "mix.yaml").write_text(yaml.safe_dump(info["mixture"]))
+    stored = {"sources": info["mixture"]["sources"] + [{"name": "val", "path": str(info["val"]), "weight": 1.0}]}
+    embed_mixture(stored, "thumbnail", root / "emb", progress=False)
+    meta, _ = run_curate(str(root / "mix.yaml"), str(root / "emb"), root / "sel",
+                         CurateConfig(dedup_eps=0.01, target_count=40), against=[str(info["val"])], progress=False)
+    return {**info, "root": root, "meta": meta}
 
 
-def test_selection_section(mixture, tmp_path):
-    counts = write_selection(tmp_path / "sel", mixture)
-    build_report(mixture, tmp_path / "r.html", selection=tmp_path / "sel", samples=1, progress=False)
-    html = (tmp_path / "r.html").read_text()
-    for reason, n in counts.items():
+def _section(html: str, anchor: str) -> str:
+    start = html.index(f'id="{anchor}"')
+    end = html.find("<h3", start + 1)
+    return html[start:end if end > 0 else len(html)]
+
+
+def test_selection_section_of_a_real_selection(curated, monkeypatch):
+    from defm_data.curate import picks
+
+    root, meta = curated["root"], curated["meta"]
+    monkeypatch.setattr(gather_mod, "_BATCH_ROWS", 7)  # index keys in batches that do not line up with anything
+    build_report(root / "mix.yaml", root / "r.html", selection=root / "sel", samples=1, progress=False)
+    html = (root / "r.html").read_text()
+    for reason, n in meta["counts"]["by_reason"].items():
         assert _fields(html, f"selection.{reason}") == [f"{n:,}"]
-    assert "a_reason_from_a_newer_curate" in html
-    assert "kept twin" in html and "similarity 0.97" in html
-    assert "The largest clusters of cluster_l2" in html and html.count("cluster 0:") == 1
-    assert "rows in the selection" not in html  # one row per sample of every source
+    for src, slot in meta["counts"]["by_source"].items():
+        assert _fields(html, f"selection.{src}.total") == [f"{slot['total']:,}"]
+        assert _fields(html, f"selection.{src}.kept") == [f"{slot['kept']:,}"]
+        for reason, n in slot["dropped"].items():
+            assert _fields(html, f"selection.{src}.{reason}") == [f"{n:,}"]
+    assert 'class="warn"' not in _section(html, "selection")  # every set in the selection, counts agree
+    rows = pq.read_table(root / "sel" / "selection.parquet")
+    # the removed duplicates shown are the ones curate's pictures choose (curate.picks, in one batch here)
+    dup = rows.filter(pc.equal(rows["reason"], "semantic_duplicate"))
+    chooser = picks.DuplicatePairs(seed=0)
+    chooser.offer(dup["key"], dup["similarity"].to_numpy(), lambda idx: dup["key"].take(idx).to_pylist())
+    shown = _section(html, "selection-duplicates")
+    assert len(chooser.chosen) == 12 and all(f'<span class="key">{k}</span>' in shown for k in chooser.chosen)
+    assert "not in this report" not in shown and shown.count("<figcaption>its kept twin") == 12
+    # galleries: the largest level-1 clusters, their sizes and kept counts from the rows themselves
+    t = rows.select(["cluster_l1", "keep"]).to_pylist()
+    sizes = Counter(r["cluster_l1"] for r in t if r["cluster_l1"] is not None)
+    kept = Counter(r["cluster_l1"] for r in t if r["keep"])
+    top = sorted(sizes, key=lambda c: (-sizes[c], c))[:picks.CLUSTERS]
+    got = re.findall(r"<h4>cluster (\d+): (\d+) samples, (\d+) kept</h4>", html)
+    assert [(int(c), int(n), int(k)) for c, n, k in got] == [(c, sizes[c], kept[c]) for c in top]
+    # examples of the other reasons, a leak beside the evaluation frame it matches (not a set of this report)
+    assert "dropped for <span class=\"mono\">eval_leak</span>" in html and "its match (v)" in html
+    assert "dropped for <span class=\"mono\">zero_embedding</span>" in html
 
 
-def test_a_selection_of_other_sets_is_refused_or_noted(mixture, sets, tmp_path):
-    write_selection(tmp_path / "sel", mixture)
-    r = runner.invoke(app, ["report", str(sets["small"]), "--selection", str(tmp_path / "sel"), "--out",
-                            str(tmp_path / "r.html"), "--no-progress"])
-    assert r.exit_code == 2 and "rows of sources this report does not show" in r.output, r.output
-    t = pq.read_table(tmp_path / "sel" / "selection.parquet")
-    pq.write_table(t.slice(0, t.num_rows - 3), tmp_path / "sel" / "selection.parquet")
-    build_report(mixture, tmp_path / "r.html", selection=tmp_path / "sel", samples=0, records=0, progress=False)
-    assert "small: 4 rows in the selection, 7 samples in its sets" in (tmp_path / "r.html").read_text()
-    pq.write_table(t.set_column(2, "keep", pa.array([1] * t.num_rows)), tmp_path / "sel" / "selection.parquet")
-    with pytest.raises(DefmError, match="column keep is int64"):
-        build_report(mixture, tmp_path / "r.html", selection=tmp_path / "sel", progress=False)
+def test_a_selection_of_other_sets_is_noted_or_refused(curated, sets, tmp_path):
+    root = curated["root"]
+    sel = root / "sel"
+    # one set of the selection's mixture: its rows, and a note that the selection holds more
+    build_report(root / "sets" / "b", tmp_path / "one.html", selection=sel, samples=0, records=0, progress=False)
+    html = (tmp_path / "one.html").read_text()
+    beta = curated["meta"]["counts"]["by_source"]["beta"]
+    assert _fields(html, "selection.b.kept") == [f"{beta['kept']:,}"]
+    assert "the selection holds 55 more rows, of sets this report does not show (of source alpha)" in html
+    # a set the selection was not made for: a note, the others still counted
+    (tmp_path / "more.yaml").write_text(yaml.safe_dump({"sources": curated["mixture"]["sources"] + [
+        {"name": "small", "path": str(sets["small"]), "weight": 1.0}]}))
+    build_report(tmp_path / "more.yaml", tmp_path / "more.html", selection=sel, samples=0, records=0, progress=False)
+    assert f"{sets['small']}: not in this selection" in (tmp_path / "more.html").read_text()
+    r = runner.invoke(app, ["report", str(sets["small"]), "--selection", str(sel), "--out", str(tmp_path / "r.html"),
+                            "--no-progress"])
+    assert r.exit_code == 2 and "was made for other inputs" in r.output, r.output
+    # an edited selection fails the reader's checks: a one-line error, as in every other consumer
+    t = pq.read_table(sel / "selection.parquet")
+    for name, table, match in [("intkeep", t.set_column(2, "keep", pa.array([1] * t.num_rows)), "'keep' is int64"),
+                               ("swapped", pa.concat_tables([t.slice(1, 1), t.slice(0, 1), t.slice(2)]), "has key")]:
+        bad = tmp_path / name
+        bad.mkdir()
+        pq.write_table(table, bad / "selection.parquet")
+        m = json.loads((sel / "selection.json").read_text())
+        m["parquet_bytes"] = (bad / "selection.parquet").stat().st_size
+        (bad / "selection.json").write_text(json.dumps(m))
+        r = runner.invoke(app, ["report", str(root / "mix.yaml"), "--selection", str(bad), "--out",
+                                str(tmp_path / "r.html"), "--no-progress"])
+        assert r.exit_code == 2 and match in r.output and len(r.output.strip().splitlines()) == 1, r.output
 
 
 # ------------------------------------------------------------------------------------------------- bad input

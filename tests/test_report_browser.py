@@ -15,6 +15,9 @@ import pytest
 import yaml
 
 from _setmaker import make_set
+from defm_data.curate.config import CurateConfig
+from defm_data.curate.run import run_curate
+from defm_data.eval.embed_store import embed_mixture
 from defm_data.format.manifest import load_manifest
 from defm_data.report.build import build_report
 
@@ -48,8 +51,11 @@ def report(tmp_path_factory, synthetic_set) -> tuple[Path, dict[str, dict]]:
             "bad": make_set(d / "bad", "bad", [5, 4], extra_members={2: {"depth.zst": b"broken"}})}
     mix = d / "mix.yaml"
     mix.write_text(yaml.safe_dump({"sources": [{"name": k, "path": str(v), "weight": 1.0} for k, v in sets.items()]}))
+    # a selection the real embed and curate made: its galleries must decode in the browser too
+    embed_mixture(str(mix), "thumbnail", d / "emb", progress=False)
+    run_curate(str(mix), str(d / "emb"), d / "sel", CurateConfig(dedup_eps=0.01, target_count=20), progress=False)
     out = d / "report.html"
-    build_report(mix, out, samples=9, progress=False)  # every sample of "bad"
+    build_report(mix, out, samples=9, selection=d / "sel", progress=False)  # every sample of "bad"
     return out, {k: load_manifest(v) for k, v in sets.items()}
 
 
@@ -82,6 +88,7 @@ def test_the_report_in_a_real_browser(report, tmp_path):
             per_source = {name: {f: page.locator(f"section[data-source='{name}'] [data-field='{f}']").inner_text()
                                  for f in ("samples", "shards", "bytes")} for name in manifests}
             failed_tiles = page.locator("section[data-source='bad'] figure.failed").count()
+            kept = page.locator("[data-field='selection_kept']").inner_text()
             shot = tmp_path / "report.png"
             page.screenshot(path=str(shot), full_page=True)
             page.emulate_media(media="print")
@@ -102,4 +109,5 @@ def test_the_report_in_a_real_browser(report, tmp_path):
         got = {k: number(v) for k, v in per_source[name].items()}
         assert got == {"samples": m["num_samples"], "shards": len(m["shards"]), "bytes": m["total_bytes"]}
     assert failed_tiles == 1  # the sample that does not decode is shown as such
+    assert number(kept) == 20 and sum(1 for *_, alt in images if alt.startswith(("kept, ", "dropped, "))) >= 8
     assert shot.stat().st_size > 20_000 and len(pdf) > 10_000

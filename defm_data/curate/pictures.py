@@ -1,9 +1,11 @@
 """What a selection did, as pictures beside it (PNG): what a person checks before training on it.
 
-* ``clusters.png`` — the largest level-1 clusters, one row each: the samples nearest its centroid, kept ones
-  framed green, dropped ones red (a cluster of corridors should look like corridors);
+* ``clusters.png`` — the largest level-1 clusters, one row each: kept members framed green, dropped ones red (a
+  cluster of corridors should look like corridors);
 * ``duplicates.png`` — removed semantic duplicates beside the sample each duplicates, with their cosine: the
   least similar pairs first (where ε decides), then a seeded choice of the rest;
+
+which samples: :mod:`.picks`, the choice the report's galleries make too;
 * ``cluster_sizes.png`` — per level, the distribution of cluster sizes before (every usable sample) and after
   (the kept ones): balancing flattens its tail.
 
@@ -16,8 +18,11 @@ from typing import Callable
 
 import cv2
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 
 from ..sets.preview import colorize
+from .picks import DuplicatePairs, LargestClusters
 from .pipeline import BALANCE, KEPT, SEMANTIC_DUPLICATE, CurateResult
 
 TILE = 96
@@ -56,46 +61,39 @@ def _write(path: Path, img: np.ndarray) -> None:
         raise OSError(f"{path}: could not write the image")
 
 
-def clusters_picture(path: Path, r: CurateResult, read: ReadRows, *, clusters: int = 8, per_cluster: int = 8) -> bool:
+def clusters_picture(path: Path, r: CurateResult, read: ReadRows) -> bool:
     lab = r.clusters[0] if r.clusters else np.zeros(0, np.int32)
     if not len(lab) or lab.max() < 0:
         return False
-    sizes = np.bincount(lab[lab >= 0])
-    top = np.argsort(-sizes, kind="stable")[:clusters]
-    picks: list[np.ndarray] = []
-    for c in top:
-        members = np.flatnonzero(lab == c)
-        kept = members[r.reason[members] == KEPT]
-        rest = members[r.reason[members] != KEPT]
-        picks.append(np.concatenate([kept[: per_cluster - min(len(rest), per_cluster // 2)], rest])[:per_cluster])
-    depth = read(sorted({int(i) for p in picks for i in p}))
+    kept = r.reason == KEPT
+    chooser = LargestClusters()
+    chooser.count(lab, kept)
+    chooser.offer(lab, kept, lambda idx: idx.tolist())
+    members = chooser.members
+    depth = read(sorted({i for m in members.values() for i in m}))
     rows, labels = [], []
-    for c, p in zip(top, picks):
-        members = lab == c
-        rows.append([_tile(depth.get(int(i)), _GREEN if r.reason[i] == KEPT else _RED, f"row {i}") for i in p])
-        labels.append(f"level-1 cluster {c}: {int(sizes[c])} samples, {int((members & (r.reason == KEPT)).sum())} "
-                      "kept (green kept, red dropped)")
+    for c, size, n_kept in chooser.largest():
+        rows.append([_tile(depth.get(i), _GREEN if kept[i] else _RED, f"row {i}") for i in members[c]])
+        labels.append(f"level-1 cluster {c}: {size} samples, {n_kept} kept (green kept, red dropped)")
     _write(path, _grid(rows, labels))
     return True
 
 
-def duplicates_picture(path: Path, r: CurateResult, read: ReadRows, *, pairs: int = 12, seed: int = 0) -> bool:
+def duplicates_picture(path: Path, r: CurateResult, read: ReadRows, keys: pa.Array | pa.ChunkedArray, *,
+                       seed: int = 0) -> bool:
     gone = np.flatnonzero(r.reason == SEMANTIC_DUPLICATE)
     if not len(gone):
         return False
-    by_sim = gone[np.argsort(r.similarity[gone], kind="stable")]
-    lowest = by_sim[: pairs // 2]
-    rest = np.setdiff1d(gone, lowest)
-    rng = np.random.default_rng(seed)
-    chosen = np.concatenate([lowest, rng.choice(rest, min(len(rest), pairs - len(lowest)), replace=False)]) \
-        if len(rest) else lowest
-    depth = read(sorted({int(i) for i in chosen} | {int(r.duplicate_of[i]) for i in chosen}))
+    chooser = DuplicatePairs(seed=seed)
+    chooser.offer(pc.take(keys, pa.array(gone)), r.similarity[gone], lambda idx: gone[idx].tolist())
+    chosen = chooser.chosen
+    depth = read(sorted(set(chosen) | {int(r.duplicate_of[i]) for i in chosen}))
     rows, labels = [], []
     for a in range(0, len(chosen), 4):  # four pairs per row: removed, then the kept sample it duplicates
         row = []
         for i in chosen[a:a + 4]:
             j = int(r.duplicate_of[i])
-            row += [_tile(depth.get(int(i)), _RED, f"removed {i}"), _tile(depth.get(j), _GREEN, f"cos {r.similarity[i]:.4f}")]
+            row += [_tile(depth.get(i), _RED, f"removed {i}"), _tile(depth.get(j), _GREEN, f"cos {r.similarity[i]:.4f}")]
         rows.append(row)
         labels.append("removed duplicate (red) beside the kept sample it duplicates (green)")
     _write(path, _grid(rows, labels))
@@ -134,15 +132,16 @@ def sizes_picture(path: Path, r: CurateResult) -> bool:
     return True
 
 
-def draw(out_dir: Path, r: CurateResult, read: ReadRows | None, *, seed: int = 0) -> list[str]:
+def draw(out_dir: Path, r: CurateResult, read: ReadRows | None, keys: pa.Array | pa.ChunkedArray, *,
+         seed: int = 0) -> list[str]:
     """Draw the pictures into ``out_dir``; ``read(rows)`` gives depth frames by embedding row (None: only the
-    histograms). Returns the file names written."""
+    histograms), ``keys`` the rows' keys. Returns the file names written."""
     names = []
     if sizes_picture(out_dir / "cluster_sizes.png", r):
         names.append("cluster_sizes.png")
     if read is not None:
         if clusters_picture(out_dir / "clusters.png", r, read):
             names.append("clusters.png")
-        if duplicates_picture(out_dir / "duplicates.png", r, read, seed=seed):
+        if duplicates_picture(out_dir / "duplicates.png", r, read, keys, seed=seed):
             names.append("duplicates.png")
     return names

@@ -19,12 +19,13 @@ from ..stream.plan import derive, mix64
 from .embeddings import MixtureEmbeddings
 
 
-def key_hash(keys: pa.Array | pa.ChunkedArray, seed: int) -> np.ndarray:
-    """uint64 seeded hash of every key (vectorised: the stream index's key digest, mixed with the seed)."""
+def key_hash(keys: pa.Array | pa.ChunkedArray, seed: int, purpose: str = "keep-policy") -> np.ndarray:
+    """uint64 seeded hash of every key (vectorised: the stream index's key digest, mixed with the seed and what
+    the hash is for, so that two uses of one seed draw independently)."""
     chunked = keys if isinstance(keys, pa.ChunkedArray) else pa.chunked_array([keys])
     digest, _ = key_digests(chunked)
     with np.errstate(over="ignore"):
-        return mix64(digest ^ np.uint64(derive(seed, "keep-policy")))
+        return mix64(digest ^ np.uint64(derive(seed, purpose)))
 
 
 def _valid_fraction_first(emb: MixtureEmbeddings, seed: int) -> np.ndarray:

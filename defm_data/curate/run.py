@@ -87,7 +87,7 @@ def run_curate(input: str, embeddings: str, out: str | os.PathLike, cfg: CurateC
         against_inputs = inputs_of(eval_mix)
     result = curate(emb, cfg, shares=epoch_shares(mixture, emb), evaluation=evaluation, runner=runner,
                     progress=progress)
-    draw_fn = (lambda d: draw(Path(d), result, row_reader(mixture, emb), seed=cfg.seed)) if pictures else None
+    draw_fn = (lambda d: draw(Path(d), result, row_reader(mixture, emb), emb.keys, seed=cfg.seed)) if pictures else None
     meta = write_selection(out, emb, result, inputs=inputs_of(mixture), evaluation=evaluation, against=against_inputs,
                            overwrite=overwrite, pictures=draw_fn)
     return meta, result

@@ -19,31 +19,39 @@ from .results import KnnProbeResult
 
 
 @torch.no_grad()
+def knn_predictions(train_feats: torch.Tensor, train_labels: torch.Tensor, val_feats: torch.Tensor, k: int = 20,
+                    T: float = 0.07, num_classes: int | None = None, chunk: int = 1024) -> torch.Tensor:
+    """DINO's weighted kNN vote: the ``min(5, C)`` best classes of each validation feature, best first, (n, 5).
+    Features are L2-normalised here."""
+    if train_feats.shape[0] == 0 or val_feats.shape[0] == 0:
+        raise ValueError("weighted_knn needs at least one train and one validation embedding")
+    if train_feats.shape[0] != train_labels.shape[0]:
+        raise ValueError("weighted_knn: features and labels differ in length")
+    train = F.normalize(train_feats.float(), dim=1)
+    val = F.normalize(val_feats.float(), dim=1)
+    train_labels = train_labels.long()
+    c = int(num_classes if num_classes is not None else int(train_labels.max()) + 1)
+    k = min(k, train.shape[0])
+    preds = []
+    for s in range(0, val.shape[0], chunk):
+        sim, idx = (val[s:s + chunk] @ train.t()).topk(k, dim=1)  # (b, k)
+        votes = F.one_hot(train_labels[idx], c).float() * (sim / T).exp().unsqueeze(-1)  # (b, k, C)
+        preds.append(votes.sum(dim=1).topk(min(5, c), dim=1).indices)
+    return torch.cat(preds)
+
+
 def weighted_knn(train_feats: torch.Tensor, train_labels: torch.Tensor, val_feats: torch.Tensor,
                  val_labels: torch.Tensor, k: int = 20, T: float = 0.07, num_classes: int | None = None,
                  chunk: int = 1024) -> dict[str, float]:
     """DINO's weighted kNN classifier. Features are L2-normalised here; returns ``{"top1", "top5"}`` in %."""
-    if train_feats.shape[0] == 0 or val_feats.shape[0] == 0:
-        raise ValueError("weighted_knn needs at least one train and one validation embedding")
-    if train_feats.shape[0] != train_labels.shape[0] or val_feats.shape[0] != val_labels.shape[0]:
+    if val_feats.shape[0] != val_labels.shape[0]:
         raise ValueError("weighted_knn: features and labels differ in length")
-    train = F.normalize(train_feats.float(), dim=1)
-    val = F.normalize(val_feats.float(), dim=1)
-    train_labels, val_labels = train_labels.long(), val_labels.long()
+    val_labels = val_labels.long()
     c = int(num_classes if num_classes is not None else int(max(train_labels.max(), val_labels.max())) + 1)
-    k = min(k, train.shape[0])
-    top1 = top5 = 0
-    for s in range(0, val.shape[0], chunk):
-        q, y = val[s:s + chunk], val_labels[s:s + chunk]
-        sim, idx = (q @ train.t()).topk(k, dim=1)  # (b, k)
-        votes = F.one_hot(train_labels[idx], c).float() * (sim / T).exp().unsqueeze(-1)  # (b, k, C)
-        scores = votes.sum(dim=1)
-        pred = scores.topk(min(5, c), dim=1).indices
-        hit = pred == y.unsqueeze(1)
-        top1 += int(hit[:, 0].sum())
-        top5 += int(hit.any(dim=1).sum())
-    n = val.shape[0]
-    return {"top1": 100.0 * top1 / n, "top5": 100.0 * top5 / n}
+    pred = knn_predictions(train_feats, train_labels, val_feats, k, T, c, chunk)
+    hit = pred == val_labels.unsqueeze(1)
+    n = val_feats.shape[0]
+    return {"top1": 100.0 * int(hit[:, 0].sum()) / n, "top5": 100.0 * int(hit.any(dim=1).sum()) / n}
 
 
 def knn_classify(train_feats: np.ndarray | torch.Tensor, train_labels: np.ndarray | torch.Tensor,

@@ -21,7 +21,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -181,24 +181,6 @@ class Selection:
         return f
 
     # ------------------------------------------------------------------------------------------ reading
-    def read(self, start: int, count: int, columns: Sequence[str]) -> pa.Table:
-        """Rows ``[start, start + count)``: only the row groups that hold them are read."""
-        md = self._file.metadata
-        groups, first, pos = [], None, 0
-        for g in range(md.num_row_groups):
-            n = md.row_group(g).num_rows
-            if pos + n > start and pos < start + count:
-                groups.append(g)
-                first = pos if first is None else first
-            pos += n
-        if not groups:
-            return self._file.schema_arrow.empty_table().select(list(columns))
-        try:
-            t = self._file.read_row_groups(groups, columns=list(columns))
-        except (OSError, pa.ArrowException) as e:
-            raise self._fail(f"unreadable rows ({e})", storage.display(self.parquet_path)) from None
-        return t.slice(start - first, count)
-
     def find_set(self, manifest: Mapping[str, Any], where: str) -> SetRows:
         d = set_digest(manifest)
         rows = self._by_digest.get(d)
@@ -207,39 +189,112 @@ class Selection:
                              f"{len(self.sets)} sets; run `defm-data curate` again for these sets")
         return rows
 
-    def set_table(self, manifest: Mapping[str, Any], keys: pa.Array | pa.ChunkedArray, where: str,
-                  columns: Sequence[str] = ("keep", "reason")) -> pa.Table:
-        """The set's rows (``columns``), after checking them key for key against ``keys``, the keys of its
-        ``index.parquet`` in file order."""
+    def set_batches(self, manifest: Mapping[str, Any], index_keys: Iterable[pa.Array | pa.ChunkedArray],
+                    where: str, columns: Sequence[str] = ("keep", "reason")) -> Iterator[pa.Table]:
+        """The set's rows (``columns``), one row group of the selection at a time, each checked against the keys of
+        the set's ``index.parquet`` (``index_keys``: its key column in file order, in batches of any size): the
+        rows name the set's source, their keys are the index's key for key, ``keep`` agrees with ``reason``, and
+        the two have the same number of rows. Memory stays at a row group, whatever the set's size."""
         rows = self.find_set(manifest, where)
-        if len(keys) != rows.count:
-            raise self._fail(f"{where} has {len(keys)} index rows, the selection {rows.count} for it")
         cols = list(dict.fromkeys(["source", "key", "keep", "reason", *columns]))
-        t = self.read(rows.start, rows.count, cols)
-        tag = f"rows {rows.start}..{rows.start + rows.count - 1} ({where})"
+        keys = _KeyStream(iter(index_keys))
+        md = self._file.metadata
+        pos = 0  # rows of the selection before the current row group
+        for g in range(md.num_row_groups):
+            n = md.row_group(g).num_rows
+            lo, hi = max(pos, rows.start), min(pos + n, rows.start + rows.count)
+            pos += n
+            if lo >= hi:
+                continue
+            try:
+                t = self._file.read_row_group(g, columns=cols).slice(lo - (pos - n), hi - lo)
+            except (OSError, pa.ArrowException) as e:
+                raise self._fail(f"unreadable rows ({e})", storage.display(self.parquet_path)) from None
+            idx = keys.take(hi - lo)
+            if len(idx) != hi - lo:
+                raise self._fail(f"{where} has {keys.seen} index rows, the selection {rows.count} for it")
+            self._check_rows(rows, t, idx, lo, where)
+            yield t.select(list(columns))
+        if keys.more():
+            raise self._fail(f"{where} has more than the {rows.count} index rows the selection has for it")
+
+    def _check_rows(self, rows: SetRows, t: pa.Table, idx_keys: pa.ChunkedArray, first: int, where: str) -> None:
+        tag = f"rows {first}..{first + t.num_rows - 1} ({where})"
         src = t.column("source")
         if src.null_count or not pc.all(pc.equal(src, rows.source)).as_py():
             raise self._fail(f"{tag}: a row names another source than {rows.source!r}")
         sel_keys = t.column("key").cast(pa.string())
-        idx_keys = (keys if isinstance(keys, pa.ChunkedArray) else pa.chunked_array([keys])).cast(pa.string())
+        idx_keys = idx_keys.cast(pa.string())
         if sel_keys.null_count or not pc.all(pc.equal(sel_keys, idx_keys)).as_py():
             bad = int(np.argmin(np.asarray(pc.fill_null(pc.equal(sel_keys, idx_keys), False))))
-            raise self._fail(f"{tag}: row {rows.start + bad} has key {sel_keys[bad].as_py()!r}, the set's index "
-                             f"row {bad} {idx_keys[bad].as_py()!r} (a selection made for other inputs, or edited)")
-        if pc.count_distinct(sel_keys).as_py() != len(sel_keys):
-            raise self._fail(f"{tag}: duplicate keys")
+            raise self._fail(f"{tag}: row {first + bad} has key {sel_keys[bad].as_py()!r}, the set's index row "
+                             f"{first - rows.start + bad} {idx_keys[bad].as_py()!r} (a selection made for other "
+                             "inputs, or edited)")
         keep = t.column("keep")
         if keep.null_count:
             raise self._fail(f"{tag}: a null keep")
         if not pc.all(pc.equal(pc.invert(keep), pc.is_valid(t.column("reason")))).as_py():
             raise self._fail(f"{tag}: a row whose keep and reason disagree (kept with a reason, or dropped "
                              "without one)")
+
+    def set_table(self, manifest: Mapping[str, Any], keys: pa.Array | pa.ChunkedArray, where: str,
+                  columns: Sequence[str] = ("keep", "reason")) -> pa.Table:
+        """The set's rows (``columns``) as one table, checked as :meth:`set_batches` checks them; ``keys``: the
+        keys of its ``index.parquet`` in file order. A key twice is refused too."""
+        rows = self.find_set(manifest, where)
+        if len(keys) != rows.count:
+            raise self._fail(f"{where} has {len(keys)} index rows, the selection {rows.count} for it")
+        cols = list(dict.fromkeys(["key", *columns]))
+        parts = list(self.set_batches(manifest, [keys], where, cols))
+        t = pa.concat_tables(parts) if parts else self._file.schema_arrow.empty_table().select(cols)
+        if pc.count_distinct(t.column("key")).as_py() != t.num_rows:
+            raise self._fail(f"rows {rows.start}..{rows.start + rows.count - 1} ({where}): duplicate keys")
         return t.select(list(columns))
 
     def kept_mask(self, manifest: Mapping[str, Any], keys: pa.Array | pa.ChunkedArray, where: str) -> np.ndarray:
         """bool per row of the set's ``index.parquet`` (in file order): True where the selection keeps it."""
         keep = self.set_table(manifest, keys, where, ("keep",)).column("keep")
         return np.asarray(keep.to_numpy(zero_copy_only=False), bool)
+
+
+class _KeyStream:
+    """Keys from batches of any size, taken ``n`` at a time."""
+
+    def __init__(self, batches: Iterator[pa.Array | pa.ChunkedArray]):
+        self._batches = batches
+        self._buf: list[pa.Array] = []
+        self._held = 0
+        self.seen = 0
+
+    def _fill(self, n: int) -> None:
+        while self._held < n:
+            nxt = next(self._batches, None)
+            if nxt is None:
+                return
+            chunks = nxt.chunks if isinstance(nxt, pa.ChunkedArray) else [nxt]
+            self._buf += [c for c in chunks if len(c)]
+            self._held += len(nxt)
+            self.seen += len(nxt)
+
+    def take(self, n: int) -> pa.ChunkedArray:
+        self._fill(n)
+        out, need = [], min(n, self._held)
+        while need:
+            c = self._buf[0]
+            if len(c) <= need:
+                out.append(self._buf.pop(0))
+                need -= len(c)
+            else:
+                out.append(c.slice(0, need))
+                self._buf[0] = c.slice(need)
+                need = 0
+        got = sum(len(c) for c in out)
+        self._held -= got
+        return pa.chunked_array(out, type=out[0].type if out else pa.string())
+
+    def more(self) -> bool:
+        self._fill(1)
+        return self._held > 0
 
 
 def open_selection(path: str | os.PathLike | Selection) -> Selection:

@@ -62,11 +62,10 @@ def _skip_pictures(f: SourceFacts) -> dict[str, list[tuple[str, InputPicture]]]:
 
 def _selection_samples(sel: Any, sources: list[SourceFacts], files: ShardFiles) -> dict[tuple[str, str], SampleView]:
     wanted: dict[str, set[str]] = {}
-    for (src, _), examples in sel.examples.items():
-        for ex in examples:
-            wanted.setdefault(src, set()).add(ex.key)
-            if ex.duplicate_of:
-                wanted.setdefault(ex.duplicate_of_source or src, set()).add(ex.duplicate_of)
+    for ex in sel.pairs + [ex for examples in sel.examples.values() for ex in examples]:
+        wanted.setdefault(ex.source, set()).add(ex.key)
+        if ex.duplicate_of:
+            wanted.setdefault(ex.duplicate_of_source or ex.source, set()).add(ex.duplicate_of)
     for g in sel.galleries:
         for s, k, _ in g.members:
             wanted.setdefault(s, set()).add(k)
@@ -93,7 +92,7 @@ def build_report(target: Any, out: str | os.PathLike, *, selection: str | os.Pat
     inp = gather(target, choose=max(samples, records), seed=seed, progress=progress)
     if title:
         inp.target = title
-    sel = read_selection(selection, {f.name: f.num_samples for f in inp.sources}, seed=seed) if selection is not None else None
+    sel = read_selection(selection, inp.sources, seed=seed) if selection is not None else None
     from tqdm import tqdm
 
     files = ShardFiles()

@@ -238,6 +238,13 @@ def _open_index(s: SetInfo) -> pq.ParquetFile:
     return pf
 
 
+def index_keys(s: SetInfo) -> Iterator[pa.Array]:
+    """The key column of a set's index in file order, batch by batch."""
+    where = storage.display(str(_index_location(s)))
+    for batch in batches(_open_index(s), ["key"], where):
+        yield batch.column("key")
+
+
 def _floats(col: pa.Array) -> np.ndarray:
     """A column as float32 with nulls as NaN (a column of another type counts as all missing)."""
     try:

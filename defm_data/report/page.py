@@ -293,12 +293,24 @@ def _range_of(*views: SampleView | None) -> tuple[float, float] | None:
     return shared_range([v.depth for v in views if v is not None and v.ok and v.depth is not None])
 
 
+def _pair_html(sel: SelectionView, ex: Any, reason: str) -> str:
+    a = sel.samples.get((ex.source, ex.key))
+    b = sel.samples.get((ex.duplicate_of_source or ex.source, ex.duplicate_of)) if ex.duplicate_of else None
+    rng = _range_of(a, b)
+    pair = _mini(a, f"dropped, {ex.source}", rng)
+    if ex.duplicate_of:
+        pair += _mini(b, f"its {'match' if reason == 'eval_leak' else 'kept twin'} "
+                         f"({ex.duplicate_of_source or ex.source})", rng)
+    sim = f'<div class="note">similarity {num(ex.similarity, 4)}</div>' if ex.similarity is not None else ""
+    return f'<div><div class="pair">{pair}</div>{sim}</div>'
+
+
 def selection_section(sel: SelectionView) -> str:
     f = sel.facts
     total_kept = sum(s["kept"] for s in f.by_source.values())
     out = ['<h2 id="selection">Curation selection (<code>--selection</code>)</h2>',
-           f'<p>{esc(f.location)}: {count(f.rows)} rows, kept <span data-field="selection_kept">{count(total_kept)}'
-           f"</span>, dropped {count(f.rows - total_kept)}.</p>"]
+           f'<p>{esc(f.location)}: {count(f.rows)} rows of this report\'s sets, kept <span data-field="selection_kept">'
+           f"{count(total_kept)}</span>, dropped {count(f.rows - total_kept)}.</p>"]
     out += [f'<p class="warn">{esc(n)}</p>' for n in f.notes]
     out.append(table(["reason", "dropped"], [[f'<span class="mono">{esc(r)}</span>',
                                               data_cell(f"selection.{r}", count(n))]
@@ -306,28 +318,26 @@ def selection_section(sel: SelectionView) -> str:
     reasons = [r for r, _ in f.by_reason.most_common()]
     rows = []
     for s, slot in f.by_source.items():
-        rows.append([esc(s), count(slot["total"]), count(slot["kept"])]
-                    + [count(slot["dropped"].get(r, 0)) for r in reasons])
+        rows.append([esc(s), data_cell(f"selection.{s}.total", count(slot["total"])),
+                     data_cell(f"selection.{s}.kept", count(slot["kept"]))]
+                    + [data_cell(f"selection.{s}.{r}", count(slot["dropped"].get(r, 0))) for r in reasons])
     out.append(table(["source", "rows", "kept"] + [esc(r) for r in reasons], rows))
+    if f.pairs:
+        out.append('<h3 id="selection-duplicates">Removed duplicates beside the sample each duplicates (the least '
+                   'similar first: where ε decides)</h3><div class="grid pairs">')
+        out += [_pair_html(sel, ex, "semantic_duplicate") for ex in f.pairs]
+        out.append("</div>")
     for (src, reason), examples in sorted(f.examples.items()):
         pairs = " pairs" if any(ex.duplicate_of for ex in examples) else ""
         out.append(f'<h3>{esc(src)}: dropped for <span class="mono">{esc(reason)}</span></h3><div class="grid{pairs}">')
-        for ex in examples:
-            a = sel.samples.get((src, ex.key))
-            b = sel.samples.get((ex.duplicate_of_source or src, ex.duplicate_of)) if ex.duplicate_of else None
-            rng = _range_of(a, b)
-            pair = _mini(a, "dropped", rng)
-            if ex.duplicate_of:
-                pair += _mini(b, f"its {'match' if reason == 'eval_leak' else 'kept twin'} "
-                                 f"({ex.duplicate_of_source or src})", rng)
-            sim = f'<div class="note">similarity {num(ex.similarity, 4)}</div>' if ex.similarity is not None else ""
-            out.append(f'<div><div class="pair">{pair}</div>{sim}</div>')
+        out += [_pair_html(sel, ex, reason) for ex in examples]
         out.append("</div>")
     if f.galleries:
         counts = ", ".join(f"{lv}: {count(n) if n >= 0 else 'too many'}" for lv, n in f.cluster_counts.items())
-        out.append(f"<h3>The largest clusters of {esc(f.gallery_level)} (clusters per level: {esc(counts)})</h3>")
+        out.append(f'<h3 id="selection-clusters">The largest clusters of {esc(f.gallery_level)} (clusters per '
+                   f"level: {esc(counts)})</h3>")
         for g in f.galleries:
-            out.append(f'<h4>cluster {g.cluster}: {count(g.size)} samples</h4><div class="grid">')
+            out.append(f'<h4>cluster {g.cluster}: {count(g.size)} samples, {count(g.kept)} kept</h4><div class="grid">')
             views = [sel.samples.get((s, k)) for s, k, _ in g.members]
             rng = _range_of(*views)
             for (s, k, kept), v in zip(g.members, views):
