@@ -99,9 +99,9 @@ def class_counts(sets: list[Path]) -> np.ndarray:
     return np.bincount(np.asarray(labels, np.int64), minlength=len(SHAPES))
 
 
-def subsets(mixture: dict, paths: dict[str, list[Path]], work: Path, name: str, embeddings: str, eps: float,
-            target: int) -> dict[str, dict[str, Path]]:
-    """The curated subset of the pool and a random one of the same size per source (sets under work/name)."""
+def curated_subset(mixture: dict, paths: dict[str, list[Path]], work: Path, name: str, embeddings: str,
+                   eps: float, target: int) -> dict[str, Path]:
+    """The pool curated with ``embeddings`` and materialised, one set per source under work/name."""
     root = work / name
     sel = root / "selection"
     if not (sel / "selection.json").exists():
@@ -110,16 +110,27 @@ def subsets(mixture: dict, paths: dict[str, list[Path]], work: Path, name: str, 
                              progress=False)
         print(f"{name}: curate {time.perf_counter() - t0:.1f} s, kept {meta['counts']['kept']}, dropped "
               f"{meta['counts']['by_reason']}")
-    meta = json.loads((sel / "selection.json").read_text())
-    out: dict[str, dict[str, Path]] = {"curated": {}, "random": {}}
+    out = {}
     for src, ps in paths.items():
-        n = meta["counts"]["by_source"][src]["kept"]
-        for kind, kw in (("curated", {"selection": str(sel)}), ("random", {"target_count": n, "seed": 0})):
-            d = root / kind / src
-            if not (d / "manifest.json").exists():
-                build_set([str(p) for p in ps], d, name=src, **kw)
-            out[kind][src] = d
+        out[src] = root / "curated" / src
+        if not (out[src] / "manifest.json").exists():
+            build_set([str(p) for p in ps], out[src], name=src, selection=str(sel))
     return out
+
+
+def random_subset(paths: dict[str, list[Path]], work: Path, sizes: dict[str, int]) -> dict[str, Path]:
+    """A seeded uniform subsample of each source of the pool (``shard --target-count``), ``sizes`` samples each."""
+    root = work / ("random_" + "_".join(str(sizes[s]) for s in paths))
+    out = {}
+    for src, ps in paths.items():
+        out[src] = root / src
+        if not (out[src] / "manifest.json").exists():
+            build_set([str(p) for p in ps], out[src], name=src, target_count=sizes[src], seed=0)
+    return out
+
+
+def num_samples(d: Path) -> int:
+    return int(json.loads((d / "manifest.json").read_text())["num_samples"])
 
 
 def per_class_knn(run: Path, memory: list[Path], val: Path, size: int) -> np.ndarray:
@@ -155,7 +166,7 @@ def main() -> None:
     ap.add_argument("--target", type=int, default=1800, help="samples the curated (and random) subsets keep")
     ap.add_argument("--eps", type=float, default=0.01, help="the thumbnail's dedup ε")
     ap.add_argument("--encoder", default=None, help="also curate with this encoder's embeddings (load_encoder)")
-    ap.add_argument("--encoder-eps", type=float, default=1e-4, help="the encoder's dedup ε")
+    ap.add_argument("--encoder-eps", type=float, default=0.01, help="the encoder's dedup ε")
     ap.add_argument("--iters", type=int, default=200)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--threads", type=int, default=1)
@@ -166,31 +177,33 @@ def main() -> None:
     pool = class_counts([p for ps in paths.values() for p in ps])
     print(f"pool: {int(pool.sum())} frames, per class {pool.tolist()}")
     embedders = [("thumbnail", "thumbnail", a.eps)] + ([("encoder", a.encoder, a.encoder_eps)] if a.encoder else [])
-    rows: list[tuple[str, int, np.ndarray, np.ndarray]] = []
+    subsets: list[tuple[str, str, dict[str, Path]]] = []  # (label, run name, sets)
     for name, model, eps in embedders:
         store = a.work / f"emb_{name}"
         if not (store / "manifest.json").exists():
             t0 = time.perf_counter()
             embed_mixture(mixture, model, store, progress=False)
             print(f"{name}: embed {time.perf_counter() - t0:.1f} s")
-        subs = subsets(mixture, paths, a.work, name, str(store), eps, a.target)
-        for kind, sets in subs.items():
-            if name != "thumbnail" and kind == "random":
-                continue  # the random subset has the same sizes whatever the embedder (it is drawn by key hash)
-            counts = class_counts(list(sets.values()))
-            for seed in a.seeds:
-                run = pretrain(sets, a.work / "runs" / f"{name}_{kind}_{a.iters}_{seed}", a.iters, seed)
-                acc = per_class_knn(run, train_sets, val, img_size(load_config("tiny")))
-                label = f"{kind} ({name}, ε {eps:g})" if kind == "curated" else "random"
-                rows.append((label, seed, counts, acc))
-                print(f"{label}, seed {seed}: mean {acc.mean():.1f}; per class {np.round(acc, 1).tolist()}")
+        curated = curated_subset(mixture, paths, a.work, name, str(store), eps, a.target)
+        subsets.append((f"curated ({name}, ε {eps:g})", f"curated_{name}", curated))
+        rnd = random_subset(paths, a.work, {s: num_samples(d) for s, d in curated.items()})
+        if all(rnd != other for *_, other in subsets):  # the same sizes draw the same random subset
+            subsets.append(("random", rnd[REGIMES[0]].parent.name, rnd))
+    rows: list[tuple[str, int, np.ndarray, np.ndarray]] = []
+    for label, tag, sets in subsets:
+        counts = class_counts(list(sets.values()))
+        for seed in a.seeds:
+            run = pretrain(sets, a.work / "runs" / f"{tag}_{a.iters}_{seed}", a.iters, seed)
+            acc = per_class_knn(run, train_sets, val, img_size(load_config("tiny")))
+            rows.append((label, seed, counts, acc))
+            print(f"{label}, seed {seed}: mean {acc.mean():.1f}; per class {np.round(acc, 1).tolist()}")
     print(f"\nkNN top-1 per class (%), teacher after {a.iters} steps; memory: the demo's balanced train sets "
           f"(1800), eval: its validation set ({sum(1 for _ in set_labels(val))})")
-    print("| subset | seed | class-0 share | " + " | ".join(SHAPES) + " | mean over classes |")
-    print("| --- | ---: | ---: | " + "---: | " * len(SHAPES) + "---: |")
+    print("| subset | samples | seed | class-0 share | " + " | ".join(SHAPES) + " | mean over classes |")
+    print("| --- | ---: | ---: | ---: | " + "---: | " * len(SHAPES) + "---: |")
     for label, seed, counts, acc in rows:
-        print(f"| {label} | {seed} | {counts[0] / counts.sum():.2f} | " + " | ".join(f"{x:.1f}" for x in acc)
-              + f" | **{acc.mean():.1f}** |")
+        print(f"| {label} | {int(counts.sum())} | {seed} | {counts[0] / counts.sum():.2f} | "
+              + " | ".join(f"{x:.1f}" for x in acc) + f" | **{acc.mean():.1f}** |")
 
 
 if __name__ == "__main__":

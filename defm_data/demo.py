@@ -1,8 +1,9 @@
 """``make demo``: the main job on the embedded default, end to end, with nothing but this repository.
 
 Generates the synthetic sets (three metric regimes + a validation set), converts and verifies them, writes a
-preview, and prints a summary; the later stages (stats, the HTML report and a Rerun recording, pretraining,
-distillation, evaluation) follow.
+preview, and prints a summary; the later stages (stats, curation in an embedding space, the HTML report and a
+Rerun recording, pretraining, distillation, evaluation) follow. The curation's selection is shown in the report;
+training uses the full sets (the selection is what a user would stream with ``selection:``).
 """
 from __future__ import annotations
 
@@ -60,7 +61,10 @@ def demo_mixture(out: Path) -> dict:
 
 #: what the demo writes at the top of its output folder; a folder that holds anything else is not the demo's own
 DEMO_NAMES = frozenset({"sets", "pretrain", "distill", "features", "preview.png", "stats.json", "stats.png",
-                        "pca.png", "report.html", "demo.rrd"})
+                        "pca.png", "report.html", "demo.rrd", "embeddings", "selection"})
+#: the demo's curation: thumbnails, copies and near-copies out (a small ε), then a balanced two thirds
+CURATE_EPS = 0.005
+CURATE_FRACTION = 2 / 3
 
 
 class DemoOutputError(DefmError):
@@ -134,9 +138,13 @@ def main(argv: list[str] | None = None) -> None:
     print("  mean " + ", ".join(f"{v:.4f}" for v in st["mean"]) + "   std " + ", ".join(f"{v:.4f}" for v in st["std"]))
     print(f"  wrote {args.out / 'stats.json'} and {args.out / 'stats.png'} ({time.perf_counter() - t:.1f} s)")
 
-    t = step("4b. seeing the sets: the HTML report of the mixture and a Rerun recording")
-    rep = build_report(mixture, args.out / "report.html", stats=args.out / "stats.json", progress=False,
-                       title="the demo mixture (manifests/demo.yaml)")
+    t = step("4b. curation in an embedding space (thumbnails): dedup, the validation set's neighbours out, balance")
+    selection = curate_demo(args.out, mixture, sets["val"])
+    print(f"  ({time.perf_counter() - t:.1f} s)")
+
+    t = step("4c. seeing the sets: the HTML report of the mixture and a Rerun recording")
+    rep = build_report(mixture, args.out / "report.html", stats=args.out / "stats.json", selection=selection,
+                       progress=False, title="the demo mixture (manifests/demo.yaml)")
     print(f"  wrote {rep.out} ({rep.bytes / 1e6:.1f} MB, {rep.grid} samples drawn, {rep.seconds:.1f} s)")
     try:
         from .report.view import write_recording
@@ -178,6 +186,26 @@ def main(argv: list[str] | None = None) -> None:
     res = run_pca(load_encoder(args.out / "pretrain"), [str(sets["val"])], args.out / "pca.png", count=8)
     print(f"  wrote {res['out']} ({time.perf_counter() - t:.0f} s)")
     print(f"\n== done in {time.perf_counter() - t_all:.0f} s: {args.out}/report.html, preview.png, stats.png, pca.png")
+
+
+def curate_demo(out: Path, mixture: dict, val: Path) -> Path:
+    """``defm-data embed --model thumbnail`` of the mixture and the validation set (one store), then ``defm-data
+    curate`` of the mixture against the validation set; prints the selection's counts by reason."""
+    from .curate.config import CurateConfig
+    from .curate.run import run_curate
+    from .eval.embed_store import embed_mixture
+
+    stored = {"sources": [{"name": s["name"], "path": s["path"], "weight": 1.0} for s in mixture["sources"]]
+              + [{"name": "val", "path": str(val), "weight": 1.0}]}
+    embed_mixture(stored, "thumbnail", out / "embeddings", overwrite=True, progress=False)
+    cfg = CurateConfig(dedup_eps=CURATE_EPS, target_fraction=CURATE_FRACTION)
+    meta, _ = run_curate(mixture, str(out / "embeddings"), out / "selection", cfg, against=[str(val)],
+                         overwrite=True, progress=False)
+    c = meta["counts"]
+    print(f"  selection: kept {c['kept']} of {c['total']}" + "".join(
+        f"; {reason} {n}" for reason, n in sorted(c["by_reason"].items())) + f" (ε {CURATE_EPS}, against val); "
+        f"wrote {out / 'selection'}")
+    return out / "selection"
 
 
 TINY_OVERRIDES = ["train.log_every=25", "train.checkpoint_every=1000000"]
