@@ -187,6 +187,7 @@ def main() -> None:
         from defm_data.train.config import load_config
 
         trained = load_encoder(a.encoder)
+        torch.manual_seed(0)
         vit = build_vit(pretrain_vit_config(load_config("tiny"), drop_path=0.0)).eval()
         report("the same tiny ViT at random init", _encoder(Encoder(vit, name="vit random", preset=trained.preset,
                                                                     input_size=trained.input_size)), a.frames, EPS_WIDE)

@@ -381,6 +381,19 @@ def files_containing(root: Path, needles: list[str]) -> list[str]:
 
 # ------------------------------------------------------------------------------------------------- pytest fixtures
 
+def cache_environment(work: Path) -> dict[str, str]:
+    """The staging and cache folders of a remote test's runs, all under ``work`` (set them with environment())."""
+    return {"DEFM_STAGING": str(work / "staging"), "DEFM_REMOTE_CACHE": str(work / "remote-cache"),
+            "DEFM_SHARD_CACHE": str(work / "shard-cache")}
+
+
+def fast_retries(monkeypatch) -> None:
+    """Retries that wait milliseconds, not seconds (the fault proxy's 503s cost nothing then)."""
+    from defm_data.storage import retry
+
+    monkeypatch.setattr(retry, "DEFAULT_POLICY", retry.RetryPolicy(attempts=5, base_s=0.01, cap_s=0.05))
+
+
 class S3Fixture:
     def __init__(self, moto: MotoServer, proxy: FaultProxy, bucket: str):
         self.moto, self.proxy, self.bucket = moto, proxy, bucket

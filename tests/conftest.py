@@ -14,26 +14,26 @@ REPO = Path(__file__).resolve().parents[1]
 REALDATA = REPO.parent / "shared" / "realdata"
 
 
+def _session_folder(variable: str, name: str, tmp_path_factory):
+    """``variable`` names a folder of the session's own, unless the caller set it."""
+    if variable not in os.environ:
+        os.environ[variable] = str(tmp_path_factory.mktemp(name))
+        yield
+        os.environ.pop(variable, None)
+    else:
+        yield
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _stream_index_cache_of_the_session(tmp_path_factory):
     """Streams built with the default index cache write it here, not into the user's ~/.cache."""
-    if "DEFM_STREAM_CACHE" not in os.environ:
-        os.environ["DEFM_STREAM_CACHE"] = str(tmp_path_factory.mktemp("stream-index"))
-        yield
-        os.environ.pop("DEFM_STREAM_CACHE", None)
-    else:
-        yield
+    yield from _session_folder("DEFM_STREAM_CACHE", "stream-index", tmp_path_factory)
 
 
 @pytest.fixture(scope="session", autouse=True)
 def _embedding_cache_of_the_session(tmp_path_factory):
     """Embeddings loaded with the default cache (``curate``, the loader) are cached here, not in ~/.cache."""
-    if "DEFM_DATA_CACHE" not in os.environ:
-        os.environ["DEFM_DATA_CACHE"] = str(tmp_path_factory.mktemp("defm-data-cache"))
-        yield
-        os.environ.pop("DEFM_DATA_CACHE", None)
-    else:
-        yield
+    yield from _session_folder("DEFM_DATA_CACHE", "defm-data-cache", tmp_path_factory)
 
 
 @pytest.fixture(scope="session")

@@ -12,11 +12,10 @@ import torch
 from typer.testing import CliRunner
 
 from _curate_data import make_scene_set
-from _remote_servers import TEST_SECRET, environment, s3_fixture
+from _remote_servers import TEST_SECRET, cache_environment, environment, fast_retries, s3_fixture
 
 from defm_data.cli import app
 from defm_data.storage import fs as rfs
-from defm_data.storage import retry
 from defm_data.stream import MixtureStream
 
 pytestmark = pytest.mark.timeout(300)
@@ -29,15 +28,14 @@ SCENES = [(s, 0) for s in range(18)] + [(s, 1) for s in (0, 3, 9, 12, 14, 16)] +
 
 @pytest.fixture(autouse=True)
 def _fast_retries(monkeypatch):
-    monkeypatch.setattr(retry, "DEFAULT_POLICY", retry.RetryPolicy(attempts=5, base_s=0.01, cap_s=0.05))
+    fast_retries(monkeypatch)
 
 
 @pytest.fixture(scope="module")
 def sets(s3, tmp_path_factory):
     """The set ``r`` locally and, file for file the same, at an s3:// URL."""
     work = tmp_path_factory.mktemp("curate-remote")
-    env = {"DEFM_STAGING": str(work / "staging"), "DEFM_REMOTE_CACHE": str(work / "remote-cache"),
-           "DEFM_SHARD_CACHE": str(work / "shard-cache"), "DEFM_DATA_CACHE": str(work / "cache")}
+    env = {**cache_environment(work), "DEFM_DATA_CACHE": str(work / "cache")}
     with environment(env):
         local = make_scene_set(work / "r", "r", SCENES, [12, 14])
         url = s3.url("curate", "r")

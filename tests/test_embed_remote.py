@@ -8,12 +8,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from _remote_servers import TEST_SECRET, environment, s3_fixture
+from _remote_servers import TEST_SECRET, cache_environment, environment, fast_retries, s3_fixture
 
 from defm_data.cli import app
 from defm_data.convert.engine import ConvertSpec, convert
 from defm_data.curate.store import load_mixture_embeddings
-from defm_data.storage import retry
 
 pytestmark = pytest.mark.timeout(300)
 runner = CliRunner()
@@ -22,14 +21,13 @@ s3 = pytest.fixture(scope="module")(s3_fixture)
 
 @pytest.fixture(autouse=True)
 def _fast_retries(monkeypatch):
-    monkeypatch.setattr(retry, "DEFAULT_POLICY", retry.RetryPolicy(attempts=5, base_s=0.01, cap_s=0.05))
+    fast_retries(monkeypatch)
 
 
 @pytest.fixture(scope="module")
 def sets(s3, tmp_path_factory):
     work = tmp_path_factory.mktemp("embed-remote")
-    env = {"DEFM_STAGING": str(work / "staging"), "DEFM_REMOTE_CACHE": str(work / "remote-cache"),
-           "DEFM_SHARD_CACHE": str(work / "shard-cache")}
+    env = cache_environment(work)
     with environment(env):
         def spec(out):
             return ConvertSpec(source="synthetic", root=None, out=str(out), samples_per_shard=6, zstd_level=3,
