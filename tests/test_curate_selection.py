@@ -10,6 +10,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from hypothesis import given, settings, strategies as st
 from typer.testing import CliRunner
 
 from _curate_data import mixture_embeddings, planted
@@ -228,3 +229,62 @@ def test_shard_materialises_the_selection_and_counts_reasons(selection, sets, tm
     assert full["num_samples"] == 400
     res = CliRunner().invoke(app, ["shard", str(sets / "other"), "--out", str(tmp_path / "o"), "--selection", str(out)])
     assert res.exit_code == 2 and "made for other inputs" in res.output
+
+
+def test_set_batches_in_any_row_groups_and_key_batches(selection, sets, tmp_path, monkeypatch):
+    """The reader checks row group by row group against index keys that come in batches of any size."""
+    from defm_data.curate import output
+
+    out, emb, r, meta, mix = selection
+    monkeypatch.setattr(output, "ROW_GROUP", 7)
+    small_groups = tmp_path / "sel"
+    write_selection(small_groups, emb, r, inputs=inputs_of(mix))
+    assert pq.ParquetFile(small_groups / "selection.parquet").metadata.num_row_groups > 50
+    manifest = json.loads((sets / "big" / "manifest.json").read_text())
+    keys = read_index(sets / "big" / "index.parquet", ["key"]).column("key")
+    want = Selection(out).set_table(manifest, keys, "big", ("key", "keep", "reason"))
+    batches = [keys.slice(i, 3) for i in range(0, len(keys), 3)]
+    got = pa.concat_tables(Selection(small_groups).set_batches(manifest, batches, "big", ("key", "keep", "reason")))
+    assert got.equals(want)
+    with pytest.raises(SelectionError, match="has 399 index rows, the selection 400"):
+        list(Selection(small_groups).set_batches(manifest, [keys.slice(0, 399)], "big"))
+    with pytest.raises(SelectionError, match="more than the 400 index rows"):
+        list(Selection(small_groups).set_batches(manifest, [keys, keys.slice(0, 1)], "big"))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 9))
+def test_picks_are_the_same_in_any_batching(seed, parts):
+    """curate's pictures choose in one batch, the report in many: the same samples either way, and the clusters'
+    members by the rule (kept first, the dropped taking at most half the places while kept ones remain)."""
+    from defm_data.curate.picks import DuplicatePairs, LargestClusters
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 300))
+    labels = rng.integers(-1, int(rng.integers(1, 20)), n)
+    kept = rng.random(n) < rng.random()
+    sim = rng.choice([0.95, 0.97, 0.99, np.nan], n).astype(np.float32)
+    keys = pa.array([f"k{i}" for i in range(n)])
+    cuts = np.sort(rng.integers(0, n + 1, parts - 1))
+    spans = list(zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [n]])))
+
+    def run(batches):
+        c, p = LargestClusters(clusters=4, per_cluster=6), DuplicatePairs(pairs=7, seed=seed)
+        for a, b in batches:
+            c.count(labels[a:b], kept[a:b])
+        for a, b in batches:
+            c.offer(labels[a:b], kept[a:b], lambda idx, a=a: (idx + a).tolist())
+            p.offer(keys[a:b], sim[a:b], lambda idx, a=a: (idx + a).tolist())
+        return c.largest(), c.members, p.chosen
+
+    one, many = run([(0, n)]), run(spans)
+    assert one == many
+    largest, members, chosen = one
+    for c, size, n_kept in largest:
+        rows = np.flatnonzero(labels == c)
+        assert size == len(rows) and n_kept == int(kept[rows].sum())
+        k, d = rows[kept[rows]], rows[~kept[rows]]
+        assert members[c] == np.concatenate([k[: 6 - min(len(d), 3)], d])[:6].tolist()
+    assert len(chosen) == min(7, n) and len(set(chosen)) == len(chosen)
+    lowest = np.lexsort((np.arange(n), np.nan_to_num(sim, nan=np.inf)))[:3]
+    assert chosen[:3] == lowest.tolist()
