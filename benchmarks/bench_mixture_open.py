@@ -1,9 +1,10 @@
-"""Opening a mixture of many sources: seconds to construct ``MixtureStream`` and to its first sample.
+"""Opening a mixture of many sources: seconds to construct ``MixtureStream``, to its first sample, to its first 1000.
 
 ``N`` sources, each its own small set (copies of one 2-sample set, so each has its own index to build), listed in
-one mixture YAML. Every figure comes from a fresh process (given up after ``--timeout`` seconds): ``cold`` with an empty stream-index cache (each
-source's index is built and written), ``warm`` with the cache the cold run left. ``--before REV`` runs the same
-measurement with the ``defm_data`` package of a git revision beside the working tree's (one run, side by side).
+one mixture YAML. Every figure comes from a fresh process (given up after ``--timeout`` seconds): ``cold`` with an
+empty stream-index cache (each source's index is built and written: at open, or, beyond ``EAGER_INDEX_SOURCES``,
+when first drawn), ``warm`` with the cache the cold run left. ``--before REV`` runs the same measurement with the
+``defm_data`` package of a git revision beside the working tree's (one run, side by side).
 
 Run: ``python benchmarks/bench_mixture_open.py [--sources 1000,10000] [--before REV]``.
 """
@@ -29,9 +30,14 @@ from defm_data.stream import MixtureStream
 t1 = time.perf_counter()
 stream = MixtureStream(sys.argv[1], index_cache=sys.argv[2])
 t2 = time.perf_counter()
-first = next(iter(stream))
+it = iter(stream)
+first = next(it)
 t3 = time.perf_counter()
-print(json.dumps({"import": t1 - t0, "open": t2 - t1, "first": t3 - t2, "samples": stream.epoch_samples}))
+for _ in range(999):
+    next(it)
+t4 = time.perf_counter()
+print(json.dumps({"import": t1 - t0, "open": t2 - t1, "first": t3 - t2, "thousand": t4 - t2,
+                  "samples": stream.epoch_samples}))
 """
 
 
@@ -46,7 +52,11 @@ def make_sources(root: Path, n: int) -> Path:
     for i in range(n):
         d = root / f"s{i:05d}"
         if not d.exists():
-            shutil.copytree(base, d, copy_function=shutil.copy)  # new mtimes: every index its own cache entry
+            shutil.copytree(base, d)
+            # Copies made within one clock tick share an mtime, and would share one cache entry: every index
+            # gets a time of its own, so each source builds its own index as distinct sets would.
+            t = 1_700_000_000_000_000_000 + i * 1_000_003
+            os.utime(d / "index.parquet", ns=(t, t))
     mix = root / f"mix{n}.yaml"
     mix.write_text("sources:\n" + "".join(f"  - {{name: src{i:05d}, path: s{i:05d}, weight: 1}}\n" for i in range(n)))
     return mix
@@ -56,7 +66,7 @@ def measure(pythonpath: Path, mix: Path, cache: Path, timeout: float) -> dict:
     env = dict(os.environ, PYTHONPATH=str(pythonpath), OMP_NUM_THREADS="1")
     try:
         r = subprocess.run([sys.executable, "-c", _CHILD, str(mix), str(cache)], env=env, capture_output=True,
-                           text=True, timeout=timeout)
+                           text=True, timeout=timeout, cwd=str(mix.parent))  # `-c` puts the cwd first on sys.path
     except subprocess.TimeoutExpired:
         return {"error": f"not open after {timeout:.0f} s"}
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
@@ -66,7 +76,9 @@ def measure(pythonpath: Path, mix: Path, cache: Path, timeout: float) -> dict:
 
 
 def fmt(m: dict) -> str:
-    return f"{m['error']:>26s}" if "error" in m else f"open {m['open']:7.2f} s, first {m['first']:5.2f} s"
+    if "error" in m:
+        return f"{m['error']:>40s}"
+    return f"open {m['open']:6.2f} s, first {m['first']:5.2f} s, 1000 {m['thousand']:6.2f} s"
 
 
 def main() -> None:
@@ -80,7 +92,7 @@ def main() -> None:
         trees = {"this tree": REPO}
         if args.before:
             trees[args.before[:12]] = export_revision(args.before, root / "before")
-        print(f"{'sources':>8s} {'cache':>5s}  " + "  ".join(f"{k:>26s}" for k in trees))
+        print(f"{'sources':>8s} {'cache':>5s}  " + "  ".join(f"{k:>40s}" for k in trees))
         for n in (int(float(x)) for x in args.sources.split(",")):
             mix = make_sources(root / "sets", n)
             caches = {k: root / f"cache-{i}-{n}" for i, k in enumerate(trees)}

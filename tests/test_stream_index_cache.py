@@ -2,7 +2,9 @@
 removes what it did not write."""
 from __future__ import annotations
 
+import json
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -11,8 +13,8 @@ import pytest
 
 from _setmaker import make_set
 
-from defm_data.stream import index_cache
-from defm_data.stream.index import SourceIndex
+from defm_data.stream import MixtureStream, dataset, index_cache
+from defm_data.stream.index import SourceIndex, StreamIndexError
 
 
 @pytest.fixture
@@ -118,3 +120,53 @@ def test_ranks_that_find_the_cache_empty_build_the_index_once(sets, tmp_path, mo
     assert got[0] == got[1] == got[2] == SourceIndex([sets[0]], cache_root=False).arrays()["offset"].tolist()
     folder, = [p for p in root.iterdir() if p.is_dir()]
     assert (folder / index_cache.COMPLETE).exists() and (folder / index_cache.LOCK).exists()
+
+
+def _many_sources(tmp_path: Path, n: int) -> dict:
+    base = make_set(tmp_path / "base", "base", [2])
+    sources = []
+    for i in range(n):
+        d = tmp_path / f"s{i:03d}"
+        shutil.copytree(base, d, copy_function=shutil.copy)  # new mtimes: each its own cache entry
+        sources.append({"name": f"src{i:03d}", "path": str(d), "weight": 1})
+    return {"seed": 3, "epoch_samples": 40, "sources": sources}
+
+
+def _keys(stream: MixtureStream) -> list[tuple[str, str]]:
+    return [(s["source"], s["key"]) for s in stream]
+
+
+def test_a_mixture_of_many_sources_builds_each_index_when_first_drawn(tmp_path, monkeypatch):
+    """Beyond EAGER_INDEX_SOURCES a cold open builds no index; the stream then builds (and caches) only the
+    sources it draws from, and yields what an open that built every index yields."""
+    n = dataset.EAGER_INDEX_SOURCES + 6
+    mix = _many_sources(tmp_path, n)
+    built: list[str] = []
+    original = SourceIndex._build
+    monkeypatch.setattr(SourceIndex, "_build", lambda self: built.append(str(self.set_dirs[0])) or original(self))
+    lazy = MixtureStream(mix, index_cache=tmp_path / "lazy")
+    assert built == []
+    got = _keys(lazy)
+    drawn = {src for src, _ in got}  # 40 draws from 70 sources of equal weight
+    assert len(built) == len(set(built)) == len(drawn) < n
+    assert len([p for p in (tmp_path / "lazy").iterdir() if p.is_dir()]) == len(drawn)
+    monkeypatch.setattr(dataset, "EAGER_INDEX_SOURCES", n)
+    assert _keys(MixtureStream(mix, index_cache=tmp_path / "eager")) == got
+    monkeypatch.setattr(dataset, "EAGER_INDEX_SOURCES", 0)  # two workers build what they draw, once between them
+    workers = MixtureStream(mix, index_cache=tmp_path / "workers").loader(batch_size=4, num_workers=2,
+                                                                         collate_fn=list)
+    assert [(s["source"], s["key"]) for b in workers for s in b] == got
+    assert len([p for p in (tmp_path / "workers").iterdir() if p.is_dir()]) == len(drawn)
+
+
+def test_an_index_that_disagrees_with_its_manifest_is_an_error_naming_its_set_when_drawn(tmp_path):
+    n = dataset.EAGER_INDEX_SOURCES + 1
+    mix = _many_sources(tmp_path, n)
+    for s in mix["sources"]:
+        m = json.loads((Path(s["path"]) / "manifest.json").read_text())
+        m["shards"][0]["num_samples"] += 1  # the manifest claims a sample the index does not have
+        m["num_samples"] += 1
+        (Path(s["path"]) / "manifest.json").write_text(json.dumps(m))
+    stream = MixtureStream(mix, index_cache=tmp_path / "cache")  # opens: nothing built yet
+    with pytest.raises(StreamIndexError, match=r"s\d{3}: the index has 2 rows, the manifest 3 samples"):
+        next(iter(stream))

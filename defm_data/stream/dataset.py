@@ -38,6 +38,12 @@ from .mixture import MixtureConfig, compute_quotas, fingerprint, load_mixture
 from .plan import PassOrder, Schedule, derive, draws_to_samples
 from .tario import ShardFiles, parse_sample
 
+# A mixture of up to this many sources builds every source's index when it opens, so an index that disagrees with
+# its manifest is an error there. A larger one builds each index when the stream first draws from it (under the
+# node cache's lock, once per node): a cold open of 10 000 sources would otherwise build 10 000 indexes (about a
+# minute) before its first sample, most of which the first minutes of training never touch.
+EAGER_INDEX_SOURCES = 64
+
 log = logging.getLogger("defm_data.stream")
 
 STATE_KIND = "defm-mixture-stream"
@@ -169,8 +175,9 @@ class MixtureStream(IterableDataset):
         self._retries_seen = 0
         self._orders: list[PassOrder] | None = None
         self._logged = 0
-        for ix in self.indexes:  # build (and cache) the index now, in the main process, not in every worker
-            ix.prepare()
+        if len(self.indexes) <= EAGER_INDEX_SOURCES:  # build (and cache) them now, in the main process
+            for ix in self.indexes:
+                ix.prepare()
 
     # ------------------------------------------------------------------------------------------ state
     @property
