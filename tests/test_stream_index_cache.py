@@ -127,7 +127,9 @@ def _many_sources(tmp_path: Path, n: int) -> dict:
     sources = []
     for i in range(n):
         d = tmp_path / f"s{i:03d}"
-        shutil.copytree(base, d, copy_function=shutil.copy)  # new mtimes: each its own cache entry
+        shutil.copytree(base, d)
+        t = 1_700_000_000_000_000_000 + i * 1_000_003  # an index time of its own: a cache entry of its own
+        os.utime(d / "index.parquet", ns=(t, t))  # (copies within one clock tick would share one)
         sources.append({"name": f"src{i:03d}", "path": str(d), "weight": 1})
     return {"seed": 3, "epoch_samples": 40, "sources": sources}
 
@@ -152,7 +154,7 @@ def test_a_mixture_of_many_sources_builds_each_index_when_first_drawn(tmp_path, 
     assert len([p for p in (tmp_path / "lazy").iterdir() if p.is_dir()]) == len(drawn)
     monkeypatch.setattr(dataset, "EAGER_INDEX_SOURCES", n)
     assert _keys(MixtureStream(mix, index_cache=tmp_path / "eager")) == got
-    monkeypatch.setattr(dataset, "EAGER_INDEX_SOURCES", 0)  # two workers build what they draw, once between them
+    monkeypatch.setattr(dataset, "EAGER_INDEX_SOURCES", 0)  # two loader workers build what they draw, into one cache
     workers = MixtureStream(mix, index_cache=tmp_path / "workers").loader(batch_size=4, num_workers=2,
                                                                          collate_fn=list)
     assert [(s["source"], s["key"]) for b in workers for s in b] == got
