@@ -13,8 +13,10 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
 
 from _setmaker import make_set
+from defm_data.cli import app
 from defm_data.convert.sources.common import SideFileError, read_mapping_file
 from defm_data.format.bounded import ParseError, parse_json, parse_yaml, short_repr
 from defm_data.format.limits import MAX_CONFIG_BYTES, MAX_NESTING, MAX_YAML_NODES
@@ -157,6 +159,12 @@ def test_an_index_whose_footer_claims_millions_of_rows_is_refused_from_the_foote
         summary_lines(set_dir)
     rep = verify_set(set_dir)
     assert not rep.ok and any(f"{n} rows" in p for p in rep.problems)
+    emb = set_dir.parent / "emb"  # embed reads the shards, not the index
+    assert CliRunner().invoke(app, ["embed", str(set_dir), "--model", "thumbnail", "--out", str(emb)]).exit_code == 0
+    for args in (["report", str(set_dir), "--out", str(set_dir.parent / "r.html")],
+                 ["curate", str(set_dir), "--embeddings", str(emb), "--out", str(set_dir.parent / "sel")]):
+        r = CliRunner().invoke(app, args)  # the report and curate's alignment open the index as the format does
+        assert r.exit_code == 2 and f"{n} rows, more than the 5 samples of its set" in r.output, (args, r.output)
 
 
 def test_an_index_whose_footer_claims_huge_columns_is_refused(set_dir, monkeypatch):

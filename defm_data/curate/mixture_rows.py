@@ -16,7 +16,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from .. import storage
-from ..format.manifest import INDEX_NAME
+from ..format.manifest import INDEX_NAME, open_index
 from ..stream.index import key_digests
 from .parquet_input import MAX_ROW_GROUP_BYTES
 from .store_manifest import StoreError
@@ -55,18 +55,17 @@ class MixtureRows:
 
 
 def index_file(loc: Any, m: Mapping[str, Any]) -> tuple[str, pq.ParquetFile]:
+    """A set's index opened by the format's reader (its row and byte bounds), with the row groups this module
+    reads whole bounded too."""
     ip = storage.join(loc, m.get("index", INDEX_NAME))
     where = storage.display(ip)
     try:
-        local = storage.local_copy(ip)
-        if not local.is_file():
-            raise StoreError(f"{where}: not a regular file")
-        pf = pq.ParquetFile(local)
-    except (OSError, storage.StorageError, pa.ArrowException) as e:
+        pf = open_index(ip, max_rows=int(m["num_samples"]))
+    except (OSError, storage.StorageError, pa.ArrowException) as e:  # ArrowInvalid first: also a ValueError
         raise StoreError(f"{where}: cannot read the set's index ({str(e)[:200]})") from None
+    except ValueError as e:  # open_index's bounds (its message names the file)
+        raise StoreError(str(e)) from None
     md = pf.metadata
-    if md.num_rows > int(m["num_samples"]):
-        raise StoreError(f"{where}: {md.num_rows} rows, more than the {m['num_samples']} samples of its set")
     for g in range(md.num_row_groups):
         if md.row_group(g).total_byte_size > MAX_ROW_GROUP_BYTES:
             raise StoreError(f"{where}: row group {g} is {md.row_group(g).total_byte_size} bytes; too large to read")

@@ -12,7 +12,7 @@ import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
 import pyarrow as pa
@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 
 from .. import storage
 from ..errors import DefmError
-from ..format.manifest import INDEX_NAME, MANIFEST_NAME, load_manifest, merge_curation, merge_skips
+from ..format.manifest import INDEX_NAME, MANIFEST_NAME, load_manifest, merge_curation, merge_skips, open_index
 from ..sets.stats import HIST_RANGE, VF_BINS, hist_edges
 from ..stream.index import key_digests
 from ..stream.mixture import MixtureConfig, MixtureError, compute_quotas, load_mixture
@@ -205,22 +205,6 @@ def _index_location(s: SetInfo) -> Path | str:
     return storage.join(s.path, s.manifest.get("index", INDEX_NAME))
 
 
-def open_parquet(location: Path | str, what: str, required: Sequence[str]) -> pq.ParquetFile:
-    """A Parquet file (a path or URL) that has the ``required`` columns, opened for reading in batches."""
-    where = storage.display(str(location))
-    try:
-        local = storage.local_copy(location)
-        if not local.is_file():
-            raise ReportError(f"{where}: {'not a regular file' if local.exists() else 'missing'}")
-        pf = pq.ParquetFile(local)
-    except (OSError, storage.StorageError, pa.ArrowException) as e:
-        raise ReportError(f"{where}: cannot read {what} ({e})") from e
-    missing = [c for c in required if c not in pf.schema_arrow.names]
-    if missing:
-        raise ReportError(f"{where}: {what} lacks the column(s) {', '.join(missing)}")
-    return pf
-
-
 def batches(pf: pq.ParquetFile, columns: list[str], where: str) -> Iterator[pa.RecordBatch]:
     """The file's ``columns`` in batches of ``_BATCH_ROWS`` rows; a read failure names ``where``."""
     try:
@@ -230,11 +214,18 @@ def batches(pf: pq.ParquetFile, columns: list[str], where: str) -> Iterator[pa.R
 
 
 def _open_index(s: SetInfo) -> pq.ParquetFile:
-    pf = open_parquet(_index_location(s), "the per-sample index", _REQUIRED)
-    rows = pf.metadata.num_rows
-    if rows > int(s.manifest["num_samples"]):
-        raise ReportError(f"{storage.display(str(_index_location(s)))}: {rows} rows, more than the "
-                          f"{s.manifest['num_samples']} samples of its set")
+    """A source set's index, opened by the format's reader (its row and byte bounds), with the columns read here."""
+    location = _index_location(s)
+    where = storage.display(str(location))
+    try:
+        pf = open_index(location, max_rows=int(s.manifest["num_samples"]))
+    except (OSError, storage.StorageError, pa.ArrowException) as e:  # ArrowInvalid first: also a ValueError
+        raise ReportError(f"{where}: cannot read the per-sample index ({e})") from e
+    except ValueError as e:  # open_index's bounds (its message names the file)
+        raise ReportError(str(e)) from None
+    missing = [c for c in _REQUIRED if c not in pf.schema_arrow.names]
+    if missing:
+        raise ReportError(f"{where}: the per-sample index lacks the column(s) {', '.join(missing)}")
     return pf
 
 
