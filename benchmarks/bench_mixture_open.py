@@ -11,17 +11,14 @@ Run: ``python benchmarks/bench_mixture_open.py [--sources 1000,10000] [--before 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_stream_startup import export_revision  # noqa: E402
+from _revisions import REPO, export_revision, run_child  # noqa: E402
 
 _CHILD = r"""
 import json, sys, time
@@ -63,16 +60,8 @@ def make_sources(root: Path, n: int) -> Path:
 
 
 def measure(pythonpath: Path, mix: Path, cache: Path, timeout: float) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(pythonpath), OMP_NUM_THREADS="1")
-    try:
-        r = subprocess.run([sys.executable, "-c", _CHILD, str(mix), str(cache)], env=env, capture_output=True,
-                           text=True, timeout=timeout, cwd=str(mix.parent))  # `-c` puts the cwd first on sys.path
-    except subprocess.TimeoutExpired:
-        return {"error": f"not open after {timeout:.0f} s"}
-    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
-    if r.returncode or not lines:
-        return {"error": ((r.stderr.strip().splitlines() or ["?"])[-1])[:60]}
-    return json.loads(lines[-1])
+    m = run_child(_CHILD, [mix, cache], pythonpath, cwd=mix.parent, timeout=timeout, unfinished="open")
+    return {"error": m["error"][:60]} if "error" in m else m
 
 
 def fmt(m: dict) -> str:

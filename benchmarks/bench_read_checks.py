@@ -17,9 +17,6 @@ Run: ``python benchmarks/bench_read_checks.py [--samples 600] [--before REV]``.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -27,6 +24,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
+from _revisions import export_revision, run_child  # noqa: E402
 
 _CHILD = r"""
 import json, sys, tarfile, time
@@ -124,12 +122,10 @@ def write_set(n: int, d: Path, per_shard: int) -> Path:
 
 
 def run(pythonpath: Path, d: Path, repeat: int) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(pythonpath), OMP_NUM_THREADS="1")
-    r = subprocess.run([sys.executable, "-c", _CHILD, str(d), str(repeat)], env=env, capture_output=True,
-                       text=True, cwd=str(d.parent))
-    if r.returncode:
-        raise SystemExit(r.stderr[-2000:])
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    m = run_child(_CHILD, [d, repeat], pythonpath, cwd=d.parent)
+    if "error" in m:
+        raise SystemExit(m.get("stderr", m["error"]))
+    return m
 
 
 def main() -> None:
@@ -139,8 +135,6 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--before", default=None, help="git revision to compare with (its defm_data package)")
     args = ap.parse_args()
-    from bench_stream_startup import export_revision
-
     with tempfile.TemporaryDirectory(prefix="bench_read_checks_") as tmp:
         root = Path(tmp)
         d = write_set(args.samples, root / "set", args.per_shard)

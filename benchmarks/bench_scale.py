@@ -22,9 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import shutil
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -32,6 +30,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
+from _revisions import export_revision, run_child  # noqa: E402
 
 PER_SHARD = 1000
 SIDE = 16
@@ -163,12 +162,8 @@ def index_columns_bytes(d: Path) -> int:
 
 
 def run_pass(pythonpath: Path, name: str, args: dict) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(pythonpath), OMP_NUM_THREADS="1")
-    r = subprocess.run([sys.executable, "-c", _CHILD, name, json.dumps(args)], env=env, capture_output=True,
-                       text=True, cwd=str(args["work"]))
-    if r.returncode:
-        return {"error": r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f"exit {r.returncode}"}
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    m = run_child(_CHILD, [name, json.dumps(args)], pythonpath, cwd=Path(args["work"]))
+    return {"error": m["error"]} if "error" in m else m
 
 
 def exponent(small: float, large: float, ratio: float) -> float:
@@ -189,8 +184,6 @@ def main() -> None:
     versions = {"this tree": REPO}
     with tempfile.TemporaryDirectory(prefix="bench_scale_") as tmp:
         if a.before:
-            from bench_stream_startup import export_revision
-
             versions[a.before[:12]] = export_revision(a.before, Path(tmp) / "before")
         sets = {n: (build_set(a.cache, "a", n), build_set(a.cache, "b", n)) for n in sizes}
         results: dict = {}

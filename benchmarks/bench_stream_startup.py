@@ -11,15 +11,12 @@ Run: ``python benchmarks/bench_stream_startup.py [--before REV] [--epochs 1e6,1e
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
 import sys
-import tarfile
 import tempfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _revisions import REPO, export_revision, run_child  # noqa: E402
 
 _CHILD = r"""
 import json, resource, sys, time
@@ -60,25 +57,9 @@ def make_set(root: Path) -> Path:
     return out
 
 
-def export_revision(rev: str, dest: Path) -> Path:
-    """The ``defm_data`` package of git revision ``rev``, unpacked under ``dest``."""
-    dest.mkdir(parents=True, exist_ok=True)
-    tar = dest / "rev.tar"
-    subprocess.run(["git", "-C", str(REPO), "archive", "--format=tar", "-o", str(tar), rev, "defm_data"], check=True)
-    with tarfile.open(tar) as tf:
-        tf.extractall(dest, filter="data")
-    return dest
-
-
 def measure(pythonpath: Path, set_dir: Path, epoch: int, limit: int) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(pythonpath), OMP_NUM_THREADS="1")
-    r = subprocess.run([sys.executable, "-c", _CHILD, str(set_dir), str(epoch), str(limit)], env=env,
-                       capture_output=True, text=True, cwd=str(set_dir.parent))
-    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
-    if r.returncode or not lines:
-        tail = (r.stderr.strip().splitlines() or ["?"])[-1]
-        return {"error": tail[:60]}
-    return json.loads(lines[-1])
+    m = run_child(_CHILD, [set_dir, epoch, limit], pythonpath, cwd=set_dir.parent)
+    return {"error": m["error"][:60]} if "stderr" in m else m  # (a MemoryError is the child's own figure)
 
 
 def fmt(m: dict) -> str:
